@@ -1,0 +1,70 @@
+"""The LeRobot side of the fm-il envs: ``--env.type=frame_mining --env.task=PickObject-v0``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from fm_il.envs import EPISODE_STEPS, TASKS, check_task
+from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, pose_key
+
+# Per task: (action dim, state dim, frames, number of segmentation classes).
+TASK_SPECS: dict[str, tuple[int, int, tuple[str, ...], int]] = {
+    "PickObject-v0": (4, 21, ("world", "base", "ee", "target"), 3),
+}
+assert set(TASK_SPECS) == set(TASKS)
+
+
+@EnvConfig.register_subclass("frame_mining")
+@dataclass
+class FrameMiningEnvConfig(EnvConfig):
+    """fm-il MuJoCo tasks. ``split=test`` (the default for evaluation) uses the held-out objects."""
+
+    task: str | None = "PickObject-v0"
+    fps: int = 20
+    episode_length: int = EPISODE_STEPS
+    split: str = "test"
+    n_points: int = 1200
+    camera_backend: str = "ray"
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_task(self.task)
+        action_dim, state_dim, frames, n_classes = TASK_SPECS[self.task]
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+            "point_cloud": PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 6 + n_classes)),
+            "goal_pos": PolicyFeature(type=FeatureType.STATE, shape=(3,)),
+            **{f"pose.{f}": PolicyFeature(type=FeatureType.STATE, shape=(7,)) for f in frames},
+        }
+        self.features_map = {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            "point_cloud": POINT_CLOUD_KEY,
+            "goal_pos": GOAL_KEY,
+            **{f"pose.{f}": pose_key(f) for f in frames},
+        }
+
+    @property
+    def package_name(self) -> str:
+        return "fm_il"
+
+    @property
+    def gym_id(self) -> str:
+        return f"fm_il/{self.task}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "split": self.split,
+            "n_points": self.n_points,
+            "camera_backend": self.camera_backend,
+            "render_mode": self.render_mode,
+            "max_episode_steps": self.episode_length,
+        }

@@ -1,0 +1,291 @@
+"""PickObject-v0: a fixed-base Kinova Jaco arm picks an object from a table and holds it at a goal.
+
+Scene: a table, the Jaco arm and 3-finger hand that ship with dm_control (loaded from the installed
+wheel, not copied), one procedurally generated object, a third-view depth camera. Action: a 3-DoF
+delta for the tool centre point (the pinch site) plus a 1-DoF gripper command; a damped least-squares
+IK controller at 100 Hz turns it into joint-velocity commands for the arm's velocity actuators.
+Success: the object within 5 cm of the goal above the table and static, held for 0.5 s.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from dm_control import mjcf
+from dm_control import mujoco as dm_mujoco
+from dm_control.entities.manipulators.kinova import JacoArm, JacoHand
+from dm_control.utils import inverse_kinematics
+
+from fm_il import se3
+from fm_il.envs.base import PointCloudTaskEnv, classify_geoms_by_body
+from fm_il.envs.objects import ObjectSpec, object_split
+
+TABLE_Z = 0.4  # height of the table top
+ARM_MOUNT = np.array([0.0, 0.4, TABLE_Z])
+OBJECT_XY_RANGE = 0.1  # objects spawn in [-r, r]^2 around the table centre
+TCP_INIT_Z = (0.2, 0.3)  # initial tool height above the table
+GOAL_Z = (0.15, 0.25)  # goal height above the table
+MAX_TCP_DELTA = 0.02  # metres per control step at |action| = 1 (0.4 m/s)
+TCP_BOUNDS = np.array([[-0.3, -0.3, TABLE_Z + 0.01], [0.3, 0.35, TABLE_Z + 0.5]])
+SUCCESS_RADIUS = 0.05
+STATIC_SPEED = 0.05  # m/s
+HOLD_STEPS = 10  # 0.5 s at 20 Hz
+DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])  # pinch site z axis (approach direction) pointing down
+
+ARM = "jaco_arm/"
+HAND = "jaco_arm/jaco_hand/"
+ARM_JOINTS = tuple(f"{ARM}joint_{i}" for i in range(1, 7))
+FINGER_JOINTS = tuple(f"{HAND}finger_{i}" for i in range(1, 4))
+TCP_SITE = f"{HAND}pinchsite"
+
+
+def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> list[float]:
+    """MuJoCo camera ``xyaxes`` for a camera at ``pos`` looking at ``target`` (cameras look along -z)."""
+    fwd = (target - pos) / np.linalg.norm(target - pos)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    return [*right, *up]
+
+
+def build_scene(obj: ObjectSpec) -> mjcf.RootElement:
+    root = mjcf.RootElement(model="pick_object")
+    root.option.timestep = PickObjectEnv.sim_timestep
+    root.visual.quality.shadowsize = 0  # shadows make offscreen rendering ~10x slower on CPU
+    root.visual.headlight.ambient = [0.4, 0.4, 0.4]
+    root.worldbody.add("light", pos=[0, 0, 2.5], dir=[0, 0, -1], castshadow=False)
+    root.worldbody.add("geom", name="floor", type="plane", size=[2, 2, 0.1], rgba=[0.35, 0.35, 0.38, 1])
+    table = root.worldbody.add("body", name="table", pos=[0, 0.1, TABLE_Z - 0.02])
+    table.add("geom", name="table_top", type="box", size=[0.5, 0.45, 0.02], rgba=[0.55, 0.42, 0.3, 1])
+    for i, (x, y) in enumerate([(-0.45, -0.4), (0.45, -0.4), (-0.45, 0.4), (0.45, 0.4)]):
+        table.add("geom", name=f"table_leg_{i}", type="box", size=[0.03, 0.03, (TABLE_Z - 0.04) / 2],
+                  pos=[x, y, -(TABLE_Z - 0.04) / 2 - 0.02], rgba=[0.4, 0.3, 0.2, 1])  # fmt: skip
+
+    arm, hand = JacoArm(), JacoHand(use_pinch_site_as_tcp=True)
+    arm.attach(hand, arm.wrist_site)
+    root.worldbody.add("site", name="arm_mount", pos=ARM_MOUNT.tolist()).attach(arm.mjcf_model)
+
+    body = root.worldbody.add("body", name="object", pos=[0, 0, TABLE_Z + obj.half_height])
+    body.add("freejoint", name="object_joint")
+    volumes = []
+    for i, part in enumerate(obj.parts):
+        body.add("geom", name=f"object_geom_{i}", type=part.geom_type, size=list(part.size),
+                 pos=list(part.pos), rgba=list(obj.rgba), friction=[obj.friction, 0.01, 0.001],
+                 condim=4, solimp=[0.95, 0.99, 0.001], solref=[0.01, 1])  # fmt: skip
+        volumes.append(float(np.prod(part.size)))
+    # Split the object's mass over its parts by (rough) volume.
+    for i, v in enumerate(volumes):
+        body.find("geom", f"object_geom_{i}").mass = obj.mass * v / sum(volumes)
+    body.add("site", name="object_centre", size=[0.005], group=4)
+
+    cam_pos = np.array([0.0, -0.55, TABLE_Z + 0.5])
+    root.worldbody.add("camera", name="third_view", pos=cam_pos.tolist(), fovy=45,
+                       xyaxes=_look_at_xyaxes(cam_pos, np.array([0.0, 0.1, TABLE_Z + 0.1])))  # fmt: skip
+    viewer_pos = np.array([0.9, -0.8, TABLE_Z + 0.8])
+    root.worldbody.add("camera", name="viewer", pos=viewer_pos.tolist(), fovy=45,
+                       xyaxes=_look_at_xyaxes(viewer_pos, np.array([0.0, 0.15, TABLE_Z + 0.1])))  # fmt: skip
+    return root
+
+
+def compile_scene(obj: ObjectSpec) -> dm_mujoco.Physics:
+    root = build_scene(obj)
+    return dm_mujoco.Physics.from_xml_string(root.to_xml_string(), root.get_assets())
+
+
+class PickObjectEnv(PointCloudTaskEnv):
+    """Fixed-base arm, third-view camera; frames world, base, ee and target (the object)."""
+
+    frames = ("world", "base", "ee", "target")
+    seg_classes = ("object", "arm", "gripper")
+    camera_names = ("third_view",)
+    render_camera = "viewer"
+    state_dim = 21  # sin/cos of 6 arm joints, 6 arm joint velocities, 3 finger positions in [0, 1]
+    table_height = TABLE_Z
+    task_description = "Pick up the object and hold it at the goal position."
+    action_groups = {"arm": [0, 1, 2], "gripper": [3]}
+
+    def __init__(self, split: str = "train", **kwargs):
+        super().__init__(**kwargs)
+        self.split = split
+        self.objects = object_split(split)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+        self._physics: dm_mujoco.Physics | None = None
+        # One compiled model per object, per env instance (vector envs must not share MjData).
+        self._physics_cache: dict[str, dm_mujoco.Physics] = {}
+        self.object_spec: ObjectSpec | None = None
+        self._hold = 0
+
+    # ---- scene bookkeeping ------------------------------------------------------------------------
+    def _load_object(self, spec: ObjectSpec) -> None:
+        if spec.name not in self._physics_cache:
+            self._physics_cache[spec.name] = compile_scene(spec)
+        physics = self._physics_cache[spec.name]
+        self._physics = physics
+        model, data = physics.model.ptr, physics.data.ptr
+        self._use_model(model, data)
+        self.object_spec = spec
+        self._arm_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in ARM_JOINTS])
+        self._arm_dof = np.array([model.jnt_dofadr[model.joint(j).id] for j in ARM_JOINTS])
+        self._finger_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in FINGER_JOINTS])
+        self._finger_range = model.jnt_range[[model.joint(j).id for j in FINGER_JOINTS]]
+        self._arm_ctrl_limit = model.actuator_ctrlrange[: len(ARM_JOINTS), 1].copy()
+        self._tcp = model.site(TCP_SITE).id
+        self._obj_body = model.body("object").id
+        self._obj_qpos = model.jnt_qposadr[model.joint("object_joint").id]
+        self._obj_dof = model.jnt_dofadr[model.joint("object_joint").id]
+        self._obj_geoms = {g for g in range(model.ngeom) if model.geom_bodyid[g] == self._obj_body}
+        self._finger_geoms = {}
+        for g in range(model.ngeom):
+            name = model.body(model.geom_bodyid[g]).name
+            for i in (1, 2, 3):
+                if name in (f"{HAND}b_finger_{i}", f"{HAND}b_finger_tip_{i}"):
+                    self._finger_geoms[g] = i
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+
+    def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
+        rules = [("object", 0), (HAND, 2), (ARM, 1)]
+        return classify_geoms_by_body(model, rules, removed=("floor", "table"))
+
+    # ---- gym API ----------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        options = options or {}
+        idx = options.get("object_index")
+        idx = int(rng.integers(len(self.objects))) if idx is None else int(idx)
+        self._load_object(self.objects[idx])
+        self.seed_point_sampling(int(rng.integers(2**31)))
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        # Object: random position and yaw on the table.
+        xy = rng.uniform(-OBJECT_XY_RANGE, OBJECT_XY_RANGE, size=2)
+        d.qpos[self._obj_qpos : self._obj_qpos + 3] = [xy[0], xy[1], TABLE_Z + self.object_spec.half_height + 1e-3]
+        d.qpos[self._obj_qpos + 3 : self._obj_qpos + 7] = se3.yaw_to_quat(rng.uniform(-np.pi, np.pi))
+        self.goal = np.array([xy[0], xy[1], TABLE_Z + rng.uniform(*GOAL_Z)])
+        # Arm: IK to a random tool position above the workspace, pointing down, hand open.
+        tcp_target = np.array([*rng.uniform(-0.1, 0.1, size=2), TABLE_Z + rng.uniform(*TCP_INIT_Z)])
+        d.qpos[self._arm_qpos] = [-1.72, 3.5, 1.38, -0.33, 1.2, -0.48]  # a pose above the table
+        d.qpos[self._finger_qpos] = self._finger_range[:, 0]
+        mujoco.mj_forward(m, d)
+        ik = inverse_kinematics.qpos_from_site_pose(
+            self._physics, TCP_SITE, target_pos=tcp_target, target_quat=DOWN_QUAT, joint_names=ARM_JOINTS,
+            max_steps=100, inplace=False,
+        )  # fmt: skip
+        d.qpos[self._arm_qpos] = ik.qpos[self._arm_qpos]
+        d.qvel[:] = 0
+        mujoco.mj_forward(m, d)
+        self._finger_target = self._finger_range[:, 0].copy()
+        self._hold = 0
+        self._steps = 0
+        return self.get_obs(), self._info(success_now=False)
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (4,):
+            raise ValueError(f"PickObject-v0 expects an action of shape (4,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action contains NaN or inf: {action}")
+        action = np.clip(action, -1.0, 1.0)
+        tcp_target = np.clip(self.tcp_pos + action[:3] * MAX_TCP_DELTA, TCP_BOUNDS[0], TCP_BOUNDS[1])
+        lo, hi = self._finger_range[:, 0], self._finger_range[:, 1]
+        finger_target = lo + (action[3] + 1.0) / 2.0 * (hi - lo)
+        self._run_controller(tcp_target, finger_target)
+        self._steps += 1
+
+        success_now = self._success_now()
+        self._hold = self._hold + 1 if success_now else 0
+        success = self._hold >= HOLD_STEPS
+        reward = self._reward(success)
+        obs = self.get_obs()
+        return obs, reward, success, False, self._info(success_now=success_now)
+
+    # ---- control ---------------------------------------------------------------------------------
+    def _run_controller(self, tcp_target: np.ndarray, finger_target: np.ndarray) -> None:
+        """100 Hz damped least-squares IK to the arm's velocity actuators; P control of the fingers."""
+        m, d = self.model, self.data
+        target_rot = se3.quat_to_matrix(DOWN_QUAT)
+        n_ctrl = len(ARM_JOINTS)
+        for k in range(self.n_substeps):
+            if k % 5 == 0:
+                mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self._tcp)
+                jac = np.vstack([self._jacp[:, self._arm_dof], self._jacr[:, self._arm_dof]])
+                rot = d.site_xmat[self._tcp].reshape(3, 3)
+                rot_err = 0.5 * np.cross(rot.T, target_rot.T).sum(axis=0)
+                twist = np.concatenate([20.0 * (tcp_target - d.site_xpos[self._tcp]), 5.0 * rot_err])
+                qd = jac.T @ np.linalg.solve(jac @ jac.T + 0.05**2 * np.eye(6), twist)
+                scale = np.max(np.abs(qd) / self._arm_ctrl_limit)
+                qd = qd / scale if scale > 1.0 else qd  # keep the direction, respect the speed limits
+                d.ctrl[:n_ctrl] = qd
+                qf = d.qpos[self._finger_qpos]
+                d.ctrl[n_ctrl:] = np.clip(10.0 * (finger_target - qf), -5.0, 5.0)
+            mujoco.mj_step(m, d)
+
+    # ---- task quantities -----------------------------------------------------------------------------
+    @property
+    def tcp_pos(self) -> np.ndarray:
+        return self.data.site_xpos[self._tcp].copy()
+
+    @property
+    def object_pos(self) -> np.ndarray:
+        return self.data.xpos[self._obj_body].copy()
+
+    @property
+    def object_speed(self) -> float:
+        return float(np.linalg.norm(self.data.qvel[self._obj_dof : self._obj_dof + 3]))
+
+    def is_grasped(self) -> bool:
+        """At least two different fingers touch the object."""
+        touching = set()
+        for c in self.data.contact[: self.data.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if g1 in self._obj_geoms and g2 in self._finger_geoms:
+                touching.add(self._finger_geoms[g2])
+            elif g2 in self._obj_geoms and g1 in self._finger_geoms:
+                touching.add(self._finger_geoms[g1])
+        return len(touching) >= 2
+
+    def _success_now(self) -> bool:
+        near = np.linalg.norm(self.object_pos - self.goal) < SUCCESS_RADIUS
+        return bool(near and self.object_speed < STATIC_SPEED)
+
+    def _reward(self, success: bool) -> float:
+        """Staged dense reward in [0, 1]: reach, grasp, bring to the goal, hold."""
+        if success:
+            return 1.0
+        reach = 1.0 - np.tanh(5.0 * np.linalg.norm(self.tcp_pos - self.object_pos))
+        grasped = float(self.is_grasped())
+        place = grasped * (1.0 - np.tanh(5.0 * np.linalg.norm(self.object_pos - self.goal)))
+        return float((reach + grasped + 2.0 * place) / 5.0)
+
+    def _info(self, success_now: bool) -> dict:
+        return {
+            "is_success": self._hold >= HOLD_STEPS,
+            "success_now": success_now,
+            "object": self.object_spec.name,
+            "object_to_goal": float(np.linalg.norm(self.object_pos - self.goal)),
+        }
+
+    # ---- observation hooks --------------------------------------------------------------------------
+    def robot_state(self) -> np.ndarray:
+        q = self.data.qpos[self._arm_qpos]
+        qd = self.data.qvel[self._arm_dof]
+        lo, hi = self._finger_range[:, 0], self._finger_range[:, 1]
+        fingers = (self.data.qpos[self._finger_qpos] - lo) / (hi - lo)
+        return np.concatenate([np.sin(q), np.cos(q), qd, fingers])
+
+    def goal_position(self) -> np.ndarray:
+        return self.goal
+
+    def frame_poses(self) -> dict[str, np.ndarray]:
+        d = self.data
+        tcp_quat = np.zeros(4)
+        mujoco.mju_mat2Quat(tcp_quat, d.site_xmat[self._tcp])
+        return {
+            "world": np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64),
+            # Fixed base: xy of the arm mount and its yaw (0); z kept, as in the reference implementation.
+            "base": np.array([ARM_MOUNT[0], ARM_MOUNT[1], 0, 1, 0, 0, 0], dtype=np.float64),
+            "ee": np.concatenate([d.site_xpos[self._tcp], tcp_quat]),
+            "target": np.concatenate([d.xpos[self._obj_body], d.xquat[self._obj_body]]),
+        }

@@ -1,0 +1,46 @@
+"""Candidate coordinate frames and how observations name them.
+
+Every fm-il observation carries the pose of each candidate frame in the capture (world) frame as
+``observation.pose.<frame>`` = ``[x, y, z, qw, qx, qy, qz]``. Single-arm robots have one hand frame
+``ee``; dual-arm robots will have ``ee_left`` and ``ee_right``.
+"""
+
+from __future__ import annotations
+
+CANDIDATE_FRAMES: tuple[str, ...] = ("world", "base", "ee", "ee_left", "ee_right", "target")
+FRAME_DESCRIPTIONS = {
+    "world": "fixed frame of the scene (the capture frame of the stored cloud)",
+    "base": "robot base: base xy position and yaw, z kept (egocentric)",
+    "ee": "end effector (tool centre point) of a single-arm robot",
+    "ee_left": "left end effector of a dual-arm robot",
+    "ee_right": "right end effector of a dual-arm robot",
+    "target": "the target part or object (ground-truth pose from the simulator)",
+}
+
+POINT_CLOUD_KEY = "observation.point_cloud"
+STATE_KEY = "observation.state"
+GOAL_KEY = "observation.goal_pos"
+
+
+def pose_key(frame: str) -> str:
+    return f"observation.pose.{frame}"
+
+
+def frame_cloud_key(frame: str) -> str:
+    """Key of the cloud re-expressed in ``frame`` by the processor."""
+    return f"{POINT_CLOUD_KEY}.{frame}"
+
+
+def frame_goal_key(frame: str) -> str:
+    return f"{GOAL_KEY}.{frame}"
+
+
+def check_frames(frames: list[str] | tuple[str, ...], available: list[str] | tuple[str, ...] | None = None) -> None:
+    """Raise a ``ValueError`` naming any frame that is unknown or absent from ``available``."""
+    if not frames:
+        raise ValueError("at least one frame is needed")
+    for f in frames:
+        if f not in CANDIDATE_FRAMES:
+            raise ValueError(f"unknown frame {f!r}; candidate frames are {list(CANDIDATE_FRAMES)}")
+        if available is not None and f not in available:
+            raise ValueError(f"frame {f!r} is not provided by this task/dataset; it has {list(available)}")

@@ -1,0 +1,1 @@
+"""Single-frame PointNet behaviour-cloning policy (``--policy.type=fm_pointnet``)."""
