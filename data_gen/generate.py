@@ -119,16 +119,22 @@ def generate_dataset(
     if root.exists() and overwrite:
         shutil.rmtree(root)
     if root.exists() and not resume:
-        raise FileExistsError(f"{root} already exists; pass --resume to continue it or --overwrite to replace it")
+        raise FileExistsError(
+            f"{root} already exists; pass --resume to continue it or --overwrite to replace it"
+        )
     if resume and root.exists() and not progress_path.exists():
-        raise FileNotFoundError(f"{root} exists but has no {PROGRESS_FILE}: it was not made by `fm-il generate`")
+        raise FileNotFoundError(
+            f"{root} exists but has no {PROGRESS_FILE}: it was not made by `fm-il generate`"
+        )
 
     state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "attempts": 0, "episodes": 0}
     if resume and progress_path.exists():
         saved = json.loads(progress_path.read_text())
         for k in ("task", "seed", "split", "n_points"):
             if saved[k] != state[k]:
-                raise ValueError(f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}")
+                raise ValueError(
+                    f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
+                )
         state = saved
 
     env = make_env(task, split=split, n_points=n_points, render_mode=None)
@@ -147,7 +153,11 @@ def generate_dataset(
                                            features=dataset_features(task, n_points), use_videos=False)  # fmt: skip
             try:
                 in_chunk = 0
-                while in_chunk < chunk_size and state["episodes"] < n_episodes and state["attempts"] < max_attempts:
+                while (
+                    in_chunk < chunk_size
+                    and state["episodes"] < n_episodes
+                    and state["attempts"] < max_attempts
+                ):
                     if stop.requested:
                         break
                     frames = _record_episode(env, expert, seed + state["attempts"], task_text)

@@ -10,9 +10,9 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from fm_il.frames import CANDIDATE_FRAMES  # noqa: E402
 from fm_il.envs import TASKS, make_env  # noqa: E402
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig  # noqa: E402
+from fm_il.frames import CANDIDATE_FRAMES  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["CANDIDATE_FRAMES", "TASKS", "FrameMiningEnvConfig", "make_env", "__version__"]

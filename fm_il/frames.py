@@ -35,7 +35,9 @@ def frame_goal_key(frame: str) -> str:
     return f"{GOAL_KEY}.{frame}"
 
 
-def check_frames(frames: list[str] | tuple[str, ...], available: list[str] | tuple[str, ...] | None = None) -> None:
+def check_frames(
+    frames: list[str] | tuple[str, ...], available: list[str] | tuple[str, ...] | None = None
+) -> None:
     """Raise a ``ValueError`` naming any frame that is unknown or absent from ``available``."""
     if not frames:
         raise ValueError("at least one frame is needed")

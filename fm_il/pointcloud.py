@@ -29,7 +29,9 @@ def camera_ray_directions(height: int, width: int, fovy_deg: float) -> np.ndarra
     return dirs.reshape(-1, 3)
 
 
-def depth_to_points(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
+def depth_to_points(
+    depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray
+) -> np.ndarray:
     """Back-project a depth image ``(H, W)`` (metres along the optical axis) to world points ``(H*W, 3)``."""
     dirs = camera_ray_directions(depth.shape[0], depth.shape[1], fovy_deg)
     return cam_pos + (dirs * depth.reshape(-1, 1)) @ np.asarray(cam_mat).reshape(3, 3).T
@@ -63,7 +65,9 @@ class RayCastCamera:
             self._geom_ids, self._dist, None, self.n_rays, self.max_depth,
         )  # fmt: skip
         hit = self._geom_ids >= 0
-        return CameraCapture(points=pos + dirs[hit] * self._dist[hit, None], geom_ids=self._geom_ids[hit].copy())
+        return CameraCapture(
+            points=pos + dirs[hit] * self._dist[hit, None], geom_ids=self._geom_ids[hit].copy()
+        )
 
 
 class GLDepthCamera:

@@ -58,9 +58,19 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
         for frame in self.frames:
             key = pose_key(frame)
             if key not in observation:
-                have = sorted(k.removeprefix("observation.pose.") for k in observation if k.startswith("observation.pose."))
-                raise KeyError(f"frame {frame!r} needs {key!r}, which the observation lacks; it has poses for {have}")
-            pose = observation[key].to(pc.dtype).reshape(pc.shape[0], 7)
+                have = sorted(
+                    k.removeprefix("observation.pose.")
+                    for k in observation
+                    if k.startswith("observation.pose.")
+                )
+                raise KeyError(
+                    f"frame {frame!r} needs {key!r}, which the observation lacks; it has poses for {have}"
+                )
+            pose = observation[key].to(pc.dtype)
+            if pose.shape != (pc.shape[0], 7):
+                raise ValueError(
+                    f"{key} must have shape ({pc.shape[0]}, 7) [xyz + wxyz quaternion], got {tuple(pose.shape)}"
+                )
             xyz = se3.points_to_frame(pc[..., :3], pose)
             observation[frame_cloud_key(frame)] = torch.cat([xyz, pc[..., 3:]], dim=-1)
             if goal is not None:
@@ -77,7 +87,9 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
         if self.point_cloud_key in obs:
             for frame in self.frames:
-                obs[frame_cloud_key(frame)] = PolicyFeature(FeatureType.STATE, obs[self.point_cloud_key].shape)
+                obs[frame_cloud_key(frame)] = PolicyFeature(
+                    FeatureType.STATE, obs[self.point_cloud_key].shape
+                )
                 if self.goal_key in obs:
                     obs[frame_goal_key(frame)] = PolicyFeature(FeatureType.STATE, (3,))
         return features

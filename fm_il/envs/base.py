@@ -151,7 +151,9 @@ class PointCloudTaskEnv(gym.Env):
         self._close_cameras()
 
 
-def classify_geoms_by_body(model: mujoco.MjModel, rules: list[tuple[str, int]], removed: tuple[str, ...]) -> np.ndarray:
+def classify_geoms_by_body(
+    model: mujoco.MjModel, rules: list[tuple[str, int]], removed: tuple[str, ...]
+) -> np.ndarray:
     """Geom classes from body/geom name prefixes: the first rule whose prefix matches the body wins."""
     classes = np.full(model.ngeom, UNLABELLED, dtype=np.int64)
     for g in range(model.ngeom):

@@ -72,8 +72,10 @@ def _sample_parts(family: str, rng: np.random.Generator) -> tuple[Part, ...]:
     else:
         stem = Part("cylinder", (u(0.015, 0.024), stem_h))
     cap_r = u(0.012, 0.024)
-    cap = Part("sphere", (cap_r,), (0.0, 0.0, stem_h + 0.5 * cap_r)) if rng.random() < 0.5 else Part(
-        "box", (cap_r, u(0.01, 0.02), 0.5 * cap_r), (0.0, 0.0, stem_h + 0.5 * cap_r)
+    cap = (
+        Part("sphere", (cap_r,), (0.0, 0.0, stem_h + 0.5 * cap_r))
+        if rng.random() < 0.5
+        else Part("box", (cap_r, u(0.01, 0.02), 0.5 * cap_r), (0.0, 0.0, stem_h + 0.5 * cap_r))
     )
     return (stem, cap)
 

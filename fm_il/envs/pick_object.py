@@ -102,6 +102,7 @@ class PickObjectEnv(PointCloudTaskEnv):
     render_camera = "viewer"
     state_dim = 21  # sin/cos of 6 arm joints, 6 arm joint velocities, 3 finger positions in [0, 1]
     table_height = TABLE_Z
+    task = "PickObject-v0"
     task_description = "Pick up the object and hold it at the goal position."
     action_groups = {"arm": [0, 1, 2], "gripper": [3]}
 
@@ -161,7 +162,11 @@ class PickObjectEnv(PointCloudTaskEnv):
         mujoco.mj_resetData(m, d)
         # Object: random position and yaw on the table.
         xy = rng.uniform(-OBJECT_XY_RANGE, OBJECT_XY_RANGE, size=2)
-        d.qpos[self._obj_qpos : self._obj_qpos + 3] = [xy[0], xy[1], TABLE_Z + self.object_spec.half_height + 1e-3]
+        d.qpos[self._obj_qpos : self._obj_qpos + 3] = [
+            xy[0],
+            xy[1],
+            TABLE_Z + self.object_spec.half_height + 1e-3,
+        ]
         d.qpos[self._obj_qpos + 3 : self._obj_qpos + 7] = se3.yaw_to_quat(rng.uniform(-np.pi, np.pi))
         self.goal = np.array([xy[0], xy[1], TABLE_Z + rng.uniform(*GOAL_Z)])
         # Arm: IK to a random tool position above the workspace, pointing down, hand open.

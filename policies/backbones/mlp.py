@@ -7,7 +7,9 @@ from torch import nn
 
 
 class MLP(nn.Module):
-    def __init__(self, in_dim: int, hidden: tuple[int, ...] | list[int], out_dim: int, last_init_scale: float = 0.01):
+    def __init__(
+        self, in_dim: int, hidden: tuple[int, ...] | list[int], out_dim: int, last_init_scale: float = 0.01
+    ):
         super().__init__()
         layers: list[nn.Module] = []
         prev = in_dim

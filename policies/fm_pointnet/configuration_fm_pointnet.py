@@ -65,7 +65,9 @@ class FMPointNetConfig(PreTrainedConfig):
         have = set(self.input_features or {})
         missing = [k for k in self.required_inputs() if k not in have]
         if missing:
-            frames = sorted(k.removeprefix("observation.pose.") for k in have if k.startswith("observation.pose."))
+            frames = sorted(
+                k.removeprefix("observation.pose.") for k in have if k.startswith("observation.pose.")
+            )
             raise ValueError(
                 f"{self.type} (frame={self.frame!r}) needs the features {missing}, which the dataset/env "
                 f"does not provide (it has {sorted(have)}; frames with poses: {frames})"
@@ -74,4 +76,6 @@ class FMPointNetConfig(PreTrainedConfig):
             raise ValueError(f"{self.type} needs an {ACTION!r} output feature")
         pc_shape = self.input_features[POINT_CLOUD_KEY].shape
         if len(pc_shape) != 2 or pc_shape[1] < 3:
-            raise ValueError(f"{POINT_CLOUD_KEY} must have shape (n_points, channels >= 3), got {tuple(pc_shape)}")
+            raise ValueError(
+                f"{POINT_CLOUD_KEY} must have shape (n_points, channels >= 3), got {tuple(pc_shape)}"
+            )

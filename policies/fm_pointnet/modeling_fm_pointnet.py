@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, frame_cloud_key, frame_goal_key
 from fm_il.processors import check_point_cloud
-from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot_policy_fm_il.backbones import MLP, PointNet
 from lerobot_policy_fm_il.fm_pointnet.configuration_fm_pointnet import FMPointNetConfig
 

@@ -1,0 +1,89 @@
+"""BC success of the single-frame PointNet policy per frame, trained and evaluated through LeRobot.
+
+    .venv/bin/python -m benchmarks.bench_bc --dataset outputs/datasets/pick_object_100 \
+        --frames world ee --steps 2500 --batch-size 32 --eval-episodes 50
+
+For each frame: ``lerobot-train --policy.type=fm_pointnet --policy.frame=F`` on the dataset, then
+``lerobot-eval`` on the held-out objects (``--env.split=test``). Writes
+benchmarks/results/bc_PickObject-v0.json (updated after every frame, so partial results survive).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import time
+from pathlib import Path
+
+from benchmarks.common import RESULTS, write_result
+from fm_il.cli import _lerobot_script
+
+
+def train_and_eval(frame: str, args: argparse.Namespace, seed: int) -> dict:
+    run = Path(args.output_dir) / f"{frame}_seed{seed}"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    t0 = time.perf_counter()
+    log = subprocess.run(
+        [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={frame}",
+         f"--dataset.repo_id=fm_il/{args.task}", f"--dataset.root={args.dataset}", "--policy.device=cpu",
+         "--policy.push_to_hub=false", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
+         f"--num_workers={args.num_workers}", f"--save_freq={args.steps}", "--log_freq=100", f"--seed={seed}",
+         f"--output_dir={run / 'train'}", "--wandb.enable=false"],
+        check=True, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    train_s = time.perf_counter() - t0
+    losses = [float(x) for x in re.findall(r" loss:([0-9.]+)", log.stdout + log.stderr)]
+    t0 = time.perf_counter()
+    subprocess.run(
+        [_lerobot_script("lerobot-eval"), f"--policy.path={run / 'train/checkpoints/last/pretrained_model'}",
+         "--env.type=frame_mining", f"--env.task={args.task}", "--env.split=test",
+         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch_size}",
+         "--policy.device=cpu", f"--output_dir={run / 'eval'}", f"--seed={seed + 1000}"],
+        check=True, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    eval_s = time.perf_counter() - t0
+    info = json.loads((run / "eval" / "eval_info.json").read_text())
+    overall = info.get("overall", info)
+    return {
+        "frame": frame,
+        "seed": seed,
+        "success_rate": overall["pc_success"] / 100.0,
+        "n_episodes": overall["n_episodes"],
+        "avg_max_reward": overall.get("avg_max_reward"),
+        "final_train_loss": losses[-1] if losses else None,
+        "train_seconds": train_s,
+        "train_samples_per_second": args.steps * args.batch_size / train_s,
+        "eval_seconds": eval_s,
+        "run_dir": str(run),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--dataset", default="outputs/datasets/pick_object_100")
+    p.add_argument("--frames", nargs="+", default=["world", "ee"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[1000])
+    p.add_argument("--steps", type=int, default=2500)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--num-workers", type=int, default=1)
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-batch-size", type=int, default=5)
+    p.add_argument("--output-dir", default="outputs/bench_bc")
+    args = p.parse_args()
+    name = f"bc_{args.task}"
+    runs = []
+    for frame in args.frames:
+        for seed in args.seeds:
+            runs.append(train_and_eval(frame, args, seed))
+            write_result(name, {"task": args.task, "dataset": args.dataset, "policy": "fm_pointnet",
+                                "budget": {"steps": args.steps, "batch_size": args.batch_size},
+                                "eval_split": "test (held-out objects)", "runs": runs})  # fmt: skip
+    print(json.dumps(json.loads((RESULTS / f"{name}.json").read_text())["runs"], indent=1))
+
+
+if __name__ == "__main__":
+    main()

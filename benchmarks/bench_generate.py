@@ -1,0 +1,70 @@
+"""Time to generate a PickObject dataset with the scripted expert, and the expert's success rate.
+
+    .venv/bin/python benchmarks/bench_generate.py --episodes 100 --root outputs/datasets/pick_object_100
+
+Writes benchmarks/results/generate_PickObject-v0.json. The expert's success rate on the training
+objects is the fraction of attempts kept; on held-out objects it is measured by separate rollouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from benchmarks.common import write_result
+from fm_il.envs import make_env
+from fm_il_data_gen.experts import EXPERTS
+from fm_il_data_gen.generate import generate_dataset
+
+
+def expert_success(task: str, split: str, episodes: int, seed: int) -> dict:
+    env = make_env(task, split=split, render_mode=None)
+    expert = EXPERTS[task](env.unwrapped)
+    successes, lengths = [], []
+    for ep in range(episodes):
+        env.reset(seed=seed + ep)
+        expert.reset()
+        while True:
+            _, _, terminated, truncated, info = env.step(expert.act())
+            if terminated or truncated:
+                break
+        successes.append(bool(info["is_success"]))
+        lengths.append(env.unwrapped._steps)
+    env.close()
+    return {"split": split, "episodes": episodes, "success_rate": float(np.mean(successes)),
+            "mean_length": float(np.mean(lengths))}  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--root", default="outputs/datasets/pick_object_100")
+    p.add_argument("--heldout-episodes", type=int, default=50)
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args()
+
+    t0 = time.perf_counter()
+    res = generate_dataset(args.task, args.root, n_episodes=args.episodes, overwrite=args.overwrite)
+    gen_s = time.perf_counter() - t0
+    heldout = expert_success(args.task, "test", args.heldout_episodes, seed=10_000)
+    write_result(
+        f"generate_{args.task}",
+        {
+            "task": args.task,
+            "root": str(args.root),
+            "episodes": res.episodes,
+            "frames": res.frames,
+            "attempts": res.attempts,
+            "generate_seconds": gen_s,
+            "frames_per_second": res.frames / gen_s,
+            "expert_success_train": res.success_rate,
+            "expert_success_heldout": heldout,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()

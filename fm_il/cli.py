@@ -1,0 +1,147 @@
+"""``fm-il`` command line: generate datasets, look at frames, run the end-to-end demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _lerobot_script(name: str) -> str:
+    """The ``lerobot-*`` console script next to this interpreter (the venv's), else from PATH."""
+    candidate = Path(sys.executable).parent / name
+    return str(candidate) if candidate.exists() else name
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from fm_il_data_gen.generate import generate_dataset
+
+    res = generate_dataset(
+        args.task, args.root, n_episodes=args.episodes, seed=args.seed, repo_id=args.repo_id, split=args.split,
+        n_points=args.n_points, resume=args.resume, overwrite=args.overwrite, chunk_size=args.chunk_size,
+    )  # fmt: skip
+    state = "interrupted" if res.interrupted else "done"
+    print(f"{state}: {res.episodes} episodes ({res.attempts} attempts, expert success "
+          f"{res.success_rate:.0%}) in {res.root}")  # fmt: skip
+    if res.interrupted:
+        print("rerun the same command with --resume to continue")
+        return 130
+    return 0
+
+
+def cmd_show_frames(args: argparse.Namespace) -> int:
+    from fm_il.envs import make_env
+    from fm_il.viz import plot_frames
+
+    env = make_env(args.task, split=args.split, render_mode=None)
+    obs, _ = env.reset(seed=args.seed)
+    expert = None
+    if args.steps:
+        from fm_il_data_gen.experts import EXPERTS
+
+        expert = EXPERTS[args.task](env.unwrapped)
+        for _ in range(args.steps):
+            obs, *_ = env.step(expert.act())
+    poses = {k.removeprefix("pose."): v for k, v in obs.items() if k.startswith("pose.")}
+    out = plot_frames(obs["point_cloud"], poses, env.unwrapped.seg_classes, args.out, goal=obs["goal_pos"],
+                      title=f"{args.task}, seed {args.seed}, step {args.steps}")  # fmt: skip
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Small end-to-end run: a few demos, brief lerobot-train, lerobot-eval, then where results are."""
+    out = Path(args.output_dir)
+    if out.exists() and not args.overwrite:
+        print(f"{out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 2
+    if out.exists():
+        import shutil
+
+        shutil.rmtree(out)
+    env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
+    dataset = out / "dataset"
+    rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
+                                         repo_id=f"fm_il/{args.task}", split="train", n_points=1200,
+                                         resume=False, overwrite=False, chunk_size=10))  # fmt: skip
+    if rc:
+        return rc
+    train_dir = out / "train"
+    subprocess.run(
+        [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={args.frame}",
+         f"--dataset.repo_id=fm_il/{args.task}", f"--dataset.root={dataset}", "--policy.device=cpu",
+         "--policy.push_to_hub=false", f"--steps={args.steps}", "--batch_size=32", "--num_workers=1",
+         f"--save_freq={args.steps}", "--log_freq=50", f"--output_dir={train_dir}", "--wandb.enable=false"],
+        check=True, env=env,
+    )  # fmt: skip
+    model = train_dir / "checkpoints" / "last" / "pretrained_model"
+    eval_dir = out / "eval"
+    subprocess.run(
+        [_lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
+         f"--env.task={args.task}", f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=2",
+         "--policy.device=cpu", f"--output_dir={eval_dir}"],
+        check=True, env=env,
+    )  # fmt: skip
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    overall = info.get("overall", info)
+    print("\n=== fm-il demo finished ===")
+    print(f"dataset:     {dataset}")
+    print(f"checkpoint:  {model}")
+    print(f"evaluation:  {eval_dir / 'eval_info.json'} (videos in {eval_dir / 'videos'})")
+    print(f"success on held-out objects: {overall.get('pc_success', float('nan')):.1f}% "
+          f"over {overall.get('n_episodes')} episodes (a brief run: the number is not meant to be high)")  # fmt: skip
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from fm_il.envs import TASKS
+
+    p = argparse.ArgumentParser(prog="fm-il", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    g = sub.add_parser("generate", help="write expert demos as a LeRobotDataset v3")
+    g.add_argument("--task", default="PickObject-v0", choices=sorted(TASKS))
+    g.add_argument("--episodes", type=int, default=100)
+    g.add_argument("--root", required=True, help="dataset directory (must not exist unless --resume)")
+    g.add_argument("--repo-id", default=None, help="dataset repo id (default fm_il/<task>)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--split", default="train", choices=["train", "test"])
+    g.add_argument("--n-points", type=int, default=1200)
+    g.add_argument("--chunk-size", type=int, default=10, help="episodes between on-disk commits")
+    g.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    g.add_argument("--overwrite", action="store_true", help="delete an existing dataset first")
+    g.set_defaults(fn=cmd_generate)
+
+    s = sub.add_parser("show-frames", help="PNG of one observation's cloud in every candidate frame")
+    s.add_argument("--task", default="PickObject-v0", choices=sorted(TASKS))
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--split", default="train", choices=["train", "test"])
+    s.add_argument("--steps", type=int, default=40, help="expert steps before the snapshot")
+    s.add_argument("--out", default="outputs/frames.png")
+    s.set_defaults(fn=cmd_show_frames)
+
+    d = sub.add_parser("demo", help="end-to-end: generate a few demos, train briefly, evaluate")
+    d.add_argument("--task", default="PickObject-v0", choices=sorted(TASKS))
+    d.add_argument("--episodes", type=int, default=10)
+    d.add_argument("--steps", type=int, default=300)
+    d.add_argument("--frame", default="ee")
+    d.add_argument("--eval-episodes", type=int, default=4)
+    d.add_argument("--output-dir", default="outputs/demo")
+    d.add_argument("--overwrite", action="store_true")
+    d.set_defaults(fn=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    np.set_printoptions(precision=3, suppress=True)
+    return int(args.fn(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

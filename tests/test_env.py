@@ -1,0 +1,110 @@
+import numpy as np
+import pytest
+
+from fm_il.envs import make_env
+from fm_il.envs.objects import FAMILIES, object_split
+from fm_il_data_gen.experts import PickObjectExpert
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env("PickObject-v0", split="train")
+    yield e
+    e.close()
+
+
+def test_reset_and_step_match_spaces(env):
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert obs["point_cloud"].shape == (1200, 9)
+    assert set(np.unique(obs["point_cloud"][:, 6:].sum(1))) <= {1.0}  # one class per point
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs)
+    assert 0.0 <= reward <= 1.0
+    assert "is_success" in info and not terminated
+
+
+def test_reset_is_deterministic_given_seed(env):
+    a, _ = env.reset(seed=11)
+    b, _ = env.reset(seed=11)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_points_above_table_and_each_class_seen(env):
+    obs, _ = env.reset(seed=5)
+    pc = obs["point_cloud"]
+    assert pc[:, 2].min() > env.unwrapped.table_height
+    assert (pc[:, 6:].sum(0) >= 50).all()
+
+
+def test_frame_poses_are_what_they_claim(env):
+    obs, _ = env.reset(seed=2)
+    u = env.unwrapped
+    np.testing.assert_allclose(obs["pose.ee"][:3], u.tcp_pos, atol=1e-6)
+    np.testing.assert_allclose(obs["pose.target"][:3], u.object_pos, atol=1e-6)
+    np.testing.assert_allclose(obs["pose.world"], [0, 0, 0, 1, 0, 0, 0])
+
+
+def test_action_moves_the_tool(env):
+    env.reset(seed=1)
+    start = env.unwrapped.tcp_pos
+    for _ in range(5):
+        env.step(np.array([0, 0, 1.0, -1.0]))
+    assert env.unwrapped.tcp_pos[2] > start[2] + 0.03
+
+
+def test_expert_succeeds_and_env_reports_it(env):
+    expert = PickObjectExpert(env.unwrapped)
+    env.reset(seed=0)
+    expert.reset()
+    for _ in range(200):
+        _, reward, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            break
+    assert terminated and info["is_success"] and reward == 1.0
+
+
+def test_render_returns_rgb(env):
+    env.reset(seed=0)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.shape == (240, 320, 3) and img.std() > 5
+
+
+def test_bad_action_and_unknown_task():
+    e = make_env("PickObject-v0")
+    e.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        e.step(np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        e.step(np.array([0, np.nan, 0, 0]))
+    with pytest.raises(ValueError, match="unknown task"):
+        make_env("PickCube-v9")
+
+
+def test_object_split_is_fixed_and_disjoint():
+    train, test = object_split("train"), object_split("test")
+    assert {o.family for o in train} == set(FAMILIES) == {o.family for o in test}
+    assert not {o.parts for o in train} & {o.parts for o in test}
+    assert object_split("train") == train
+    with pytest.raises(ValueError, match="split"):
+        object_split("val")
+
+
+def test_gl_and_ray_backends_see_the_same_cloud():
+    """The OpenGL depth + segmentation path back-projects to the same points as ray casting."""
+    from fm_il.pointcloud import GLDepthCamera, RayCastCamera
+
+    e = make_env("PickObject-v0", render_mode=None)
+    e.reset(seed=0)
+    u = e.unwrapped
+    ray = RayCastCamera(u.model, "third_view", 48, 64).capture(u.data)
+    gl = GLDepthCamera(u.model, "third_view", 48, 64)
+    try:
+        cap = gl.capture(u.data)
+    finally:
+        gl.close()
+    assert len(cap.points) == len(ray.points)
+    assert (cap.geom_ids == ray.geom_ids).mean() > 0.98
+    same = cap.geom_ids == ray.geom_ids
+    np.testing.assert_allclose(cap.points[same], ray.points[same], atol=2e-3)

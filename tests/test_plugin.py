@@ -1,0 +1,26 @@
+import subprocess
+import sys
+
+CHECK = """
+from lerobot.utils.import_utils import register_third_party_plugins
+register_third_party_plugins()
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+from lerobot.processor import ProcessorStepRegistry
+from lerobot.policies.factory import get_policy_class
+assert "fm_pointnet" in PreTrainedConfig.get_known_choices(), PreTrainedConfig.get_known_choices()
+assert "frame_mining" in EnvConfig.get_known_choices(), EnvConfig.get_known_choices()
+assert "fm_il_frame_transform" in ProcessorStepRegistry.list()
+print(get_policy_class("fm_pointnet").__name__)
+"""
+
+
+def test_lerobot_discovers_the_plugin_in_a_fresh_interpreter(tmp_path):
+    """Only LeRobot's own discovery runs here: nothing of fm-il is imported by hand."""
+    import importlib.metadata as md
+
+    names = [d.metadata["Name"] for d in md.distributions()]
+    assert "lerobot_policy_fm_il" in names, "the distribution name must keep its underscores"
+    out = subprocess.run([sys.executable, "-c", CHECK], cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("FMPointNetPolicy")

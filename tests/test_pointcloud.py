@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from fm_il.pointcloud import (
+    REMOVED,
+    UNLABELLED,
+    CameraCapture,
+    fuse_captures,
+    per_class_quota,
+    sample_point_cloud,
+)
+
+
+@pytest.mark.parametrize(
+    "counts",
+    [
+        {0: 500, 1: 3000, 2: 40},
+        {0: 10, 1: 10},
+        {0: 5000, UNLABELLED: 3000},
+        {UNLABELLED: 7},
+        {0: 1, 1: 2, 2: 3},
+    ],
+)
+def test_quota_sums_to_n_and_gives_each_class_at_least_50(counts):
+    quota = per_class_quota(counts, 1200)
+    assert sum(quota.values()) == 1200
+    for k in counts:
+        if k >= 0:
+            assert quota[k] >= 50
+    if UNLABELLED in counts and any(k >= 0 for k in counts):
+        assert quota[UNLABELLED] == 1200 - round(1200 * 2 / 3)
+
+
+def test_quota_proportional_beyond_minimum():
+    quota = per_class_quota({0: 100, 1: 900}, 1200)
+    assert quota[1] > quota[0] >= 50
+
+
+def test_empty_cloud_is_an_error():
+    with pytest.raises(ValueError, match="empty"):
+        per_class_quota({}, 1200)
+
+
+def test_sampling_fixed_size_deterministic_and_pads_by_repetition():
+    rng = np.random.default_rng(0)
+    feats = rng.normal(size=(30, 9)).astype(np.float32)
+    classes = np.array([0] * 10 + [1] * 20)
+    a = sample_point_cloud(feats, classes, 1200, np.random.default_rng(7))
+    b = sample_point_cloud(feats, classes, 1200, np.random.default_rng(7))
+    assert a.shape == (1200, 9)
+    np.testing.assert_array_equal(a, b)
+    # every source point is used (repetition only pads), nothing is invented
+    rows = {tuple(r) for r in a}
+    assert rows == {tuple(r) for r in feats}
+
+
+def test_sampling_without_repetition_when_enough_points():
+    feats = np.arange(5000 * 3, dtype=np.float32).reshape(5000, 3)
+    classes = np.zeros(5000, dtype=int)
+    out = sample_point_cloud(feats, classes, 1200, np.random.default_rng(0))
+    assert len(np.unique(out[:, 0])) == 1200
+
+
+def test_fuse_removes_table_and_removed_geoms_and_builds_onehot():
+    cap1 = CameraCapture(
+        points=np.array([[0, 0, 1.0], [0, 0, 0.2], [1, 1, 1.5]]), geom_ids=np.array([0, 1, 2])
+    )
+    cap2 = CameraCapture(points=np.array([[0, 1, 2.0]]), geom_ids=np.array([3]))
+    geom_class = np.array([0, 1, REMOVED, UNLABELLED])
+    rgb = np.eye(4, 3, dtype=np.float32)
+    feats, classes = fuse_captures([cap1, cap2], geom_class, rgb, n_classes=2, min_z=0.5)
+    assert feats.shape == (2, 8)
+    np.testing.assert_array_equal(classes, [0, UNLABELLED])
+    np.testing.assert_array_equal(feats[0, 6:], [1, 0])
+    np.testing.assert_array_equal(feats[1, 6:], [0, 0])
+    np.testing.assert_array_equal(feats[0, 3:6], rgb[0])

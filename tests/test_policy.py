@@ -1,0 +1,102 @@
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_fm_il import FMPointNetConfig, FMPointNetPolicy, make_fm_pointnet_pre_post_processors
+
+FEATURES = {
+    "observation.point_cloud": PolicyFeature(FeatureType.STATE, (64, 9)),
+    "observation.state": PolicyFeature(FeatureType.STATE, (21,)),
+    "observation.goal_pos": PolicyFeature(FeatureType.STATE, (3,)),
+    "observation.pose.world": PolicyFeature(FeatureType.STATE, (7,)),
+    "observation.pose.ee": PolicyFeature(FeatureType.STATE, (7,)),
+}
+ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+STATS = {
+    "observation.state": {"mean": torch.zeros(21), "std": torch.ones(21)},
+    "action": {"min": -torch.ones(4), "max": torch.ones(4)},
+}
+
+
+def make_batch(b=4, n=64):
+    g = torch.Generator().manual_seed(0)
+    pose = torch.cat(
+        [torch.rand(b, 3, generator=g), torch.nn.functional.normalize(torch.randn(b, 4, generator=g), dim=1)],
+        1,
+    )
+    return {
+        "observation.point_cloud": torch.randn(b, n, 9, generator=g),
+        "observation.state": torch.randn(b, 21, generator=g),
+        "observation.goal_pos": torch.randn(b, 3, generator=g),
+        "observation.pose.world": torch.tensor([[0, 0, 0, 1.0, 0, 0, 0]]).repeat(b, 1),
+        "observation.pose.ee": pose,
+        "action": torch.rand(b, 4, generator=g) * 2 - 1,
+    }
+
+
+def make_policy(frame="ee"):
+    cfg = FMPointNetConfig(
+        frame=frame, device="cpu", input_features=dict(FEATURES), output_features=dict(ACTION)
+    )
+    return cfg, FMPointNetPolicy(cfg)
+
+
+def test_forward_backward_and_action_shapes():
+    cfg, policy = make_policy()
+    pre, post = make_fm_pointnet_pre_post_processors(cfg, dataset_stats=STATS)
+    batch = pre(make_batch())
+    loss, info = policy.forward(batch)
+    loss.backward()
+    assert loss.ndim == 0 and info["mse"] > 0
+    assert all(p.grad is not None for p in policy.parameters())
+    action = post(policy.select_action(batch))
+    assert action.shape == (4, 4)
+    assert policy.predict_action_chunk(batch).shape == (4, 1, 4)
+
+
+def test_near_zero_last_layer_init():
+    _, policy = make_policy()
+    assert policy.action_head.out.weight.abs().max() < 0.01 and policy.action_head.out.bias.abs().max() == 0
+
+
+def test_frame_changes_what_the_policy_sees():
+    cfg_w, pol_w = make_policy("world")
+    cfg_e, _ = make_policy("ee")
+    pre_w, _ = make_fm_pointnet_pre_post_processors(cfg_w, dataset_stats=STATS)
+    pre_e, _ = make_fm_pointnet_pre_post_processors(cfg_e, dataset_stats=STATS)
+    bw, be = pre_w(make_batch()), pre_e(make_batch())
+    assert "observation.point_cloud.world" in bw and "observation.point_cloud.ee" in be
+    assert not torch.allclose(bw["observation.point_cloud.world"], be["observation.point_cloud.ee"])
+
+
+def test_save_load_round_trip_gives_identical_actions(tmp_path):
+    cfg, policy = make_policy()
+    with torch.no_grad():  # make the weights non-trivial
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    pre, post = make_fm_pointnet_pre_post_processors(cfg, dataset_stats=STATS)
+    policy.save_pretrained(tmp_path)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    loaded = FMPointNetPolicy.from_pretrained(tmp_path)
+    from lerobot.policies.factory import make_pre_post_processors
+
+    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path))
+    policy.eval()
+    loaded.eval()
+    a1 = post(policy.select_action(pre(make_batch())))
+    a2 = post2(loaded.select_action(pre2(make_batch())))
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    assert loaded.config.frame == "ee"
+
+
+def test_missing_feature_and_unknown_frame_errors():
+    feats = {k: v for k, v in FEATURES.items() if k != "observation.pose.ee"}
+    cfg = FMPointNetConfig(frame="ee", device="cpu", input_features=feats, output_features=dict(ACTION))
+    with pytest.raises(ValueError, match=r"observation\.pose\.ee"):
+        FMPointNetPolicy(cfg)
+    with pytest.raises(ValueError, match="unknown frame 'elbow'"):
+        FMPointNetConfig(frame="elbow", device="cpu")
+    cfg, policy = make_policy()
+    with pytest.raises(KeyError, match="preprocessor"):
+        policy.select_action(make_batch())
