@@ -1,0 +1,99 @@
+"""Render benchmarks/results/*.json into the README's results block (between the markers).
+
+    .venv/bin/python -m benchmarks.report
+
+Nothing here is typed by hand: every number comes from a JSON file written by a benchmark script.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+
+from benchmarks.common import RESULTS
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+START, END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def _load(name: str) -> dict | None:
+    path = RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def render() -> str:
+    lines = []
+    gen = _load("generate_PickObject-v0")
+    if gen:
+        h = gen["expert_success_heldout"]
+        lines += [
+            "| dataset generation (PickObject-v0, scripted expert) | value |", "|---|---|",
+            f"| demos written / attempts | {gen['episodes']} / {gen['attempts']} |",
+            f"| time to generate {gen['episodes']} demos | {gen['generate_seconds']:.0f} s "
+            f"({gen['frames']} frames, {gen['frames_per_second']:.0f} frames/s) |",
+            f"| expert success, training objects | {100 * gen['expert_success_train']:.0f} % |",
+            f"| expert success, held-out objects | {100 * h['success_rate']:.0f} % ({h['episodes']} episodes) |",
+            "", "Source: `benchmarks/results/generate_PickObject-v0.json` (`python -m benchmarks.bench_generate`).", "",
+        ]  # fmt: skip
+    env = _load("env_PickObject-v0")
+    if env:
+        lines += [
+            "| env speed (PickObject-v0, 1200-point cloud every step) | steps/s (median) | cloud ms |",
+            "|---|---|---|",
+        ]
+        for b in env["backends"]:
+            lines.append(f"| camera backend `{b['backend']}` | {b['steps_per_second_median']:.0f} | "
+                         f"{b['point_cloud_ms_median']:.2f} |")  # fmt: skip
+        lines += [
+            "",
+            "Source: `benchmarks/results/env_PickObject-v0.json` (`python -m benchmarks.bench_env`).",
+            "",
+        ]
+    pol = _load("policy_fm_pointnet")
+    if pol:
+        lines += [
+            "| fm_pointnet compute (1200 points x 9 channels) | value |", "|---|---|",
+            f"| training, policy only (batch {pol['batch_size']}) | {pol['train_samples_per_second_median']:.0f} samples/s |",
+            f"| inference at batch 1 (pre + policy + post) | {pol['inference_ms_per_step_batch1_median']:.2f} ms/step |",
+            f"| LeRobotDataset random access | {pol['lerobot_dataset_random_access_samples_per_second']:.0f} samples/s |",
+            "", "Source: `benchmarks/results/policy_fm_pointnet.json` (`python -m benchmarks.bench_policy`).", "",
+        ]  # fmt: skip
+    bc = _load("bc_PickObject-v0")
+    if bc:
+        budget = bc["budget"]
+        lines += [
+            f"BC on 100 demos, single-frame `fm_pointnet`, {budget['steps']} steps x batch {budget['batch_size']}, "
+            f"evaluated with `lerobot-eval` on held-out objects:", "",
+            "| frame | success (mean ± std over seeds) | seeds | episodes per seed | lerobot-train samples/s |",
+            "|---|---|---|---|---|",
+        ]  # fmt: skip
+        by_frame: dict[str, list[dict]] = {}
+        for r in bc["runs"]:
+            by_frame.setdefault(r["frame"], []).append(r)
+        for frame, runs in by_frame.items():
+            rates = [100 * r["success_rate"] for r in runs]
+            std = statistics.stdev(rates) if len(rates) > 1 else 0.0
+            sps = statistics.median(r["train_samples_per_second"] for r in runs)
+            lines.append(f"| {frame} | {statistics.mean(rates):.0f} ± {std:.0f} % | {len(runs)} | "
+                         f"{runs[0]['n_episodes']} | {sps:.0f} |")  # fmt: skip
+        lines += [
+            "",
+            "Source: `benchmarks/results/bc_PickObject-v0.json` (`python -m benchmarks.bench_bc`).",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    text = README.read_text()
+    if START not in text or END not in text:
+        raise SystemExit(f"README.md lacks the {START} / {END} markers")
+    head, rest = text.split(START, 1)
+    _, tail = rest.split(END, 1)
+    README.write_text(f"{head}{START}\n{render()}\n{END}{tail}")
+    print("README results block updated")
+
+
+if __name__ == "__main__":
+    main()
