@@ -25,25 +25,28 @@ from fm_il.cli import _lerobot_script
 def train_and_eval(frame: str, args: argparse.Namespace, seed: int) -> dict:
     run = Path(args.output_dir) / f"{frame}_seed{seed}"
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    run.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    log = subprocess.run(
-        [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={frame}",
-         f"--dataset.repo_id=fm_il/{args.task}", f"--dataset.root={args.dataset}", "--policy.device=cpu",
-         "--policy.push_to_hub=false", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
-         f"--num_workers={args.num_workers}", f"--save_freq={args.steps}", "--log_freq=100", f"--seed={seed}",
-         f"--output_dir={run / 'train'}", "--wandb.enable=false"],
-        check=True, env=env, capture_output=True, text=True,
-    )  # fmt: skip
+    with open(run / "train.log", "w") as log_file:
+        subprocess.run(
+            [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={frame}",
+             f"--dataset.repo_id=fm_il/{args.task}", f"--dataset.root={args.dataset}", "--policy.device=cpu",
+             "--policy.push_to_hub=false", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
+             f"--num_workers={args.num_workers}", f"--save_freq={args.steps}", "--log_freq=100", f"--seed={seed}",
+             f"--output_dir={run / 'train'}", "--wandb.enable=false"],
+            check=True, env=env, stdout=log_file, stderr=subprocess.STDOUT,
+        )  # fmt: skip
     train_s = time.perf_counter() - t0
-    losses = [float(x) for x in re.findall(r" loss:([0-9.]+)", log.stdout + log.stderr)]
+    losses = [float(x) for x in re.findall(r" loss:([0-9.]+)", (run / "train.log").read_text())]
     t0 = time.perf_counter()
-    subprocess.run(
-        [_lerobot_script("lerobot-eval"), f"--policy.path={run / 'train/checkpoints/last/pretrained_model'}",
-         "--env.type=frame_mining", f"--env.task={args.task}", "--env.split=test",
-         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch_size}",
-         "--policy.device=cpu", f"--output_dir={run / 'eval'}", f"--seed={seed + 1000}"],
-        check=True, env=env, capture_output=True, text=True,
-    )  # fmt: skip
+    with open(run / "eval.log", "w") as log_file:
+        subprocess.run(
+            [_lerobot_script("lerobot-eval"), f"--policy.path={run / 'train/checkpoints/last/pretrained_model'}",
+             "--env.type=frame_mining", f"--env.task={args.task}", "--env.split=test",
+             f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch_size}",
+             "--policy.device=cpu", f"--output_dir={run / 'eval'}", f"--seed={seed + 1000}"],
+            check=True, env=env, stdout=log_file, stderr=subprocess.STDOUT,
+        )  # fmt: skip
     eval_s = time.perf_counter() - t0
     info = json.loads((run / "eval" / "eval_info.json").read_text())
     overall = info.get("overall", info)

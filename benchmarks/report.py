@@ -36,6 +36,14 @@ def render() -> str:
             f"| expert success, held-out objects | {100 * h['success_rate']:.0f} % ({h['episodes']} episodes) |",
             "", "Source: `benchmarks/results/generate_PickObject-v0.json` (`python -m benchmarks.bench_generate`).", "",
         ]  # fmt: skip
+    demo = _load("demo")
+    if demo:
+        lines += [
+            f"Main job (`make demo` after setup, i.e. `{demo['command']}`): {demo['total_seconds'] / 60:.1f} min; "
+            f"its brief policy reached {demo['eval_success_percent']:.0f} % on {demo['eval_episodes']} held-out episodes "
+            "(a smoke test, not a result). Source: `benchmarks/results/demo.json` (`python -m benchmarks.bench_demo`).",
+            "",
+        ]
     env = _load("env_PickObject-v0")
     if env:
         lines += [
