@@ -122,6 +122,8 @@ class PickObjectEnv(PointCloudTaskEnv):
         if spec.name not in self._physics_cache:
             self._physics_cache[spec.name] = compile_scene(spec)
         physics = self._physics_cache[spec.name]
+        if physics is self._physics:
+            return
         self._physics = physics
         model, data = physics.model.ptr, physics.data.ptr
         self._use_model(model, data)
