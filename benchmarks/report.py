@@ -81,9 +81,14 @@ def render() -> str:
             by_frame.setdefault(r["frame"], []).append(r)
         for frame, runs in by_frame.items():
             rates = [100 * r["success_rate"] for r in runs]
-            std = statistics.stdev(rates) if len(rates) > 1 else 0.0
+            mean = statistics.mean(rates)
+            cell = (
+                f"{mean:.0f} ± {statistics.stdev(rates):.0f} %"
+                if len(rates) > 1
+                else f"{mean:.0f} % (one seed)"
+            )
             sps = statistics.median(r["train_samples_per_second"] for r in runs)
-            lines.append(f"| {frame} | {statistics.mean(rates):.0f} ± {std:.0f} % | {len(runs)} | "
+            lines.append(f"| {frame} | {cell} | {len(runs)} | "
                          f"{runs[0]['n_episodes']} | {sps:.0f} |")  # fmt: skip
         lines += [
             "",
