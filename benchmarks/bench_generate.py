@@ -31,7 +31,7 @@ def expert_success(task: str, split: str, episodes: int, seed: int) -> dict:
             if terminated or truncated:
                 break
         successes.append(bool(info["is_success"]))
-        lengths.append(env.unwrapped._steps)
+        lengths.append(env.unwrapped.elapsed_steps)
     env.close()
     return {"split": split, "episodes": episodes, "success_rate": float(np.mean(successes)),
             "mean_length": float(np.mean(lengths))}  # fmt: skip

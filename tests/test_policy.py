@@ -63,7 +63,10 @@ def test_frame_changes_what_the_policy_sees():
     cfg_w, pol_w = make_policy("world")
     cfg_e, _ = make_policy("ee")
     # a real dataset has per-channel stats for the cloud too; they must not be applied to it
-    stats = {**STATS, "observation.point_cloud": {"mean": torch.full((9,), 5.0), "std": torch.full((9,), 2.0)}}
+    stats = {
+        **STATS,
+        "observation.point_cloud": {"mean": torch.full((9,), 5.0), "std": torch.full((9,), 2.0)},
+    }
     pre_w, _ = make_fm_pointnet_pre_post_processors(cfg_w, dataset_stats=stats)
     pre_e, _ = make_fm_pointnet_pre_post_processors(cfg_e, dataset_stats=STATS)
     bw, be = pre_w(make_batch()), pre_e(make_batch())

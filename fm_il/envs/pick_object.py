@@ -104,6 +104,7 @@ class PickObjectEnv(PointCloudTaskEnv):
     table_height = TABLE_Z
     task = "PickObject-v0"
     task_description = "Pick up the object and hold it at the goal position."
+    # Which action dimensions drive which part of the robot (for grouped policies such as FM-TG).
     action_groups = {"arm": [0, 1, 2], "gripper": [3]}
 
     def __init__(self, split: str = "train", **kwargs):
@@ -183,9 +184,8 @@ class PickObjectEnv(PointCloudTaskEnv):
         d.qpos[self._arm_qpos] = ik.qpos[self._arm_qpos]
         d.qvel[:] = 0
         mujoco.mj_forward(m, d)
-        self._finger_target = self._finger_range[:, 0].copy()
         self._hold = 0
-        self._steps = 0
+        self.elapsed_steps = 0
         return self.get_obs(), self._info(success_now=False)
 
     def step(self, action: np.ndarray):
@@ -199,7 +199,7 @@ class PickObjectEnv(PointCloudTaskEnv):
         lo, hi = self._finger_range[:, 0], self._finger_range[:, 1]
         finger_target = lo + (action[3] + 1.0) / 2.0 * (hi - lo)
         self._run_controller(tcp_target, finger_target)
-        self._steps += 1
+        self.elapsed_steps += 1
 
         success_now = self._success_now()
         self._hold = self._hold + 1 if success_now else 0
