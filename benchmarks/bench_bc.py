@@ -78,12 +78,18 @@ def main() -> None:
     p.add_argument("--output-dir", default="outputs/bench_bc")
     args = p.parse_args()
     name = f"bc_{args.task}"
+    budget = {"steps": args.steps, "batch_size": args.batch_size}
+    # Runs with the same budget accumulate across invocations (more seeds later); a new budget starts over.
+    previous = RESULTS / f"{name}.json"
     runs = []
+    if previous.exists() and json.loads(previous.read_text()).get("budget") == budget:
+        runs = json.loads(previous.read_text())["runs"]
     for frame in args.frames:
         for seed in args.seeds:
+            runs = [r for r in runs if (r["frame"], r["seed"]) != (frame, seed)]
             runs.append(train_and_eval(frame, args, seed))
             write_result(name, {"task": args.task, "dataset": args.dataset, "policy": "fm_pointnet",
-                                "budget": {"steps": args.steps, "batch_size": args.batch_size},
+                                "budget": budget,
                                 "eval_split": "test (held-out objects)", "runs": runs})  # fmt: skip
     print(json.dumps(json.loads((RESULTS / f"{name}.json").read_text())["runs"], indent=1))
 
