@@ -149,7 +149,8 @@ def generate_dataset(
             if root.exists():
                 ds = LeRobotDataset.resume(repo_id, root=root)
             else:
-                ds = LeRobotDataset.create(repo_id, fps=env.unwrapped.control_hz, root=root, robot_type="kinova_jaco",
+                ds = LeRobotDataset.create(repo_id, fps=env.unwrapped.control_hz, root=root,
+                                           robot_type=env.unwrapped.robot_type,
                                            features=dataset_features(task, n_points), use_videos=False)  # fmt: skip
             try:
                 in_chunk = 0
@@ -176,7 +177,10 @@ def generate_dataset(
                     bar.set_postfix(success=f"{state['episodes'] / state['attempts']:.0%}")
             finally:
                 ds.finalize()
-                progress_path.write_text(json.dumps(state, indent=1))
+                if state["episodes"] == 0:  # nothing worth keeping: a rerun starts clean
+                    shutil.rmtree(root)
+                else:
+                    progress_path.write_text(json.dumps(state, indent=1))
         interrupted = stop.requested
     bar.close()
     env.close()

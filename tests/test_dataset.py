@@ -84,3 +84,13 @@ def test_interrupt_then_resume_gives_a_valid_dataset(tmp_path):
     ds = LeRobotDataset("x/y", root=root)
     assert ds.num_episodes == 4
     assert sorted(set(np.asarray(ds.hf_dataset["episode_index"]).tolist())) == [0, 1, 2, 3]
+
+
+def test_a_run_without_any_success_leaves_nothing_behind(tmp_path, monkeypatch):
+    import fm_il_data_gen.generate as gen
+
+    monkeypatch.setattr(gen, "_record_episode", lambda *a, **k: None)  # the expert fails every attempt
+    root = tmp_path / "ds"
+    with pytest.raises(RuntimeError, match="only 0 successful episodes in 3 attempts"):
+        gen.generate_dataset("PickObject-v0", root, n_episodes=1, max_attempts=3, progress=False)
+    assert not root.exists()  # so the same command can simply be rerun

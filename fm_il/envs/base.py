@@ -90,6 +90,7 @@ class PointCloudTaskEnv(gym.Env):
     def goal_position(self) -> np.ndarray:
         raise NotImplementedError
 
+    robot_type: str | None = None  # LeRobotDataset metadata
     table_height: float = 0.0  # points at or below this z are the ground / table and are removed
 
     # ---- model switching ---------------------------------------------------------------------

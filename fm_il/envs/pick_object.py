@@ -103,6 +103,7 @@ class PickObjectEnv(PointCloudTaskEnv):
     state_dim = 21  # sin/cos of 6 arm joints, 6 arm joint velocities, 3 finger positions in [0, 1]
     table_height = TABLE_Z
     task = "PickObject-v0"
+    robot_type = "kinova_jaco"
     task_description = "Pick up the object and hold it at the goal position."
     # Which action dimensions drive which part of the robot (for grouped policies such as FM-TG).
     action_groups = {"arm": [0, 1, 2], "gripper": [3]}
