@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
-from fm_il.cli import _lerobot_script
+from fm_il.cli import eval_summary, lerobot_eval_command, lerobot_train_command
 
 
 def train_and_eval(frame: str, args: argparse.Namespace, seed: int) -> dict:
@@ -29,11 +29,8 @@ def train_and_eval(frame: str, args: argparse.Namespace, seed: int) -> dict:
     t0 = time.perf_counter()
     with open(run / "train.log", "w") as log_file:
         subprocess.run(
-            [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={frame}",
-             f"--dataset.repo_id=fm_il/{args.task}", f"--dataset.root={args.dataset}", "--policy.device=cpu",
-             "--policy.push_to_hub=false", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
-             f"--num_workers={args.num_workers}", f"--save_freq={args.steps}", "--log_freq=100", f"--seed={seed}",
-             f"--output_dir={run / 'train'}", "--wandb.enable=false"],
+            lerobot_train_command(args.task, args.dataset, frame, args.steps, args.batch_size, args.num_workers,
+                                  output_dir=run / "train", log_freq=100, extra=(f"--seed={seed}",)),
             check=True, env=env, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
     train_s = time.perf_counter() - t0
@@ -41,15 +38,13 @@ def train_and_eval(frame: str, args: argparse.Namespace, seed: int) -> dict:
     t0 = time.perf_counter()
     with open(run / "eval.log", "w") as log_file:
         subprocess.run(
-            [_lerobot_script("lerobot-eval"), f"--policy.path={run / 'train/checkpoints/last/pretrained_model'}",
-             "--env.type=frame_mining", f"--env.task={args.task}", "--env.split=test",
-             f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch_size}",
-             "--policy.device=cpu", f"--output_dir={run / 'eval'}", f"--seed={seed + 1000}"],
+            lerobot_eval_command(run / "train/checkpoints/last/pretrained_model", args.task, args.eval_episodes,
+                                 args.eval_batch_size, output_dir=run / "eval",
+                                 extra=("--env.split=test", f"--seed={seed + 1000}")),
             check=True, env=env, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
     eval_s = time.perf_counter() - t0
-    info = json.loads((run / "eval" / "eval_info.json").read_text())
-    overall = info.get("overall", info)
+    overall = eval_summary(run / "eval")
     return {
         "frame": frame,
         "seed": seed,

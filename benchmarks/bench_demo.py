@@ -7,7 +7,6 @@ Writes benchmarks/results/demo.json with the total and the success rate it print
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import time
 from pathlib import Path
 
 from benchmarks.common import write_result
+from fm_il.cli import eval_summary
 
 
 def main() -> None:
@@ -25,8 +25,7 @@ def main() -> None:
         check=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True,
     )  # fmt: skip
     total = time.perf_counter() - t0
-    info = json.loads((out / "eval" / "eval_info.json").read_text())
-    overall = info.get("overall", info)
+    overall = eval_summary(out / "eval")
     write_result("demo", {"command": "fm-il demo (defaults: 10 demos, 300 steps, 4 eval episodes)",
                           "total_seconds": total, "eval_success_percent": overall["pc_success"],
                           "eval_episodes": overall["n_episodes"]})  # fmt: skip

@@ -18,6 +18,42 @@ def _lerobot_script(name: str) -> str:
     return str(candidate) if candidate.exists() else name
 
 
+def lerobot_train_command(
+    task: str, dataset: Path | str, frame: str, steps: int, batch_size: int, num_workers: int,
+    output_dir: Path | str, log_freq: int, extra: tuple[str, ...] = (),
+) -> list[str]:  # fmt: skip
+    """``lerobot-train`` of ``fm_pointnet`` on a local fm-il dataset, on the CPU, saving at the end only."""
+    return [
+        _lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={frame}",
+        f"--dataset.repo_id=fm_il/{task}", f"--dataset.root={dataset}", "--policy.device=cpu",
+        "--policy.push_to_hub=false", f"--steps={steps}", f"--batch_size={batch_size}",
+        f"--num_workers={num_workers}", f"--save_freq={steps}", f"--log_freq={log_freq}",
+        f"--output_dir={output_dir}", "--wandb.enable=false", *extra,
+    ]  # fmt: skip
+
+
+def lerobot_eval_command(
+    model: Path | str,
+    task: str,
+    n_episodes: int,
+    batch_size: int,
+    output_dir: Path | str,
+    extra: tuple[str, ...] = (),
+) -> list[str]:
+    """``lerobot-eval`` of a checkpoint on an fm-il task, on the CPU."""
+    return [
+        _lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
+        f"--env.task={task}", f"--eval.n_episodes={n_episodes}", f"--eval.batch_size={batch_size}",
+        "--policy.device=cpu", f"--output_dir={output_dir}", *extra,
+    ]  # fmt: skip
+
+
+def eval_summary(eval_dir: Path | str) -> dict:
+    """The overall metrics (``pc_success``, ``n_episodes``, ...) from ``lerobot-eval``'s eval_info.json."""
+    info = json.loads((Path(eval_dir) / "eval_info.json").read_text())
+    return info.get("overall", info)
+
+
 def cmd_generate(args: argparse.Namespace) -> int:
     from fm_il_data_gen.generate import generate_dataset
 
@@ -73,22 +109,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
         return rc
     train_dir = out / "train"
     subprocess.run(
-        [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={args.frame}",
-         f"--dataset.repo_id=fm_il/{args.task}", f"--dataset.root={dataset}", "--policy.device=cpu",
-         "--policy.push_to_hub=false", f"--steps={args.steps}", "--batch_size=32", "--num_workers=1",
-         f"--save_freq={args.steps}", "--log_freq=50", f"--output_dir={train_dir}", "--wandb.enable=false"],
+        lerobot_train_command(args.task, dataset, args.frame, args.steps, batch_size=32, num_workers=1,
+                              output_dir=train_dir, log_freq=50),
         check=True, env=env,
     )  # fmt: skip
     model = train_dir / "checkpoints" / "last" / "pretrained_model"
     eval_dir = out / "eval"
     subprocess.run(
-        [_lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
-         f"--env.task={args.task}", f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=2",
-         "--policy.device=cpu", f"--output_dir={eval_dir}"],
-        check=True, env=env,
-    )  # fmt: skip
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    overall = info.get("overall", info)
+        lerobot_eval_command(model, args.task, args.eval_episodes, batch_size=2, output_dir=eval_dir),
+        check=True,
+        env=env,
+    )
+    overall = eval_summary(eval_dir)
     print("\n=== fm-il demo finished ===")
     print(f"dataset:     {dataset}")
     print(f"checkpoint:  {model}")
