@@ -19,8 +19,9 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
+from fm_il.actions import action_names
 from fm_il.envs import check_task, make_env
-from fm_il.envs.lerobot_env import TASK_SPECS
+from fm_il.envs.lerobot_env import TASK_ACTION_GROUPS, TASK_SPECS
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, pose_key
 from fm_il_data_gen.experts import EXPERTS
 
@@ -34,7 +35,12 @@ def dataset_features(task: str, n_points: int) -> dict:
         POINT_CLOUD_KEY: {"dtype": "float32", "shape": (n_points, 6 + n_classes), "names": None},
         STATE_KEY: {"dtype": "float32", "shape": (state_dim,), "names": None},
         GOAL_KEY: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "action": {"dtype": "float32", "shape": (action_dim,), "names": None},
+        # "<group>.<k>" names record which dimensions drive which robot part (read by FM-TG).
+        "action": {
+            "dtype": "float32",
+            "shape": (action_dim,),
+            "names": action_names(TASK_ACTION_GROUPS[task], action_dim),
+        },  # fmt: skip
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
     }

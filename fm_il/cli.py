@@ -1,4 +1,4 @@
-"""``fm-il`` command line: generate datasets, look at frames, run the end-to-end demo."""
+"""``fm-il`` command line: generate datasets, look at frames, train from memory, run the end-to-end demo."""
 
 from __future__ import annotations
 
@@ -19,17 +19,30 @@ def _lerobot_script(name: str) -> str:
 
 
 def lerobot_train_command(
-    task: str, dataset: Path | str, frame: str, steps: int, batch_size: int, num_workers: int,
-    output_dir: Path | str, log_freq: int, extra: tuple[str, ...] = (),
+    task: str, dataset: Path | str, policy: list[str] | tuple[str, ...], steps: int, batch_size: int,
+    num_workers: int, output_dir: Path | str, log_freq: int, extra: tuple[str, ...] = (),
+    fast_data: bool = False,
 ) -> list[str]:  # fmt: skip
-    """``lerobot-train`` of ``fm_pointnet`` on a local fm-il dataset, on the CPU, saving at the end only."""
+    """Training command on a local fm-il dataset, on the CPU, saving at the end only. ``policy`` holds the
+    ``--policy.*`` flags. ``fast_data`` runs ``fm-il train`` (LeRobot's loop, in-memory dataset) instead
+    of ``lerobot-train``; the arguments are the same."""
+    head = [_lerobot_script("fm-il"), "train"] if fast_data else [_lerobot_script("lerobot-train")]
     return [
-        _lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", f"--policy.frame={frame}",
+        *head, *policy,
         f"--dataset.repo_id=fm_il/{task}", f"--dataset.root={dataset}", "--policy.device=cpu",
         "--policy.push_to_hub=false", f"--steps={steps}", f"--batch_size={batch_size}",
         f"--num_workers={num_workers}", f"--save_freq={steps}", f"--log_freq={log_freq}",
         f"--output_dir={output_dir}", "--wandb.enable=false", *extra,
     ]  # fmt: skip
+
+
+def policy_flags(policy_type: str, frames: list[str] | tuple[str, ...]) -> list[str]:
+    """``--policy.*`` flags for an fm-il policy type on the given frame(s)."""
+    if policy_type == "fm_pointnet":
+        if len(frames) != 1:
+            raise ValueError(f"fm_pointnet reads one frame, got {list(frames)}")
+        return ["--policy.type=fm_pointnet", f"--policy.frame={frames[0]}"]
+    return [f"--policy.type={policy_type}", f"--policy.frames=[{','.join(frames)}]"]
 
 
 def lerobot_eval_command(
@@ -90,6 +103,12 @@ def cmd_show_frames(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from fm_il.train import main as train_main
+
+    return train_main(list(args.lerobot_args))
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Small end-to-end run: a few demos, brief lerobot-train, lerobot-eval, then where results are."""
     out = Path(args.output_dir)
@@ -109,8 +128,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         return rc
     train_dir = out / "train"
     subprocess.run(
-        lerobot_train_command(args.task, dataset, args.frame, args.steps, batch_size=32, num_workers=1,
-                              output_dir=train_dir, log_freq=50),
+        lerobot_train_command(args.task, dataset, policy_flags(args.policy, args.frames.split(",")), args.steps,
+                              batch_size=32, num_workers=0, output_dir=train_dir, log_freq=50, fast_data=True),
         check=True, env=env,
     )  # fmt: skip
     model = train_dir / "checkpoints" / "last" / "pretrained_model"
@@ -161,15 +180,30 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--task", default="PickObject-v0", choices=sorted(TASKS))
     d.add_argument("--episodes", type=int, default=10)
     d.add_argument("--steps", type=int, default=300)
-    d.add_argument("--frame", default="ee")
+    d.add_argument("--policy", default="frameminer_ma", help="policy type (fm_pointnet, frameminer_ma, ...)")
+    d.add_argument("--frames", default="base,ee", help="comma-separated frames (one for fm_pointnet)")
     d.add_argument("--eval-episodes", type=int, default=4)
     d.add_argument("--output-dir", default="outputs/demo")
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(fn=cmd_demo)
+
+    t = sub.add_parser(
+        "train",
+        help="lerobot-train (same arguments, same checkpoints) reading the dataset from memory",
+        description="Runs LeRobot's training loop with the dataset loaded into memory once (>10k "
+        "samples/s). Every argument is lerobot-train's, e.g. fm-il train --policy.type=frameminer_ma "
+        "--dataset.repo_id=fm_il/PickObject-v0 --dataset.root=DATASET --policy.device=cpu --steps=2000",
+    )
+    t.add_argument("lerobot_args", nargs=argparse.REMAINDER, help="lerobot-train arguments")
+    t.set_defaults(fn=cmd_train)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"] and argv[1:2] not in (["-h"], ["--help"]):
+        # Everything after `train` is lerobot-train's; argparse would try to parse its --flags.
+        return cmd_train(argparse.Namespace(lerobot_args=argv[1:]))
     args = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
     return int(args.fn(args) or 0)

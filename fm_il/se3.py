@@ -115,3 +115,13 @@ def points_to_frame(points: Array, frame_pose: Array) -> Array:
     """
     rot = quat_to_matrix(frame_pose[..., 3:7])
     return (points - frame_pose[..., None, :3]) @ rot
+
+
+def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """``(..., 6)`` -> ``(..., 3, 3)`` rotation via Gram-Schmidt on two vectors (a continuous rotation
+    parameterisation, so a network can regress it; Zhou et al., CVPR 2019). Columns are the basis."""
+    a1, a2 = d6[..., :3], d6[..., 3:]
+    b1 = torch.nn.functional.normalize(a1, dim=-1)
+    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)

@@ -15,7 +15,12 @@ from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, pose_key
 TASK_SPECS: dict[str, tuple[int, int, tuple[str, ...], int]] = {
     "PickObject-v0": (4, 21, ("world", "base", "ee", "target"), 3),
 }
-assert set(TASK_SPECS) == set(TASKS)
+# Per task: which action dimensions drive which part of the robot (equal to the env's ``action_groups``;
+# kept here so that writing a dataset or a policy config needs no simulator import).
+TASK_ACTION_GROUPS: dict[str, dict[str, list[int]]] = {
+    "PickObject-v0": {"arm": [0, 1, 2], "gripper": [3]},
+}
+assert set(TASK_SPECS) == set(TASKS) == set(TASK_ACTION_GROUPS)
 
 
 @EnvConfig.register_subclass("frame_mining")

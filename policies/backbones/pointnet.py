@@ -2,15 +2,34 @@
 
 No spatial transformer. Linear layers followed by LayerNorm carry no bias (the norm's shift replaces it).
 LayerNorm, not BatchNorm, is what lets point-cloud policies train stably.
+
+``MultiFramePointNet`` holds one such PointNet per coordinate frame with the weights stacked along a
+frame axis, so all frames run as one batched matmul. It has two numerically equivalent paths:
+
+* ``plain``: ordinary autograd, one frame after the other (the reference, used by the tests);
+* ``fast``: the forward pass runs without autograd, in cache-sized chunks (optionally in bf16 on AMX),
+  and keeps only the arg-max point of every pooled channel. The gradient of a max-pool reaches only those
+  points, and the per-point MLP never mixes points, so the backward pass recomputes the MLP on the
+  distinct winning points (typically a fifth of the cloud) and back-propagates through them alone.
+  This is exact for the weights: duplicated points (clouds are padded by repetition) tie, and the
+  plain path's even split of a tie sums to the same weight gradient as giving it all to one copy.
+
+Why not ``torch.compile`` alone: it fuses LayerNorm + ReLU but still back-propagates through all 1200
+points, and it costs 30-50 s of compilation per shape (``benchmarks/bench_frameminer.py`` measures both).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import nn
+
+LN_EPS = 1e-5
 
 
 class PointNet(nn.Module):
+    """Single-frame PointNet with ordinary ``nn`` layers (kept as the readable reference)."""
+
     def __init__(self, in_channels: int, hidden: tuple[int, ...] | list[int] = (64, 128, 300)):
         super().__init__()
         layers: list[nn.Module] = []
@@ -24,3 +43,146 @@ class PointNet(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``(B, N, C)`` -> ``(B, out_dim)``, invariant to the order of the points."""
         return self.point_mlp(points).amax(dim=1)
+
+
+def _frame_mlp(x: torch.Tensor, params: list[torch.Tensor], f: int) -> torch.Tensor:
+    """Frame ``f``'s per-point MLP on ``(R, C)`` rows. LayerNorm takes the affine parameters itself
+    (one fused pass; a stacked (F, R, K) layout would need a separate affine pass, measured 1.7x slower)."""
+    for i in range(0, len(params), 3):
+        w, g, b = params[i : i + 3]
+        x = F.layer_norm(x @ w[f], (w.shape[-1],), g[f, 0], b[f, 0], eps=LN_EPS).relu_()
+    return x
+
+
+@torch.no_grad()
+def pointnet_max_forward(
+    points: torch.Tensor,
+    params: list[torch.Tensor],
+    bf16: bool = False,
+    chunk_rows: int = 4800,
+    with_indices: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Pooled features ``(F, B, out)`` and, if asked, the arg-max point of each channel ``(F, B, out)``.
+
+    Processes a few clouds at a time so the (rows x channels) activations stay in the L2 cache; the
+    whole-batch version is memory-bound on LayerNorm and ReLU.
+    """
+    n_frames, batch, n_points, n_ch = points.shape
+    dtype = torch.bfloat16 if bf16 else points.dtype
+    params = [p.to(dtype) for p in params]
+    per_chunk = max(1, chunk_rows // n_points)
+    values, indices = [], []
+    for f in range(n_frames):
+        for start in range(0, batch, per_chunk):
+            x = points[f, start : start + per_chunk]
+            b = x.shape[0]
+            h = _frame_mlp(x.reshape(b * n_points, n_ch).to(dtype), params, f).view(b, n_points, -1)
+            if with_indices:
+                v, i = h.max(dim=1)
+                indices.append(i)
+            else:
+                v = h.amax(dim=1)  # 2.5x faster than max-with-indices
+            values.append(v)
+    pooled = torch.cat(values).view(n_frames, batch, -1).to(points.dtype)
+    return pooled, (torch.cat(indices).view(n_frames, batch, -1) if with_indices else None)
+
+
+class _PointNetMaxPool(torch.autograd.Function):
+    """Max-pooled PointNet whose backward pass touches only the winning points (see the module doc)."""
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, bf16: bool, chunk_rows: int, *params: torch.Tensor):
+        pooled, idx = pointnet_max_forward(points, list(params), bf16=bf16, chunk_rows=chunk_rows)
+        ctx.save_for_backward(points, idx, *params)
+        return pooled
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        points, idx, *params = ctx.saved_tensors
+        n_frames, batch, n_points, n_ch = points.shape
+        k = idx.shape[-1]
+        rows = idx + torch.arange(batch, device=idx.device).view(1, batch, 1) * n_points  # (F, B, K)
+        uniq, inv = [], []
+        for f in range(n_frames):
+            u, i = torch.unique(rows[f], return_inverse=True)
+            uniq.append(u)
+            inv.append(i)
+        n_rows = max(len(u) for u in uniq)
+        # Pad every frame to the same number of rows with copies of its first row; they get zero gradient.
+        uniq_t = torch.stack([torch.cat([u, u[:1].expand(n_rows - len(u))]) for u in uniq])  # (F, R)
+        inv_t = torch.stack(inv)  # (F, B, K) -> row in uniq_t
+        flat_points = points.reshape(n_frames, batch * n_points, n_ch)
+        x_rows = flat_points.gather(1, uniq_t.unsqueeze(-1).expand(-1, -1, n_ch))
+        grad_rows = grad.new_zeros(n_frames, n_rows * k)
+        target = inv_t * k + torch.arange(k, device=grad.device)
+        grad_rows.scatter_add_(1, target.reshape(n_frames, -1), grad.reshape(n_frames, -1))
+        grad_rows = grad_rows.view(n_frames, n_rows, k)
+
+        need_x = ctx.needs_input_grad[0]
+        with torch.enable_grad():
+            x_rows = x_rows.detach().requires_grad_(need_x)
+            ps = [p.detach().requires_grad_() for p in params]
+            out = torch.stack([_frame_mlp(x_rows[f], ps, f) for f in range(n_frames)])
+            inputs = ([x_rows] if need_x else []) + ps
+            grads = list(torch.autograd.grad(out, inputs, grad_rows))
+        grad_points = None
+        if need_x:
+            gx = grads.pop(0)
+            grad_points = torch.zeros_like(flat_points)
+            grad_points.scatter_add_(1, uniq_t.unsqueeze(-1).expand(-1, -1, n_ch), gx)
+            grad_points = grad_points.view_as(points)
+        return (grad_points, None, None, *grads)
+
+
+class MultiFramePointNet(nn.Module):
+    """One PointNet per frame, weights stacked ``(F, C_in, C_out)``: ``(F, B, N, C) -> (F, B, out)``."""
+
+    def __init__(
+        self,
+        n_frames: int,
+        in_channels: int,
+        hidden: tuple[int, ...] | list[int] = (64, 128, 300),
+        fast: bool = True,
+        bf16: bool = False,
+    ):
+        super().__init__()
+        self.n_frames, self.fast, self.bf16 = n_frames, fast, bf16
+        self.weights = nn.ParameterList()
+        self.norm_weights = nn.ParameterList()
+        self.norm_biases = nn.ParameterList()
+        prev = in_channels
+        for width in hidden:
+            # Same init as nn.Linear (kaiming-uniform, a=sqrt(5)) / nn.LayerNorm, frame by frame.
+            w = torch.stack([nn.Linear(prev, width, bias=False).weight.T for _ in range(n_frames)])
+            self.weights.append(nn.Parameter(w.contiguous()))
+            self.norm_weights.append(nn.Parameter(torch.ones(n_frames, 1, width)))
+            self.norm_biases.append(nn.Parameter(torch.zeros(n_frames, 1, width)))
+            prev = width
+        self.out_dim = prev
+
+    def params(self) -> list[torch.Tensor]:
+        out = []
+        for w, g, b in zip(self.weights, self.norm_weights, self.norm_biases, strict=True):
+            out += [w, g, b]
+        return out
+
+    def forward_plain(self, points: torch.Tensor) -> torch.Tensor:
+        """Reference path: ordinary autograd through every point, one frame at a time."""
+        feats = []
+        for f in range(self.n_frames):
+            h = points[f]
+            for w, g, b in zip(self.weights, self.norm_weights, self.norm_biases, strict=True):
+                h = F.relu(F.layer_norm(h @ w[f], (w.shape[-1],), g[f, 0], b[f, 0], eps=LN_EPS))
+            feats.append(h.amax(dim=1))
+        return torch.stack(feats)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        if points.dim() != 4 or points.shape[0] != self.n_frames:
+            raise ValueError(
+                f"expected (n_frames={self.n_frames}, B, N, C) points, got {tuple(points.shape)}"
+            )
+        if not self.fast:
+            return self.forward_plain(points)
+        if not torch.is_grad_enabled():
+            return pointnet_max_forward(points, self.params(), bf16=self.bf16, with_indices=False)[0]
+        return _PointNetMaxPool.apply(points.contiguous(), self.bf16, 4800, *self.params())

@@ -1,0 +1,61 @@
+"""Clouds in several frames -> one feature vector per frame, with the robot state concatenated late."""
+
+from __future__ import annotations
+
+import torch
+from lerobot.utils.constants import OBS_STATE
+from torch import Tensor, nn
+
+from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, frame_cloud_key, frame_goal_key
+from fm_il.processors import check_point_cloud
+from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, MultiFrameSparseResNet
+from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
+
+
+class MultiFrameEncoder(nn.Module):
+    """``batch`` -> ``(B, F, feature_dim)``: per frame, backbone(cloud in that frame) ++ state ++ goal in
+    that frame ("late state": the state joins after pooling, as in the paper)."""
+
+    def __init__(self, config: PointCloudPolicyConfig):
+        super().__init__()
+        self.frames = list(config.policy_frames())
+        self.use_goal = config.use_goal
+        n_frames, n_ch = len(self.frames), config.input_features[POINT_CLOUD_KEY].shape[-1]
+        self.se3 = LearnedSE3(n_frames, n_ch, fast=config.fast_backbone) if config.learned_se3 else None
+        if config.backbone == "pointnet":
+            self.backbone = MultiFramePointNet(n_frames, n_ch, config.point_mlp, fast=config.fast_backbone,
+                                               bf16=config.bf16)  # fmt: skip
+        else:
+            self.backbone = MultiFrameSparseResNet(n_frames, n_ch, config.sparse_channels, config.voxel_size)
+        self.state_dim = config.input_features[OBS_STATE].shape[0] + (3 if config.use_goal else 0)
+        self.feature_dim = self.backbone.out_dim + self.state_dim
+
+    def inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Clouds ``(F, B, N, C)`` and per-frame low-dim inputs ``(F, B, S)`` from a preprocessed batch."""
+        clouds, states = [], []
+        for frame in self.frames:
+            key = frame_cloud_key(frame)
+            if key not in batch:
+                raise KeyError(
+                    f"{key!r} is missing: run the policy's preprocessor (it moves {POINT_CLOUD_KEY} into "
+                    f"the frames {self.frames}) before calling the policy"
+                )
+            check_point_cloud(batch[key], key)
+            clouds.append(batch[key])
+            state = [batch[OBS_STATE]]
+            if self.use_goal:
+                goal_key = frame_goal_key(frame)
+                if goal_key not in batch:
+                    raise KeyError(
+                        f"{goal_key!r} is missing: the batch has no {GOAL_KEY!r} to move into {frame!r}"
+                    )
+                state.append(batch[goal_key])
+            states.append(torch.cat(state, dim=-1))
+        return torch.stack(clouds), torch.stack(states)
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        clouds, states = self.inputs(batch)
+        if self.se3 is not None:
+            clouds = self.se3(clouds)
+        feats = self.backbone(clouds)  # (F, B, D)
+        return torch.cat([feats, states], dim=-1).transpose(0, 1)  # (B, F, D + S)
