@@ -1,11 +1,14 @@
-"""BC success of the single-frame PointNet policy per frame, trained and evaluated through LeRobot.
+"""BC success on PickObject of the single-frame policies and the FrameMiners, trained and evaluated
+through LeRobot with the same budget for every variant.
 
-    .venv/bin/python -m benchmarks.bench_bc --dataset outputs/datasets/pick_object_100 \
-        --frames world ee --steps 2500 --batch-size 32 --eval-episodes 50
+    .venv/bin/python -m benchmarks.bench_bc --dataset outputs/datasets/pick_object_100 --steps 2000
 
-For each frame: ``lerobot-train --policy.type=fm_pointnet --policy.frame=F`` on the dataset, then
-``lerobot-eval`` on the held-out objects (``--env.split=test``). Writes
-benchmarks/results/bc_PickObject-v0.json (updated after every frame, so partial results survive).
+Each variant: ``fm-il train`` (LeRobot's training loop, in-memory dataset) with the variant's
+``--policy.*`` flags, then ``lerobot-eval`` on the held-out objects (``--env.split=test``). ``fm_ma_mw``
+trains nothing: it evaluates each ``fm_ma`` checkpoint with ``--policy.eval_mixing=mw`` (hard arg-max).
+Seeds: 3 for base, ee and fm_ma (``--seeds``), ``--extra-seeds`` (1) for the rest. Writes
+benchmarks/results/bc_PickObject-v0.json after every run, so partial results survive; runs with the
+same budget accumulate across invocations (``--variants fm_tg`` adds or replaces only those runs).
 """
 
 from __future__ import annotations
@@ -19,74 +22,103 @@ import time
 from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
-from fm_il.cli import eval_summary, lerobot_eval_command, lerobot_train_command
+from fm_il.cli import eval_summary, lerobot_eval_command, lerobot_train_command, policy_flags
+
+VARIANTS: dict[str, tuple[str, list[str]]] = {
+    "base": ("fm_pointnet", ["base"]),
+    "ee": ("fm_pointnet", ["ee"]),
+    "target": ("fm_pointnet", ["target"]),
+    "fm_fc": ("frameminer_fc", ["base", "ee"]),
+    "fm_ma": ("frameminer_ma", ["base", "ee"]),
+    "fm_ma_target": ("frameminer_ma", ["base", "ee", "target"]),
+    "fm_tg": ("frameminer_tg", ["base", "ee"]),
+    "fm_ma_mw": ("frameminer_ma", ["base", "ee"]),  # fm_ma's checkpoints, evaluated with arg-max mixing
+}
+MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw")
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 
-def train_and_eval(frame: str, args: argparse.Namespace, seed: int) -> dict:
-    run = Path(args.output_dir) / f"{frame}_seed{seed}"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+def train(variant: str, args: argparse.Namespace, seed: int) -> dict:
+    policy_type, frames = VARIANTS[variant]
+    run = Path(args.output_dir) / f"{variant}_seed{seed}"
     run.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with open(run / "train.log", "w") as log_file:
         subprocess.run(
-            lerobot_train_command(args.task, args.dataset, frame, args.steps, args.batch_size, args.num_workers,
-                                  output_dir=run / "train", log_freq=100, extra=(f"--seed={seed}",)),
-            check=True, env=env, stdout=log_file, stderr=subprocess.STDOUT,
+            lerobot_train_command(args.task, args.dataset, policy_flags(policy_type, frames), args.steps,
+                                  args.batch_size, num_workers=0, output_dir=run / "train", log_freq=100,
+                                  extra=(f"--seed={seed}",), fast_data=True),
+            check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
     train_s = time.perf_counter() - t0
     losses = [float(x) for x in re.findall(r" loss:([0-9.]+)", (run / "train.log").read_text())]
+    return {"run_dir": str(run), "train_seconds": train_s, "final_train_loss": losses[-1] if losses else None,
+            "train_samples_per_second": args.steps * args.batch_size / train_s}  # fmt: skip
+
+
+def evaluate(model: Path, out: Path, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = ()) -> dict:
     t0 = time.perf_counter()
-    with open(run / "eval.log", "w") as log_file:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f"{out.name}.log", "w") as log_file:
         subprocess.run(
-            lerobot_eval_command(run / "train/checkpoints/last/pretrained_model", args.task, args.eval_episodes,
-                                 args.eval_batch_size, output_dir=run / "eval",
-                                 extra=("--env.split=test", f"--seed={seed + 1000}")),
-            check=True, env=env, stdout=log_file, stderr=subprocess.STDOUT,
+            lerobot_eval_command(model, args.task, args.eval_episodes, args.eval_batch_size, output_dir=out,
+                                 extra=("--env.split=test", f"--seed={seed + 1000}", *extra)),
+            check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
-    eval_s = time.perf_counter() - t0
-    overall = eval_summary(run / "eval")
-    return {
-        "frame": frame,
-        "seed": seed,
-        "success_rate": overall["pc_success"] / 100.0,
-        "n_episodes": overall["n_episodes"],
-        "avg_max_reward": overall.get("avg_max_reward"),
-        "final_train_loss": losses[-1] if losses else None,
-        "train_seconds": train_s,
-        "train_samples_per_second": args.steps * args.batch_size / train_s,
-        "eval_seconds": eval_s,
-        "run_dir": str(run),
-    }
+    overall = eval_summary(out)
+    return {"success_rate": overall["pc_success"] / 100.0, "n_episodes": overall["n_episodes"],
+            "avg_max_reward": overall.get("avg_max_reward"), "eval_seconds": time.perf_counter() - t0}  # fmt: skip
+
+
+def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[dict]) -> dict:
+    policy_type, frames = VARIANTS[variant]
+    if variant == "fm_ma_mw":
+        src = next((r for r in runs if (r["variant"], r["seed"]) == ("fm_ma", seed)), None)
+        if src is None:
+            raise RuntimeError(f"fm_ma_mw evaluates the fm_ma checkpoint of seed {seed}: run fm_ma first")
+        run = Path(src["run_dir"])
+        info = {"run_dir": str(run), "trained_as": "fm_ma (wlc)"}
+        info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval_mw", args, seed,
+                         extra=("--policy.eval_mixing=mw",))  # fmt: skip
+    else:
+        info = train(variant, args, seed)
+        info |= evaluate(Path(info["run_dir"]) / "train/checkpoints/last/pretrained_model",
+                         Path(info["run_dir"]) / "eval", args, seed)  # fmt: skip
+    return {"variant": variant, "policy": policy_type, "frames": frames, "seed": seed, **info}
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="PickObject-v0")
     p.add_argument("--dataset", default="outputs/datasets/pick_object_100")
-    p.add_argument("--frames", nargs="+", default=["world", "ee"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[1000])
-    p.add_argument("--steps", type=int, default=2500)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002], help="for base, ee, fm_ma")
+    p.add_argument("--extra-seeds", nargs="+", type=int, default=[1000], help="for the other variants")
+    p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--num-workers", type=int, default=1)
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", default="outputs/bench_bc")
     args = p.parse_args()
     name = f"bc_{args.task}"
-    budget = {"steps": args.steps, "batch_size": args.batch_size}
-    # Runs with the same budget accumulate across invocations (more seeds later); a new budget starts over.
+    budget = {"steps": args.steps, "batch_size": args.batch_size, "training": "fm-il train (LeRobot loop)"}
     previous = RESULTS / f"{name}.json"
     runs = []
     if previous.exists() and json.loads(previous.read_text()).get("budget") == budget:
         runs = json.loads(previous.read_text())["runs"]
-    for frame in args.frames:
-        for seed in args.seeds:
-            runs = [r for r in runs if (r["frame"], r["seed"]) != (frame, seed)]
-            runs.append(train_and_eval(frame, args, seed))
-            write_result(name, {"task": args.task, "dataset": args.dataset, "policy": "fm_pointnet",
-                                "budget": budget,
-                                "eval_split": "test (held-out objects)", "runs": runs})  # fmt: skip
-    print(json.dumps(json.loads((RESULTS / f"{name}.json").read_text())["runs"], indent=1))
+    # Order: one seed of everything first, so a cut-short run still fills every row of the table.
+    order = []
+    for i in range(max(len(args.seeds), len(args.extra_seeds))):
+        for variant in args.variants:
+            seeds = args.seeds if variant in MAIN_VARIANTS else args.extra_seeds
+            if i < len(seeds):
+                order.append((variant, seeds[i]))
+    for variant, seed in order:
+        result = run_variant(variant, args, seed, runs)
+        runs = [r for r in runs if (r["variant"], r["seed"]) != (variant, seed)] + [result]
+        write_result(name, {"task": args.task, "dataset": args.dataset, "budget": budget,
+                            "eval_split": "test (held-out objects)", "runs": runs})  # fmt: skip
+        print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ frame axis, so all frames run as one batched matmul. It has two numerically equi
   This is exact for the weights: duplicated points (clouds are padded by repetition) tie, and the
   plain path's even split of a tie sums to the same weight gradient as giving it all to one copy.
 
-Why not ``torch.compile`` alone: it fuses LayerNorm + ReLU but still back-propagates through all 1200
-points, and it costs 30-50 s of compilation per shape (``benchmarks/bench_frameminer.py`` measures both).
+Why not ``torch.compile``: in a prototype it fused LayerNorm + ReLU but still back-propagated through
+every point, and it compiles for 30-50 s per input shape (training, evaluation and the last partial batch
+each have their own), which an evaluation run or a test cannot amortise.
 """
 
 from __future__ import annotations

@@ -8,11 +8,18 @@ LayerNorm on voxel features, for the same reason as in the PointNet.
 spconv on CPU: its forward pass runs, but its backward pass asks ``torch.cuda.current_stream()`` for a
 stream and fails without an NVIDIA driver. The stream is only used to launch CUDA kernels, which never
 happens for CPU tensors, so :func:`patch_spconv_for_cpu` makes spconv's stream lookup return 0 (the
-null stream). This is the only place fm-il goes around spconv; ``tests/test_backbones.py`` runs a
-backward pass to check the patch.
+null stream). ``tests/test_backbones.py`` runs a backward pass to check the patch.
+
+spconv's CPU kernels are not thread-safe under torch's intra-op parallelism: with 2 threads, strided
+and submanifold convs gave outputs that differed from run to run and from a dense ``conv3d`` reference
+(by up to 10 % of the output scale); with 1 thread they match exactly. The backward pass runs inside
+LeRobot's training loop, out of reach of a context manager, so building a sparse backbone sets torch to
+one intra-op thread for the whole process (logged). Slower, but correct; the test checks both.
 """
 
 from __future__ import annotations
+
+import logging
 
 import torch
 from torch import nn
@@ -30,6 +37,15 @@ def patch_spconv_for_cpu() -> None:
     if not torch.cuda.is_available():
         spconv_ops.get_current_stream = lambda: 0
     _PATCHED = True
+
+
+def use_one_thread() -> None:
+    """spconv's CPU kernels race with more than one intra-op thread (see the module doc)."""
+    if torch.get_num_threads() > 1:
+        logging.getLogger(__name__).warning(
+            "sparse_conv backbone: setting torch to 1 intra-op thread (spconv's CPU kernels race with more)"
+        )
+        torch.set_num_threads(1)
 
 
 def _spconv():
@@ -104,6 +120,7 @@ class SparseResNet10(nn.Module):
                  voxel_size: float = 0.05):  # fmt: skip
         super().__init__()
         spconv = _spconv()
+        use_one_thread()
         self.voxel_size = voxel_size
         self.stem = spconv.SubMConv3d(in_channels, channels[0], 3, bias=False, indice_key="s0")
         self.stem_norm = _Norm(channels[0])
@@ -116,6 +133,7 @@ class SparseResNet10(nn.Module):
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
         """``(B, N, C)`` -> ``(B, out_dim)``."""
         spconv = _spconv()
+        use_one_thread()
         feats, indices, shape = voxelize(cloud, self.voxel_size)
         x = spconv.SparseConvTensor(feats, indices, shape, cloud.shape[0])
         x = self.stem_norm(self.stem(x))

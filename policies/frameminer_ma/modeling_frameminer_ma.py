@@ -24,7 +24,7 @@ def mix_actions(proposals: Tensor, logits: Tensor, mixing: str) -> tuple[Tensor,
     weights = torch.softmax(logits, dim=1)
     if mixing == "mw":
         hard = torch.nn.functional.one_hot(weights.argmax(dim=1), weights.shape[1]).transpose(1, 2)
-        weights = hard.to(weights.dtype) + weights - weights.detach()
+        weights = hard.to(weights.dtype) + (weights - weights.detach())  # exactly one-hot forward
     return (weights * proposals).sum(dim=1), weights
 
 

@@ -1,0 +1,246 @@
+"""FrameMiners (FM-MA, FM-FC, FM-TG) and their shared machinery."""
+
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+from lerobot_policy_fm_il import (
+    POLICIES,
+    FMPointNetConfig,
+    FMPointNetPolicy,
+    FrameMinerMAConfig,
+    FrameMinerMAPolicy,
+    FrameMinerTGConfig,
+    FrameMinerTGPolicy,
+)
+from lerobot_policy_fm_il.frameminer_ma.modeling_frameminer_ma import mix_actions
+
+FRAMES = ["world", "base", "ee", "target"]
+FEATURES = {
+    "observation.point_cloud": PolicyFeature(FeatureType.STATE, (64, 9)),
+    "observation.state": PolicyFeature(FeatureType.STATE, (21,)),
+    "observation.goal_pos": PolicyFeature(FeatureType.STATE, (3,)),
+    **{f"observation.pose.{f}": PolicyFeature(FeatureType.STATE, (7,)) for f in FRAMES},
+}
+ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+STATS = {
+    "observation.state": {"mean": torch.zeros(21), "std": torch.ones(21)},
+    "action": {"min": -torch.ones(4), "max": torch.ones(4)},
+}
+GROUPS = {"arm": [0, 1, 2], "gripper": [3]}
+
+
+def make_batch(b=3, n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        "observation.point_cloud": torch.randn(b, n, 9, generator=g) * 0.3,
+        "observation.state": torch.randn(b, 21, generator=g),
+        "observation.goal_pos": torch.randn(b, 3, generator=g),
+        "action": torch.rand(b, 4, generator=g) * 2 - 1,
+    }
+    for f in FRAMES:
+        quat = torch.nn.functional.normalize(torch.randn(b, 4, generator=g), dim=1)
+        batch[f"observation.pose.{f}"] = torch.cat([torch.rand(b, 3, generator=g), quat], 1)
+    return batch
+
+
+def make(policy_type, frames=("base", "ee"), features=None, **kw):
+    config_cls, policy_cls, make_processors = POLICIES[policy_type]
+    if policy_type == "fm_pointnet":
+        kw.setdefault("frame", frames[0])
+    else:
+        kw.setdefault("frames", list(frames))
+    if policy_type == "frameminer_tg":
+        kw.setdefault("action_groups", GROUPS)
+    cfg = config_cls(
+        device="cpu", input_features=dict(features or FEATURES), output_features=dict(ACTION), **kw
+    )
+    policy = policy_cls(cfg)
+    pre, post = make_processors(cfg, dataset_stats=STATS)
+    return cfg, policy, pre, post
+
+
+def perturb(policy, scale=0.05):
+    """Move the weights away from the near-zero init, so the heads matter."""
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(scale * torch.randn_like(p))
+
+
+@pytest.mark.parametrize("policy_type", list(POLICIES))
+def test_shapes_and_gradients(policy_type):
+    cfg, policy, pre, post = make(policy_type)
+    batch = pre(make_batch())
+    loss, info = policy.forward(batch)
+    loss.backward()
+    assert loss.ndim == 0 and info["mse"] > 0
+    no_grad = [n for n, p in policy.named_parameters() if p.grad is None]
+    assert not no_grad, no_grad
+    policy.eval()
+    assert post(policy.select_action(batch)).shape == (3, 4)
+    assert policy.predict_action_chunk(batch).shape == (3, 1, 4)
+
+
+def test_policy_classes_resolve_through_lerobot():
+    for policy_type, (_, policy_cls, _) in POLICIES.items():
+        assert get_policy_class(policy_type) is policy_cls
+
+
+@pytest.mark.parametrize("policy_type", list(POLICIES))
+def test_save_load_round_trip(policy_type, tmp_path):
+    cfg, policy, pre, post = make(policy_type, frames=("base", "ee", "target"))
+    perturb(policy)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(tmp_path)
+    loaded = type(policy).from_pretrained(tmp_path)
+    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path))
+    policy.eval()
+    loaded.eval()
+    a1 = post(policy.select_action(pre(make_batch())))
+    a2 = post2(loaded.select_action(pre2(make_batch())))
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    assert loaded.config.policy_frames() == cfg.policy_frames()
+
+
+def test_fm_ma_weights_are_a_softmax_over_frames():
+    _, policy, pre, _ = make("frameminer_ma", frames=("base", "ee", "target"))
+    perturb(policy, 0.02)
+    policy.eval()
+    policy.select_action(pre(make_batch()))
+    w = policy.last_weights
+    assert w.shape == (3, 3, 4)  # (batch, frames, action dims)
+    torch.testing.assert_close(w.sum(dim=1), torch.ones(3, 4))
+    assert (w > 0).all() and (w < 1).all()
+    assert not torch.allclose(w[:, 0], w[:, 1])  # weights differ per frame once trained/perturbed
+
+
+def test_fm_ma_action_is_the_weighted_sum_of_expert_proposals():
+    _, policy, pre, _ = make("frameminer_ma")
+    perturb(policy, 0.2)
+    policy.eval()
+    batch = pre(make_batch())
+    action = policy.select_action(batch)
+    proposals, logits = policy.proposals_and_logits(policy.encoder(batch))
+    torch.testing.assert_close(action, (torch.softmax(logits, 1) * proposals).sum(1))
+
+
+def test_fm_ma_near_uniform_weights_at_init():
+    _, policy, pre, _ = make("frameminer_ma", frames=("base", "ee", "target"))
+    policy.eval()
+    policy.select_action(pre(make_batch()))
+    assert (policy.last_weights - 1 / 3).abs().max() < 0.05
+
+
+def test_mw_is_the_argmax_of_the_same_weights():
+    cfg, policy, pre, _ = make("frameminer_ma", frames=("base", "ee", "target"))
+    perturb(policy, 0.2)
+    policy.eval()
+    batch = pre(make_batch())
+    soft = policy.select_action(batch)
+    soft_w = policy.last_weights.clone()
+    cfg.eval_mixing = "mw"
+    hard = policy.select_action(batch)
+    pick = soft_w.argmax(dim=1)  # (B, A)
+    assert torch.equal(policy.last_weights.argmax(dim=1), pick)
+    assert set(policy.last_weights.unique().tolist()) == {0.0, 1.0}
+    proposals, _ = policy.proposals_and_logits(policy.encoder(batch))
+    torch.testing.assert_close(hard, proposals.gather(1, pick.unsqueeze(1)).squeeze(1))
+    assert not torch.allclose(hard, soft)
+
+
+def test_mw_training_variant_trains_the_weight_net():
+    _, policy, pre, _ = make("frameminer_ma", mixing="mw")
+    perturb(policy, 0.2)
+    loss, _ = policy.forward(pre(make_batch()))
+    loss.backward()
+    assert policy.weight_net.out.weight.grad.abs().sum() > 0  # straight-through gradient
+    w = mix_actions(torch.randn(2, 3, 4), torch.randn(2, 3, 4), "mw")[1]
+    assert set(w.unique().tolist()) == {0.0, 1.0}
+
+
+def test_eval_mixing_override_from_the_command_line(tmp_path):
+    cfg, policy, _, _ = make("frameminer_ma")
+    policy.save_pretrained(tmp_path)
+    loaded = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--eval_mixing=mw"])
+    assert loaded.eval_mixing == "mw" and loaded.mixing == "wlc"
+
+
+def test_one_frame_fm_ma_reduces_to_the_single_frame_policy():
+    _, single, pre, post = make("fm_pointnet", frames=("ee",))
+    perturb(single)
+    _, fm_ma, pre_ma, post_ma = make("frameminer_ma", frames=("ee",))
+    state = {k: v for k, v in single.state_dict().items() if k.startswith("encoder.")}
+    state |= {k.replace("action_head.", "experts.0."): v for k, v in single.state_dict().items()
+              if k.startswith("action_head.")}  # fmt: skip
+    missing, unexpected = fm_ma.load_state_dict(state, strict=False)
+    assert not unexpected and all(k.startswith("weight_net.") for k in missing)
+    for p in (single, fm_ma):
+        p.eval()
+    a1 = post(single.select_action(pre(make_batch())))
+    a2 = post_ma(fm_ma.select_action(pre_ma(make_batch())))
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    torch.testing.assert_close(fm_ma.last_weights, torch.ones(3, 1, 4))
+
+
+def test_fm_tg_groups_come_from_dataset_action_names():
+    cfg = FrameMinerTGConfig(device="cpu", input_features=dict(FEATURES), output_features=dict(ACTION))
+    cfg.set_dataset_feature_metadata({"action": {"names": ["arm.0", "arm.1", "arm.2", "gripper.0"]}})
+    assert cfg.action_groups == GROUPS
+    policy = FrameMinerTGPolicy(cfg)
+    assert policy.group_names == ["arm", "gripper"]
+
+
+def test_fm_tg_each_group_is_predicted_by_its_own_head():
+    _, policy, pre, _ = make("frameminer_tg")
+    perturb(policy)
+    policy.eval()
+    batch = pre(make_batch())
+    before = policy.select_action(batch)
+    with torch.no_grad():
+        policy.group_heads[1].out.bias.add_(1.0)  # the gripper head
+    after = policy.select_action(batch)
+    torch.testing.assert_close(after[:, :3], before[:, :3])
+    torch.testing.assert_close(after[:, 3], before[:, 3] + 1.0)
+
+
+def test_bad_configs_give_clear_errors():
+    with pytest.raises(ValueError, match="unknown frame 'elbow'"):
+        FrameMinerMAConfig(frames=["base", "elbow"], device="cpu")
+    with pytest.raises(ValueError, match="distinct"):
+        FrameMinerMAConfig(frames=["ee", "ee"], device="cpu")
+    with pytest.raises(ValueError, match="unknown backbone"):
+        FMPointNetConfig(backbone="resnet", device="cpu")
+    with pytest.raises(ValueError, match="unknown mixing"):
+        FrameMinerMAConfig(mixing="max", device="cpu")
+    no_target = {k: v for k, v in FEATURES.items() if k != "observation.pose.target"}
+    with pytest.raises(ValueError, match=r"observation\.pose\.target.*frames with poses"):
+        make("frameminer_ma", frames=("base", "target"), features=no_target)
+    with pytest.raises(ValueError, match="action groups"):
+        make("frameminer_tg", action_groups={})
+    with pytest.raises(ValueError, match="exactly once"):
+        make("frameminer_tg", action_groups={"arm": [0, 1], "gripper": [3]})
+    _, policy, _, _ = make("frameminer_fc")
+    with pytest.raises(KeyError, match="preprocessor"):
+        policy.select_action(make_batch())
+
+
+def test_single_frame_policy_is_still_the_fm_pointnet_plugin():
+    cfg, policy, _, _ = make("fm_pointnet", frames=("ee",))
+    assert isinstance(policy, FMPointNetPolicy) and cfg.policy_frames() == ["ee"]
+    assert isinstance(make("frameminer_ma")[1], FrameMinerMAPolicy)
+
+
+@pytest.mark.parametrize("policy_type", ["fm_pointnet", "frameminer_ma"])
+def test_learned_se3_and_sparse_conv_are_selectable(policy_type):
+    n = torch.get_num_threads()
+    try:
+        for kw in ({"learned_se3": True}, {"backbone": "sparse_conv", "sparse_channels": [8, 16, 16, 16]}):
+            _, policy, pre, _ = make(policy_type, **kw)
+            loss, _ = policy.forward(pre(make_batch()))
+            loss.backward()
+            assert torch.isfinite(loss)
+    finally:
+        torch.set_num_threads(n)
