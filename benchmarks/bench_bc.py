@@ -56,7 +56,9 @@ def train(variant: str, args: argparse.Namespace, seed: int) -> dict:
             "train_samples_per_second": args.steps * args.batch_size / train_s}  # fmt: skip
 
 
-def evaluate(model: Path, out: Path, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = ()) -> dict:
+def evaluate(
+    model: Path, out: Path, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = ()
+) -> dict:
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     with open(out.parent / f"{out.name}.log", "w") as log_file:

@@ -57,25 +57,59 @@ def render() -> str:
                  f"{b['point_cloud_ms_median']:.2f}"] for b in env["backends"]]  # fmt: skip
         header = ["env speed (PickObject-v0, 1200-point cloud every step)", "steps/s (median)", "cloud ms"]
         lines += _table(header, rows) + _source("env_PickObject-v0", "bench_env")
-    pol = _load("policy_fm_pointnet")
-    if pol:
-        lines += _table(["fm_pointnet compute (1200 points x 9 channels)", "value"], [
-            [f"training, policy only (batch {pol['batch_size']})", f"{pol['train_samples_per_second_median']:.0f} samples/s"],
-            ["inference at batch 1 (pre + policy + post)", f"{pol['inference_ms_per_step_batch1_median']:.2f} ms/step"],
-            ["LeRobotDataset random access", f"{pol['lerobot_dataset_random_access_samples_per_second']:.0f} samples/s"],
-        ]) + _source("policy_fm_pointnet", "bench_policy")  # fmt: skip
+    speed = _load("speed")
+    if speed:
+        labels = {
+            "plain_1frame": "single frame, plain (reference autograd)",
+            "fast_1frame": "single frame, fast",
+            "bf16_1frame": "single frame, fast + bf16 forward",
+            "plain_fm_ma_3frames": "FM-MA 3 frames, plain",
+            "fast_fm_ma_3frames": "FM-MA 3 frames, fast",
+            "bf16_fm_ma_3frames": "FM-MA 3 frames, fast + bf16 forward",
+            "fast_fm_fc_3frames": "FM-FC 3 frames, fast",
+            "fast_fm_tg_3frames": "FM-TG 3 frames, fast",
+        }
+        rows = [[labels.get(k, k), f"{v['train_samples_per_second']:.0f}", f"{v['inference_ms_per_step_batch1']:.2f}"]
+                for k, v in speed["configs"].items()]  # fmt: skip
+        header = [f"policy compute ({speed['n_points']} points, batch {speed['batch_size']}, "
+                  f"{speed['threads']} threads)", "training samples/s", "inference ms/step (batch 1)"]  # fmt: skip
+        lines += _table(header, rows)
+        r, d = speed["ratios"], speed["data"]
+        lines += [
+            "",
+            f"Ratios in the same run: FM-MA (3 frames) training fast / plain = "
+            f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x (bf16 {r['fm_ma_3frames_train_speedup_bf16_vs_plain']:.2f}x); "
+            f"FM-MA 3 frames cost per sample / single frame = {r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, "
+            f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain; inference fast / plain = "
+            f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x.",
+            "",
+        ]  # fmt: skip
+        lines += _table(["training data path (shuffled DataLoader, batch 32, no workers)", "samples/s"], [
+            ["`LeRobotDataset`", f"{d['lerobot_dataset_samples_per_second']:.0f}"],
+            [f"`InMemoryLeRobotDataset` (`fm-il train`; loads {d['frames']} frames in {d['in_memory_load_seconds']:.1f} s)",
+             f"{d['in_memory_samples_per_second']:.0f} ({d['in_memory_speedup']:.0f}x)"],
+        ]) + _source("speed", "bench_speed")  # fmt: skip
     bc = _load("bc_PickObject-v0")
-    if bc:
+    if bc and "variant" in bc["runs"][0]:
         budget = bc["budget"]
         lines += [
-            f"BC on 100 demos, single-frame `fm_pointnet`, {budget['steps']} steps x batch {budget['batch_size']}, "
-            f"evaluated with `lerobot-eval` on held-out objects:", "",
+            f"BC on 100 demos, every variant {budget['steps']} steps x batch {budget['batch_size']} "
+            f"({budget['training']}), evaluated with `lerobot-eval` on held-out objects:", "",
         ]  # fmt: skip
-        by_frame: dict[str, list[dict]] = {}
+        labels = {
+            "base": "single frame: robot base", "ee": "single frame: end effector",
+            "target": "single frame: target object", "fm_fc": "FM-FC (base + ee)", "fm_ma": "FM-MA (base + ee)",
+            "fm_ma_target": "FM-MA (base + ee + target)", "fm_tg": "FM-TG (base + ee)",
+            "fm_ma_mw": "FM-MA (base + ee) evaluated with MW (arg-max)",
+        }  # fmt: skip
+        by_variant: dict[str, list[dict]] = {}
         for r in bc["runs"]:
-            by_frame.setdefault(r["frame"], []).append(r)
+            by_variant.setdefault(r["variant"], []).append(r)
         rows = []
-        for frame, runs in by_frame.items():
+        for variant in labels:
+            runs = by_variant.get(variant)
+            if not runs:
+                continue
             rates = [100 * r["success_rate"] for r in runs]
             mean = statistics.mean(rates)
             cell = (
@@ -83,16 +117,24 @@ def render() -> str:
                 if len(rates) > 1
                 else f"{mean:.0f} % (one seed)"
             )
-            sps = statistics.median(r["train_samples_per_second"] for r in runs)
-            rows.append([frame, cell, str(len(runs)), str(runs[0]["n_episodes"]), f"{sps:.0f}"])
-        header = [
-            "frame",
-            "success (mean ± std over seeds)",
-            "seeds",
-            "episodes per seed",
-            "lerobot-train samples/s",
-        ]
+            sps = [r["train_samples_per_second"] for r in runs if "train_samples_per_second" in r]
+            rows.append([labels[variant], cell, ", ".join(f"{x:.0f}" for x in rates), str(runs[0]["n_episodes"]),
+                         f"{statistics.median(sps):.0f}" if sps else "(no training)"])  # fmt: skip
+        header = ["variant", "success (mean ± std over seeds)", "per seed %", "episodes per seed",
+                  "training samples/s (wall clock)"]  # fmt: skip
         lines += _table(header, rows) + _source("bc_PickObject-v0", "bench_bc")
+    weights = _load("fm_ma_weights")
+    if weights:
+        mean = weights["mean_weight_per_group"]
+        parts = "; ".join(
+            f"{g}: " + ", ".join(f"{f} {w:.2f}" for f, w in fw.items()) for g, fw in mean.items()
+        )
+        lines += [
+            f"FM-MA's frame weights along one held-out episode (seed {weights['seed']}, success: "
+            f"{weights['success']}, {weights['n_steps']} steps); mean weight per joint group: {parts}.",
+            "",
+            f"![FM-MA weights]({Path(weights['png']).relative_to(README.parent) if Path(weights['png']).is_absolute() else weights['png']})",
+        ] + _source("fm_ma_weights", "plot_fm_weights")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -1,0 +1,152 @@
+"""Policy compute speed (plain vs fast paths) and training-data speed (LeRobotDataset vs in-memory).
+
+    .venv/bin/python -m benchmarks.bench_speed --dataset outputs/datasets/pick_object_100
+
+Policies: training = forward + backward + Adam step on a preprocessed batch of ``--batch-size`` real
+clouds (1200 points) from the dataset; inference = preprocessor + select_action + postprocessor at batch
+1, ms per step. ``plain`` = the reference autograd PointNet (``--policy.fast_backbone=false``), ``fast`` =
+batched frames + backward through the max-pool winners, ``bf16`` = fast with a bfloat16 forward. The
+configurations are timed interleaved, round after round, and medians are reported, so the ratios compare
+like with like. Data: samples/s of a shuffled DataLoader (batch 32, no workers) over each dataset class.
+Writes benchmarks/results/speed.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from benchmarks.common import write_result
+from fm_il.fast_dataset import InMemoryLeRobotDataset
+from lerobot_policy_fm_il import POLICIES
+
+FRAMES3 = ["base", "ee", "target"]
+CONFIGS: dict[str, tuple[str, dict]] = {
+    "plain_1frame": ("fm_pointnet", {"frame": "ee", "fast_backbone": False}),
+    "plain_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "fast_backbone": False}),
+    "fast_1frame": ("fm_pointnet", {"frame": "ee"}),
+    "fast_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3}),
+    "bf16_1frame": ("fm_pointnet", {"frame": "ee", "bf16": True}),
+    "bf16_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "bf16": True}),
+    "fast_fm_fc_3frames": ("frameminer_fc", {"frames": FRAMES3}),
+    "fast_fm_tg_3frames": ("frameminer_tg", {"frames": FRAMES3}),
+}
+
+
+def build(name: str, ds: InMemoryLeRobotDataset):
+    from lerobot.configs.types import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    policy_type, kw = CONFIGS[name]
+    config_cls, policy_cls, make_processors = POLICIES[policy_type]
+    feats = dataset_to_policy_features(ds.meta.features)
+    cfg = config_cls(device="cpu", input_features={k: v for k, v in feats.items() if v.type is not FeatureType.ACTION},
+                     output_features={"action": feats["action"]}, **kw)  # fmt: skip
+    if hasattr(cfg, "set_dataset_feature_metadata"):
+        cfg.set_dataset_feature_metadata(ds.meta.features)
+    policy = policy_cls(cfg)
+    pre, post = make_processors(cfg, dataset_stats=ds.meta.stats)
+    return policy, pre, post
+
+
+def time_train(policy, opt, batch, iters: int) -> float:
+    policy.train()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return (time.perf_counter() - t0) / iters
+
+
+def time_infer(policy, pre, post, obs, iters: int) -> float:
+    policy.eval()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        post(policy.select_action(pre(dict(obs))))
+    return (time.perf_counter() - t0) / iters
+
+
+def data_speed(cls, args) -> float:
+    ds = cls("fm_il/PickObject-v0", root=args.dataset)
+    g = torch.Generator().manual_seed(0)
+    loader = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=True, num_workers=0, generator=g)
+    n, t0 = 0, time.perf_counter()
+    for i, b in enumerate(loader):
+        n += len(b["action"])
+        if i + 1 >= args.data_batches:
+            break
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", default="outputs/datasets/pick_object_100")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--train-iters", type=int, default=4)
+    p.add_argument("--infer-iters", type=int, default=20)
+    p.add_argument("--data-batches", type=int, default=20)
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    args = p.parse_args()
+    torch.manual_seed(0)
+    t0 = time.perf_counter()
+    ds = InMemoryLeRobotDataset("fm_il/PickObject-v0", root=args.dataset)
+    load_s = time.perf_counter() - t0
+    idx = torch.randperm(len(ds), generator=torch.Generator().manual_seed(0))[: args.batch_size].tolist()
+    raw = torch.utils.data.default_collate([ds[i] for i in idx])
+    obs = {k: v[:1] for k, v in raw.items() if k.startswith("observation.")}
+
+    setups = {}
+    for name in args.configs:
+        policy, pre, post = build(name, ds)
+        setups[name] = (policy, pre, post, torch.optim.Adam(policy.parameters(), lr=1e-4), pre(dict(raw)))
+    train_s = {n: [] for n in setups}
+    infer_s = {n: [] for n in setups}
+    for policy, pre, post, opt, batch in setups.values():  # warm-up
+        time_train(policy, opt, batch, 1)
+        time_infer(policy, pre, post, obs, 2)
+    for _ in range(args.rounds):
+        for name, (policy, pre, post, opt, batch) in setups.items():
+            train_s[name].append(time_train(policy, opt, batch, args.train_iters))
+            infer_s[name].append(time_infer(policy, pre, post, obs, args.infer_iters))
+    results = {
+        name: {
+            "policy": CONFIGS[name][0], **CONFIGS[name][1],
+            "train_samples_per_second": args.batch_size / statistics.median(train_s[name]),
+            "inference_ms_per_step_batch1": 1000 * statistics.median(infer_s[name]),
+        }
+        for name in setups
+    }  # fmt: skip
+
+    def ratio(a, b, key="train_samples_per_second"):
+        return results[a][key] / results[b][key] if a in results and b in results else None
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    data = {"lerobot_dataset_samples_per_second": data_speed(LeRobotDataset, args),
+            "in_memory_samples_per_second": data_speed(InMemoryLeRobotDataset, args),
+            "in_memory_load_seconds": load_s, "frames": len(ds)}  # fmt: skip
+    data["in_memory_speedup"] = (
+        data["in_memory_samples_per_second"] / data["lerobot_dataset_samples_per_second"]
+    )
+    write_result("speed", {
+        "n_points": ds.meta.features["observation.point_cloud"]["shape"][0], "batch_size": args.batch_size,
+        "threads": torch.get_num_threads(), "rounds": args.rounds, "configs": results, "data": data,
+        "ratios": {
+            "fm_ma_3frames_train_speedup_fast_vs_plain": ratio("fast_fm_ma_3frames", "plain_fm_ma_3frames"),
+            "fm_ma_3frames_train_speedup_bf16_vs_plain": ratio("bf16_fm_ma_3frames", "plain_fm_ma_3frames"),
+            "fm_ma_3frames_cost_vs_1frame_fast": ratio("fast_1frame", "fast_fm_ma_3frames"),
+            "fm_ma_3frames_cost_vs_1frame_plain": ratio("plain_1frame", "plain_fm_ma_3frames"),
+            "fm_ma_3frames_inference_speedup_fast_vs_plain": ratio(
+                "plain_fm_ma_3frames", "fast_fm_ma_3frames", "inference_ms_per_step_batch1"),
+        },
+    })  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""Plot FM-MA's per-frame mixing weights along one evaluation episode, grouped by joint group.
+
+    .venv/bin/python -m benchmarks.plot_fm_weights \
+        --policy-path outputs/bench_bc/fm_ma_seed1000/train/checkpoints/last/pretrained_model
+
+Rolls the checkpoint out with LeRobot's own ``rollout`` (the code path of ``lerobot-eval``) on one
+held-out episode, records ``policy.last_weights`` after every action, averages them over each action
+group's dimensions (PickObject: arm = end-effector xyz, gripper) and plots one panel per group with one
+line per frame. Writes benchmarks/results/fm_ma_weights.png and fm_ma_weights.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+from benchmarks.common import RESULTS, write_result  # noqa: E402
+
+
+def record_episode(policy_path: str, task: str, seed: int, split: str) -> dict:
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.scripts.lerobot_eval import rollout
+
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+    from lerobot_policy_fm_il import FrameMinerMAPolicy
+
+    policy = FrameMinerMAPolicy.from_pretrained(policy_path)
+    policy.eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=policy_path,
+                                         preprocessor_overrides={"device_processor": {"device": "cpu"}})  # fmt: skip
+    env_cfg = FrameMiningEnvConfig(task=task, split=split)
+    envs = make_env(env_cfg, n_envs=1)
+    env = next(iter(next(iter(envs.values())).values()))
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    weights: list[torch.Tensor] = []
+    select = policy.select_action
+
+    def select_and_record(batch, **kw):
+        action = select(batch, **kw)
+        weights.append(policy.last_weights[0].clone())
+        return action
+
+    policy.select_action = select_and_record
+    with torch.no_grad():
+        out = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed])
+    env.close()
+    done = out["done"][0]
+    n_steps = int(done.float().argmax()) + 1 if done.any() else len(done)
+    return {
+        "frames": list(policy.config.frames),
+        "weights": torch.stack(weights)[:n_steps].tolist(),  # (T, n_frames, action_dim)
+        "success": bool(out["success"][0, :n_steps].any()),
+        "n_steps": n_steps,
+    }
+
+
+def plot(record: dict, groups: dict[str, list[int]], out: Path) -> None:
+    w = torch.tensor(record["weights"])  # (T, F, A)
+    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 3.2), sharey=True, squeeze=False)
+    for ax, (group, idx) in zip(axes[0], groups.items(), strict=True):
+        gw = w[:, :, idx].mean(dim=2)
+        for f, frame in enumerate(record["frames"]):
+            ax.plot(gw[:, f].numpy(), label=frame)
+        ax.set_title(f"{group} (action dims {idx})")
+        ax.set_xlabel("control step")
+        ax.axhline(1 / len(record["frames"]), color="grey", lw=0.5, ls=":")
+    axes[0][0].set_ylabel("FM-MA weight")
+    axes[0][-1].legend()
+    fig.suptitle(f"FM-MA frame weights along one held-out episode (success: {record['success']})")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy-path", required=True)
+    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", default=str(RESULTS / "fm_ma_weights.png"))
+    args = p.parse_args()
+    from fm_il.envs.lerobot_env import TASK_ACTION_GROUPS
+
+    record = record_episode(args.policy_path, args.task, args.seed, args.split)
+    groups = TASK_ACTION_GROUPS[args.task]
+    plot(record, groups, Path(args.out))
+    w = torch.tensor(record["weights"])
+    summary = {
+        group: {frame: float(w[:, f][:, idx].mean()) for f, frame in enumerate(record["frames"])}
+        for group, idx in groups.items()
+    }
+    write_result("fm_ma_weights", {"policy_path": args.policy_path, "task": args.task, "seed": args.seed,
+                                   "split": args.split, "png": str(args.out), "mean_weight_per_group": summary,
+                                   **record})  # fmt: skip
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
