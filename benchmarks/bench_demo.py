@@ -26,7 +26,7 @@ def main() -> None:
     )  # fmt: skip
     total = time.perf_counter() - t0
     overall = eval_summary(out / "eval")
-    write_result("demo", {"command": "fm-il demo (defaults: 10 demos, 300 steps, 4 eval episodes)",
+    write_result("demo", {"command": "fm-il demo (defaults: 10 demos, FM-MA base+ee 300 steps via fm-il train, 4 eval episodes)",
                           "total_seconds": total, "eval_success_percent": overall["pc_success"],
                           "eval_episodes": overall["n_episodes"]})  # fmt: skip
 

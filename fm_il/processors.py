@@ -71,11 +71,12 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
                 raise ValueError(
                     f"{key} must have shape ({pc.shape[0]}, 7) [xyz + wxyz quaternion], got {tuple(pose.shape)}"
                 )
-            xyz = se3.points_to_frame(pc[..., :3], pose)
+            rot = se3.quat_to_matrix(pose[..., 3:7])  # once per frame, for the cloud and the goal
+            xyz = se3.points_to_frame(pc[..., :3], pose, rot)
             observation[frame_cloud_key(frame)] = torch.cat([xyz, pc[..., 3:]], dim=-1)
             if goal is not None:
                 g = goal.to(pc.dtype).reshape(pc.shape[0], 1, 3)
-                observation[frame_goal_key(frame)] = se3.points_to_frame(g, pose)[:, 0]
+                observation[frame_goal_key(frame)] = se3.points_to_frame(g, pose, rot)[:, 0]
         return observation
 
     def get_config(self) -> dict[str, Any]:

@@ -32,9 +32,34 @@ def quat_normalize(q: Array) -> Array:
     return q / norm
 
 
+def _quat_outer_to_matrix_coeffs() -> np.ndarray:
+    """``R.flatten() = c + M @ (q q^T).flatten()`` for a unit quaternion q = (w, x, y, z)."""
+    m = np.zeros((9, 4, 4))
+    w, x, y, z = range(4)
+    terms = {  # R entry -> [(sign * 2, i, j)] on top of the identity
+        0: [(-2, y, y), (-2, z, z)], 1: [(2, x, y), (-2, w, z)], 2: [(2, x, z), (2, w, y)],
+        3: [(2, x, y), (2, w, z)], 4: [(-2, x, x), (-2, z, z)], 5: [(2, y, z), (-2, w, x)],
+        6: [(2, x, z), (-2, w, y)], 7: [(2, y, z), (2, w, x)], 8: [(-2, x, x), (-2, y, y)],
+    }  # fmt: skip
+    for entry, ts in terms.items():
+        for coef, i, j in ts:
+            m[entry, i, j] += coef
+    return m.reshape(9, 16)
+
+
+_QUAT_M = _quat_outer_to_matrix_coeffs()
+_QUAT_C = np.eye(3).reshape(9)
+
+
 def quat_to_matrix(q: Array) -> Array:
     """Unit quaternion(s) ``(..., 4)`` in wxyz order to rotation matrices ``(..., 3, 3)``."""
     q = quat_normalize(q)
+    if _is_torch(q):
+        # Two ops instead of ~30 small ones: the processor calls this per frame per step.
+        outer = (q.unsqueeze(-1) * q.unsqueeze(-2)).flatten(-2)
+        m = torch.as_tensor(_QUAT_M, dtype=q.dtype, device=q.device)
+        c = torch.as_tensor(_QUAT_C, dtype=q.dtype, device=q.device)
+        return (outer @ m.T + c).unflatten(-1, (3, 3))
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
         _stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], q),
@@ -108,12 +133,14 @@ def transform_points(mat: Array, points: Array) -> Array:
     return points @ rot_t + mat[..., None, :3, 3]
 
 
-def points_to_frame(points: Array, frame_pose: Array) -> Array:
+def points_to_frame(points: Array, frame_pose: Array, rot: Array | None = None) -> Array:
     """Express points ``(..., N, 3)`` given in the capture frame in a frame with pose ``(..., 7)``.
 
-    ``p_F = R^T (p - t)``: with row vectors that is ``(p - t) @ R``, one matmul and no inverse.
+    ``p_F = R^T (p - t)``: with row vectors that is ``(p - t) @ R``, one matmul and no inverse. Pass
+    ``rot = quat_to_matrix(frame_pose[..., 3:7])`` to reuse it for several point sets.
     """
-    rot = quat_to_matrix(frame_pose[..., 3:7])
+    if rot is None:
+        rot = quat_to_matrix(frame_pose[..., 3:7])
     return (points - frame_pose[..., None, :3]) @ rot
 
 
