@@ -244,3 +244,13 @@ def test_learned_se3_and_sparse_conv_are_selectable(policy_type):
             assert torch.isfinite(loss)
     finally:
         torch.set_num_threads(n)
+
+
+def test_weight_plot_writes_a_png(tmp_path):
+    from benchmarks.plot_fm_weights import plot
+
+    w = torch.softmax(torch.randn(30, 2, 4), dim=1)
+    record = {"frames": ["base", "ee"], "weights": w.tolist(), "success": True, "n_steps": 30}
+    out = tmp_path / "w.png"
+    plot(record, GROUPS, out)
+    assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b"\x89PNG"
