@@ -92,7 +92,9 @@ def main() -> None:
     p.add_argument("--infer-iters", type=int, default=20)
     p.add_argument("--data-batches", type=int, default=20)
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    p.add_argument("--no-sparse", action="store_true", help="skip the sparse-conv row (it runs on 1 thread)")
     args = p.parse_args()
+    threads = torch.get_num_threads()
     torch.manual_seed(0)
     t0 = time.perf_counter()
     ds = InMemoryLeRobotDataset("fm_il/PickObject-v0", root=args.dataset)
@@ -123,9 +125,6 @@ def main() -> None:
         for name in setups
     }  # fmt: skip
 
-    def ratio(a, b, key="train_samples_per_second"):
-        return results[a][key] / results[b][key] if a in results and b in results else None
-
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     data = {"lerobot_dataset_samples_per_second": data_speed(LeRobotDataset, args),
@@ -134,9 +133,26 @@ def main() -> None:
     data["in_memory_speedup"] = (
         data["in_memory_samples_per_second"] / data["lerobot_dataset_samples_per_second"]
     )
+    if not args.no_sparse:
+        # Last and alone: building a sparse backbone sets torch to one thread (spconv's CPU kernels race).
+        name = "sparse_conv_1frame"
+        CONFIGS[name] = ("fm_pointnet", {"frame": "ee", "backbone": "sparse_conv"})
+        policy, pre, post = build(name, ds)
+        opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+        batch = pre(dict(raw))
+        time_train(policy, opt, batch, 1)
+        train = [time_train(policy, opt, batch, 1) for _ in range(3)]
+        infer = [time_infer(policy, pre, post, obs, 3) for _ in range(3)]
+        results[name] = {"policy": "fm_pointnet", "frame": "ee", "backbone": "sparse_conv", "threads": 1,
+                         "train_samples_per_second": args.batch_size / statistics.median(train),
+                         "inference_ms_per_step_batch1": 1000 * statistics.median(infer)}  # fmt: skip
+
+    def ratio(a, b, key="train_samples_per_second"):
+        return results[a][key] / results[b][key] if a in results and b in results else None
+
     write_result("speed", {
         "n_points": ds.meta.features["observation.point_cloud"]["shape"][0], "batch_size": args.batch_size,
-        "threads": torch.get_num_threads(), "rounds": args.rounds, "configs": results, "data": data,
+        "threads": threads, "rounds": args.rounds, "configs": results, "data": data,
         "ratios": {
             "fm_ma_3frames_train_speedup_fast_vs_plain": ratio("fast_fm_ma_3frames", "plain_fm_ma_3frames"),
             "fm_ma_3frames_train_speedup_bf16_vs_plain": ratio("bf16_fm_ma_3frames", "plain_fm_ma_3frames"),

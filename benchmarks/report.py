@@ -68,6 +68,7 @@ def render() -> str:
             "bf16_fm_ma_3frames": "FM-MA 3 frames, fast + bf16 forward",
             "fast_fm_fc_3frames": "FM-FC 3 frames, fast",
             "fast_fm_tg_3frames": "FM-TG 3 frames, fast",
+            "sparse_conv_1frame": "single frame, SparseResNet10 (spconv, 1 thread)",
         }
         rows = [[labels.get(k, k), f"{v['train_samples_per_second']:.0f}", f"{v['inference_ms_per_step_batch1']:.2f}"]
                 for k, v in speed["configs"].items()]  # fmt: skip
