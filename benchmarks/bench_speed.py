@@ -158,6 +158,7 @@ def main() -> None:
             "fm_ma_3frames_train_speedup_bf16_vs_plain": ratio("bf16_fm_ma_3frames", "plain_fm_ma_3frames"),
             "fm_ma_3frames_cost_vs_1frame_fast": ratio("fast_1frame", "fast_fm_ma_3frames"),
             "fm_ma_3frames_cost_vs_1frame_plain": ratio("plain_1frame", "plain_fm_ma_3frames"),
+            "fm_ma_3frames_fast_cost_vs_1frame_plain": ratio("plain_1frame", "fast_fm_ma_3frames"),
             "fm_ma_3frames_inference_speedup_fast_vs_plain": ratio(
                 "plain_fm_ma_3frames", "fast_fm_ma_3frames", "inference_ms_per_step_batch1"),
         },

@@ -81,7 +81,8 @@ def render() -> str:
             f"Ratios in the same run: FM-MA (3 frames) training fast / plain = "
             f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x (bf16 {r['fm_ma_3frames_train_speedup_bf16_vs_plain']:.2f}x); "
             f"FM-MA 3 frames cost per sample / single frame = {r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, "
-            f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain; inference fast / plain = "
+            f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain, fast FM-MA / plain single frame = "
+            f"{r['fm_ma_3frames_fast_cost_vs_1frame_plain']:.2f}x; inference fast / plain = "
             f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x.",
             "",
         ]  # fmt: skip

@@ -24,3 +24,18 @@ def test_lerobot_discovers_the_plugin_in_a_fresh_interpreter(tmp_path):
     out = subprocess.run([sys.executable, "-c", CHECK], cwd=tmp_path, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("FMPointNetPolicy")
+
+
+def test_shipped_train_configs_parse_with_lerobot():
+    from pathlib import Path
+
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    import lerobot_policy_fm_il  # noqa: F401  (registers the policy types)
+
+    configs = Path(__file__).resolve().parent.parent / "configs"
+    expected = {"pick_object_bc_ee.json": "fm_pointnet", "pick_object_bc_fm_ma.json": "frameminer_ma"}
+    for name, policy_type in expected.items():
+        cfg = draccus.parse(TrainPipelineConfig, config_path=str(configs / name), args=[])
+        assert cfg.policy.type == policy_type and cfg.dataset.repo_id == "fm_il/PickObject-v0"
