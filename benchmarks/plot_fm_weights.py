@@ -12,6 +12,7 @@ line per frame. Writes benchmarks/results/fm_ma_weights.png and fm_ma_weights.js
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 import matplotlib
@@ -97,7 +98,7 @@ def main() -> None:
         for group, idx in groups.items()
     }
     write_result("fm_ma_weights", {"policy_path": args.policy_path, "task": args.task, "seed": args.seed,
-                                   "split": args.split, "png": str(args.out), "mean_weight_per_group": summary,
+                                   "split": args.split, "png": os.path.relpath(args.out, RESULTS.parent.parent), "mean_weight_per_group": summary,
                                    **record})  # fmt: skip
     print(f"wrote {args.out}")
 

@@ -123,7 +123,7 @@ def render() -> str:
             rows.append([labels[variant], cell, ", ".join(f"{x:.0f}" for x in rates), str(runs[0]["n_episodes"]),
                          f"{statistics.median(sps):.0f}" if sps else "(no training)"])  # fmt: skip
         header = ["variant", "success (mean ± std over seeds)", "per seed %", "episodes per seed",
-                  "training samples/s (wall clock)"]  # fmt: skip
+                  "training samples/s (wall clock, shared CPU)"]  # fmt: skip
         lines += _table(header, rows) + _source("bc_PickObject-v0", "bench_bc")
     weights = _load("fm_ma_weights")
     if weights:
@@ -135,7 +135,7 @@ def render() -> str:
             f"FM-MA's frame weights along one held-out episode (seed {weights['seed']}, success: "
             f"{weights['success']}, {weights['n_steps']} steps); mean weight per joint group: {parts}.",
             "",
-            f"![FM-MA weights]({Path(weights['png']).relative_to(README.parent) if Path(weights['png']).is_absolute() else weights['png']})",
+            f"![FM-MA weights]({weights['png']})",
         ] + _source("fm_ma_weights", "plot_fm_weights")  # fmt: skip
     return "\n".join(lines)
 
