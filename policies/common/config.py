@@ -9,8 +9,7 @@ from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key
-
-BACKBONES = ("pointnet", "sparse_conv")
+from lerobot_policy_fm_il.backbones import BACKBONES
 
 
 @dataclass
