@@ -5,7 +5,9 @@
 Policies: training = forward + backward + Adam step on a preprocessed batch of ``--batch-size`` real
 clouds (1200 points) from the dataset; inference = preprocessor + select_action + postprocessor at batch
 1, ms per step. ``plain`` = the reference autograd PointNet (``--policy.fast_backbone=false``), ``fast`` =
-batched frames + backward through the max-pool winners, ``bf16`` = fast with a bfloat16 forward. The
+the default: the fused C++ forward kernel + backward through the max-pool winners only, ``torchops`` = the
+same fast path with PyTorch ops instead of the kernel, ``bf16`` = fast with the kernel's bfloat16 (AMX)
+matmuls (``--policy.bf16=true``). The
 configurations are timed interleaved, round after round, and medians are reported, so the ratios compare
 like with like. Data: samples/s of a shuffled DataLoader (batch 32, no workers) over each dataset class.
 Writes benchmarks/results/speed.json.
@@ -22,11 +24,15 @@ import torch
 from benchmarks.common import write_result
 from fm_il.fast_dataset import InMemoryLeRobotDataset
 from lerobot_policy_fm_il import POLICIES
+from lerobot_policy_fm_il.backbones import MultiFramePointNet
+from lerobot_policy_fm_il.backbones.fused import load_fused_kernel
 
 FRAMES3 = ["base", "ee", "target"]
 CONFIGS: dict[str, tuple[str, dict]] = {
     "plain_1frame": ("fm_pointnet", {"frame": "ee", "fast_backbone": False}),
     "plain_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "fast_backbone": False}),
+    "torchops_1frame": ("fm_pointnet", {"frame": "ee"}),
+    "torchops_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3}),
     "fast_1frame": ("fm_pointnet", {"frame": "ee"}),
     "fast_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3}),
     "bf16_1frame": ("fm_pointnet", {"frame": "ee", "bf16": True}),
@@ -48,6 +54,10 @@ def build(name: str, ds: InMemoryLeRobotDataset):
     if hasattr(cfg, "set_dataset_feature_metadata"):
         cfg.set_dataset_feature_metadata(ds.meta.features)
     policy = policy_cls(cfg)
+    if name.startswith("torchops_"):  # the fast path with PyTorch ops only (no fused C++ kernel)
+        for m in policy.modules():
+            if isinstance(m, MultiFramePointNet):
+                m.use_fused = False
     pre, post = make_processors(cfg, dataset_stats=ds.meta.stats)
     return policy, pre, post
 
@@ -95,6 +105,7 @@ def main() -> None:
     p.add_argument("--no-sparse", action="store_true", help="skip the sparse-conv row (it runs on 1 thread)")
     args = p.parse_args()
     threads = torch.get_num_threads()
+    fused = load_fused_kernel()  # build it before timing anything
     torch.manual_seed(0)
     t0 = time.perf_counter()
     ds = InMemoryLeRobotDataset("fm_il/PickObject-v0", root=args.dataset)
@@ -152,15 +163,20 @@ def main() -> None:
 
     write_result("speed", {
         "n_points": ds.meta.features["observation.point_cloud"]["shape"][0], "batch_size": args.batch_size,
-        "threads": threads, "rounds": args.rounds, "configs": results, "data": data,
+        "threads": threads, "rounds": args.rounds, "fused_kernel": fused, "configs": results, "data": data,
         "ratios": {
             "fm_ma_3frames_train_speedup_fast_vs_plain": ratio("fast_fm_ma_3frames", "plain_fm_ma_3frames"),
             "fm_ma_3frames_train_speedup_bf16_vs_plain": ratio("bf16_fm_ma_3frames", "plain_fm_ma_3frames"),
+            "fm_ma_3frames_train_speedup_torchops_vs_plain": ratio("torchops_fm_ma_3frames", "plain_fm_ma_3frames"),
+            "fm_ma_3frames_train_speedup_fused_vs_torchops": ratio("fast_fm_ma_3frames", "torchops_fm_ma_3frames"),
+            "fm_ma_3frames_cost_vs_1frame_bf16": ratio("bf16_1frame", "bf16_fm_ma_3frames"),
             "fm_ma_3frames_cost_vs_1frame_fast": ratio("fast_1frame", "fast_fm_ma_3frames"),
             "fm_ma_3frames_cost_vs_1frame_plain": ratio("plain_1frame", "plain_fm_ma_3frames"),
             "fm_ma_3frames_fast_cost_vs_1frame_plain": ratio("plain_1frame", "fast_fm_ma_3frames"),
             "fm_ma_3frames_inference_speedup_fast_vs_plain": ratio(
                 "plain_fm_ma_3frames", "fast_fm_ma_3frames", "inference_ms_per_step_batch1"),
+            "fm_ma_3frames_inference_speedup_bf16_vs_plain": ratio(
+                "plain_fm_ma_3frames", "bf16_fm_ma_3frames", "inference_ms_per_step_batch1"),
         },
     })  # fmt: skip
 

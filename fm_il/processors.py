@@ -55,6 +55,7 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
             pc = pc.unsqueeze(0)
         check_point_cloud(pc, self.point_cloud_key)
         goal = observation.get(self.goal_key)
+        poses = []
         for frame in self.frames:
             key = pose_key(frame)
             if key not in observation:
@@ -66,17 +67,24 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
                 raise KeyError(
                     f"frame {frame!r} needs {key!r}, which the observation lacks; it has poses for {have}"
                 )
-            pose = observation[key].to(pc.dtype)
+            pose = observation[key]
             if pose.shape != (pc.shape[0], 7):
                 raise ValueError(
                     f"{key} must have shape ({pc.shape[0]}, 7) [xyz + wxyz quaternion], got {tuple(pose.shape)}"
                 )
-            rot = se3.quat_to_matrix(pose[..., 3:7])  # once per frame, for the cloud and the goal
-            xyz = se3.points_to_frame(pc[..., :3], pose, rot)
-            observation[frame_cloud_key(frame)] = torch.cat([xyz, pc[..., 3:]], dim=-1)
-            if goal is not None:
-                g = goal.to(pc.dtype).reshape(pc.shape[0], 1, 3)
-                observation[frame_goal_key(frame)] = se3.points_to_frame(g, pose, rot)[:, 0]
+            poses.append(pose)
+        # All frames in one batched op (F, B, ...): at batch 1 the per-op overhead is the cost.
+        pose = torch.stack(poses).to(pc.dtype)
+        rot = se3.quat_to_matrix(pose[..., 3:7])  # once per frame, for the cloud and the goal
+        xyz = se3.points_to_frame(pc[..., :3], pose, rot)  # (F, B, N, 3)
+        rest = pc[..., 3:]
+        goals = None
+        if goal is not None:
+            goals = se3.points_to_frame(goal.to(pc.dtype).reshape(pc.shape[0], 1, 3), pose, rot)[:, :, 0]
+        for i, frame in enumerate(self.frames):
+            observation[frame_cloud_key(frame)] = torch.cat([xyz[i], rest], dim=-1)
+            if goals is not None:
+                observation[frame_goal_key(frame)] = goals[i]
         return observation
 
     def get_config(self) -> dict[str, Any]:

@@ -51,15 +51,25 @@ _QUAT_M = _quat_outer_to_matrix_coeffs()
 _QUAT_C = np.eye(3).reshape(9)
 
 
+_QUAT_TORCH: dict = {}
+
+
+def _quat_consts(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    key = (dtype, device)
+    if key not in _QUAT_TORCH:
+        _QUAT_TORCH[key] = (torch.as_tensor(_QUAT_M.T, dtype=dtype, device=device).contiguous(),
+                            torch.as_tensor(_QUAT_C, dtype=dtype, device=device))  # fmt: skip
+    return _QUAT_TORCH[key]
+
+
 def quat_to_matrix(q: Array) -> Array:
     """Unit quaternion(s) ``(..., 4)`` in wxyz order to rotation matrices ``(..., 3, 3)``."""
     q = quat_normalize(q)
     if _is_torch(q):
         # Two ops instead of ~30 small ones: the processor calls this per frame per step.
         outer = (q.unsqueeze(-1) * q.unsqueeze(-2)).flatten(-2)
-        m = torch.as_tensor(_QUAT_M, dtype=q.dtype, device=q.device)
-        c = torch.as_tensor(_QUAT_C, dtype=q.dtype, device=q.device)
-        return (outer @ m.T + c).unflatten(-1, (3, 3))
+        m, c = _quat_consts(q.dtype, q.device)
+        return torch.addmm(c, outer.reshape(-1, 16), m).reshape(*q.shape[:-1], 3, 3)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
         _stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], q),

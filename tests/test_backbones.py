@@ -4,6 +4,8 @@ import pytest
 import torch
 
 from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, PointNet, SparseResNet10
+from lerobot_policy_fm_il.backbones.fused import bf16_supported, fused_pointnet_max_forward, load_fused_kernel
+from lerobot_policy_fm_il.backbones.pointnet import pointnet_max_forward
 
 
 def _clouds(f=3, b=4, n=256, c=9, duplicates=True, seed=0):
@@ -19,20 +21,79 @@ def _grads(net, x, g):
     return out, torch.autograd.grad(out, net.params(), g)
 
 
-def test_fast_path_equals_plain_forward_and_weight_gradients():
+@pytest.mark.parametrize("use_fused", [False, True])
+def test_fast_path_equals_plain_forward_and_weight_gradients(use_fused):
     torch.manual_seed(0)
     net = MultiFramePointNet(3, 9)
+    net.use_fused = use_fused
     x = _clouds()
     g = torch.randn(3, 4, net.out_dim)
     net.fast = False
     ref_out, ref_grads = _grads(net, x, g)
     net.fast = True
     out, grads = _grads(net, x, g)
-    torch.testing.assert_close(out, ref_out, rtol=0, atol=0)
+    tol = 1e-5 if use_fused else 0  # the PyTorch-only fast path runs the very same ops as the plain one
+    torch.testing.assert_close(out, ref_out, rtol=0, atol=tol)
     for a, b in zip(grads, ref_grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     with torch.no_grad():  # inference path (no arg-max bookkeeping) gives the same features
-        torch.testing.assert_close(net(x), ref_out, rtol=0, atol=0)
+        torch.testing.assert_close(net(x), ref_out, rtol=0, atol=tol)
+
+
+def test_fused_kernel_builds_on_this_machine():
+    # gcc is on every machine fm-il targets; a silent fallback here would hide a 2x slowdown.
+    assert load_fused_kernel()
+
+
+@pytest.mark.parametrize(
+    ("f", "b", "n", "hidden"),
+    [(3, 1, 1200, (64, 128, 300)), (1, 5, 333, (64, 128, 300)), (2, 3, 130, (16, 40, 24)), (1, 1, 7, (8,))],
+)
+def test_fused_kernel_matches_pytorch_ops(f, b, n, hidden):
+    """Odd sizes: partial row blocks, several segments per cloud (batch 1), widths not multiples of 16."""
+    torch.manual_seed(4)
+    net = MultiFramePointNet(f, 9, hidden)
+    with torch.no_grad():  # non-trivial affine LayerNorm parameters
+        for p in net.norm_weights:
+            p.uniform_(0.5, 1.5)
+        for p in net.norm_biases:
+            p.uniform_(-0.2, 0.2)
+    x = _clouds(f=f, b=b, n=n, duplicates=False)
+    ref, ref_idx = pointnet_max_forward(x, net.params(), use_fused=False)
+    got, idx = fused_pointnet_max_forward(x, net.params())
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    assert (idx == ref_idx).float().mean() > 0.99  # near-ties may pick another point
+    picked = torch.stack([torch.stack([x[i, j, idx[i, j]] for j in range(b)]) for i in range(f)])
+    assert picked.shape == (f, b, hidden[-1], 9)
+    if bf16_supported():
+        got16, _ = fused_pointnet_max_forward(x, net.params(), bf16=True, cache={})
+        assert (got16 - ref).abs().max() < 0.05 * ref.abs().max()
+
+
+def test_fused_kernel_repacks_bf16_weights_after_an_update():
+    if not bf16_supported():
+        pytest.skip("no bf16 brgemm on this CPU")
+    torch.manual_seed(5)
+    net = MultiFramePointNet(2, 9)
+    net.bf16 = True
+    x = _clouds(f=2)
+    with torch.no_grad():
+        before = net(x)
+        net.weights[2].mul_(2.0)  # an optimizer step changes the weights in place
+        after = net(x)
+        net.bf16 = False
+        ref = net(x)
+    assert not torch.allclose(before, after)
+    assert (after - ref).abs().max() < 0.05 * ref.abs().max()
+
+
+def test_fused_kernel_rejects_bad_input():
+    load_fused_kernel()
+    net = MultiFramePointNet(2, 9)
+    with pytest.raises(RuntimeError, match="float32"):
+        torch.ops.fm_il.pointnet_max_forward(_clouds(f=2).double(), net.params(), 128, 1, 1e-5)
+    with pytest.raises(RuntimeError, match="layer 0 weight"):
+        torch.ops.fm_il.pointnet_max_forward(_clouds(f=2, c=6), net.params(), 128, 1, 1e-5)
 
 
 def test_fast_path_input_gradient_matches_without_ties():

@@ -7,8 +7,9 @@ LayerNorm, not BatchNorm, is what lets point-cloud policies train stably.
 frame axis, so all frames run as one batched matmul. It has two numerically equivalent paths:
 
 * ``plain``: ordinary autograd, one frame after the other (the reference, used by the tests);
-* ``fast``: the forward pass runs without autograd, in cache-sized chunks (optionally in bf16 on AMX),
-  and keeps only the arg-max point of every pooled channel. The gradient of a max-pool reaches only those
+* ``fast``: the forward pass runs without autograd, through the fused C++ kernel (``fused.py``: all
+  layers block by block in cache, optionally with bf16 AMX matmuls) or, where that cannot be built, in
+  cache-sized chunks of PyTorch ops, and keeps only the arg-max point of every pooled channel. The gradient of a max-pool reaches only those
   points, and the per-point MLP never mixes points, so the backward pass recomputes the MLP on the
   distinct winning points (typically a fifth of the cloud) and back-propagates through them alone.
   This is exact for the weights: duplicated points (clouds are padded by repetition) tie, and the
@@ -24,6 +25,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
+
+from .fused import fused_pointnet_max_forward, load_fused_kernel
 
 LN_EPS = 1e-5
 
@@ -62,12 +65,17 @@ def pointnet_max_forward(
     bf16: bool = False,
     chunk_rows: int = 4800,
     with_indices: bool = True,
+    use_fused: bool = True,
+    cache: dict | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Pooled features ``(F, B, out)`` and, if asked, the arg-max point of each channel ``(F, B, out)``.
 
     Processes a few clouds at a time so the (rows x channels) activations stay in the L2 cache; the
     whole-batch version is memory-bound on LayerNorm and ReLU.
     """
+    if use_fused and points.dtype == torch.float32 and load_fused_kernel():
+        pooled, idx = fused_pointnet_max_forward(points, params, bf16=bf16, cache=cache)
+        return pooled, (idx if with_indices else None)
     n_frames, batch, n_points, n_ch = points.shape
     dtype = torch.bfloat16 if bf16 else points.dtype
     params = [p.to(dtype) for p in params]
@@ -92,8 +100,9 @@ class _PointNetMaxPool(torch.autograd.Function):
     """Max-pooled PointNet whose backward pass touches only the winning points (see the module doc)."""
 
     @staticmethod
-    def forward(ctx, points: torch.Tensor, bf16: bool, chunk_rows: int, *params: torch.Tensor):
-        pooled, idx = pointnet_max_forward(points, list(params), bf16=bf16, chunk_rows=chunk_rows)
+    def forward(ctx, points: torch.Tensor, opts: tuple[bool, bool, dict], *params: torch.Tensor):
+        bf16, use_fused, cache = opts
+        pooled, idx = pointnet_max_forward(points, list(params), bf16, use_fused=use_fused, cache=cache)
         ctx.save_for_backward(points, idx, *params)
         return pooled
 
@@ -132,7 +141,7 @@ class _PointNetMaxPool(torch.autograd.Function):
             grad_points = torch.zeros_like(flat_points)
             grad_points.scatter_add_(1, uniq_t.unsqueeze(-1).expand(-1, -1, n_ch), gx)
             grad_points = grad_points.view_as(points)
-        return (grad_points, None, None, *grads)
+        return (grad_points, None, *grads)
 
 
 class MultiFramePointNet(nn.Module):
@@ -148,6 +157,8 @@ class MultiFramePointNet(nn.Module):
     ):
         super().__init__()
         self.n_frames, self.fast, self.bf16 = n_frames, fast, bf16
+        self.use_fused = True  # the C++ kernel (fused.py) when it is available; False: PyTorch ops only
+        self._packed_bf16: dict = {}  # AMX-packed weights of the fused kernel, re-packed when they change
         self.weights = nn.ParameterList()
         self.norm_weights = nn.ParameterList()
         self.norm_biases = nn.ParameterList()
@@ -185,5 +196,13 @@ class MultiFramePointNet(nn.Module):
         if not self.fast:
             return self.forward_plain(points)
         if not torch.is_grad_enabled():
-            return pointnet_max_forward(points, self.params(), bf16=self.bf16, with_indices=False)[0]
-        return _PointNetMaxPool.apply(points.contiguous(), self.bf16, 4800, *self.params())
+            return pointnet_max_forward(
+                points,
+                self.params(),
+                self.bf16,
+                with_indices=False,
+                use_fused=self.use_fused,
+                cache=self._packed_bf16,
+            )[0]
+        opts = (self.bf16, self.use_fused, self._packed_bf16)
+        return _PointNetMaxPool.apply(points.contiguous(), opts, *self.params())

@@ -40,7 +40,8 @@ class MultiFrameEncoder(nn.Module):
                     f"{key!r} is missing: run the policy's preprocessor (it moves {POINT_CLOUD_KEY} into "
                     f"the frames {self.frames}) before calling the policy"
                 )
-            check_point_cloud(batch[key], key)
+            if batch[key].ndim != 3:
+                check_point_cloud(batch[key], key)  # raises the shape error
             clouds.append(batch[key])
             state = [batch[OBS_STATE]]
             if self.use_goal:
@@ -51,7 +52,13 @@ class MultiFrameEncoder(nn.Module):
                     )
                 state.append(batch[goal_key])
             states.append(torch.cat(state, dim=-1))
-        return torch.stack(clouds), torch.stack(states)
+        try:
+            stacked = torch.stack(clouds)
+        except RuntimeError as exc:
+            shapes = {f: tuple(c.shape) for f, c in zip(self.frames, clouds, strict=True)}
+            raise ValueError(f"the frames' point clouds differ in shape: {shapes}") from exc
+        check_point_cloud(stacked.flatten(0, 1), "the frames' point clouds")  # one finiteness pass
+        return stacked, torch.stack(states)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         clouds, states = self.inputs(batch)

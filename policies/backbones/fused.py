@@ -1,0 +1,115 @@
+"""Build and load the fused CPU PointNet kernel (``csrc/pointnet_fused.cpp``) on first use.
+
+Why a C++ kernel: PyTorch runs matmul, LayerNorm, ReLU and max-pool as separate passes over
+(rows x channels) activations that do not fit in the cache, so on this 2-core CPU most of the PointNet
+forward is memory traffic. The kernel runs all layers block by block in cache (1.7x faster in fp32 on
+the machine it was written on, and it makes the bf16/AMX path pay off).
+
+It is compiled with ``torch.utils.cpp_extension`` for the machine it runs on (``-march=native``; the
+build directory name carries a hash of the source, the torch version and the CPU flags, so a cache shared
+by different machines never serves a foreign binary). The first build takes about half a minute and is
+cached under ``$TORCH_EXTENSIONS_DIR`` (torch's default: ``~/.cache/torch_extensions``). If the build
+fails, or ``FM_IL_FUSED_KERNEL=0`` is set, callers fall back to the PyTorch path, which gives the same
+numbers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import platform
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).parent / "csrc" / "pointnet_fused.cpp"
+_state: dict[str, object] = {}
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build_name() -> str:
+    h = hashlib.sha1()
+    h.update(SOURCE.read_bytes())
+    h.update(torch.__version__.encode())
+    h.update(_cpu_flags().encode())
+    return f"fm_il_pointnet_fused_{h.hexdigest()[:12]}"
+
+
+def load_fused_kernel() -> bool:
+    """Compile (once per machine and source version) and load the kernel; ``False`` if unavailable."""
+    if "ok" in _state:
+        return bool(_state["ok"])
+    if os.environ.get("FM_IL_FUSED_KERNEL", "1") == "0" or platform.machine() not in ("x86_64", "AMD64"):
+        _state["ok"] = False
+        return False
+    try:
+        from torch.utils.cpp_extension import load
+
+        load(
+            name=_build_name(),
+            sources=[str(SOURCE)],
+            extra_cflags=["-O3", "-march=native", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],  # the same libgomp.so.1 torch already loaded
+            is_python_module=False,
+            verbose=False,
+        )
+        _state["ok"] = hasattr(torch.ops.fm_il, "pointnet_max_forward")
+    except Exception as exc:  # noqa: BLE001 - any build/load failure means: use the PyTorch path
+        log.warning("fused PointNet kernel unavailable (%s); using the PyTorch path", exc)
+        _state["ok"] = False
+    return bool(_state["ok"])
+
+
+def _bf16_params(params: list[torch.Tensor], cache: dict | None) -> list[torch.Tensor]:
+    """Weights of the layers after the first, packed for AMX; re-packed only when a weight changed."""
+    out = []
+    for i, p in enumerate(params):
+        if i % 3 != 0 or i == 0 or p.shape[1] % 2:  # norm params, first layer, odd Cin: stay float32
+            out.append(p.detach().contiguous())
+            continue
+        key = (p.data_ptr(), p._version, tuple(p.shape))
+        packed = cache.get(i) if cache is not None else None
+        if packed is None or packed[0] != key:
+            packed = (key, torch.ops.fm_il.pack_bf16_weight(p.detach().contiguous()))
+            if cache is not None:
+                cache[i] = packed
+        out.append(packed[1])
+    return out
+
+
+def bf16_supported() -> bool:
+    return load_fused_kernel() and bool(torch.ops.fm_il.bf16_supported())
+
+
+def fused_pointnet_max_forward(
+    points: torch.Tensor,
+    params: list[torch.Tensor],
+    bf16: bool = False,
+    block_rows: int = 128,
+    cache: dict | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pooled features ``(F, B, out)`` and arg-max points ``(F, B, out)`` from the fused kernel.
+
+    ``bf16``: layers after the first multiply in bfloat16 on AMX (float32 accumulation, LayerNorm and
+    max in float32); their packed weights are kept in ``cache`` until the weights change. Each cloud is
+    split into enough segments that both cores have work even at batch 1.
+    """
+    n_frames, batch = points.shape[:2]
+    segments = max(1, -(-2 * torch.get_num_threads() // (n_frames * batch)))
+    if bf16 and bf16_supported():
+        params = _bf16_params(params, cache)
+    else:
+        params = [p.detach().contiguous() for p in params]
+    return torch.ops.fm_il.pointnet_max_forward(points.contiguous(), params, block_rows, segments, 1e-5)
