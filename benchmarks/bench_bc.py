@@ -6,6 +6,7 @@ through LeRobot with the same budget for every variant.
 Each variant: ``fm-il train`` (LeRobot's training loop, in-memory dataset) with the variant's
 ``--policy.*`` flags, then ``lerobot-eval`` on the held-out objects (``--env.split=test``). ``fm_ma_mw``
 trains nothing: it evaluates each ``fm_ma`` checkpoint with ``--policy.eval_mixing=mw`` (hard arg-max).
+``fm_ma_bf16`` trains fm_ma with ``--policy.bf16=true`` (the fused kernel's bfloat16 matmuls).
 Seeds: 3 for base, ee and fm_ma (``--seeds``), ``--extra-seeds`` (1) for the rest. Writes
 benchmarks/results/bc_PickObject-v0.json after every run, so partial results survive; runs with the
 same budget accumulate across invocations (``--variants fm_tg`` adds or replaces only those runs).
@@ -33,8 +34,10 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "fm_ma_target": ("frameminer_ma", ["base", "ee", "target"]),
     "fm_tg": ("frameminer_tg", ["base", "ee"]),
     "fm_ma_mw": ("frameminer_ma", ["base", "ee"]),  # fm_ma's checkpoints, evaluated with arg-max mixing
+    "fm_ma_bf16": ("frameminer_ma", ["base", "ee"]),  # fm_ma trained and evaluated with bf16 matmuls
 }
-MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw")
+EXTRA_FLAGS: dict[str, tuple[str, ...]] = {"fm_ma_bf16": ("--policy.bf16=true",)}
+MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw", "fm_ma_bf16")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 
@@ -45,7 +48,8 @@ def train(variant: str, args: argparse.Namespace, seed: int) -> dict:
     t0 = time.perf_counter()
     with open(run / "train.log", "w") as log_file:
         subprocess.run(
-            lerobot_train_command(args.task, args.dataset, policy_flags(policy_type, frames), args.steps,
+            lerobot_train_command(args.task, args.dataset,
+                                  policy_flags(policy_type, frames) + list(EXTRA_FLAGS.get(variant, ())), args.steps,
                                   args.batch_size, num_workers=0, output_dir=run / "train", log_freq=100,
                                   extra=(f"--seed={seed}",), fast_data=True),
             check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
@@ -101,8 +105,9 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", default="outputs/bench_bc")
+    p.add_argument("--tag", default="", help="suffix of the results file, e.g. for a second budget")
     args = p.parse_args()
-    name = f"bc_{args.task}"
+    name = f"bc_{args.task}" + (f"_{args.tag}" if args.tag else "")
     budget = {"steps": args.steps, "batch_size": args.batch_size, "training": "fm-il train (LeRobot loop)"}
     previous = RESULTS / f"{name}.json"
     runs = []

@@ -26,7 +26,9 @@ def check_point_cloud(pc: Any, key: str = POINT_CLOUD_KEY) -> None:
         raise TypeError(f"{key} must be a torch.Tensor, got {type(pc).__name__}")
     if pc.ndim != 3 or pc.shape[-1] < 3:
         raise ValueError(f"{key} must have shape (batch, n_points, channels >= 3), got {tuple(pc.shape)}")
-    if not torch.isfinite(pc).all():
+    # One reduction instead of isfinite's four elementwise passes (a NaN or inf anywhere makes the sum
+    # non-finite); only then the exact check, which also lets a sum that merely overflowed pass.
+    if not torch.isfinite(pc.sum()) and not torch.isfinite(pc).all():
         bad = (~torch.isfinite(pc)).any(dim=-1).any(dim=-1).nonzero().flatten().tolist()
         raise ValueError(f"{key} contains NaN or inf values (batch rows {bad[:8]})")
 

@@ -91,9 +91,9 @@ def test_fused_kernel_rejects_bad_input():
     load_fused_kernel()
     net = MultiFramePointNet(2, 9)
     with pytest.raises(RuntimeError, match="float32"):
-        torch.ops.fm_il.pointnet_max_forward(_clouds(f=2).double(), net.params(), 128, 1, 1e-5)
+        torch.ops.fm_il.pointnet_max_forward(_clouds(f=2).double(), net.params(), 128, 1, 1e-5, False)
     with pytest.raises(RuntimeError, match="layer 0 weight"):
-        torch.ops.fm_il.pointnet_max_forward(_clouds(f=2, c=6), net.params(), 128, 1, 1e-5)
+        torch.ops.fm_il.pointnet_max_forward(_clouds(f=2, c=6), net.params(), 128, 1, 1e-5, False)
 
 
 def test_fast_path_input_gradient_matches_without_ties():

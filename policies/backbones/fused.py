@@ -72,20 +72,25 @@ def load_fused_kernel() -> bool:
     return bool(_state["ok"])
 
 
-def _bf16_params(params: list[torch.Tensor], cache: dict | None) -> list[torch.Tensor]:
-    """Weights of the layers after the first, packed for AMX; re-packed only when a weight changed."""
+def _kernel_params(params: list[torch.Tensor], bf16: bool, cache: dict | None) -> list[torch.Tensor]:
+    """The kernel's weights: centred over output channels (so LayerNorm needs no mean pass) and, for bf16,
+    packed for AMX (layers after the first, even Cin). Kept in ``cache`` until a weight changes."""
     out = []
     for i, p in enumerate(params):
-        if i % 3 != 0 or i == 0 or p.shape[1] % 2:  # norm params, first layer, odd Cin: stay float32
+        if i % 3 != 0:  # LayerNorm gain and shift
             out.append(p.detach().contiguous())
             continue
-        key = (p.data_ptr(), p._version, tuple(p.shape))
-        packed = cache.get(i) if cache is not None else None
-        if packed is None or packed[0] != key:
-            packed = (key, torch.ops.fm_il.pack_bf16_weight(p.detach().contiguous()))
+        key = (p.data_ptr(), p._version, tuple(p.shape), bf16)
+        hit = cache.get(i) if cache is not None else None
+        if hit is None or hit[0] != key:
+            w = p.detach()
+            w = (w - w.mean(dim=-1, keepdim=True)).contiguous()
+            if bf16 and i > 0 and w.shape[1] % 2 == 0:
+                w = torch.ops.fm_il.pack_bf16_weight(w)
+            hit = (key, w)
             if cache is not None:
-                cache[i] = packed
-        out.append(packed[1])
+                cache[i] = hit
+        out.append(hit[1])
     return out
 
 
@@ -103,13 +108,10 @@ def fused_pointnet_max_forward(
     """Pooled features ``(F, B, out)`` and arg-max points ``(F, B, out)`` from the fused kernel.
 
     ``bf16``: layers after the first multiply in bfloat16 on AMX (float32 accumulation, LayerNorm and
-    max in float32); their packed weights are kept in ``cache`` until the weights change. Each cloud is
+    max in float32). The prepared weights are kept in ``cache`` until the weights change. Each cloud is
     split into enough segments that both cores have work even at batch 1.
     """
     n_frames, batch = points.shape[:2]
     segments = max(1, -(-2 * torch.get_num_threads() // (n_frames * batch)))
-    if bf16 and bf16_supported():
-        params = _bf16_params(params, cache)
-    else:
-        params = [p.detach().contiguous() for p in params]
-    return torch.ops.fm_il.pointnet_max_forward(points.contiguous(), params, block_rows, segments, 1e-5)
+    params = _kernel_params(params, bf16 and bf16_supported(), cache)
+    return torch.ops.fm_il.pointnet_max_forward(points.contiguous(), params, block_rows, segments, 1e-5, True)

@@ -111,16 +111,19 @@ class _PointNetMaxPool(torch.autograd.Function):
         points, idx, *params = ctx.saved_tensors
         n_frames, batch, n_points, n_ch = points.shape
         k = idx.shape[-1]
-        rows = idx + torch.arange(batch, device=idx.device).view(1, batch, 1) * n_points  # (F, B, K)
-        uniq, inv = [], []
-        for f in range(n_frames):
-            u, i = torch.unique(rows[f], return_inverse=True)
-            uniq.append(u)
-            inv.append(i)
-        n_rows = max(len(u) for u in uniq)
-        # Pad every frame to the same number of rows with copies of its first row; they get zero gradient.
-        uniq_t = torch.stack([torch.cat([u, u[:1].expand(n_rows - len(u))]) for u in uniq])  # (F, R)
-        inv_t = torch.stack(inv)  # (F, B, K) -> row in uniq_t
+        rows = (idx + torch.arange(batch, device=idx.device).view(1, batch, 1) * n_points).view(n_frames, -1)
+        # Distinct winning rows per frame, in increasing order (a mark + prefix sum; torch.unique's sort
+        # cost more than the rest of the bookkeeping). Frames are padded to the same number of rows with
+        # copies of their first row; those copies get zero gradient.
+        mark = torch.zeros(n_frames, batch * n_points, dtype=torch.bool, device=idx.device)
+        mark.scatter_(1, rows, True)
+        slot = mark.cumsum(1) - 1  # row -> its position among the frame's distinct rows
+        n_rows = int(slot[:, -1].max()) + 1
+        frame_of, row_of = mark.nonzero(as_tuple=True)
+        slot_of = slot[frame_of, row_of]
+        uniq_t = row_of[slot_of == 0].view(n_frames, 1).repeat(1, n_rows)  # (F, R)
+        uniq_t[frame_of, slot_of] = row_of
+        inv_t = slot.gather(1, rows).view(n_frames, batch, k)  # (F, B, K) -> row in uniq_t
         flat_points = points.reshape(n_frames, batch * n_points, n_ch)
         x_rows = flat_points.gather(1, uniq_t.unsqueeze(-1).expand(-1, -1, n_ch))
         grad_rows = grad.new_zeros(n_frames, n_rows * k)
@@ -129,6 +132,8 @@ class _PointNetMaxPool(torch.autograd.Function):
         grad_rows = grad_rows.view(n_frames, n_rows, k)
 
         need_x = ctx.needs_input_grad[0]
+        # Autograd over the distinct rows only. (A hand-written C++ backward with one pass per row for
+        # LayerNorm + ReLU was tried and was not faster: the matmuls dominate at this size.)
         with torch.enable_grad():
             x_rows = x_rows.detach().requires_grad_(need_x)
             ps = [p.detach().requires_grad_() for p in params]

@@ -15,49 +15,109 @@
 #include <cstdint>
 #include <cstring>
 #include <type_traits>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <limits>
 #include <tuple>
 #include <vector>
 
 namespace {
 
-// LayerNorm over each row (two passes over the row, which is in cache: same formula as torch) + ReLU.
-// `dst` may alias `src`. Plain loops, vectorised by the compiler (-O3 -march=native -fopenmp).
+// LayerNorm over each row (two passes over the row, which is in L1: same formula as torch) + ReLU.
+// `centered`: the weights were centred over their output channels (W - W.mean(-1)), so every row of
+// x @ W already has zero mean and the mean pass is skipped; LayerNorm's output is unchanged.
 // `src` rows are `ld` apart (the bf16 path pads rows to whole 16-column panels); `dst` rows are dense.
+// AVX-512 where the compiler targets it (-march=native on the machines fm-il runs on): the compiler's
+// own vectorisation of these short rows ran 2-3x slower (one accumulator chain, scalar remainders).
+#if defined(__AVX512F__)
+inline __mmask16 tail_mask(int64_t n) { return static_cast<__mmask16>((1u << n) - 1u); }
+
 template <typename out_t>
 void ln_relu_rows(const float* src, int64_t ld, out_t* dst, int64_t rows, int64_t k, const float* __restrict g,
-                  const float* __restrict b, float eps) {
+                  const float* __restrict b, float eps, bool centered) {
+  const int64_t kv = k / 16 * 16;
+  const __mmask16 mt = tail_mask(k - kv);
   for (int64_t r = 0; r < rows; ++r) {
     const float* row = src + r * ld;
-    out_t* out = dst + r * k;
-    float sum = 0.f;
-#pragma omp simd reduction(+ : sum)
-    for (int64_t c = 0; c < k; ++c) sum += row[c];
-    const float mean = sum / k;
-    float sq = 0.f;
-#pragma omp simd reduction(+ : sq)
-    for (int64_t c = 0; c < k; ++c) {
-      const float d = row[c] - mean;
-      sq += d * d;
+    __m512 s0 = _mm512_setzero_ps(), s1 = _mm512_setzero_ps();
+    int64_t c = 0;
+    float mean = 0.f;
+    if (!centered) {
+      for (; c + 32 <= kv; c += 32) {
+        s0 = _mm512_add_ps(s0, _mm512_loadu_ps(row + c));
+        s1 = _mm512_add_ps(s1, _mm512_loadu_ps(row + c + 16));
+      }
+      if (c < kv) s0 = _mm512_add_ps(s0, _mm512_loadu_ps(row + c));
+      if (mt) s1 = _mm512_add_ps(s1, _mm512_maskz_loadu_ps(mt, row + kv));
+      mean = _mm512_reduce_add_ps(_mm512_add_ps(s0, s1)) / k;
     }
-    const float rstd = 1.0f / std::sqrt(sq / k + eps);
-    if constexpr (std::is_same_v<out_t, float>) {
-#pragma omp simd
-      for (int64_t c = 0; c < k; ++c) out[c] = std::max((row[c] - mean) * rstd * g[c] + b[c], 0.f);
-    } else {
-      // float -> bfloat16 with round-to-nearest-even on the bit pattern (vectorises; at::BFloat16's
-      // scalar conversion does not). Inputs are finite: NaN/inf are rejected before the policy runs.
-      uint16_t* o = reinterpret_cast<uint16_t*>(out);
-#pragma omp simd
-      for (int64_t c = 0; c < k; ++c) {
-        const float v = std::max((row[c] - mean) * rstd * g[c] + b[c], 0.f);
-        uint32_t bits;
-        std::memcpy(&bits, &v, 4);
-        o[c] = static_cast<uint16_t>((bits + 0x7FFFu + ((bits >> 16) & 1u)) >> 16);
+    const __m512 vm = _mm512_set1_ps(mean);
+    s0 = _mm512_setzero_ps();
+    s1 = _mm512_setzero_ps();
+    for (c = 0; c + 32 <= kv; c += 32) {
+      const __m512 d0 = _mm512_sub_ps(_mm512_loadu_ps(row + c), vm);
+      const __m512 d1 = _mm512_sub_ps(_mm512_loadu_ps(row + c + 16), vm);
+      s0 = _mm512_fmadd_ps(d0, d0, s0);
+      s1 = _mm512_fmadd_ps(d1, d1, s1);
+    }
+    if (c < kv) {
+      const __m512 d = _mm512_sub_ps(_mm512_loadu_ps(row + c), vm);
+      s0 = _mm512_fmadd_ps(d, d, s0);
+    }
+    if (mt) {
+      const __m512 d = _mm512_maskz_sub_ps(mt, _mm512_maskz_loadu_ps(mt, row + kv), vm);
+      s1 = _mm512_fmadd_ps(d, d, s1);
+    }
+    const float rstd = 1.0f / std::sqrt(_mm512_reduce_add_ps(_mm512_add_ps(s0, s1)) / k + eps);
+    const __m512 vr = _mm512_set1_ps(rstd), zero = _mm512_setzero_ps();
+    out_t* out = dst + r * k;
+    for (c = 0; c < k; c += 16) {
+      const __mmask16 m = c + 16 <= k ? static_cast<__mmask16>(0xFFFF) : mt;
+      const __m512 x = _mm512_maskz_loadu_ps(m, row + c);
+      __m512 y = _mm512_mul_ps(_mm512_sub_ps(x, vm), vr);
+      y = _mm512_fmadd_ps(y, _mm512_maskz_loadu_ps(m, g + c), _mm512_maskz_loadu_ps(m, b + c));
+      y = _mm512_max_ps(y, zero);
+      if constexpr (std::is_same_v<out_t, float>) {
+        _mm512_mask_storeu_ps(out + c, m, y);
+      } else {
+        // float -> bfloat16, round to nearest even (finite inputs: NaN/inf are rejected upstream).
+        const __m512i bits = _mm512_castps_si512(y);
+        const __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(bits, 16), _mm512_set1_epi32(1));
+        const __m512i rounded = _mm512_add_epi32(_mm512_add_epi32(bits, _mm512_set1_epi32(0x7FFF)), lsb);
+        const __m256i h = _mm512_cvtepi32_epi16(_mm512_srli_epi32(rounded, 16));
+        _mm256_mask_storeu_epi16(reinterpret_cast<uint16_t*>(out) + c, m, h);
       }
     }
   }
 }
+#else
+template <typename out_t>
+void ln_relu_rows(const float* src, int64_t ld, out_t* dst, int64_t rows, int64_t k, const float* __restrict g,
+                  const float* __restrict b, float eps, bool centered) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* row = src + r * ld;
+    out_t* out = dst + r * k;
+    float sum = 0.f;
+    if (!centered)
+      for (int64_t c = 0; c < k; ++c) sum += row[c];
+    const float mean = sum / k;
+    float sq = 0.f;
+    for (int64_t c = 0; c < k; ++c) sq += (row[c] - mean) * (row[c] - mean);
+    const float rstd = 1.0f / std::sqrt(sq / k + eps);
+    for (int64_t c = 0; c < k; ++c) {
+      const float v = std::max((row[c] - mean) * rstd * g[c] + b[c], 0.f);
+      if constexpr (std::is_same_v<out_t, float>) {
+        out[c] = v;
+      } else {
+        uint32_t bits;
+        std::memcpy(&bits, &v, 4);
+        reinterpret_cast<uint16_t*>(out)[c] = static_cast<uint16_t>((bits + 0x7FFFu + ((bits >> 16) & 1u)) >> 16);
+      }
+    }
+  }
+}
+#endif
 
 // Running max / arg-max over rows; `idx` holds row numbers as floats (exact below 2^24 points).
 void max_update(const float* __restrict y, int64_t rows, int64_t k, int64_t row0, float* __restrict best,
@@ -107,9 +167,11 @@ bool bf16_supported() { return at::native::cpublas::could_pack(at::kBFloat16); }
 // points (F, B, N, C) float32 contiguous; params = [w, g (F, 1, Cout), b (F, 1, Cout)] per layer, where w
 // is float32 (F, Cin, Cout), or, for a layer after the first, the output of pack_bf16_weight: that layer
 // multiplies in bfloat16 on AMX with float32 accumulation (LayerNorm, ReLU and the max stay float32).
-// Returns pooled (F, B, Cout) float32 and the arg-max point of each pooled channel (F, B, Cout) int64.
+// `centered`: see ln_relu_rows. Returns pooled (F, B, Cout) float32 and the arg-max point of each
+// pooled channel (F, B, Cout) int64.
 std::tuple<at::Tensor, at::Tensor> pointnet_max_forward(const at::Tensor& points, at::TensorList params,
-                                                        int64_t block_rows, int64_t segments, double eps) {
+                                                        int64_t block_rows, int64_t segments, double eps,
+                                                        bool centered) {
   TORCH_CHECK(points.dim() == 4 && points.scalar_type() == at::kFloat && points.is_contiguous() &&
                   points.device().is_cpu(),
               "pointnet_max_forward: points must be a contiguous float32 CPU tensor (F, B, N, C), got ",
@@ -191,14 +253,14 @@ std::tuple<at::Tensor, at::Tensor> pointnet_max_forward(const at::Tensor& points
           const float* bt = beta[l] + f * k;
           const float e = static_cast<float>(eps);
           if (l + 1 == L) {
-            ln_relu_rows(acc.data(), ld, act_f.data(), rows, k, g, bt, e);
+            ln_relu_rows(acc.data(), ld, act_f.data(), rows, k, g, bt, e, centered);
             const int64_t task = (f * B + b) * S + s;
             max_update(act_f.data(), rows, k, r, PV + task * K, PI + task * K);
           } else if (packed[l + 1]) {
-            ln_relu_rows(acc.data(), ld, act_b.data(), rows, k, g, bt, e);
+            ln_relu_rows(acc.data(), ld, act_b.data(), rows, k, g, bt, e, centered);
             in_is_bf16 = true;
           } else {
-            ln_relu_rows(acc.data(), ld, act_f.data(), rows, k, g, bt, e);
+            ln_relu_rows(acc.data(), ld, act_f.data(), rows, k, g, bt, e, centered);
             in_f = act_f.data();
             in_is_bf16 = false;
           }
@@ -214,7 +276,7 @@ std::tuple<at::Tensor, at::Tensor> pointnet_max_forward(const at::Tensor& points
 }
 
 TORCH_LIBRARY(fm_il, m) {
-  m.def("pointnet_max_forward(Tensor points, Tensor[] params, int block_rows, int segments, float eps)"
+  m.def("pointnet_max_forward(Tensor points, Tensor[] params, int block_rows, int segments, float eps, bool centered)"
         " -> (Tensor, Tensor)");
   m.def("pack_bf16_weight(Tensor w) -> Tensor");
   m.def("bf16_supported() -> bool", &bf16_supported);
