@@ -6,7 +6,8 @@ through LeRobot with the same budget for every variant.
 Each variant: ``fm-il train`` (LeRobot's training loop, in-memory dataset) with the variant's
 ``--policy.*`` flags, then ``lerobot-eval`` on the held-out objects (``--env.split=test``). ``fm_ma_mw``
 trains nothing: it evaluates each ``fm_ma`` checkpoint with ``--policy.eval_mixing=mw`` (hard arg-max).
-``fm_ma_bf16`` trains fm_ma with ``--policy.bf16=true`` (the fused kernel's bfloat16 matmuls).
+``fm_ma_bf16`` trains fm_ma with ``--policy.bf16=true`` (the fused kernel's bfloat16 matmuls);
+``fm_ma_bf16_eval`` evaluates the (float32-trained) fm_ma checkpoints with bf16 inference.
 Seeds: 3 for base, ee and fm_ma (``--seeds``), ``--extra-seeds`` (1) for the rest. Writes
 benchmarks/results/bc_PickObject-v0.json after every run, so partial results survive; runs with the
 same budget accumulate across invocations (``--variants fm_tg`` adds or replaces only those runs).
@@ -35,9 +36,15 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "fm_tg": ("frameminer_tg", ["base", "ee"]),
     "fm_ma_mw": ("frameminer_ma", ["base", "ee"]),  # fm_ma's checkpoints, evaluated with arg-max mixing
     "fm_ma_bf16": ("frameminer_ma", ["base", "ee"]),  # fm_ma trained and evaluated with bf16 matmuls
+    "fm_ma_bf16_eval": ("frameminer_ma", ["base", "ee"]),  # fm_ma's (fp32) checkpoints, bf16 inference
+}
+# Variants that only evaluate another variant's checkpoints: (source variant, extra lerobot-eval flags).
+EVAL_ONLY: dict[str, tuple[str, tuple[str, ...]]] = {
+    "fm_ma_mw": ("fm_ma", ("--policy.eval_mixing=mw",)),
+    "fm_ma_bf16_eval": ("fm_ma", ("--policy.bf16=true",)),
 }
 EXTRA_FLAGS: dict[str, tuple[str, ...]] = {"fm_ma_bf16": ("--policy.bf16=true",)}
-MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw", "fm_ma_bf16")
+MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw", "fm_ma_bf16", "fm_ma_bf16_eval")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 
@@ -78,14 +85,17 @@ def evaluate(
 
 def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[dict]) -> dict:
     policy_type, frames = VARIANTS[variant]
-    if variant == "fm_ma_mw":
-        src = next((r for r in runs if (r["variant"], r["seed"]) == ("fm_ma", seed)), None)
+    if variant in EVAL_ONLY:
+        source, flags = EVAL_ONLY[variant]
+        src = next((r for r in runs if (r["variant"], r["seed"]) == (source, seed)), None)
         if src is None:
-            raise RuntimeError(f"fm_ma_mw evaluates the fm_ma checkpoint of seed {seed}: run fm_ma first")
+            raise RuntimeError(
+                f"{variant} evaluates the {source} checkpoint of seed {seed}: run {source} first"
+            )
         run = Path(src["run_dir"])
-        info = {"run_dir": str(run), "trained_as": "fm_ma (wlc)"}
-        info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval_mw", args, seed,
-                         extra=("--policy.eval_mixing=mw",))  # fmt: skip
+        info = {"run_dir": str(run), "trained_as": source, "eval_flags": list(flags)}
+        info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / f"eval_{variant}", args, seed,
+                         extra=flags)  # fmt: skip
     else:
         info = train(variant, args, seed)
         info |= evaluate(Path(info["run_dir"]) / "train/checkpoints/last/pretrained_model",

@@ -16,7 +16,11 @@ Writes benchmarks/results/speed.json.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import torch
@@ -40,6 +44,18 @@ CONFIGS: dict[str, tuple[str, dict]] = {
     "fast_fm_fc_3frames": ("frameminer_fc", {"frames": FRAMES3}),
     "fast_fm_tg_3frames": ("frameminer_tg", {"frames": FRAMES3}),
 }
+
+
+def kernel_build_seconds() -> float:
+    """Seconds for a fresh build of the fused kernel (empty extension cache, in a subprocess)."""
+    with tempfile.TemporaryDirectory() as cache:
+        code = (
+            "from lerobot_policy_fm_il.backbones.fused import load_fused_kernel; assert load_fused_kernel()"
+        )
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                       env={**os.environ, "TORCH_EXTENSIONS_DIR": cache})  # fmt: skip
+        return time.perf_counter() - t0
 
 
 def build(name: str, ds: InMemoryLeRobotDataset):
@@ -105,7 +121,8 @@ def main() -> None:
     p.add_argument("--no-sparse", action="store_true", help="skip the sparse-conv row (it runs on 1 thread)")
     args = p.parse_args()
     threads = torch.get_num_threads()
-    fused = load_fused_kernel()  # build it before timing anything
+    fused = load_fused_kernel()  # build it (or load the cached build) before timing anything
+    build_s = kernel_build_seconds() if fused else None
     torch.manual_seed(0)
     t0 = time.perf_counter()
     ds = InMemoryLeRobotDataset("fm_il/PickObject-v0", root=args.dataset)
@@ -163,7 +180,8 @@ def main() -> None:
 
     write_result("speed", {
         "n_points": ds.meta.features["observation.point_cloud"]["shape"][0], "batch_size": args.batch_size,
-        "threads": threads, "rounds": args.rounds, "fused_kernel": fused, "configs": results, "data": data,
+        "threads": threads, "rounds": args.rounds, "fused_kernel": fused, "fused_kernel_build_seconds": build_s,
+        "configs": results, "data": data,
         "ratios": {
             "fm_ma_3frames_train_speedup_fast_vs_plain": ratio("fast_fm_ma_3frames", "plain_fm_ma_3frames"),
             "fm_ma_3frames_train_speedup_bf16_vs_plain": ratio("bf16_fm_ma_3frames", "plain_fm_ma_3frames"),

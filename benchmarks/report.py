@@ -61,11 +61,13 @@ def render() -> str:
     if speed:
         labels = {
             "plain_1frame": "single frame, plain (reference autograd)",
-            "fast_1frame": "single frame, fast",
-            "bf16_1frame": "single frame, fast + bf16 forward",
             "plain_fm_ma_3frames": "FM-MA 3 frames, plain",
-            "fast_fm_ma_3frames": "FM-MA 3 frames, fast",
-            "bf16_fm_ma_3frames": "FM-MA 3 frames, fast + bf16 forward",
+            "torchops_1frame": "single frame, fast path with PyTorch ops (no fused kernel)",
+            "torchops_fm_ma_3frames": "FM-MA 3 frames, fast path with PyTorch ops",
+            "fast_1frame": "single frame, fast (default: fused kernel, fp32)",
+            "fast_fm_ma_3frames": "FM-MA 3 frames, fast (default)",
+            "bf16_1frame": "single frame, fast + bf16 matmuls (`--policy.bf16=true`)",
+            "bf16_fm_ma_3frames": "FM-MA 3 frames, fast + bf16 matmuls",
             "fast_fm_fc_3frames": "FM-FC 3 frames, fast",
             "fast_fm_tg_3frames": "FM-TG 3 frames, fast",
             "sparse_conv_1frame": "single frame, SparseResNet10 (spconv, 1 thread)",
@@ -78,53 +80,29 @@ def render() -> str:
         r, d = speed["ratios"], speed["data"]
         lines += [
             "",
-            f"Ratios in the same run: FM-MA (3 frames) training fast / plain = "
-            f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x (bf16 {r['fm_ma_3frames_train_speedup_bf16_vs_plain']:.2f}x); "
-            f"FM-MA 3 frames cost per sample / single frame = {r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, "
-            f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain, fast FM-MA / plain single frame = "
-            f"{r['fm_ma_3frames_fast_cost_vs_1frame_plain']:.2f}x; inference fast / plain = "
-            f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x.",
+            f"Ratios in the same run, FM-MA with 3 frames: training fast / plain = "
+            f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x (bf16 "
+            f"{r['fm_ma_3frames_train_speedup_bf16_vs_plain']:.2f}x, PyTorch-ops fast path "
+            f"{r['fm_ma_3frames_train_speedup_torchops_vs_plain']:.2f}x; fused kernel / PyTorch ops "
+            f"{r['fm_ma_3frames_train_speedup_fused_vs_torchops']:.2f}x); cost per sample / single frame = "
+            f"{r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, {r['fm_ma_3frames_cost_vs_1frame_bf16']:.2f}x bf16, "
+            f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain; fast FM-MA / plain single frame = "
+            f"{r['fm_ma_3frames_fast_cost_vs_1frame_plain']:.2f}x; inference plain / fast = "
+            f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x (bf16 "
+            f"{r['fm_ma_3frames_inference_speedup_bf16_vs_plain']:.2f}x).",
             "",
         ]  # fmt: skip
         lines += _table(["training data path (shuffled DataLoader, batch 32, no workers)", "samples/s"], [
             ["`LeRobotDataset`", f"{d['lerobot_dataset_samples_per_second']:.0f}"],
             [f"`InMemoryLeRobotDataset` (`fm-il train`; loads {d['frames']} frames in {d['in_memory_load_seconds']:.1f} s)",
              f"{d['in_memory_samples_per_second']:.0f} ({d['in_memory_speedup']:.0f}x)"],
-        ]) + _source("speed", "bench_speed")  # fmt: skip
-    bc = _load("bc_PickObject-v0")
-    if bc and "variant" in bc["runs"][0]:
-        budget = bc["budget"]
-        lines += [
-            f"BC on 100 demos, every variant {budget['steps']} steps x batch {budget['batch_size']} "
-            f"({budget['training']}), evaluated with `lerobot-eval` on held-out objects:", "",
-        ]  # fmt: skip
-        labels = {
-            "base": "single frame: robot base", "ee": "single frame: end effector",
-            "target": "single frame: target object", "fm_fc": "FM-FC (base + ee)", "fm_ma": "FM-MA (base + ee)",
-            "fm_ma_target": "FM-MA (base + ee + target)", "fm_tg": "FM-TG (base + ee)",
-            "fm_ma_mw": "FM-MA (base + ee) evaluated with MW (arg-max)",
-        }  # fmt: skip
-        by_variant: dict[str, list[dict]] = {}
-        for r in bc["runs"]:
-            by_variant.setdefault(r["variant"], []).append(r)
-        rows = []
-        for variant in labels:
-            runs = by_variant.get(variant)
-            if not runs:
-                continue
-            rates = [100 * r["success_rate"] for r in runs]
-            mean = statistics.mean(rates)
-            cell = (
-                f"{mean:.0f} ± {statistics.stdev(rates):.0f} %"
-                if len(rates) > 1
-                else f"{mean:.0f} % (one seed)"
-            )
-            sps = [r["train_samples_per_second"] for r in runs if "train_samples_per_second" in r]
-            rows.append([labels[variant], cell, ", ".join(f"{x:.0f}" for x in rates), str(runs[0]["n_episodes"]),
-                         f"{statistics.median(sps):.0f}" if sps else "(no training)"])  # fmt: skip
-        header = ["variant", "success (mean ± std over seeds)", "per seed %", "episodes per seed",
-                  "training samples/s (wall clock, shared CPU)"]  # fmt: skip
-        lines += _table(header, rows) + _source("bc_PickObject-v0", "bench_bc")
+        ])  # fmt: skip
+        if speed.get("fused_kernel_build_seconds"):
+            lines += ["", f"Fused kernel: a fresh build (empty extension cache) took "
+                          f"{speed['fused_kernel_build_seconds']:.0f} s, once per machine."]  # fmt: skip
+        lines += _source("speed", "bench_speed")
+    for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
+        lines += _bc_table(name)
     weights = _load("fm_ma_weights")
     if weights:
         mean = weights["mean_weight_per_group"]
@@ -138,6 +116,48 @@ def render() -> str:
             f"![FM-MA weights]({weights['png']})",
         ] + _source("fm_ma_weights", "plot_fm_weights")  # fmt: skip
     return "\n".join(lines)
+
+
+BC_LABELS = {
+    "base": "single frame: robot base", "ee": "single frame: end effector",
+    "target": "single frame: target object", "fm_fc": "FM-FC (base + ee)", "fm_ma": "FM-MA (base + ee)",
+    "fm_ma_target": "FM-MA (base + ee + target)", "fm_tg": "FM-TG (base + ee)",
+    "fm_ma_mw": "FM-MA (base + ee) evaluated with MW (arg-max)",
+    "fm_ma_bf16": "FM-MA (base + ee), trained and evaluated with `--policy.bf16=true`",
+    "fm_ma_bf16_eval": "FM-MA (base + ee) checkpoints above, evaluated with `--policy.bf16=true`",
+}  # fmt: skip
+
+
+def _bc_table(name: str) -> list[str]:
+    bc = _load(name)
+    if not bc or "variant" not in bc["runs"][0]:
+        return []
+    budget = bc["budget"]
+    lines = [
+        f"BC on 100 demos, every variant {budget['steps']} steps x batch {budget['batch_size']} "
+        f"({budget['training']}), evaluated with `lerobot-eval` on held-out objects:", "",
+    ]  # fmt: skip
+    by_variant: dict[str, list[dict]] = {}
+    for r in bc["runs"]:
+        by_variant.setdefault(r["variant"], []).append(r)
+    rows = []
+    for variant, label in BC_LABELS.items():
+        runs = sorted(by_variant.get(variant, []), key=lambda r: r["seed"])
+        if not runs:
+            continue
+        rates = [100 * r["success_rate"] for r in runs]
+        mean = statistics.mean(rates)
+        cell = (
+            f"{mean:.0f} ± {statistics.stdev(rates):.0f} %" if len(rates) > 1 else f"{mean:.0f} % (one seed)"
+        )
+        sps = [r["train_samples_per_second"] for r in runs if "train_samples_per_second" in r]
+        losses = [r["final_train_loss"] for r in runs if r.get("final_train_loss") is not None]
+        rows.append([label, cell, ", ".join(f"{x:.0f}" for x in rates), str(runs[0]["n_episodes"]),
+                     ", ".join(f"{x:.3f}" for x in losses) if losses else "-",
+                     f"{statistics.median(sps):.0f}" if sps else "(no training)"])  # fmt: skip
+    header = ["variant", "success (mean ± std over seeds)", "per seed %", "episodes per seed",
+              "final training loss per seed", "training samples/s (wall clock, shared CPU)"]  # fmt: skip
+    return lines + _table(header, rows) + _source(name, "bench_bc")
 
 
 def main() -> None:

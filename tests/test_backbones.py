@@ -1,5 +1,9 @@
 """Backbones: the fast PointNet path equals the plain one; sparse conv and learned SE(3) run on CPU."""
 
+import os
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -43,6 +47,17 @@ def test_fast_path_equals_plain_forward_and_weight_gradients(use_fused):
 def test_fused_kernel_builds_on_this_machine():
     # gcc is on every machine fm-il targets; a silent fallback here would hide a 2x slowdown.
     assert load_fused_kernel()
+
+
+def test_fused_kernel_can_be_switched_off():
+    code = (
+        "import torch; from lerobot_policy_fm_il.backbones import MultiFramePointNet;"
+        "from lerobot_policy_fm_il.backbones.fused import load_fused_kernel; assert not load_fused_kernel();"
+        "net = MultiFramePointNet(2, 9); print(tuple(net(torch.randn(2, 3, 50, 9)).shape))"
+    )
+    env = {**os.environ, "FM_IL_FUSED_KERNEL": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "(2, 3, 300)"
 
 
 @pytest.mark.parametrize(

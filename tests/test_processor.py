@@ -63,8 +63,15 @@ def test_bad_inputs_get_clear_errors():
     step = FrameTransformProcessorStep(frames=["ee"])
     obs = make_obs(rng)
     obs["observation.point_cloud"][1, 4, 0] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match=r"NaN or inf values \(batch rows \[1\]\)"):
         step.observation(obs)
+    obs = make_obs(rng)
+    obs["observation.point_cloud"][2, 0, 5] = float("-inf")
+    with pytest.raises(ValueError, match=r"NaN or inf values \(batch rows \[2\]\)"):
+        step.observation(obs)
+    obs = make_obs(rng)
+    obs["observation.point_cloud"][0, :2, 4] = 3e38  # finite, but their sum overflows: still accepted
+    step.observation(obs)
     obs = make_obs(rng)
     obs["observation.point_cloud"] = torch.zeros(3, 50, 2)
     with pytest.raises(ValueError, match="shape"):

@@ -95,7 +95,12 @@ def _kernel_params(params: list[torch.Tensor], bf16: bool, cache: dict | None) -
 
 
 def bf16_supported() -> bool:
-    return load_fused_kernel() and bool(torch.ops.fm_il.bf16_supported())
+    """Whether this CPU has oneDNN's bf16 brgemm (AMX or AVX512-BF16)."""
+    if "bf16" not in _state:
+        _state["bf16"] = load_fused_kernel() and bool(torch.ops.fm_il.bf16_supported())
+        if not _state["bf16"]:
+            log.warning("bf16 PointNet matmuls are not available on this CPU; using float32")
+    return bool(_state["bf16"])
 
 
 def fused_pointnet_max_forward(
