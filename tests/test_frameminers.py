@@ -3,8 +3,8 @@
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from policy_data import ACTION, FEATURES, STATS, make_batch
 
 from lerobot_policy_fm_il import (
     POLICIES,
@@ -17,33 +17,7 @@ from lerobot_policy_fm_il import (
 )
 from lerobot_policy_fm_il.frameminer_ma.modeling_frameminer_ma import mix_actions
 
-FRAMES = ["world", "base", "ee", "target"]
-FEATURES = {
-    "observation.point_cloud": PolicyFeature(FeatureType.STATE, (64, 9)),
-    "observation.state": PolicyFeature(FeatureType.STATE, (21,)),
-    "observation.goal_pos": PolicyFeature(FeatureType.STATE, (3,)),
-    **{f"observation.pose.{f}": PolicyFeature(FeatureType.STATE, (7,)) for f in FRAMES},
-}
-ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-STATS = {
-    "observation.state": {"mean": torch.zeros(21), "std": torch.ones(21)},
-    "action": {"min": -torch.ones(4), "max": torch.ones(4)},
-}
 GROUPS = {"arm": [0, 1, 2], "gripper": [3]}
-
-
-def make_batch(b=3, n=64, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    batch = {
-        "observation.point_cloud": torch.randn(b, n, 9, generator=g) * 0.3,
-        "observation.state": torch.randn(b, 21, generator=g),
-        "observation.goal_pos": torch.randn(b, 3, generator=g),
-        "action": torch.rand(b, 4, generator=g) * 2 - 1,
-    }
-    for f in FRAMES:
-        quat = torch.nn.functional.normalize(torch.randn(b, 4, generator=g), dim=1)
-        batch[f"observation.pose.{f}"] = torch.cat([torch.rand(b, 3, generator=g), quat], 1)
-    return batch
 
 
 def make(policy_type, frames=("base", "ee"), features=None, **kw):

@@ -1,37 +1,8 @@
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
+from policy_data import ACTION, FEATURES, STATS, make_batch
 
 from lerobot_policy_fm_il import FMPointNetConfig, FMPointNetPolicy, make_fm_pointnet_pre_post_processors
-
-FEATURES = {
-    "observation.point_cloud": PolicyFeature(FeatureType.STATE, (64, 9)),
-    "observation.state": PolicyFeature(FeatureType.STATE, (21,)),
-    "observation.goal_pos": PolicyFeature(FeatureType.STATE, (3,)),
-    "observation.pose.world": PolicyFeature(FeatureType.STATE, (7,)),
-    "observation.pose.ee": PolicyFeature(FeatureType.STATE, (7,)),
-}
-ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-STATS = {
-    "observation.state": {"mean": torch.zeros(21), "std": torch.ones(21)},
-    "action": {"min": -torch.ones(4), "max": torch.ones(4)},
-}
-
-
-def make_batch(b=4, n=64):
-    g = torch.Generator().manual_seed(0)
-    pose = torch.cat(
-        [torch.rand(b, 3, generator=g), torch.nn.functional.normalize(torch.randn(b, 4, generator=g), dim=1)],
-        1,
-    )
-    return {
-        "observation.point_cloud": torch.randn(b, n, 9, generator=g),
-        "observation.state": torch.randn(b, 21, generator=g),
-        "observation.goal_pos": torch.randn(b, 3, generator=g),
-        "observation.pose.world": torch.tensor([[0, 0, 0, 1.0, 0, 0, 0]]).repeat(b, 1),
-        "observation.pose.ee": pose,
-        "action": torch.rand(b, 4, generator=g) * 2 - 1,
-    }
 
 
 def make_policy(frame="ee"):
@@ -50,8 +21,8 @@ def test_forward_backward_and_action_shapes():
     assert loss.ndim == 0 and info["mse"] > 0
     assert all(p.grad is not None for p in policy.parameters())
     action = post(policy.select_action(batch))
-    assert action.shape == (4, 4)
-    assert policy.predict_action_chunk(batch).shape == (4, 1, 4)
+    assert action.shape == (3, 4)
+    assert policy.predict_action_chunk(batch).shape == (3, 1, 4)
 
 
 def test_near_zero_last_layer_init():
