@@ -1,5 +1,6 @@
 """The in-memory training data path: same items as LeRobotDataset, same policy as lerobot-train."""
 
+import json
 import os
 import subprocess
 
@@ -74,3 +75,12 @@ def test_fm_il_train_writes_the_same_policy_as_lerobot_train(tiny_dataset, tmp_p
     assert files["lerobot"].keys() == files["fm_il"].keys()
     for fname in files["lerobot"]:
         assert files["lerobot"][fname] == files["fm_il"][fname], fname
+    # The policy's optimizer preset (fused Adam) is what both runs used, and what a resume reads back.
+    saved = json.loads((tmp_path / "fm_il/checkpoints/last/pretrained_model/train_config.json").read_text())
+    assert saved["optimizer"]["type"] == "fm_il_fused_adam"
+    resumed = subprocess.run(
+        [_lerobot_script("fm-il"), "train", f"--config_path={tmp_path / 'fm_il/checkpoints/last/pretrained_model/train_config.json'}",
+         "--resume=true", "--steps=4"], env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert (tmp_path / "fm_il/checkpoints/000004").is_dir()

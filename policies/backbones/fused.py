@@ -19,6 +19,7 @@ import hashlib
 import logging
 import os
 import platform
+import shutil
 from pathlib import Path
 
 import torch
@@ -47,6 +48,14 @@ def _build_name() -> str:
     return f"fm_il_pointnet_fused_{h.hexdigest()[:12]}"
 
 
+def _put_ninja_on_path() -> None:
+    """cpp_extension runs ``ninja`` from PATH; the ninja wheel (a dependency) may only be in the venv."""
+    if shutil.which("ninja") is None:
+        import ninja
+
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+
+
 def load_fused_kernel() -> bool:
     """Compile (once per machine and source version) and load the kernel; ``False`` if unavailable."""
     if "ok" in _state:
@@ -57,6 +66,7 @@ def load_fused_kernel() -> bool:
     try:
         from torch.utils.cpp_extension import load
 
+        _put_ninja_on_path()
         load(
             name=_build_name(),
             sources=[str(SOURCE)],

@@ -2,14 +2,28 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
+import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamConfig
+from lerobot.optim import AdamConfig, OptimizerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key
 from lerobot_policy_fm_il.backbones import BACKBONES
+
+
+@OptimizerConfig.register_subclass("fm_il_fused_adam")
+@dataclass
+class FusedAdamConfig(AdamConfig):
+    """LeRobot's Adam with PyTorch's fused kernel (``fused=True``, CPU included): one pass over all
+    parameters instead of about a dozen small ops per tensor, which cost ~5 % of an FM-MA training step
+    on the CPU. Same update rule and hyperparameters as ``adam``."""
+
+    def build(self, params) -> torch.optim.Optimizer:
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        return torch.optim.Adam(params, fused=True, **kwargs)
 
 
 @dataclass
@@ -25,8 +39,9 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     use_goal: bool = True
     # The paper's ablation: a small network predicts a rigid transform applied before the backbone.
     learned_se3: bool = False
-    # PointNet only: batched frames + backward through the max-pool winners only (exact, ~3x faster);
-    # False runs the plain autograd reference. bf16 runs the fast forward pass in bfloat16 (AMX).
+    # PointNet only: the fused C++ forward kernel + backward through the max-pool winners only (exact to
+    # float rounding); False runs the plain autograd reference. bf16: the fast forward pass's matmuls
+    # after the first layer in bfloat16 on AMX, float32 accumulation (faster, approximate).
     fast_backbone: bool = True
     bf16: bool = False
     last_layer_init_scale: float = 0.01
@@ -67,7 +82,7 @@ class PointCloudPolicyConfig(PreTrainedConfig):
         return None
 
     def get_optimizer_preset(self) -> AdamConfig:
-        return AdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
+        return FusedAdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
 
     def get_scheduler_preset(self) -> None:
         return None
