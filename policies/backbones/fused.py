@@ -2,15 +2,15 @@
 
 Why a C++ kernel: PyTorch runs matmul, LayerNorm, ReLU and max-pool as separate passes over
 (rows x channels) activations that do not fit in the cache, so on this 2-core CPU most of the PointNet
-forward is memory traffic. The kernel runs all layers block by block in cache (1.7x faster in fp32 on
-the machine it was written on, and it makes the bf16/AMX path pay off).
+forward is memory traffic. The kernel runs all layers block by block in cache, which leaves mostly the
+matmuls (fp32, or bf16 on AMX); ``benchmarks/bench_speed.py`` measures it against the PyTorch-ops path.
 
 It is compiled with ``torch.utils.cpp_extension`` for the machine it runs on (``-march=native``; the
 build directory name carries a hash of the source, the torch version and the CPU flags, so a cache shared
-by different machines never serves a foreign binary). The first build takes about half a minute and is
-cached under ``$TORCH_EXTENSIONS_DIR`` (torch's default: ``~/.cache/torch_extensions``). If the build
+by different machines never serves a foreign binary). The first build takes a few tens of seconds
+(``fused_kernel_build_seconds`` in speed.json) and is cached under ``$TORCH_EXTENSIONS_DIR`` (torch's default: ``~/.cache/torch_extensions``). If the build
 fails, or ``FM_IL_FUSED_KERNEL=0`` is set, callers fall back to the PyTorch path, which gives the same
-numbers.
+numbers to float rounding (tested).
 """
 
 from __future__ import annotations

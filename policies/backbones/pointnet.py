@@ -70,8 +70,9 @@ def pointnet_max_forward(
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Pooled features ``(F, B, out)`` and, if asked, the arg-max point of each channel ``(F, B, out)``.
 
-    Processes a few clouds at a time so the (rows x channels) activations stay in the L2 cache; the
-    whole-batch version is memory-bound on LayerNorm and ReLU.
+    With ``use_fused`` (and the kernel built), the fused C++ kernel. Otherwise PyTorch ops on a few clouds
+    at a time, so the (rows x channels) activations stay closer to the cache; the whole-batch version is
+    memory-bound on LayerNorm and ReLU.
     """
     if use_fused and points.dtype == torch.float32 and load_fused_kernel():
         pooled, idx = fused_pointnet_max_forward(points, params, bf16=bf16, cache=cache)
