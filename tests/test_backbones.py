@@ -49,6 +49,24 @@ def test_fused_kernel_builds_on_this_machine():
     assert load_fused_kernel()
 
 
+def test_fused_kernel_without_avx512_matches_pytorch_ops(tmp_path):
+    """The portable (non-AVX-512) LayerNorm path, built for x86-64-v3 in a fresh extension cache."""
+    code = (
+        "import torch; from lerobot_policy_fm_il.backbones import MultiFramePointNet;"
+        "from lerobot_policy_fm_il.backbones.fused import load_fused_kernel, fused_pointnet_max_forward;"
+        "from lerobot_policy_fm_il.backbones.pointnet import pointnet_max_forward; assert load_fused_kernel();"
+        "torch.manual_seed(0); net = MultiFramePointNet(2, 9, (16, 40, 24)); x = torch.randn(2, 3, 130, 9);"
+        "ref, _ = pointnet_max_forward(x, net.params(), use_fused=False);"
+        "got, _ = fused_pointnet_max_forward(x, net.params());"
+        "got16, _ = fused_pointnet_max_forward(x, net.params(), bf16=True, cache={});"
+        "print(float((got - ref).abs().max()), float((got16 - ref).abs().max() / ref.abs().max()))"
+    )
+    env = {**os.environ, "FM_IL_FUSED_MARCH": "x86-64-v3", "TORCH_EXTENSIONS_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    fp32_err, bf16_rel_err = map(float, out.stdout.split())
+    assert fp32_err < 1e-5 and bf16_rel_err < 0.05
+
+
 def test_fused_kernel_can_be_switched_off():
     code = (
         "import torch; from lerobot_policy_fm_il.backbones import MultiFramePointNet;"

@@ -40,11 +40,18 @@ def _cpu_flags() -> str:
     return platform.processor()
 
 
+def _march() -> str:
+    """``-march`` for the build: the machine itself unless ``FM_IL_FUSED_MARCH`` names another target
+    (e.g. ``x86-64-v3`` for a binary that also runs on CPUs without AVX-512; the tests build it so)."""
+    return os.environ.get("FM_IL_FUSED_MARCH", "native")
+
+
 def _build_name() -> str:
     h = hashlib.sha1()
     h.update(SOURCE.read_bytes())
     h.update(torch.__version__.encode())
     h.update(_cpu_flags().encode())
+    h.update(_march().encode())
     return f"fm_il_pointnet_fused_{h.hexdigest()[:12]}"
 
 
@@ -70,7 +77,7 @@ def load_fused_kernel() -> bool:
         load(
             name=_build_name(),
             sources=[str(SOURCE)],
-            extra_cflags=["-O3", "-march=native", "-fopenmp"],
+            extra_cflags=["-O3", f"-march={_march()}", "-fopenmp"],
             extra_ldflags=["-fopenmp"],  # the same libgomp.so.1 torch already loaded
             is_python_module=False,
             verbose=False,
