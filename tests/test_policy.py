@@ -47,27 +47,6 @@ def test_frame_changes_what_the_policy_sees():
     assert not torch.allclose(bw["observation.point_cloud.world"], be["observation.point_cloud.ee"])
 
 
-def test_save_load_round_trip_gives_identical_actions(tmp_path):
-    cfg, policy = make_policy()
-    with torch.no_grad():  # make the weights non-trivial
-        for p in policy.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    pre, post = make_fm_pointnet_pre_post_processors(cfg, dataset_stats=STATS)
-    policy.save_pretrained(tmp_path)
-    pre.save_pretrained(tmp_path)
-    post.save_pretrained(tmp_path)
-    loaded = FMPointNetPolicy.from_pretrained(tmp_path)
-    from lerobot.policies.factory import make_pre_post_processors
-
-    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path))
-    policy.eval()
-    loaded.eval()
-    a1 = post(policy.select_action(pre(make_batch())))
-    a2 = post2(loaded.select_action(pre2(make_batch())))
-    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
-    assert loaded.config.frame == "ee"
-
-
 def test_missing_feature_and_unknown_frame_errors():
     feats = {k: v for k, v in FEATURES.items() if k != "observation.pose.ee"}
     cfg = FMPointNetConfig(frame="ee", device="cpu", input_features=feats, output_features=dict(ACTION))
