@@ -103,21 +103,33 @@ def test_fused_kernel_matches_pytorch_ops(f, b, n, hidden):
         assert (got16 - ref).abs().max() < 0.05 * ref.abs().max()
 
 
-def test_fused_kernel_repacks_bf16_weights_after_an_update():
-    if not bf16_supported():
+@pytest.mark.parametrize("bf16", [False, True])
+@pytest.mark.parametrize("update", ["inplace", "data", "fused_adam"])
+def test_fused_kernel_sees_every_kind_of_weight_update(bf16, update):
+    """The kernel's prepared-weight cache must notice updates that do not bump ``_version``."""
+    if bf16 and not bf16_supported():
         pytest.skip("no bf16 brgemm on this CPU")
     torch.manual_seed(5)
     net = MultiFramePointNet(2, 9)
-    net.bf16 = True
+    net.bf16 = bf16
     x = _clouds(f=2)
     with torch.no_grad():
         before = net(x)
-        net.weights[2].mul_(2.0)  # an optimizer step changes the weights in place
+    if update == "inplace":
+        with torch.no_grad():
+            net.weights[2].mul_(2.0)
+    elif update == "data":
+        net.weights[2].data.mul_(2.0)
+    else:
+        opt = torch.optim.Adam(net.parameters(), lr=0.1, fused=True)
+        net(x).sum().backward()
+        opt.step()
+    with torch.no_grad():
         after = net(x)
-        net.bf16 = False
-        ref = net(x)
+        ref, _ = pointnet_max_forward(x, net.params(), use_fused=False)
     assert not torch.allclose(before, after)
-    assert (after - ref).abs().max() < 0.05 * ref.abs().max()
+    tol = 0.05 * ref.abs().max() if bf16 else 1e-5
+    assert (after - ref).abs().max() < tol
 
 
 def test_fused_kernel_rejects_bad_input():

@@ -75,9 +75,9 @@ def test_fm_il_train_writes_the_same_policy_as_lerobot_train(tiny_dataset, tmp_p
     assert files["lerobot"].keys() == files["fm_il"].keys()
     for fname in files["lerobot"]:
         assert files["lerobot"][fname] == files["fm_il"][fname], fname
-    # The policy's optimizer preset (fused Adam) is what both runs used, and what a resume reads back.
+    # The policy's optimizer preset (foreach Adam) is what both runs used, and what a resume reads back.
     saved = json.loads((tmp_path / "fm_il/checkpoints/last/pretrained_model/train_config.json").read_text())
-    assert saved["optimizer"]["type"] == "fm_il_fused_adam"
+    assert saved["optimizer"]["type"] == "fm_il_adam"
     resumed = subprocess.run(
         [_lerobot_script("fm-il"), "train", f"--config_path={tmp_path / 'fm_il/checkpoints/last/pretrained_model/train_config.json'}",
          "--resume=true", "--steps=4"], env=env, capture_output=True, text=True,

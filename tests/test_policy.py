@@ -57,3 +57,27 @@ def test_missing_feature_and_unknown_frame_errors():
     cfg, policy = make_policy()
     with pytest.raises(KeyError, match="preprocessor"):
         policy.select_action(make_batch())
+
+
+def test_optimizer_preset_matches_lerobot_adam_bit_for_bit():
+    from lerobot.optim import AdamConfig
+
+    cfg, policy = make_policy()
+    preset = cfg.get_optimizer_preset()
+    assert preset.type == "fm_il_adam"
+    torch.manual_seed(0)
+    params = {
+        name: [torch.nn.Parameter(torch.randn(5, 7)), torch.nn.Parameter(torch.randn(3))] for name in "ab"
+    }
+    fast = preset.build(params["a"])
+    ref = AdamConfig(lr=preset.lr, weight_decay=preset.weight_decay).build(params["b"])
+    for p, q in zip(params["a"], params["b"], strict=True):
+        q.data.copy_(p.data)
+    for step in range(5):
+        for p, q in zip(params["a"], params["b"], strict=True):
+            p.grad = torch.randn_like(p, generator=None) if step % 2 else torch.ones_like(p) * (step + 1)
+            q.grad = p.grad.clone()
+        fast.step()
+        ref.step()
+    for p, q in zip(params["a"], params["b"], strict=True):
+        assert torch.equal(p, q)

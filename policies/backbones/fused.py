@@ -91,23 +91,28 @@ def load_fused_kernel() -> bool:
 
 def _kernel_params(params: list[torch.Tensor], bf16: bool, cache: dict | None) -> list[torch.Tensor]:
     """The kernel's weights: centred over output channels (so LayerNorm needs no mean pass) and, for bf16,
-    packed for AMX (layers after the first, even Cin). Kept in ``cache`` until a weight changes."""
+    packed for AMX (layers after the first, even Cin).
+
+    ``cache`` keeps them with a copy of the weights they came from and reuses them only while the
+    weights are equal to that copy. (A version-counter key is not enough: torch's fused optimizers and
+    ``p.data`` writes change a parameter without bumping ``_version``.) The comparison reads the weights
+    once, far cheaper than re-packing at batch 1.
+    """
     out = []
     for i, p in enumerate(params):
         if i % 3 != 0:  # LayerNorm gain and shift
             out.append(p.detach().contiguous())
             continue
-        key = (p.data_ptr(), p._version, tuple(p.shape), bf16)
+        w = p.detach()
         hit = cache.get(i) if cache is not None else None
-        if hit is None or hit[0] != key:
-            w = p.detach()
-            w = (w - w.mean(dim=-1, keepdim=True)).contiguous()
+        if hit is None or hit[0] != bf16 or hit[1].shape != w.shape or not torch.equal(hit[1], w):
+            prepared = (w - w.mean(dim=-1, keepdim=True)).contiguous()
             if bf16 and i > 0 and w.shape[1] % 2 == 0:
-                w = torch.ops.fm_il.pack_bf16_weight(w)
-            hit = (key, w)
+                prepared = torch.ops.fm_il.pack_bf16_weight(prepared)
+            hit = (bf16, w.clone(), prepared)
             if cache is not None:
                 cache[i] = hit
-        out.append(hit[1])
+        out.append(hit[2])
     return out
 
 
@@ -133,6 +138,8 @@ def fused_pointnet_max_forward(
     max in float32). The prepared weights are kept in ``cache`` until the weights change. Each cloud is
     split into enough segments that both cores have work even at batch 1.
     """
+    if not load_fused_kernel():
+        raise RuntimeError("the fused PointNet kernel is not available here (see the warning logged above)")
     n_frames, batch = points.shape[:2]
     segments = max(1, -(-2 * torch.get_num_threads() // (n_frames * batch)))
     params = _kernel_params(params, bf16 and bf16_supported(), cache)

@@ -13,17 +13,18 @@ from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key
 from lerobot_policy_fm_il.backbones import BACKBONES
 
 
-@OptimizerConfig.register_subclass("fm_il_fused_adam")
+@OptimizerConfig.register_subclass("fm_il_adam")
 @dataclass
-class FusedAdamConfig(AdamConfig):
-    """LeRobot's Adam with PyTorch's fused kernel (``fused=True``, CPU included): one pass over all
-    parameters instead of about a dozen small ops per tensor, which cost ~5 % of an FM-MA training step
-    on the CPU. Same update rule and hyperparameters as ``adam``."""
+class ForeachAdamConfig(AdamConfig):
+    """LeRobot's Adam with PyTorch's multi-tensor (``foreach``) implementation. On the CPU, torch picks
+    the per-tensor loop, about a dozen small ops per parameter tensor (~5 % of an FM-MA step); foreach
+    gives the same updates bit for bit (tested), faster. Not ``fused=True``: torch 2.11's fused CPU Adam
+    followed a visibly different loss curve on the same batches (measured), so it is not a drop-in."""
 
     def build(self, params) -> torch.optim.Optimizer:
         kwargs = asdict(self)
         kwargs.pop("grad_clip_norm")
-        return torch.optim.Adam(params, fused=True, **kwargs)
+        return torch.optim.Adam(params, foreach=True, **kwargs)
 
 
 @dataclass
@@ -82,7 +83,7 @@ class PointCloudPolicyConfig(PreTrainedConfig):
         return None
 
     def get_optimizer_preset(self) -> AdamConfig:
-        return FusedAdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
+        return ForeachAdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
 
     def get_scheduler_preset(self) -> None:
         return None
