@@ -124,7 +124,7 @@ BC_LABELS = {
     "fm_ma_target": "FM-MA (base + ee + target)", "fm_tg": "FM-TG (base + ee)",
     "fm_ma_mw": "FM-MA (base + ee) evaluated with MW (arg-max)",
     "fm_ma_bf16": "FM-MA (base + ee), trained and evaluated with `--policy.bf16=true`",
-    "fm_ma_bf16_eval": "FM-MA (base + ee) checkpoints above, evaluated with `--policy.bf16=true`",
+    "fm_ma_bf16_eval": "FM-MA (base + ee) float32 checkpoints, evaluated with `--policy.bf16=true`",
 }  # fmt: skip
 
 
