@@ -111,7 +111,8 @@ def render() -> str:
         )
         lines += [
             f"FM-MA's frame weights along one held-out episode (seed {weights['seed']}, success: "
-            f"{weights['success']}, {weights['n_steps']} steps); mean weight per joint group: {parts}.",
+            f"{weights['success']}, {weights['n_steps']} steps; checkpoint `{weights['policy_path']}`); "
+            f"mean weight per joint group: {parts}.",
             "",
             f"![FM-MA weights]({weights['png']})",
         ] + _source("fm_ma_weights", "plot_fm_weights")  # fmt: skip
