@@ -8,8 +8,8 @@ matmuls (fp32, or bf16 on AMX); ``benchmarks/bench_speed.py`` measures it agains
 It is compiled with ``torch.utils.cpp_extension`` for the machine it runs on (``-march=native``; the
 build directory name carries a hash of the source, the torch version and the CPU flags, so a cache shared
 by different machines never serves a foreign binary). The first build takes a few tens of seconds
-(``fused_kernel_build_seconds`` in speed.json) and is cached under ``$TORCH_EXTENSIONS_DIR`` (torch's default: ``~/.cache/torch_extensions``). If the build
-fails, or ``FM_IL_FUSED_KERNEL=0`` is set, callers fall back to the PyTorch path, which gives the same
+(``fused_kernel_build_seconds`` in speed.json) and is cached under ``$TORCH_EXTENSIONS_DIR`` (torch's
+default: ``~/.cache/torch_extensions``). If the build fails, or ``FM_IL_FUSED_KERNEL=0`` is set, callers fall back to the PyTorch path, which gives the same
 numbers to float rounding (tested).
 """
 
@@ -105,7 +105,7 @@ def _kernel_params(params: list[torch.Tensor], bf16: bool, cache: dict | None) -
             continue
         w = p.detach()
         hit = cache.get(i) if cache is not None else None
-        if hit is None or hit[0] != bf16 or hit[1].shape != w.shape or not torch.equal(hit[1], w):
+        if hit is None or hit[0] != bf16 or not torch.equal(hit[1], w):  # equal: False on other shapes
             prepared = (w - w.mean(dim=-1, keepdim=True)).contiguous()
             if bf16 and i > 0 and w.shape[1] % 2 == 0:
                 prepared = torch.ops.fm_il.pack_bf16_weight(prepared)

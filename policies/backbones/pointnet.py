@@ -9,10 +9,10 @@ frame axis, so all frames run as one batched matmul. It has two numerically equi
 * ``plain``: ordinary autograd, one frame after the other (the reference, used by the tests);
 * ``fast``: the forward pass runs without autograd, through the fused C++ kernel (``fused.py``: all
   layers block by block in cache, optionally with bf16 AMX matmuls) or, where that cannot be built, in
-  cache-sized chunks of PyTorch ops, and keeps only the arg-max point of every pooled channel. The gradient of a max-pool reaches only those
-  points, and the per-point MLP never mixes points, so the backward pass recomputes the MLP on the
-  distinct winning points (typically a fifth of the cloud) and back-propagates through them alone.
-  This is exact for the weights: duplicated points (clouds are padded by repetition) tie, and the
+  cache-sized chunks of PyTorch ops, and keeps only the arg-max point of every pooled channel. The
+  gradient of a max-pool reaches only those points, and the per-point MLP never mixes points, so the
+  backward pass recomputes the MLP on the distinct winning points (typically a fifth of the cloud) and
+  back-propagates through them alone. This is exact for the weights: duplicated points (clouds are padded by repetition) tie, and the
   plain path's even split of a tie sums to the same weight gradient as giving it all to one copy.
 
 Why not ``torch.compile``: in a prototype it fused LayerNorm + ReLU but still back-propagated through
@@ -164,7 +164,7 @@ class MultiFramePointNet(nn.Module):
         super().__init__()
         self.n_frames, self.fast, self.bf16 = n_frames, fast, bf16
         self.use_fused = True  # the C++ kernel (fused.py) when it is available; False: PyTorch ops only
-        self._packed_bf16: dict = {}  # AMX-packed weights of the fused kernel, re-packed when they change
+        self._kernel_weights: dict = {}  # the fused kernel's centred (and, for bf16, packed) weights
         self.weights = nn.ParameterList()
         self.norm_weights = nn.ParameterList()
         self.norm_biases = nn.ParameterList()
@@ -208,7 +208,7 @@ class MultiFramePointNet(nn.Module):
                 self.bf16,
                 with_indices=False,
                 use_fused=self.use_fused,
-                cache=self._packed_bf16,
+                cache=self._kernel_weights,
             )[0]
-        opts = (self.bf16, self.use_fused, self._packed_bf16)
+        opts = (self.bf16, self.use_fused, self._kernel_weights)
         return _PointNetMaxPool.apply(points.contiguous(), opts, *self.params())

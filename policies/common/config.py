@@ -18,8 +18,8 @@ from lerobot_policy_fm_il.backbones import BACKBONES
 class ForeachAdamConfig(AdamConfig):
     """LeRobot's Adam with PyTorch's multi-tensor (``foreach``) implementation. On the CPU, torch picks
     the per-tensor loop, about a dozen small ops per parameter tensor (~5 % of an FM-MA step); foreach
-    gives the same updates bit for bit (tested), faster. Not ``fused=True``: torch 2.11's fused CPU Adam
-    followed a visibly different loss curve on the same batches (measured), so it is not a drop-in."""
+    gives the same updates bit for bit (tested), faster. (``fused=True`` is faster still but only equal
+    to rounding, so checkpoints would no longer match runs made with LeRobot's ``adam``.)"""
 
     def build(self, params) -> torch.optim.Optimizer:
         kwargs = asdict(self)

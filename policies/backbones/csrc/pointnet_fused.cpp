@@ -218,6 +218,7 @@ std::tuple<at::Tensor, at::Tensor> pointnet_max_forward(const at::Tensor& points
   float* PV = part_v.data_ptr<float>();
   float* PI = part_i.data_ptr<float>();
 
+  const float e = static_cast<float>(eps);
   at::parallel_for(0, F * B * S, 1, [&](int64_t begin, int64_t end) {
     bool used_amx = false;
     std::vector<float> acc(block_rows * kmax);          // matmul output, float32
@@ -228,15 +229,14 @@ std::tuple<at::Tensor, at::Tensor> pointnet_max_forward(const at::Tensor& points
       const int64_t r0 = s * seg_len, r1 = std::min(N, r0 + seg_len);
       for (int64_t r = r0; r < r1; r += block_rows) {
         const int64_t rows = std::min(block_rows, r1 - r);
+        // Layer l reads the points (l = 0), act_b (if it is packed: the layer before wrote bf16) or act_f.
         const float* in_f = P + ((f * B + b) * N + r) * C;
-        bool in_is_bf16 = false;
         int64_t ci = C;
         for (int64_t l = 0; l < L; ++l) {
           const int64_t k = widths[l];
           const at::Tensor& w = params[3 * l];
           const int64_t ld = ld_acc[l];
           if (packed[l]) {
-            TORCH_INTERNAL_ASSERT(in_is_bf16);
             used_amx = true;
             const at::BFloat16* wf = w.data_ptr<at::BFloat16>() + f * ci * ld;
             for (int64_t c0 = 0; c0 < ld; c0 += kPanel) {
@@ -245,24 +245,20 @@ std::tuple<at::Tensor, at::Tensor> pointnet_max_forward(const at::Tensor& points
                                           acc.data() + c0, true);
             }
           } else {
-            TORCH_INTERNAL_ASSERT(!in_is_bf16);
             at::native::cpublas::brgemm(rows, k, ci, ci, k, k, false, in_f, w.data_ptr<float>() + f * ci * k,
                                         acc.data(), false);
           }
           const float* g = gamma[l] + f * k;
           const float* bt = beta[l] + f * k;
-          const float e = static_cast<float>(eps);
           if (l + 1 == L) {
             ln_relu_rows(acc.data(), ld, act_f.data(), rows, k, g, bt, e, centered);
             const int64_t task = (f * B + b) * S + s;
             max_update(act_f.data(), rows, k, r, PV + task * K, PI + task * K);
           } else if (packed[l + 1]) {
             ln_relu_rows(acc.data(), ld, act_b.data(), rows, k, g, bt, e, centered);
-            in_is_bf16 = true;
           } else {
             ln_relu_rows(acc.data(), ld, act_f.data(), rows, k, g, bt, e, centered);
             in_f = act_f.data();
-            in_is_bf16 = false;
           }
           ci = k;
         }
