@@ -6,7 +6,7 @@ through LeRobot with the same budget for every variant.
 Each variant: ``fm-il train`` (LeRobot's training loop, in-memory dataset) with the variant's
 ``--policy.*`` flags, then ``lerobot-eval`` on the held-out objects (``--env.split=test``). ``fm_ma_mw``
 trains nothing: it evaluates each ``fm_ma`` checkpoint with ``--policy.eval_mixing=mw`` (hard arg-max).
-``fm_ma_bf16`` trains fm_ma with ``--policy.bf16=true`` (the fused kernel's bfloat16 matmuls);
+``fm_ma_bf16`` trains fm_ma with ``--policy.pointnet_impl=fast_bf16`` (the fused kernel's bfloat16 matmuls);
 ``fm_ma_bf16_eval`` evaluates the (float32-trained) fm_ma checkpoints with bf16 inference.
 Seeds: 3 for base, ee and fm_ma (``--seeds``), ``--extra-seeds`` (1) for the rest. Writes
 benchmarks/results/bc_PickObject-v0.json after every run, so partial results survive; runs with the
@@ -19,12 +19,13 @@ import argparse
 import json
 import os
 import re
+import shutil
 import subprocess
 import time
 from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
-from fm_il.cli import eval_summary, lerobot_eval_command, lerobot_train_command, policy_flags
+from fm_il.cli import eval_command, eval_summary, lerobot_train_command, policy_flags
 
 VARIANTS: dict[str, tuple[str, list[str]]] = {
     "base": ("fm_pointnet", ["base"]),
@@ -41,46 +42,60 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
 # Variants that only evaluate another variant's checkpoints: (source variant, extra lerobot-eval flags).
 EVAL_ONLY: dict[str, tuple[str, tuple[str, ...]]] = {
     "fm_ma_mw": ("fm_ma", ("--policy.eval_mixing=mw",)),
-    "fm_ma_bf16_eval": ("fm_ma", ("--policy.bf16=true",)),
+    "fm_ma_bf16_eval": ("fm_ma", ("--policy.pointnet_impl=fast_bf16",)),
 }
-EXTRA_FLAGS: dict[str, tuple[str, ...]] = {"fm_ma_bf16": ("--policy.bf16=true",)}
+EXTRA_FLAGS: dict[str, tuple[str, ...]] = {"fm_ma_bf16": ("--policy.pointnet_impl=fast_bf16",)}
 MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw", "fm_ma_bf16", "fm_ma_bf16_eval")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 
-def train(variant: str, args: argparse.Namespace, seed: int) -> dict:
+def train(
+    variant: str, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (), run: Path | None = None
+) -> dict:
+    """``fm-il train`` of one variant and seed (``extra``: more lerobot-train flags, e.g. a recipe's)."""
     policy_type, frames = VARIANTS[variant]
-    run = Path(args.output_dir) / f"{variant}_seed{seed}"
+    run = run or Path(args.output_dir) / f"{variant}_seed{seed}"
     run.mkdir(parents=True, exist_ok=True)
+    if (run / "train").exists():  # an interrupted earlier attempt: lerobot-train refuses to overwrite
+        shutil.rmtree(run / "train")
+    flags = policy_flags(policy_type, frames) + list(EXTRA_FLAGS.get(variant, ())) + list(extra)
     t0 = time.perf_counter()
     with open(run / "train.log", "w") as log_file:
         subprocess.run(
-            lerobot_train_command(args.task, args.dataset,
-                                  policy_flags(policy_type, frames) + list(EXTRA_FLAGS.get(variant, ())), args.steps,
-                                  args.batch_size, num_workers=0, output_dir=run / "train", log_freq=100,
-                                  extra=(f"--seed={seed}",), fast_data=True),
+            lerobot_train_command(args.task, args.dataset, flags, args.steps, args.batch_size, num_workers=0,
+                                  output_dir=run / "train", log_freq=100, extra=(f"--seed={seed}",),
+                                  fast_data=True),
             check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
     train_s = time.perf_counter() - t0
     losses = [float(x) for x in re.findall(r" loss:([0-9.]+)", (run / "train.log").read_text())]
     return {"run_dir": str(run), "train_seconds": train_s, "final_train_loss": losses[-1] if losses else None,
-            "train_samples_per_second": args.steps * args.batch_size / train_s}  # fmt: skip
+            "train_samples_per_second": args.steps * args.batch_size / train_s, "train_flags": flags}  # fmt: skip
 
 
 def evaluate(
-    model: Path, out: Path, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = ()
-) -> dict:
+    model: Path, out: Path, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (),
+    eval_seed: int | None = None,
+) -> dict:  # fmt: skip
+    """``fm-il eval`` on the held-out objects; episode seeds start at ``eval_seed`` (default seed + 1000)."""
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    eval_seed = seed + 1000 if eval_seed is None else eval_seed
     with open(out.parent / f"{out.name}.log", "w") as log_file:
         subprocess.run(
-            lerobot_eval_command(model, args.task, args.eval_episodes, args.eval_batch_size, output_dir=out,
-                                 extra=("--env.split=test", f"--seed={seed + 1000}", *extra)),
+            eval_command(model, args.task, args.eval_episodes, args.eval_batch_size, output_dir=out,
+                         extra=("--env.split=test", f"--seed={eval_seed}", *extra)),
             check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
     overall = eval_summary(out)
+    stages = json.loads((out / "eval_info.json").read_text())["fm_il_stages"]
     return {"success_rate": overall["pc_success"] / 100.0, "n_episodes": overall["n_episodes"],
-            "avg_max_reward": overall.get("avg_max_reward"), "eval_seconds": time.perf_counter() - t0}  # fmt: skip
+            "avg_max_reward": overall.get("avg_max_reward"), "eval_seconds": time.perf_counter() - t0,
+            "eval_seed": eval_seed,
+            "stage_breakdown": stages["breakdown"],
+            "episodes": [{"seed": e["seed"], "success": e["success"]} for e in stages["per_episode"]]}  # fmt: skip
 
 
 def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[dict]) -> dict:

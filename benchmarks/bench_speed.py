@@ -4,12 +4,18 @@
 
 Policies: training = forward + backward + Adam step on a preprocessed batch of ``--batch-size`` real
 clouds (1200 points) from the dataset; inference = preprocessor + select_action + postprocessor at batch
-1, ms per step. ``plain`` = the reference autograd PointNet (``--policy.fast_backbone=false``), ``fast`` =
-the default: the fused C++ forward kernel + backward through the max-pool winners only, ``torchops`` = the
-same fast path with PyTorch ops instead of the kernel, ``bf16`` = fast with the kernel's bfloat16 (AMX)
-matmuls (``--policy.bf16=true``). The
+1, ms per step. ``plain`` = the reference autograd PointNet (``--policy.pointnet_impl=reference``),
+``fast`` = the default: the fused C++ forward kernel + backward through the max-pool winners only,
+``torchops`` = the same fast path with PyTorch ops instead of the kernel (``torch_ops``), ``bf16`` = fast
+with the kernel's bfloat16 (AMX) matmuls (``fast_bf16``). The
 configurations are timed interleaved, round after round, and medians are reported, so the ratios compare
 like with like. Data: samples/s of a shuffled DataLoader (batch 32, no workers) over each dataset class.
+Compute efficiency: the floating-point work of one training step per sample (``train_gflop_per_sample``:
+PyTorch's FlopCounterMode for every PyTorch op, plus the fused kernel's matmuls counted from the layer
+shapes, since the counter cannot see inside a C++ op), the achieved GFLOP/s, and the same run's GFLOP/s
+of large plain matmuls (4096^3 fp32 and bf16, and one PointNet layer's shape), so each configuration's
+fraction of what this machine's matmul reaches is in the JSON. The CPU model is recorded with it: the
+fused kernel is ~2x faster relative to plain on an AVX-512 + AMX Xeon than on an AVX2-only EPYC.
 Writes benchmarks/results/speed.json.
 """
 
@@ -30,17 +36,18 @@ from fm_il.fast_dataset import InMemoryLeRobotDataset
 from lerobot_policy_fm_il import POLICIES
 from lerobot_policy_fm_il.backbones import MultiFramePointNet
 from lerobot_policy_fm_il.backbones.fused import load_fused_kernel
+from lerobot_policy_fm_il.backbones.pointnet import backbone_path
 
 FRAMES3 = ["base", "ee", "target"]
 CONFIGS: dict[str, tuple[str, dict]] = {
-    "plain_1frame": ("fm_pointnet", {"frame": "ee", "fast_backbone": False}),
-    "plain_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "fast_backbone": False}),
-    "torchops_1frame": ("fm_pointnet", {"frame": "ee"}),
-    "torchops_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3}),
+    "plain_1frame": ("fm_pointnet", {"frame": "ee", "pointnet_impl": "reference"}),
+    "plain_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "pointnet_impl": "reference"}),
+    "torchops_1frame": ("fm_pointnet", {"frame": "ee", "pointnet_impl": "torch_ops"}),
+    "torchops_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "pointnet_impl": "torch_ops"}),
     "fast_1frame": ("fm_pointnet", {"frame": "ee"}),
     "fast_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3}),
-    "bf16_1frame": ("fm_pointnet", {"frame": "ee", "bf16": True}),
-    "bf16_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "bf16": True}),
+    "bf16_1frame": ("fm_pointnet", {"frame": "ee", "pointnet_impl": "fast_bf16"}),
+    "bf16_fm_ma_3frames": ("frameminer_ma", {"frames": FRAMES3, "pointnet_impl": "fast_bf16"}),
     "fast_fm_fc_3frames": ("frameminer_fc", {"frames": FRAMES3}),
     "fast_fm_tg_3frames": ("frameminer_tg", {"frames": FRAMES3}),
 }
@@ -70,12 +77,45 @@ def build(name: str, ds: InMemoryLeRobotDataset):
     if hasattr(cfg, "set_dataset_feature_metadata"):
         cfg.set_dataset_feature_metadata(ds.meta.features)
     policy = policy_cls(cfg)
-    if name.startswith("torchops_"):  # the fast path with PyTorch ops only (no fused C++ kernel)
-        for m in policy.modules():
-            if isinstance(m, MultiFramePointNet):
-                m.use_fused = False
     pre, post = make_processors(cfg, dataset_stats=ds.meta.stats)
     return policy, pre, post
+
+
+def matmul_gflops(m: int, k: int, n: int, dtype: torch.dtype, iters: int = 5) -> float:
+    """Median GFLOP/s of an (m x k) @ (k x n) matmul on this machine's threads."""
+    a, b = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
+    a @ b  # warm-up
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * m * k * n / statistics.median(times) / 1e9
+
+
+def kernel_forward_flops(policy, batch) -> float:
+    """Matmul FLOPs of the PointNet forward passes that run inside the fused C++ kernel (0 elsewhere)."""
+    total = 0.0
+    for m in policy.modules():
+        if isinstance(m, MultiFramePointNet) and backbone_path(m.impl, torch.device("cpu")).startswith(
+            "fused"
+        ):
+            n_points = batch["observation.point_cloud"].shape[:2].numel()
+            total += 2 * n_points * m.n_frames * sum(w.shape[1] * w.shape[2] for w in m.weights)
+    return total
+
+
+def train_step_flops(policy, opt, batch) -> float:
+    """FLOPs of one training step (forward, backward, optimizer) on ``batch``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    policy.train()
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return counter.get_total_flops() + kernel_forward_flops(policy, batch)
 
 
 def time_train(policy, opt, batch, iters: int) -> float:
@@ -135,6 +175,10 @@ def main() -> None:
     for name in args.configs:
         policy, pre, post = build(name, ds)
         setups[name] = (policy, pre, post, torch.optim.Adam(policy.parameters(), lr=1e-4), pre(dict(raw)))
+    flops = {
+        n: train_step_flops(pol, opt, batch) / args.batch_size
+        for n, (pol, _, _, opt, batch) in setups.items()
+    }
     train_s = {n: [] for n in setups}
     infer_s = {n: [] for n in setups}
     for policy, pre, post, opt, batch in setups.values():  # warm-up
@@ -149,9 +193,19 @@ def main() -> None:
             "policy": CONFIGS[name][0], **CONFIGS[name][1],
             "train_samples_per_second": args.batch_size / statistics.median(train_s[name]),
             "inference_ms_per_step_batch1": 1000 * statistics.median(infer_s[name]),
+            "train_gflop_per_sample": flops[name] / 1e9,
+            "train_gflops_achieved": flops[name] * args.batch_size / statistics.median(train_s[name]) / 1e9,
         }
         for name in setups
     }  # fmt: skip
+    # The machine's matmul speed, measured in this run: what the achieved GFLOP/s are a fraction of.
+    n_rows = args.batch_size * ds.meta.features["observation.point_cloud"]["shape"][0]
+    matmul = {"fp32_4096": matmul_gflops(4096, 4096, 4096, torch.float32),
+              "bf16_4096": matmul_gflops(4096, 4096, 4096, torch.bfloat16),
+              f"fp32_pointnet_layer_{n_rows}x128x300": matmul_gflops(n_rows, 128, 300, torch.float32)}  # fmt: skip
+    for name, res in results.items():
+        ref = matmul["bf16_4096"] if "bf16" in name else matmul["fp32_4096"]
+        res["fraction_of_large_matmul"] = res["train_gflops_achieved"] / ref
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -181,7 +235,7 @@ def main() -> None:
     write_result("speed", {
         "n_points": ds.meta.features["observation.point_cloud"]["shape"][0], "batch_size": args.batch_size,
         "threads": threads, "rounds": args.rounds, "fused_kernel": fused, "fused_kernel_build_seconds": build_s,
-        "configs": results, "data": data,
+        "configs": results, "matmul_gflops": matmul, "data": data,
         "ratios": {
             "fm_ma_3frames_train_speedup_fast_vs_plain": ratio("fast_fm_ma_3frames", "plain_fm_ma_3frames"),
             "fm_ma_3frames_train_speedup_bf16_vs_plain": ratio("bf16_fm_ma_3frames", "plain_fm_ma_3frames"),

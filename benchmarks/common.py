@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -12,14 +13,37 @@ import torch
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def cpu_model() -> str:
+    """The CPU's model name as ``lscpu`` shows it (from /proc/cpuinfo), else what platform knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_features() -> dict[str, bool]:
+    """The vector extensions that decide the fused kernel's speed (AVX2, AVX-512, AMX bf16)."""
+    try:
+        flags = next(
+            (line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
+             if line.startswith("flags")), [],
+        )  # fmt: skip
+    except OSError:
+        flags = []
+    return {"avx2": "avx2" in flags, "avx512f": "avx512f" in flags, "amx_bf16": "amx_bf16" in flags}
+
+
+def machine() -> dict:
+    return {"cpu_model": cpu_model(), **cpu_features(), "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(), "platform": platform.platform()}  # fmt: skip
+
+
 def write_result(name: str, payload: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "benchmark": name,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "machine": {"cpu_count": torch.get_num_threads(), "platform": platform.platform()},
-        **payload,
-    }
+    payload = {"benchmark": name, "date": time.strftime("%Y-%m-%dT%H:%M:%S"), "machine": machine(), **payload}
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2))
     print(f"wrote {path}")

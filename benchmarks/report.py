@@ -66,17 +66,35 @@ def render() -> str:
             "torchops_fm_ma_3frames": "FM-MA 3 frames, fast path with PyTorch ops",
             "fast_1frame": "single frame, fast (default: fused kernel, fp32)",
             "fast_fm_ma_3frames": "FM-MA 3 frames, fast (default)",
-            "bf16_1frame": "single frame, fast + bf16 matmuls (`--policy.bf16=true`)",
+            "bf16_1frame": "single frame, fast + bf16 matmuls (`--policy.pointnet_impl=fast_bf16`)",
             "bf16_fm_ma_3frames": "FM-MA 3 frames, fast + bf16 matmuls",
             "fast_fm_fc_3frames": "FM-FC 3 frames, fast",
             "fast_fm_tg_3frames": "FM-TG 3 frames, fast",
             "sparse_conv_1frame": "single frame, SparseResNet10 (spconv, 1 thread)",
         }
-        rows = [[labels.get(k, k), f"{v['train_samples_per_second']:.0f}", f"{v['inference_ms_per_step_batch1']:.2f}"]
-                for k, v in speed["configs"].items()]  # fmt: skip
+
+        def gflops(v: dict) -> str:
+            if "train_gflops_achieved" not in v:
+                return "-"
+            return (f"{v['train_gflop_per_sample']:.2f} GFLOP, {v['train_gflops_achieved']:.0f} GFLOP/s "
+                    f"({100 * v['fraction_of_large_matmul']:.0f} %)")  # fmt: skip
+
+        rows = [[labels.get(k, k), f"{v['train_samples_per_second']:.0f}", f"{v['inference_ms_per_step_batch1']:.2f}",
+                 gflops(v)] for k, v in speed["configs"].items()]  # fmt: skip
         header = [f"policy compute ({speed['n_points']} points, batch {speed['batch_size']}, "
-                  f"{speed['threads']} threads)", "training samples/s", "inference ms/step (batch 1)"]  # fmt: skip
+                  f"{speed['threads']} threads)", "training samples/s", "inference ms/step (batch 1)",
+                  "training work per sample, achieved rate (% of a large matmul)"]  # fmt: skip
+        m = speed.get("machine", {})
+        lines += [f"CPU: {m.get('cpu_model', 'not recorded')} (AVX-512: {m.get('avx512f', '?')}, "
+                  f"AMX bf16: {m.get('amx_bf16', '?')}).", ""]  # fmt: skip
         lines += _table(header, rows)
+        if "matmul_gflops" in speed:
+            mm = speed["matmul_gflops"]
+            layer = next(k for k in mm if k.startswith("fp32_pointnet_layer"))
+            lines += ["", f"Plain matmuls in the same run: 4096^3 fp32 {mm['fp32_4096']:.0f} GFLOP/s, bf16 "
+                          f"{mm['bf16_4096']:.0f} GFLOP/s; one PointNet layer ({layer.split('_')[-1]}) fp32 "
+                          f"{mm[layer]:.0f} GFLOP/s. The percentages above are of the 4096^3 matmul of the "
+                          "same precision."]  # fmt: skip
         r, d = speed["ratios"], speed["data"]
         lines += [
             "",
@@ -101,6 +119,7 @@ def render() -> str:
             lines += ["", f"Fused kernel: a fresh build (empty extension cache) took "
                           f"{speed['fused_kernel_build_seconds']:.0f} s, once per machine."]  # fmt: skip
         lines += _source("speed", "bench_speed")
+    lines += _recipe_tables()
     for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
         lines += _bc_table(name)
     weights = _load("fm_ma_weights")
@@ -124,8 +143,8 @@ BC_LABELS = {
     "target": "single frame: target object", "fm_fc": "FM-FC (base + ee)", "fm_ma": "FM-MA (base + ee)",
     "fm_ma_target": "FM-MA (base + ee + target)", "fm_tg": "FM-TG (base + ee)",
     "fm_ma_mw": "FM-MA (base + ee) evaluated with MW (arg-max)",
-    "fm_ma_bf16": "FM-MA (base + ee), trained and evaluated with `--policy.bf16=true`",
-    "fm_ma_bf16_eval": "FM-MA (base + ee) float32 checkpoints, evaluated with `--policy.bf16=true`",
+    "fm_ma_bf16": "FM-MA (base + ee), trained and evaluated with `--policy.pointnet_impl=fast_bf16`",
+    "fm_ma_bf16_eval": "FM-MA (base + ee) float32 checkpoints, evaluated with `--policy.pointnet_impl=fast_bf16`",
 }  # fmt: skip
 
 
@@ -159,6 +178,66 @@ def _bc_table(name: str) -> list[str]:
     header = ["variant", "success (mean ± std over seeds)", "per seed %", "episodes per seed",
               "final training loss per seed", "training samples/s (wall clock, shared CPU)"]  # fmt: skip
     return lines + _table(header, rows) + _source(name, "bench_bc")
+
+
+def _stage_cell(runs: list[dict]) -> str:
+    """Episodes by the first stage they missed, summed over the runs: reach / grasp / lift / at goal / hold."""
+    total: dict[str, int] = {}
+    for r in runs:
+        for stage, n in r["stage_breakdown"]["first_missed_stage"].items():
+            total[stage] = total.get(stage, 0) + n
+    return " / ".join(str(n) for stage, n in total.items() if stage != "succeeded")
+
+
+def _mean_std(rates: list[float]) -> str:
+    mean = statistics.mean(rates)
+    return f"{mean:.0f} ± {statistics.stdev(rates):.0f} %" if len(rates) > 1 else f"{mean:.0f} % (one seed)"
+
+
+def _recipe_tables() -> list[str]:
+    rec = _load("bc_recipe_PickObject-v0")
+    if not rec:
+        return []
+    rows_meta = rec["rows"]
+    by_key: dict[tuple[str, str], list[dict]] = {}
+    for r in rec["runs"]:
+        by_key.setdefault((r["row"], r["variant"]), []).append(r)
+    rows = []
+    for (row, variant), runs in by_key.items():
+        runs = sorted(runs, key=lambda r: r["seed"])
+        meta = rows_meta[row]
+        rates = [100 * r["success_rate"] for r in runs]
+        rows.append([f"`{row}`", meta["description"], BC_LABELS.get(variant, variant),
+                     f"{meta['steps']} x {meta['batch_size']}, {meta['demos']} demos", _mean_std(rates),
+                     ", ".join(f"{x:.0f}" for x in rates), _stage_cell(runs),
+                     ", ".join(f"{r['final_train_loss']:.4f}" for r in runs),
+                     ", ".join(f"{r['train_seconds'] / 60:.0f}" for r in runs)])  # fmt: skip
+    header = ["row", "recipe", "policy", "steps x batch", "success (mean ± std over seeds)", "per seed %",
+              "failed episodes by first missed stage: reach / grasp / lift / at goal / hold",
+              "final training loss", "training minutes per run"]  # fmt: skip
+    cpus = sorted({r.get("cpu", "?") for r in rec["runs"]})
+    lines = [f"BC recipe on PickObject-v0 (held-out objects, {rec['runs'][0]['n_episodes']} episodes per run, "
+             f"`fm-il eval`; CPU: {', '.join(cpus)}; training wall clock on a 2-core machine):", ""]  # fmt: skip
+    lines += _table(header, rows)
+    reevals = [(r, e) for r in rec["runs"] for e in r.get("reevaluations", [])]
+    if reevals:
+        lines += [
+            "",
+            "The same checkpoints evaluated on other episode seeds (evaluation sampling spread):",
+            "",
+        ]
+        spread_rows = []
+        for r in rec["runs"]:
+            if not r.get("reevaluations"):
+                continue
+            rates = [100 * r["success_rate"]] + [100 * e["success_rate"] for e in r["reevaluations"]]
+            starts = [r["eval_seed"]] + [e["eval_seed"] for e in r["reevaluations"]]
+            spread_rows.append([f"`{r['row']}`", BC_LABELS.get(r["variant"], r["variant"]), str(r["seed"]),
+                                ", ".join(f"{s}: {x:.0f}" for s, x in zip(starts, rates, strict=True)),
+                                _mean_std(rates).replace("(one seed)", "")])  # fmt: skip
+        lines += _table(["row", "policy", "training seed", "episode seeds from: success %", "mean ± std"],
+                        spread_rows)  # fmt: skip
+    return lines + _source("bc_recipe_PickObject-v0", "bench_recipe")
 
 
 def main() -> None:

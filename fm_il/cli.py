@@ -45,7 +45,7 @@ def policy_flags(policy_type: str, frames: list[str] | tuple[str, ...]) -> list[
     return [f"--policy.type={policy_type}", f"--policy.frames=[{','.join(frames)}]"]
 
 
-def lerobot_eval_command(
+def eval_command(
     model: Path | str,
     task: str,
     n_episodes: int,
@@ -53,9 +53,10 @@ def lerobot_eval_command(
     output_dir: Path | str,
     extra: tuple[str, ...] = (),
 ) -> list[str]:
-    """``lerobot-eval`` of a checkpoint on an fm-il task, on the CPU."""
+    """``fm-il eval`` (``lerobot-eval`` plus the per-episode stage record) of a checkpoint on an fm-il
+    task, on the CPU."""
     return [
-        _lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
+        _lerobot_script("fm-il"), "eval", f"--policy.path={model}", "--env.type=frame_mining",
         f"--env.task={task}", f"--eval.n_episodes={n_episodes}", f"--eval.batch_size={batch_size}",
         "--policy.device=cpu", f"--output_dir={output_dir}", *extra,
     ]  # fmt: skip
@@ -109,6 +110,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     return train_main(list(args.lerobot_args))
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from fm_il.evaluate import main as eval_main
+
+    return eval_main(list(args.lerobot_args))
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Small end-to-end run: a few demos, brief lerobot-train, lerobot-eval, then where results are."""
     out = Path(args.output_dir)
@@ -135,7 +142,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     model = train_dir / "checkpoints" / "last" / "pretrained_model"
     eval_dir = out / "eval"
     subprocess.run(
-        lerobot_eval_command(model, args.task, args.eval_episodes, batch_size=2, output_dir=eval_dir),
+        eval_command(model, args.task, args.eval_episodes, batch_size=2, output_dir=eval_dir),
         check=True,
         env=env,
     )
@@ -196,14 +203,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("lerobot_args", nargs=argparse.REMAINDER, help="lerobot-train arguments")
     t.set_defaults(fn=cmd_train)
+
+    e = sub.add_parser(
+        "eval",
+        help="lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
+        description="Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: "
+        "per episode the first step of each task stage (reach, grasp, lift, at_goal, success) and a "
+        "breakdown of the episodes by the first stage they missed. Every argument is lerobot-eval's.",
+    )
+    e.add_argument("lerobot_args", nargs=argparse.REMAINDER, help="lerobot-eval arguments")
+    e.set_defaults(fn=cmd_eval)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["train"] and argv[1:2] not in (["-h"], ["--help"]):
-        # Everything after `train` is lerobot-train's; argparse would try to parse its --flags.
-        return cmd_train(argparse.Namespace(lerobot_args=argv[1:]))
+    passthrough = {"train": cmd_train, "eval": cmd_eval}
+    if argv[:1] and argv[0] in passthrough and argv[1:2] not in (["-h"], ["--help"]):
+        # Everything after `train` / `eval` is lerobot's; argparse would try to parse its --flags.
+        return passthrough[argv[0]](argparse.Namespace(lerobot_args=argv[1:]))
     args = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
     return int(args.fn(args) or 0)

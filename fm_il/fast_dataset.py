@@ -6,7 +6,9 @@ the v3 files exactly as usual (episode filtering, metadata, stats), then convert
 tensor once (~1 s per 10k frames) and indexes those. Items are identical to the parent's (tested), so a
 policy trained through it is the policy ``lerobot-train`` would train on the same data order.
 
-Video features and delta timestamps are not supported (fm-il datasets have neither); they raise.
+Delta timestamps (observation / action windows, e.g. action chunks) follow LeRobot's rules: indices
+outside the episode are clamped to its first / last frame and flagged in ``<key>_is_pad``. Video
+features are not supported (fm-il datasets have none); they raise.
 """
 
 from __future__ import annotations
@@ -15,16 +17,13 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.datasets.feature_utils import check_delta_timestamps, get_delta_indices
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 
 class InMemoryLeRobotDataset(LeRobotDataset):
     def __init__(self, repo_id: str, *args: Any, delta_timestamps: dict | None = None, **kwargs: Any):
-        if delta_timestamps:
-            raise ValueError(
-                f"InMemoryLeRobotDataset does not support delta_timestamps (got keys {sorted(delta_timestamps)}); "
-                "use LeRobotDataset (plain lerobot-train) for policies that read observation/action windows"
-            )
+        # The parent reads items through its own reader; the windows are served here from memory.
         super().__init__(repo_id, *args, **kwargs)
         if self.meta.video_keys:
             raise ValueError(f"InMemoryLeRobotDataset does not decode videos ({self.meta.video_keys})")
@@ -32,6 +31,26 @@ class InMemoryLeRobotDataset(LeRobotDataset):
         self._columns = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
         self._tasks = list(self.meta.tasks.index)
         self._len = len(self.hf_dataset)
+        self.delta_timestamps = delta_timestamps
+        self._windows: dict[str, torch.Tensor] = {}
+        if delta_timestamps:
+            self._set_up_windows(delta_timestamps)
+
+    def _set_up_windows(self, delta_timestamps: dict[str, list[float]]) -> None:
+        unknown = sorted(set(delta_timestamps) - set(self._columns))
+        if unknown:
+            raise ValueError(f"delta_timestamps name features the dataset does not have: {unknown}")
+        check_delta_timestamps(delta_timestamps, self.meta.fps, self.tolerance_s)
+        absolute = self._columns["index"].long()
+        episode = self._columns["episode_index"].long()
+        starts = torch.tensor([int(e["dataset_from_index"]) for e in self.meta.episodes], dtype=torch.long)
+        ends = torch.tensor([int(e["dataset_to_index"]) for e in self.meta.episodes], dtype=torch.long)
+        self._abs_index, self._ep_start, self._ep_end = absolute, starts[episode], ends[episode]
+        # absolute frame index -> row of this (possibly episode-filtered) table
+        self._row_of = torch.full((int(absolute.max()) + 1,), -1, dtype=torch.long)
+        self._row_of[absolute] = torch.arange(len(absolute))
+        self._windows = {k: torch.tensor(v, dtype=torch.long) for k, v in get_delta_indices(
+            delta_timestamps, self.meta.fps).items()}  # fmt: skip
 
     def __len__(self) -> int:
         return self._len
@@ -40,5 +59,11 @@ class InMemoryLeRobotDataset(LeRobotDataset):
         if not isinstance(idx, int | np.integer):
             raise TypeError(f"index must be an int, got {type(idx).__name__}")
         item = {k: v[idx] for k, v in self._columns.items()}
+        if self._windows:
+            start, end = self._ep_start[idx], self._ep_end[idx]
+            for key, deltas in self._windows.items():
+                wanted = self._abs_index[idx] + deltas
+                item[key] = self._columns[key][self._row_of[wanted.clamp(start, end - 1)]]
+                item[f"{key}_is_pad"] = (wanted < start) | (wanted >= end)
         item["task"] = self._tasks[int(item["task_index"])]
         return item

@@ -162,3 +162,17 @@ def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
     b3 = torch.cross(b1, b2, dim=-1)
     return torch.stack([b1, b2, b3], dim=-1)
+
+
+def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` rotation vectors (axis times angle, radians) -> ``(..., 3, 3)`` rotations (Rodrigues)."""
+    angle = rotvec.norm(dim=-1, keepdim=True).unsqueeze(-1)  # (..., 1, 1)
+    x, y, z = rotvec.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).view(*rotvec.shape[:-1], 3, 3)
+    safe = angle.clamp_min(1e-12)
+    # sin(a)/a and (1 - cos(a))/a^2, with their limits 1 and 1/2 at a = 0
+    a = torch.where(angle < 1e-6, 1.0 - angle**2 / 6.0, torch.sin(safe) / safe)
+    b = torch.where(angle < 1e-6, 0.5 - angle**2 / 24.0, (1.0 - torch.cos(safe)) / safe**2)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
+    return eye + a * skew + b * (skew @ skew)

@@ -7,9 +7,9 @@ import sys
 import pytest
 import torch
 
-from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, PointNet, SparseResNet10
+from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, PointNet, SparseResNet10, pointnet
 from lerobot_policy_fm_il.backbones.fused import bf16_supported, fused_pointnet_max_forward, load_fused_kernel
-from lerobot_policy_fm_il.backbones.pointnet import pointnet_max_forward
+from lerobot_policy_fm_il.backbones.pointnet import backbone_path, pointnet_max_forward
 
 
 def _clouds(f=3, b=4, n=256, c=9, duplicates=True, seed=0):
@@ -25,18 +25,16 @@ def _grads(net, x, g):
     return out, torch.autograd.grad(out, net.params(), g)
 
 
-@pytest.mark.parametrize("use_fused", [False, True])
-def test_fast_path_equals_plain_forward_and_weight_gradients(use_fused):
+@pytest.mark.parametrize("impl", ["torch_ops", "fast"])
+def test_fast_path_equals_plain_forward_and_weight_gradients(impl):
     torch.manual_seed(0)
-    net = MultiFramePointNet(3, 9)
-    net.use_fused = use_fused
+    net = MultiFramePointNet(3, 9, impl="reference")
     x = _clouds()
     g = torch.randn(3, 4, net.out_dim)
-    net.fast = False
     ref_out, ref_grads = _grads(net, x, g)
-    net.fast = True
+    net.impl = impl
     out, grads = _grads(net, x, g)
-    tol = 1e-5 if use_fused else 0  # the PyTorch-only fast path runs the very same ops as the plain one
+    tol = 1e-5 if impl == "fast" else 0  # the PyTorch-only fast path runs the very same ops as the plain one
     torch.testing.assert_close(out, ref_out, rtol=0, atol=tol)
     for a, b in zip(grads, ref_grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
@@ -56,7 +54,7 @@ def test_fused_kernel_without_avx512_matches_pytorch_ops(tmp_path):
         "from lerobot_policy_fm_il.backbones.fused import load_fused_kernel, fused_pointnet_max_forward;"
         "from lerobot_policy_fm_il.backbones.pointnet import pointnet_max_forward; assert load_fused_kernel();"
         "torch.manual_seed(0); net = MultiFramePointNet(2, 9, (16, 40, 24)); x = torch.randn(2, 3, 130, 9);"
-        "ref, _ = pointnet_max_forward(x, net.params(), use_fused=False);"
+        "ref, _ = pointnet_max_forward(x, net.params(), 'torch_ops');"
         "got, _ = fused_pointnet_max_forward(x, net.params());"
         "got16, _ = fused_pointnet_max_forward(x, net.params(), bf16=True, cache={});"
         "print(float((got - ref).abs().max()), float((got16 - ref).abs().max() / ref.abs().max()))"
@@ -67,15 +65,43 @@ def test_fused_kernel_without_avx512_matches_pytorch_ops(tmp_path):
     assert fp32_err < 1e-5 and bf16_rel_err < 0.05
 
 
-def test_fused_kernel_can_be_switched_off():
-    code = (
-        "import torch; from lerobot_policy_fm_il.backbones import MultiFramePointNet;"
-        "from lerobot_policy_fm_il.backbones.fused import load_fused_kernel; assert not load_fused_kernel();"
-        "net = MultiFramePointNet(2, 9); print(tuple(net(torch.randn(2, 3, 50, 9)).shape))"
-    )
-    env = {**os.environ, "FM_IL_FUSED_KERNEL": "0"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "(2, 3, 300)"
+@pytest.fixture
+def kernel_forbidden(monkeypatch):
+    """Any call into the fused kernel fails the test."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the fused CPU kernel was called")
+
+    monkeypatch.setattr(pointnet, "fused_pointnet_max_forward", forbidden)
+
+
+def test_backbone_path_follows_the_device():
+    cpu, cuda, mps = torch.device("cpu"), torch.device("cuda"), torch.device("mps")
+    assert backbone_path("fast", cpu) == "fused" and backbone_path("torch_ops", cpu) == "torch_ops"
+    for device in (cuda, mps, torch.device("meta")):
+        for impl in ("fast", "fast_bf16", "torch_ops"):
+            assert backbone_path(impl, device) == "torch_ops"
+        assert backbone_path("reference", device) == "reference"
+    assert backbone_path("fast", cpu, torch.float64) == "torch_ops"  # the kernel is float32 only
+    expected_bf16 = "fused_bf16" if bf16_supported() else "fused"
+    assert backbone_path("fast_bf16", cpu) == expected_bf16
+    with pytest.raises(ValueError, match="unknown pointnet_impl 'fused'.*reference"):
+        backbone_path("fused", cpu)
+
+
+@pytest.mark.parametrize("impl", ["fast", "fast_bf16"])
+def test_non_cpu_tensors_never_reach_the_kernel(impl, kernel_forbidden):
+    """On a non-CPU device (meta: shapes only, no data) the fast path runs PyTorch ops, with and
+    without autograd; the same net on the CPU with torch_ops does not touch the kernel either."""
+    net = MultiFramePointNet(2, 9, impl=impl).to("meta")
+    x = torch.empty(2, 3, 50, 9, device="meta")
+    with torch.no_grad():
+        assert net(x).shape == (2, 3, 300) and net(x).device.type == "meta"
+    assert net(x.requires_grad_()).shape == (2, 3, 300)
+    with pytest.raises(ValueError, match="CPU only"):
+        pointnet.pointnet_max_forward(x, net.params(), "fused")
+    cpu_net = MultiFramePointNet(2, 9, impl="torch_ops")
+    cpu_net(_clouds(f=2)).sum().backward()
 
 
 @pytest.mark.parametrize(
@@ -92,7 +118,7 @@ def test_fused_kernel_matches_pytorch_ops(f, b, n, hidden):
         for p in net.norm_biases:
             p.uniform_(-0.2, 0.2)
     x = _clouds(f=f, b=b, n=n, duplicates=False)
-    ref, ref_idx = pointnet_max_forward(x, net.params(), use_fused=False)
+    ref, ref_idx = pointnet_max_forward(x, net.params(), "torch_ops")
     got, idx = fused_pointnet_max_forward(x, net.params())
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
     assert (idx == ref_idx).float().mean() > 0.99  # near-ties may pick another point
@@ -110,8 +136,7 @@ def test_fused_kernel_sees_every_kind_of_weight_update(bf16, update):
     if bf16 and not bf16_supported():
         pytest.skip("no bf16 brgemm on this CPU")
     torch.manual_seed(5)
-    net = MultiFramePointNet(2, 9)
-    net.bf16 = bf16
+    net = MultiFramePointNet(2, 9, impl="fast_bf16" if bf16 else "fast")
     x = _clouds(f=2)
     with torch.no_grad():
         before = net(x)
@@ -126,7 +151,7 @@ def test_fused_kernel_sees_every_kind_of_weight_update(bf16, update):
         opt.step()
     with torch.no_grad():
         after = net(x)
-        ref, _ = pointnet_max_forward(x, net.params(), use_fused=False)
+        ref, _ = pointnet_max_forward(x, net.params(), "torch_ops")
     assert not torch.allclose(before, after)
     tol = 0.05 * ref.abs().max() if bf16 else 1e-5
     assert (after - ref).abs().max() < tol
@@ -156,7 +181,7 @@ def test_bf16_fast_path_is_close_to_fp32():
     net = MultiFramePointNet(3, 9)
     x = _clouds()
     ref = net.forward_plain(x)
-    net.bf16 = True
+    net.impl = "fast_bf16"
     out = net(x)
     assert (out - ref).abs().max() < 0.1 * ref.abs().max()
 

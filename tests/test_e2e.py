@@ -24,15 +24,29 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
     pre = json.loads((model / "policy_preprocessor.json").read_text())
     assert "fm_il_frame_transform" in [s.get("registry_name") for s in pre["steps"]]
 
+    eval_args = [f"--policy.path={model}", "--env.type=frame_mining", "--env.task=PickObject-v0",
+                 "--env.episode_length=30", "--eval.n_episodes=3", "--eval.batch_size=2", "--policy.device=cpu",
+                 "--seed=7"]  # fmt: skip
     eval_dir = tmp_path / "eval"
-    subprocess.run(
-        [_lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
-         "--env.task=PickObject-v0", "--env.episode_length=30", "--eval.n_episodes=1", "--eval.batch_size=1",
-         "--policy.device=cpu", f"--output_dir={eval_dir}"],
-        check=True, env=env, capture_output=True,
-    )  # fmt: skip
+    subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={eval_dir}"],
+                   check=True, env=env, capture_output=True)  # fmt: skip
     info = json.loads(Path(eval_dir / "eval_info.json").read_text())
     overall = info.get("overall", info)
-    assert overall["n_episodes"] == 1
+    assert overall["n_episodes"] == 3
     assert 0.0 <= overall["pc_success"] <= 100.0
     assert list((eval_dir / "videos").rglob("*.mp4"))
+
+    # fm-il eval: the same evaluation (same episodes, same outcome), plus where each episode stopped.
+    stages_dir = tmp_path / "eval_stages"
+    subprocess.run([_lerobot_script("fm-il"), "eval", *eval_args, f"--output_dir={stages_dir}"],
+                   check=True, env=env, capture_output=True)  # fmt: skip
+    staged = json.loads(Path(stages_dir / "eval_info.json").read_text())
+    assert staged["per_task"][0]["metrics"]["successes"] == info["per_task"][0]["metrics"]["successes"]
+    assert staged["per_task"][0]["metrics"]["sum_rewards"] == info["per_task"][0]["metrics"]["sum_rewards"]
+    block = staged["fm_il_stages"]
+    assert block["stages"] == ["reach", "grasp", "lift", "at_goal", "hold"]
+    assert [e["seed"] for e in block["per_episode"]] == [7, 8, 9]  # the second rollout batch is cut to 1
+    for e in block["per_episode"]:
+        assert e["success"] == (e["stages"]["hold"] is not None)
+        assert all(1 <= step <= 30 for step in e["stages"].values() if step is not None)
+    assert sum(block["breakdown"]["first_missed_stage"].values()) == 3

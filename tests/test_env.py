@@ -65,6 +65,39 @@ def test_expert_succeeds_and_env_reports_it(env):
     assert terminated and info["is_success"] and reward == 1.0
 
 
+def test_expert_episode_passes_every_stage_in_order(env):
+    expert = PickObjectExpert(env.unwrapped)
+    env.reset(seed=4)
+    expert.reset()
+    assert set(env.unwrapped.episode_stages().values()) == {None}
+    for _ in range(200):
+        *_, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            break
+    stages = env.unwrapped.episode_stages()
+    assert list(stages) == ["reach", "grasp", "lift", "at_goal", "hold"]
+    steps = list(stages.values())
+    assert None not in steps and steps == sorted(steps)
+    assert stages["hold"] == env.unwrapped.elapsed_steps and info["is_success"]
+    env.reset(seed=4)
+    assert set(env.unwrapped.episode_stages().values()) == {None}  # a new episode starts afresh
+
+
+def test_stage_breakdown_counts_the_first_missed_stage():
+    from fm_il.evaluate import first_missed_stage, stage_breakdown
+
+    names = ["reach", "grasp", "hold"]
+    episodes = [{"stages": {"reach": 3, "grasp": None, "hold": None}}, {"stages": {"reach": 2, "grasp": 5, "hold": 9}},
+                {"stages": {"reach": None, "grasp": None, "hold": None}}, {"stages": {"reach": 1, "grasp": 4, "hold": 8}}]  # fmt: skip
+    assert (
+        first_missed_stage(episodes[0]["stages"]) == "grasp"
+        and first_missed_stage(episodes[1]["stages"]) == "succeeded"
+    )
+    b = stage_breakdown(episodes, names)
+    assert b["first_missed_stage"] == {"reach": 1, "grasp": 1, "hold": 0, "succeeded": 2}
+    assert b["reached"] == {"reach": 3, "grasp": 2, "hold": 2} and b["fraction"]["succeeded"] == 0.5
+
+
 def test_render_returns_rgb(env):
     env.reset(seed=0)
     img = env.render()

@@ -32,9 +32,28 @@ def test_items_equal_lerobot_dataset_items(tiny_dataset, episodes):
     assert batch["observation.point_cloud"].shape[0] == 4
 
 
-def test_delta_timestamps_are_refused(tiny_dataset):
-    with pytest.raises(ValueError, match="delta_timestamps"):
-        InMemoryLeRobotDataset(REPO, root=tiny_dataset, delta_timestamps={"action": [0.0, 0.05]})
+@pytest.mark.parametrize("episodes", [None, [1]])
+def test_action_windows_equal_lerobot_dataset_windows(tiny_dataset, episodes):
+    """Action chunks (delta timestamps), padding flags at the episode ends included."""
+    deltas = {"action": [i / 20 for i in range(8)], "observation.state": [-0.1, -0.05, 0.0]}
+    ref = LeRobotDataset(REPO, root=tiny_dataset, episodes=episodes, delta_timestamps=deltas)
+    fast = InMemoryLeRobotDataset(REPO, root=tiny_dataset, episodes=episodes, delta_timestamps=deltas)
+    ends = [0, 1, len(ref) - 3, len(ref) - 1]
+    if episodes is None:  # the last frame of the first episode and the first of the second
+        first_len = int(ref.meta.episodes[0]["length"])
+        ends += [first_len - 1, first_len]
+    for i in ends:
+        a, b = ref[i], fast[i]
+        assert a.keys() == b.keys()
+        for k in a:
+            if k != "task":
+                assert torch.equal(a[k], b[k]), (i, k)
+    assert fast[len(ref) - 1]["action_is_pad"].sum() == 7 and fast[0]["observation.state_is_pad"].sum() == 2
+
+
+def test_bad_delta_timestamps_are_refused(tiny_dataset):
+    with pytest.raises(ValueError, match="observation.nope"):
+        InMemoryLeRobotDataset(REPO, root=tiny_dataset, delta_timestamps={"observation.nope": [0.0]})
 
 
 def test_dataset_records_action_groups(tiny_dataset):

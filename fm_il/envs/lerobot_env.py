@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.envs import EPISODE_STEPS, TASKS, check_task
@@ -55,6 +57,28 @@ class FrameMiningEnvConfig(EnvConfig):
             "goal_pos": GOAL_KEY,
             **{f"pose.{f}": pose_key(f) for f in frames},
         }
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """LeRobot's default vector env, with each sub-env wrapped in LeRobot's ``FreezeAfterEpisodeEnd``.
+
+        The default (``EnvConfig.create_envs``) auto-resets a finished sub-env in the same step and keeps
+        simulating a new episode that the rollout then discards. Frozen, a finished sub-env costs
+        nothing until the next rollout, and it keeps its episode's state, so ``fm-il eval`` can read each
+        episode's ``episode_stages()`` at the end of the rollout.
+        """
+        from gymnasium.vector import AutoresetMode
+
+        def make_one() -> gym.Env:
+            return gym.make(self.gym_id, disable_env_checker=self.disable_env_checker, **self.gym_kwargs)
+
+        fns = [freeze_after_episode_end(make_one) for _ in range(n_envs)]
+        if use_async_envs and n_envs > 1:
+            vec = gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")
+        else:
+            vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+        return {self.type: {0: vec}}
 
     @property
     def package_name(self) -> str:

@@ -32,6 +32,12 @@ SUCCESS_RADIUS = 0.05
 STATIC_SPEED = 0.05  # m/s
 HOLD_STEPS = 10  # 0.5 s at 20 Hz
 DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])  # pinch site z axis (approach direction) pointing down
+# Episode stages, in order, for failure analysis (``episode_stages``): the tool came within REACH_RADIUS
+# of the object centre; two fingers touched it; it rose LIFT_HEIGHT off its start while grasped; it was
+# at the goal and static (``success_now``); it stayed there HOLD_STEPS steps (the success condition).
+STAGES = ("reach", "grasp", "lift", "at_goal", "hold")
+REACH_RADIUS = 0.05
+LIFT_HEIGHT = 0.03
 
 ARM = "jaco_arm/"
 HAND = "jaco_arm/jaco_hand/"
@@ -118,6 +124,8 @@ class PickObjectEnv(PointCloudTaskEnv):
         self._physics_cache: dict[str, dm_mujoco.Physics] = {}
         self.object_spec: ObjectSpec | None = None
         self._hold = 0
+        self._stages: dict[str, int | None] = dict.fromkeys(STAGES)
+        self._object_start_z = 0.0
 
     # ---- scene bookkeeping ------------------------------------------------------------------------
     def _load_object(self, spec: ObjectSpec) -> None:
@@ -187,6 +195,8 @@ class PickObjectEnv(PointCloudTaskEnv):
         mujoco.mj_forward(m, d)
         self._hold = 0
         self.elapsed_steps = 0
+        self._stages = dict.fromkeys(STAGES)
+        self._object_start_z = float(self.object_pos[2])
         return self.get_obs(), self._info(success_now=False)
 
     def step(self, action: np.ndarray):
@@ -205,7 +215,9 @@ class PickObjectEnv(PointCloudTaskEnv):
         success_now = self._success_now()
         self._hold = self._hold + 1 if success_now else 0
         success = self._hold >= HOLD_STEPS
-        reward = self._reward(success)
+        grasped = self.is_grasped()
+        self._record_stages(grasped, success_now, success)
+        reward = self._reward(success, grasped)
         obs = self.get_obs()
         return obs, reward, success, False, self._info(success_now=success_now)
 
@@ -258,12 +270,30 @@ class PickObjectEnv(PointCloudTaskEnv):
         near = np.linalg.norm(self.object_pos - self.goal) < SUCCESS_RADIUS
         return bool(near and self.object_speed < STATIC_SPEED)
 
-    def _reward(self, success: bool) -> float:
+    def _record_stages(self, grasped: bool, success_now: bool, success: bool) -> None:
+        """Note the first step at which each stage of ``STAGES`` was reached."""
+        reached = {
+            "reach": np.linalg.norm(self.tcp_pos - self.object_pos) < REACH_RADIUS,
+            "grasp": grasped,
+            "lift": grasped and self.object_pos[2] > self._object_start_z + LIFT_HEIGHT,
+            "at_goal": success_now,
+            "hold": success,
+        }
+        for stage, now in reached.items():
+            if now and self._stages[stage] is None:
+                self._stages[stage] = self.elapsed_steps
+
+    def episode_stages(self) -> dict[str, int | None]:
+        """For each stage of ``STAGES``, the first step (1-based) at which it was reached in this episode,
+        or None. Read by ``fm_il.evaluation`` to say where failed episodes stopped."""
+        return dict(self._stages)
+
+    def _reward(self, success: bool, grasped: bool) -> float:
         """Staged dense reward in [0, 1]: reach, grasp, bring to the goal, hold."""
         if success:
             return 1.0
         reach = 1.0 - np.tanh(5.0 * np.linalg.norm(self.tcp_pos - self.object_pos))
-        grasped = float(self.is_grasped())
+        grasped = float(grasped)
         place = grasped * (1.0 - np.tanh(5.0 * np.linalg.norm(self.object_pos - self.goal)))
         return float((reach + grasped + 2.0 * place) / 5.0)
 

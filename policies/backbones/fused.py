@@ -9,8 +9,9 @@ It is compiled with ``torch.utils.cpp_extension`` for the machine it runs on (``
 build directory name carries a hash of the source, the torch version and the CPU flags, so a cache shared
 by different machines never serves a foreign binary). The first build takes a few tens of seconds
 (``fused_kernel_build_seconds`` in speed.json) and is cached under ``$TORCH_EXTENSIONS_DIR`` (torch's
-default: ``~/.cache/torch_extensions``). If the build fails, or ``FM_IL_FUSED_KERNEL=0`` is set, callers fall back to the PyTorch path, which gives the same
-numbers to float rounding (tested).
+default: ``~/.cache/torch_extensions``). If the build fails, callers fall back to the PyTorch path, which
+gives the same numbers to float rounding (tested); ``--policy.pointnet_impl=torch_ops`` chooses that
+path outright. Only CPU tensors are ever passed here (``pointnet.backbone_path``).
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def load_fused_kernel() -> bool:
     """Compile (once per machine and source version) and load the kernel; ``False`` if unavailable."""
     if "ok" in _state:
         return bool(_state["ok"])
-    if os.environ.get("FM_IL_FUSED_KERNEL", "1") == "0" or platform.machine() not in ("x86_64", "AMD64"):
+    if platform.machine() not in ("x86_64", "AMD64"):
         _state["ok"] = False
         return False
     try:

@@ -18,10 +18,10 @@ _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 class LearnedSE3(nn.Module):
     def __init__(
-        self, n_frames: int, in_channels: int, hidden: tuple[int, ...] = (64, 128), fast: bool = True
+        self, n_frames: int, in_channels: int, hidden: tuple[int, ...] = (64, 128), impl: str = "fast"
     ):
         super().__init__()
-        self.encoder = MultiFramePointNet(n_frames, in_channels, hidden, fast=fast)
+        self.encoder = MultiFramePointNet(n_frames, in_channels, hidden, impl=impl)
         self.head = nn.ModuleList(nn.Linear(self.encoder.out_dim, 9) for _ in range(n_frames))
         for lin in self.head:
             nn.init.zeros_(lin.weight)

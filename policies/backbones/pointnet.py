@@ -4,16 +4,25 @@ No spatial transformer. Linear layers followed by LayerNorm carry no bias (the n
 LayerNorm, not BatchNorm, is what lets point-cloud policies train stably.
 
 ``MultiFramePointNet`` holds one such PointNet per coordinate frame with the weights stacked along a
-frame axis, so all frames run as one batched matmul. It has two numerically equivalent paths:
+frame axis, so all frames run as one batched matmul. Its implementation is one choice, ``impl``
+(``--policy.pointnet_impl``, one of ``IMPLS``), resolved per call from the input's device by
+``backbone_path``:
 
-* ``plain``: ordinary autograd, one frame after the other (the reference, used by the tests);
-* ``fast``: the forward pass runs without autograd, through the fused C++ kernel (``fused.py``: all
-  layers block by block in cache, optionally with bf16 AMX matmuls) or, where that cannot be built, in
-  cache-sized chunks of PyTorch ops, and keeps only the arg-max point of every pooled channel. The
+* ``reference``: ordinary autograd, one frame after the other (the readable reference, used by the tests);
+* ``fast`` (default): the forward pass runs without autograd and keeps only the arg-max point of every
+  pooled channel. On the CPU it runs the fused C++ kernel (``fused.py``: all layers block by block in
+  cache); on any other device (CUDA, MPS), or where the kernel cannot be built, PyTorch ops. The
   gradient of a max-pool reaches only those points, and the per-point MLP never mixes points, so the
   backward pass recomputes the MLP on the distinct winning points (typically a fifth of the cloud) and
-  back-propagates through them alone. This is exact for the weights: duplicated points (clouds are padded by repetition) tie, and the
-  plain path's even split of a tie sums to the same weight gradient as giving it all to one copy.
+  back-propagates through them alone. This is exact for the weights: duplicated points (clouds are
+  padded by repetition) tie, and the plain path's even split of a tie sums to the same weight gradient
+  as giving it all to one copy;
+* ``fast_bf16``: as ``fast``, with the fused kernel's matmuls after the first layer in bfloat16 (AMX or
+  AVX512-BF16, float32 accumulation) on CPUs that have them; float32 everywhere else;
+* ``torch_ops``: the fast path with PyTorch ops on every device (the kernel's reference).
+
+Only CPU tensors ever reach the fused kernel: the choice is made from the tensor's device, so a policy
+moved to CUDA or MPS runs PyTorch ops with no flag to change.
 
 Why not ``torch.compile``: in a prototype it fused LayerNorm + ReLU but still back-propagated through
 every point, and it compiles for 30-50 s per input shape (training, evaluation and the last partial batch
@@ -26,9 +35,26 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
-from .fused import fused_pointnet_max_forward, load_fused_kernel
+from .fused import bf16_supported, fused_pointnet_max_forward, load_fused_kernel
 
 LN_EPS = 1e-5
+IMPLS = ("fast", "fast_bf16", "torch_ops", "reference")
+
+
+def check_impl(impl: str) -> None:
+    if impl not in IMPLS:
+        raise ValueError(f"unknown pointnet_impl {impl!r}; choose one of {list(IMPLS)}")
+
+
+def backbone_path(impl: str, device: torch.device, dtype: torch.dtype = torch.float32) -> str:
+    """What runs for ``impl`` on tensors of this device and dtype: ``fused``, ``fused_bf16`` (the C++
+    kernel, CPU float32 only), ``torch_ops`` or ``reference``."""
+    check_impl(impl)
+    if impl == "reference":
+        return "reference"
+    if impl == "torch_ops" or device.type != "cpu" or dtype != torch.float32 or not load_fused_kernel():
+        return "torch_ops"
+    return "fused_bf16" if impl == "fast_bf16" and bf16_supported() else "fused"
 
 
 class PointNet(nn.Module):
@@ -62,31 +88,33 @@ def _frame_mlp(x: torch.Tensor, params: list[torch.Tensor], f: int) -> torch.Ten
 def pointnet_max_forward(
     points: torch.Tensor,
     params: list[torch.Tensor],
-    bf16: bool = False,
+    path: str = "torch_ops",
     chunk_rows: int = 4800,
     with_indices: bool = True,
-    use_fused: bool = True,
     cache: dict | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Pooled features ``(F, B, out)`` and, if asked, the arg-max point of each channel ``(F, B, out)``.
 
-    With ``use_fused`` (and the kernel built), the fused C++ kernel. Otherwise PyTorch ops on a few clouds
-    at a time, so the (rows x channels) activations stay closer to the cache; the whole-batch version is
-    memory-bound on LayerNorm and ReLU.
+    ``path`` (from ``backbone_path``): ``fused`` / ``fused_bf16`` run the C++ kernel (CPU tensors only);
+    ``torch_ops`` runs PyTorch ops, on the CPU a few clouds at a time so that the (rows x channels)
+    activations stay closer to the cache (the whole-batch version is memory-bound on LayerNorm and
+    ReLU), elsewhere the whole batch at once.
     """
-    if use_fused and points.dtype == torch.float32 and load_fused_kernel():
-        pooled, idx = fused_pointnet_max_forward(points, params, bf16=bf16, cache=cache)
+    if path in ("fused", "fused_bf16"):
+        if points.device.type != "cpu":
+            raise ValueError(f"the fused PointNet kernel runs on the CPU only, got a {points.device} tensor")
+        pooled, idx = fused_pointnet_max_forward(points, params, bf16=path == "fused_bf16", cache=cache)
         return pooled, (idx if with_indices else None)
+    if path != "torch_ops":
+        raise ValueError(f"pointnet_max_forward runs 'fused', 'fused_bf16' or 'torch_ops', not {path!r}")
     n_frames, batch, n_points, n_ch = points.shape
-    dtype = torch.bfloat16 if bf16 else points.dtype
-    params = [p.to(dtype) for p in params]
-    per_chunk = max(1, chunk_rows // n_points)
+    per_chunk = max(1, chunk_rows // n_points) if points.device.type == "cpu" else batch
     values, indices = [], []
     for f in range(n_frames):
         for start in range(0, batch, per_chunk):
             x = points[f, start : start + per_chunk]
             b = x.shape[0]
-            h = _frame_mlp(x.reshape(b * n_points, n_ch).to(dtype), params, f).view(b, n_points, -1)
+            h = _frame_mlp(x.reshape(b * n_points, n_ch), params, f).view(b, n_points, -1)
             if with_indices:
                 v, i = h.max(dim=1)
                 indices.append(i)
@@ -101,9 +129,9 @@ class _PointNetMaxPool(torch.autograd.Function):
     """Max-pooled PointNet whose backward pass touches only the winning points (see the module doc)."""
 
     @staticmethod
-    def forward(ctx, points: torch.Tensor, opts: tuple[bool, bool, dict], *params: torch.Tensor):
-        bf16, use_fused, cache = opts
-        pooled, idx = pointnet_max_forward(points, list(params), bf16, use_fused=use_fused, cache=cache)
+    def forward(ctx, points: torch.Tensor, opts: tuple[str, dict], *params: torch.Tensor):
+        path, cache = opts
+        pooled, idx = pointnet_max_forward(points, list(params), path, cache=cache)
         ctx.save_for_backward(points, idx, *params)
         return pooled
 
@@ -158,12 +186,11 @@ class MultiFramePointNet(nn.Module):
         n_frames: int,
         in_channels: int,
         hidden: tuple[int, ...] | list[int] = (64, 128, 300),
-        fast: bool = True,
-        bf16: bool = False,
+        impl: str = "fast",
     ):
         super().__init__()
-        self.n_frames, self.fast, self.bf16 = n_frames, fast, bf16
-        self.use_fused = True  # the C++ kernel (fused.py) when it is available; False: PyTorch ops only
+        check_impl(impl)
+        self.n_frames, self.impl = n_frames, impl  # impl: one of IMPLS, see the module docstring
         self._kernel_weights: dict = {}  # the fused kernel's centred (and, for bf16, packed) weights
         self.weights = nn.ParameterList()
         self.norm_weights = nn.ParameterList()
@@ -199,16 +226,11 @@ class MultiFramePointNet(nn.Module):
             raise ValueError(
                 f"expected (n_frames={self.n_frames}, B, N, C) points, got {tuple(points.shape)}"
             )
-        if not self.fast:
+        path = backbone_path(self.impl, points.device, points.dtype)
+        if path == "reference":
             return self.forward_plain(points)
         if not torch.is_grad_enabled():
             return pointnet_max_forward(
-                points,
-                self.params(),
-                self.bf16,
-                with_indices=False,
-                use_fused=self.use_fused,
-                cache=self._kernel_weights,
+                points, self.params(), path, with_indices=False, cache=self._kernel_weights
             )[0]
-        opts = (self.bf16, self.use_fused, self._kernel_weights)
-        return _PointNetMaxPool.apply(points.contiguous(), opts, *self.params())
+        return _PointNetMaxPool.apply(points.contiguous(), (path, self._kernel_weights), *self.params())

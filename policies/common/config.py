@@ -7,10 +7,14 @@ from dataclasses import asdict, dataclass, field
 import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig, OptimizerConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key
 from lerobot_policy_fm_il.backbones import BACKBONES
+from lerobot_policy_fm_il.backbones.pointnet import check_impl
+
+LR_SCHEDULES = ("constant", "warmup_cosine")
 
 
 @OptimizerConfig.register_subclass("fm_il_adam")
@@ -40,14 +44,45 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     use_goal: bool = True
     # The paper's ablation: a small network predicts a rigid transform applied before the backbone.
     learned_se3: bool = False
-    # PointNet only: the fused C++ forward kernel + backward through the max-pool winners only (exact to
-    # float rounding); False runs the plain autograd reference. bf16: the fast forward pass's matmuls
-    # after the first layer in bfloat16 on AMX, float32 accumulation (faster, approximate).
-    fast_backbone: bool = True
-    bf16: bool = False
+    # How the PointNet runs (one of backbones.pointnet.IMPLS), chosen per call from the tensor's device:
+    # "fast": forward without autograd + backward through the max-pool winners only (exact to float
+    # rounding), with the fused C++ kernel on the CPU and PyTorch ops on CUDA / MPS; "fast_bf16": the same
+    # with the CPU kernel's matmuls in bfloat16 (AMX / AVX512-BF16 CPUs only; faster, approximate);
+    # "torch_ops": the fast path with PyTorch ops everywhere; "reference": plain autograd.
+    pointnet_impl: str = "fast"
+    # Legacy (checkpoints written before pointnet_impl existed): read from old config.json files and
+    # turned into pointnet_impl by __post_init__; always None afterwards. Do not set them.
+    fast_backbone: bool | None = None
+    bf16: bool | None = None
     last_layer_init_scale: float = 0.01
+
+    # ---- training recipe (configs/pick_object_bc_*.json; the defaults are the paper's recipe) ----
     optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 0.0
+    # "constant" (the paper's) or "warmup_cosine": linear warm-up over lr_warmup_steps, then cosine
+    # annealing to 0 at the last training step (LeRobot's cosine_annealing_with_warmup scheduler).
+    lr_schedule: str = "constant"
+    lr_warmup_steps: int = 500
+    # Exponential moving average of the weights, e.g. 0.999; the average is what evaluation and
+    # inference use (policy.eval() swaps it in, policy.train() swaps the trained weights back). None: off.
+    ema_decay: float | None = None
+    # Point-cloud augmentation while training (off at 0): Gaussian jitter of every point's xyz (metres);
+    # the fraction of points replaced by copies of other points of the same cloud (point dropout at a
+    # fixed cloud size); a random rigid perturbation of each frame, up to aug_frame_rotation_deg about
+    # each axis and aug_frame_translation metres per axis, applied to that frame's cloud and goal alike
+    # (as if the frame's pose were estimated with that error; the scene inside the frame stays rigid).
+    aug_jitter_std: float = 0.0
+    aug_point_dropout: float = 0.0
+    aug_frame_rotation_deg: float = 0.0
+    aug_frame_translation: float = 0.0
+    # Action chunking (LeRobot's conventions): predict chunk_size future actions per observation (the
+    # loss skips steps past the episode's end) and execute n_action_steps of them before predicting
+    # again (a receding horizon); or, with temporal_ensemble_coeff set (ACT's, e.g. 0.01), predict at
+    # every step and execute the exponentially weighted average of all chunks that cover that step
+    # (n_action_steps must then be 1). chunk_size=1: one action per step, as in the paper.
+    chunk_size: int = 1
+    n_action_steps: int = 1
+    temporal_ensemble_coeff: float | None = None
     # Only the frame-independent robot state and the action are normalised. The cloud and the goal
     # are frame-dependent: per-channel stats computed in the capture frame would be wrong after the
     # frame transform, so they are passed through as they are (see the processor).
@@ -69,14 +104,46 @@ class PointCloudPolicyConfig(PreTrainedConfig):
             raise ValueError(f"frames must be distinct, got {self.policy_frames()}")
         if self.backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {list(BACKBONES)}")
+        self._adopt_legacy_impl_fields()
+        check_impl(self.pointnet_impl)
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"unknown lr_schedule {self.lr_schedule!r}; choose one of {list(LR_SCHEDULES)}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if not 0.0 <= self.aug_point_dropout < 1.0:
+            raise ValueError(f"aug_point_dropout must be in [0, 1), got {self.aug_point_dropout}")
+        for name in ("aug_jitter_std", "aug_frame_rotation_deg", "aug_frame_translation", "lr_warmup_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.chunk_size < 1 or not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"need chunk_size >= 1 and 1 <= n_action_steps <= chunk_size, got chunk_size="
+                f"{self.chunk_size}, n_action_steps={self.n_action_steps}"
+            )
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                f"temporal ensembling predicts at every step: n_action_steps must be 1, got {self.n_action_steps}"
+            )
+
+    def _adopt_legacy_impl_fields(self) -> None:
+        """Map an old checkpoint's ``fast_backbone`` / ``bf16`` onto ``pointnet_impl``. An explicit
+        non-default ``pointnet_impl`` (e.g. ``--policy.pointnet_impl=fast_bf16`` at evaluation) wins."""
+        if self.fast_backbone is None and self.bf16 is None:
+            return
+        if self.pointnet_impl == "fast":
+            if self.fast_backbone is False:
+                self.pointnet_impl = "reference"
+            elif self.bf16:
+                self.pointnet_impl = "fast_bf16"
+        self.fast_backbone = self.bf16 = None
 
     @property
     def observation_delta_indices(self) -> None:
         return None
 
     @property
-    def action_delta_indices(self) -> None:
-        return None
+    def action_delta_indices(self) -> list[int] | None:
+        return list(range(self.chunk_size)) if self.chunk_size > 1 else None
 
     @property
     def reward_delta_indices(self) -> None:
@@ -85,8 +152,10 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     def get_optimizer_preset(self) -> AdamConfig:
         return ForeachAdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig | None:
+        if self.lr_schedule == "constant":
+            return None
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.lr_warmup_steps)
 
     def required_inputs(self) -> list[str]:
         keys = [POINT_CLOUD_KEY, OBS_STATE] + [pose_key(f) for f in self.policy_frames()]

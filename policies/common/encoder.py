@@ -21,10 +21,10 @@ class MultiFrameEncoder(nn.Module):
         self.frames = list(config.policy_frames())
         self.use_goal = config.use_goal
         n_frames, n_ch = len(self.frames), config.input_features[POINT_CLOUD_KEY].shape[-1]
-        self.se3 = LearnedSE3(n_frames, n_ch, fast=config.fast_backbone) if config.learned_se3 else None
+        impl = config.pointnet_impl
+        self.se3 = LearnedSE3(n_frames, n_ch, impl=impl) if config.learned_se3 else None
         if config.backbone == "pointnet":
-            self.backbone = MultiFramePointNet(n_frames, n_ch, config.point_mlp, fast=config.fast_backbone,
-                                               bf16=config.bf16)  # fmt: skip
+            self.backbone = MultiFramePointNet(n_frames, n_ch, config.point_mlp, impl=impl)
         else:
             self.backbone = MultiFrameSparseResNet(n_frames, n_ch, config.sparse_channels, config.voxel_size)
         self.state_dim = config.input_features[OBS_STATE].shape[0] + (3 if config.use_goal else 0)

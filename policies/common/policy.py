@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+from collections import deque
+
 import torch
 import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
+from lerobot_policy_fm_il.common.augment import augment_batch, augmentation_enabled
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
+from lerobot_policy_fm_il.common.ema import WeightEMA
 from lerobot_policy_fm_il.common.encoder import MultiFrameEncoder
 
 
 class PointCloudPolicy(PreTrainedPolicy):
-    """Subclasses build ``self.head`` in ``build_head`` and map ``(B, F, D)`` features to ``(B, A)``
-    actions in ``head_forward`` (normalised action space, no squashing: BC regresses it directly)."""
+    """Subclasses build their head in ``build_head`` and map ``(B, F, D)`` features to ``(B, out_dim)``
+    in ``head_forward``: ``out_dim = chunk_size * action_dim``, step-major (the chunk's first action
+    first). Normalised action space, no squashing: BC regresses it directly."""
 
     config_class = PointCloudPolicyConfig
     name = "fm_il_point_cloud"
@@ -24,8 +30,16 @@ class PointCloudPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.action_dim = config.output_features[ACTION].shape[0]
+        self.chunk_size = config.chunk_size
+        self.out_dim = self.chunk_size * self.action_dim
         self.encoder = MultiFrameEncoder(config)
         self.build_head()
+        # Built last, over every parameter above. While swapped, the modules hold the average.
+        self._ema_swapped = False
+        self.ema = WeightEMA(list(self.named_parameters()), config.ema_decay) if config.ema_decay else None
+        self._queue: deque[Tensor] = deque()
+        coeff = config.temporal_ensemble_coeff
+        self._ensembler = ACTTemporalEnsembler(coeff, self.chunk_size) if coeff is not None else None
 
     def build_head(self) -> None:
         raise NotImplementedError
@@ -36,16 +50,61 @@ class PointCloudPolicy(PreTrainedPolicy):
     def get_optim_params(self):
         return self.parameters()
 
+    def update(self) -> None:
+        """Called by LeRobot's training loop after every optimizer step: advance the weight EMA."""
+        if self.ema is not None and not self._ema_swapped:
+            self.ema.update()
+
+    def train(self, mode: bool = True):
+        """``eval()`` swaps the EMA weights in (if any), ``train()`` swaps the trained weights back."""
+        super().train(mode)
+        if getattr(self, "ema", None) is not None and self._ema_swapped == mode:
+            self.ema.swap()
+            self._ema_swapped = not mode
+        return self
+
+    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Always save trained weights as the parameters and the average as the EMA buffers."""
+        swapped = self._ema_swapped
+        if swapped:
+            self.ema.swap()
+            self._ema_swapped = False
+        try:
+            super()._save_pretrained(save_directory, state_dict=state_dict)
+        finally:
+            if swapped:
+                self.ema.swap()
+                self._ema_swapped = True
+
     def reset(self) -> None:
-        """Stateless: nothing to clear between episodes."""
+        """Clear the queued actions of the current chunk (and the temporal ensemble) between episodes."""
+        self._queue.clear()
+        if self._ensembler is not None:
+            self._ensembler.reset()
 
     def predict(self, batch: dict[str, Tensor]) -> Tensor:
-        """Normalised action ``(B, A)`` from a preprocessed batch."""
-        return self.head_forward(self.encoder(batch))
+        """Normalised action chunk ``(B, chunk_size, A)`` from a preprocessed batch."""
+        out = self.head_forward(self.encoder(batch))
+        return out.view(out.shape[0], self.chunk_size, self.action_dim)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        if self.training and augmentation_enabled(self.config):
+            batch = augment_batch(batch, self.config.policy_frames(), self.config)
         pred = self.predict(batch)
-        loss = F.mse_loss(pred, batch[ACTION])
+        target = batch[ACTION]
+        if target.ndim == 2:  # one action per sample (chunk_size 1: no delta timestamps)
+            target = target.unsqueeze(1)
+        if target.shape != pred.shape:
+            raise ValueError(
+                f"{ACTION} has shape {tuple(target.shape)} but the policy predicts chunks of shape "
+                f"{tuple(pred.shape)}: train with the policy's action_delta_indices (chunk_size={self.chunk_size})"
+            )
+        pad = batch.get(f"{ACTION}_is_pad")
+        if pad is None:
+            loss = F.mse_loss(pred, target)
+        else:  # steps past the episode's end repeat its last action: leave them out
+            keep = (~pad).unsqueeze(-1).to(pred.dtype)
+            loss = ((pred - target) ** 2 * keep).sum() / (keep.sum() * self.action_dim).clamp_min(1.0)
         return loss, {"mse": loss.item(), **self.train_info()}
 
     def train_info(self) -> dict[str, float]:
@@ -54,8 +113,15 @@ class PointCloudPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        return self.predict(batch).unsqueeze(1)
+        return self.predict(batch)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        return self.predict(batch)
+        """The action ``(B, A)`` to execute now: from the temporal ensemble, or the next of the
+        ``n_action_steps`` queued from the last chunk (a new chunk is predicted when they run out)."""
+        if self._ensembler is not None:
+            return self._ensembler.update(self.predict(batch))
+        if not self._queue:
+            chunk = self.predict(batch)[:, : self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft()

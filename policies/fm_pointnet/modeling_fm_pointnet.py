@@ -14,7 +14,7 @@ class FMPointNetPolicy(PointCloudPolicy):
     name = "fm_pointnet"
 
     def build_head(self) -> None:
-        self.action_head = MLP(self.encoder.feature_dim, self.config.action_mlp, self.action_dim,
+        self.action_head = MLP(self.encoder.feature_dim, self.config.action_mlp, self.out_dim,
                                last_init_scale=self.config.last_layer_init_scale)  # fmt: skip
 
     def head_forward(self, features: Tensor) -> Tensor:

@@ -15,7 +15,7 @@ class FrameMinerFCPolicy(PointCloudPolicy):
 
     def build_head(self) -> None:
         n_in = len(self.config.frames) * self.encoder.feature_dim
-        self.action_head = MLP(n_in, self.config.action_mlp, self.action_dim,
+        self.action_head = MLP(n_in, self.config.action_mlp, self.out_dim,
                                last_init_scale=self.config.last_layer_init_scale)  # fmt: skip
 
     def head_forward(self, features: Tensor) -> Tensor:

@@ -1,6 +1,7 @@
 """FrameMiner-MixAction: per-frame experts mixed per action dimension by learned weights.
 
-The weights of the last call are kept in ``last_weights`` ``(B, n_frames, action_dim)`` (and summarised
+With action chunks, every output (step x action dimension) has its own weights. The weights of the
+last call's first action are kept in ``last_weights`` ``(B, n_frames, action_dim)`` (and summarised
 in the training log) so that they can be recorded along episodes and plotted
 (``python -m benchmarks.plot_fm_weights``).
 """
@@ -38,13 +39,13 @@ class FrameMinerMAPolicy(PointCloudPolicy):
             MLP(
                 self.encoder.feature_dim,
                 cfg.action_mlp,
-                self.action_dim,
+                self.out_dim,
                 last_init_scale=cfg.last_layer_init_scale,
             )
             for _ in range(n_frames)
         )
         # Near-zero last layer: the mixture starts uniform over frames.
-        self.weight_net = MLP(n_frames * self.encoder.feature_dim, cfg.weight_mlp, n_frames * self.action_dim,
+        self.weight_net = MLP(n_frames * self.encoder.feature_dim, cfg.weight_mlp, n_frames * self.out_dim,
                               last_init_scale=cfg.last_layer_init_scale)  # fmt: skip
         self.last_weights: Tensor | None = None
 
@@ -56,13 +57,14 @@ class FrameMinerMAPolicy(PointCloudPolicy):
     def proposals_and_logits(self, features: Tensor) -> tuple[Tensor, Tensor]:
         b, n_frames, _ = features.shape
         proposals = torch.stack([expert(features[:, f]) for f, expert in enumerate(self.experts)], dim=1)
-        logits = self.weight_net(features.reshape(b, -1)).view(b, n_frames, self.action_dim)
+        logits = self.weight_net(features.reshape(b, -1)).view(b, n_frames, self.out_dim)
         return proposals, logits
 
     def head_forward(self, features: Tensor) -> Tensor:
         proposals, logits = self.proposals_and_logits(features)
         action, weights = mix_actions(proposals, logits, self.mixing())
-        self.last_weights = weights.detach()
+        # The weights of the chunk's first action: the one executed now.
+        self.last_weights = weights.detach()[:, :, : self.action_dim]
         return action
 
     def train_info(self) -> dict[str, float]:

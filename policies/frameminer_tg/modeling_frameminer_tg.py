@@ -30,7 +30,7 @@ class FrameMinerTGPolicy(PointCloudPolicy):
             MLP(
                 cfg.d_model,
                 cfg.action_mlp,
-                len(cfg.action_groups[g]),
+                self.chunk_size * len(cfg.action_groups[g]),
                 last_init_scale=cfg.last_layer_init_scale,
             )
             for g in self.group_names
@@ -43,7 +43,8 @@ class FrameMinerTGPolicy(PointCloudPolicy):
         frame_tokens = torch.stack([proj(features[:, f]) for f, proj in enumerate(self.frame_proj)], dim=1)
         tokens = torch.cat([frame_tokens, self.group_tokens.expand(b, -1, -1)], dim=1)
         out = self.transformer(tokens)[:, n_frames:]
-        action = features.new_zeros(b, self.action_dim)
+        action = features.new_zeros(b, self.chunk_size, self.action_dim)
         for g, (name, head) in enumerate(zip(self.group_names, self.group_heads, strict=True)):
-            action[:, getattr(self, f"_idx_{name}")] = head(out[:, g])
-        return action
+            idx = getattr(self, f"_idx_{name}")
+            action[:, :, idx] = head(out[:, g]).view(b, self.chunk_size, len(idx))
+        return action.flatten(1)

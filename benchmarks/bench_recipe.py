@@ -1,0 +1,153 @@
+"""The BC recipe for PickObject: each lever as its own row, then the chosen recipe on every frame.
+
+    .venv/bin/python -m benchmarks.bench_recipe --rows paper_6k paper cosine cosine_ema ... --seeds 1000
+
+A row is a named training recipe (``ROWS``: budget, dataset and ``--policy.*`` flags); each (row,
+variant, seed) is one ``fm-il train`` + ``fm-il eval`` run on 50 held-out episodes (lerobot-eval's
+success and the stage breakdown). Rows build on each other in the order listed (keep what helps);
+``paper`` rows are the paper's recipe (single-step MSE, constant lr) at growing budgets.
+``--eval-seeds`` re-evaluates finished checkpoints with other episode seeds, which separates the
+evaluation's sampling spread from the training seed's.
+
+Results accumulate in benchmarks/results/bc_recipe_PickObject-v0.json (written after every run; a run
+already there is skipped unless ``--force``), so the benchmark can be stopped and continued.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from benchmarks.bench_bc import VARIANTS, evaluate, train
+from benchmarks.common import RESULTS, cpu_model, write_result
+
+COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
+EMA = ("--policy.ema_decay=0.999",)
+CHUNK = ("--policy.chunk_size=8", "--policy.temporal_ensemble_coeff=0.01")
+AUG = ("--policy.aug_jitter_std=0.003", "--policy.aug_point_dropout=0.1",
+       "--policy.aug_frame_rotation_deg=2", "--policy.aug_frame_translation=0.01")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Row:
+    description: str
+    steps: int
+    batch_size: int = 32
+    flags: tuple[str, ...] = ()
+    dataset: str = "outputs/datasets/pick_object_100"
+    demos: int = 100
+    builds_on: str | None = None
+
+
+LEVER_STEPS = 15_000
+ROWS: dict[str, Row] = {
+    "paper_6k": Row("paper recipe (single-step MSE, constant lr), 6k steps: the starting point", 6000),
+    "paper": Row("paper recipe, lever budget", LEVER_STEPS),
+    "cosine": Row("+ warm-up (500 steps) and cosine decay", LEVER_STEPS, flags=COSINE, builds_on="paper"),
+    "cosine_ema": Row("+ EMA of the weights (0.999)", LEVER_STEPS, flags=COSINE + EMA, builds_on="cosine"),
+    "cosine_ema_chunk": Row(
+        "+ action chunks of 8 with temporal ensembling (0.01)",
+        LEVER_STEPS,
+        flags=COSINE + EMA + CHUNK,
+        builds_on="cosine_ema",
+    ),  # fmt: skip
+    "cosine_ema_aug": Row(
+        "+ point-cloud augmentation (jitter 3 mm, 10 % point dropout, frame noise 2 deg / 1 cm)",
+        LEVER_STEPS,
+        flags=COSINE + EMA + AUG,
+        builds_on="cosine_ema",
+    ),  # fmt: skip
+    "cosine_ema_batch64": Row(
+        "batch 64, the same number of samples",
+        LEVER_STEPS // 2,
+        batch_size=64,
+        flags=COSINE + EMA,
+        builds_on="cosine_ema",
+    ),  # fmt: skip
+    "cosine_ema_demos200": Row(
+        "200 demos instead of 100",
+        LEVER_STEPS,
+        flags=COSINE + EMA,
+        dataset="outputs/datasets/pick_object_200",
+        demos=200,
+        builds_on="cosine_ema",
+    ),  # fmt: skip
+}
+NAME = "bc_recipe_PickObject-v0"
+
+
+def row_args(row: Row, args: argparse.Namespace) -> argparse.Namespace:
+    return argparse.Namespace(task=args.task, dataset=row.dataset, steps=row.steps, batch_size=row.batch_size,
+                              eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
+                              output_dir=args.output_dir)  # fmt: skip
+
+
+def run_dir(args: argparse.Namespace, row: str, variant: str, seed: int) -> Path:
+    return Path(args.output_dir) / row / f"{variant}_seed{seed}"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    p.add_argument("--variants", nargs="+", default=["fm_ma"], choices=["base", "ee", "fm_ma"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[1000])
+    p.add_argument("--eval-seeds", nargs="*", type=int, default=[],
+                   help="extra episode-seed starts to re-evaluate each finished checkpoint with")  # fmt: skip
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-batch-size", type=int, default=5)
+    p.add_argument("--output-dir", default="outputs/bench_recipe")
+    p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
+    args = p.parse_args()
+    path = RESULTS / f"{NAME}.json"
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+
+    def save() -> None:
+        write_result(NAME, {
+            "task": args.task, "eval_split": "test (held-out objects)", "training": "fm-il train (LeRobot loop)",
+            "rows": {k: {"description": r.description, "steps": r.steps, "batch_size": r.batch_size,
+                         "flags": list(r.flags), "demos": r.demos, "builds_on": r.builds_on}
+                     for k, r in ROWS.items()},
+            "runs": runs,
+        })  # fmt: skip
+
+    for row_name in args.rows:
+        row = ROWS[row_name]
+        rargs = row_args(row, args)
+        for seed in args.seeds:
+            for variant in args.variants:
+                key = (row_name, variant, seed)
+                done = next((r for r in runs if (r["row"], r["variant"], r["seed"]) == key), None)
+                run = run_dir(args, row_name, variant, seed)
+                if done is None or args.force:
+                    info = train(variant, rargs, seed, extra=row.flags, run=run)
+                    info |= evaluate(
+                        run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed
+                    )
+                    done = {"row": row_name, "variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
+                            "frames": VARIANTS[variant][1], "steps": row.steps, "batch_size": row.batch_size,
+                            "demos": row.demos, "cpu": cpu_model(), **info, "reevaluations": []}  # fmt: skip
+                    runs = [r for r in runs if (r["row"], r["variant"], r["seed"]) != key] + [done]
+                    save()
+                    print(
+                        json.dumps({k: done[k] for k in ("row", "variant", "seed", "success_rate")}),
+                        flush=True,
+                    )
+                for eval_seed in args.eval_seeds:
+                    if (
+                        any(e["eval_seed"] == eval_seed for e in done["reevaluations"])
+                        or eval_seed == done["eval_seed"]
+                    ):
+                        continue
+                    res = evaluate(run / "train/checkpoints/last/pretrained_model", run / f"eval_{eval_seed}",
+                                   rargs, seed, eval_seed=eval_seed)  # fmt: skip
+                    done["reevaluations"].append(res)
+                    save()
+                    print(json.dumps({"row": row_name, "variant": variant, "seed": seed, "eval_seed": eval_seed,
+                                      "success_rate": res["success_rate"]}), flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

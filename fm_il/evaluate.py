@@ -1,0 +1,85 @@
+"""``fm-il eval``: LeRobot's evaluation (``lerobot-eval``, unchanged) plus where each episode stopped.
+
+Every argument is ``lerobot-eval``'s, and ``eval_info.json``, the videos and the success rate are
+exactly what ``lerobot-eval`` writes. The one addition: after each batched rollout the sub-envs are
+asked for their ``episode_stages()`` (the first step at which each of the task's stages, e.g. reach /
+grasp / lift / at_goal / hold, was reached; the sub-envs are frozen at their episode's end, see
+``FrameMiningEnvConfig.create_envs``), and ``eval_info.json`` gets an ``fm_il_stages`` block: per
+episode (seed, success, stages) and a breakdown of the episodes by the first stage they missed
+(``succeeded`` for those that missed none). That tells a grasp failure from a drop or a wobbly hold,
+which a success rate cannot.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from typing import Any
+
+SUCCEEDED = "succeeded"
+
+
+def first_missed_stage(stages: dict[str, int | None]) -> str:
+    """The first stage (in the task's order) that was never reached, or ``SUCCEEDED``."""
+    return next((name for name, step in stages.items() if step is None), SUCCEEDED)
+
+
+def stage_breakdown(episodes: list[dict[str, Any]], stage_names: list[str]) -> dict[str, Any]:
+    """Counts and fractions of episodes by the first stage they missed, in stage order."""
+    counts = Counter(first_missed_stage(e["stages"]) for e in episodes)
+    order = [*stage_names, SUCCEEDED]
+    n = max(len(episodes), 1)
+    return {
+        "n_episodes": len(episodes),
+        "first_missed_stage": {s: counts.get(s, 0) for s in order},
+        "fraction": {s: counts.get(s, 0) / n for s in order},
+        # Episodes that reached each stage at all.
+        "reached": {s: sum(e["stages"][s] is not None for e in episodes) for s in stage_names},
+    }
+
+
+def with_stage_records(eval_policy_all, rollout_module):
+    """Wrap LeRobot's ``eval_policy_all`` so that every ``rollout`` inside it also records the sub-envs'
+    ``episode_stages()``, and the returned info carries the ``fm_il_stages`` block."""
+
+    def wrapped(envs, policy, *args, n_episodes: int, **kwargs):
+        records: list[tuple[int | None, dict]] = []
+        original_rollout = rollout_module.rollout
+
+        def rollout(env, *r_args, seeds=None, **r_kwargs):
+            data = original_rollout(env, *r_args, seeds=seeds, **r_kwargs)
+            stages = env.call("episode_stages")
+            records.extend(zip(seeds or [None] * env.num_envs, stages, strict=True))
+            return data
+
+        rollout_module.rollout = rollout
+        try:
+            info = eval_policy_all(envs, policy, *args, n_episodes=n_episodes, **kwargs)
+        finally:
+            rollout_module.rollout = original_rollout
+        successes = [bool(x) for task in info.get("per_task", []) for x in task["metrics"]["successes"]]
+        # eval_policy keeps the first n_episodes of each task's rollouts, in order (fm-il: one task).
+        episodes = [
+            {"seed": seed, "success": success, "stages": dict(stages)}
+            for (seed, stages), success in zip(records[: len(successes)], successes, strict=True)
+        ]
+        names = list(records[0][1]) if records else []
+        info["fm_il_stages"] = {"stages": names, "per_episode": episodes,
+                                "breakdown": stage_breakdown(episodes, names)}  # fmt: skip
+        return info
+
+    return wrapped
+
+
+def main(argv: list[str]) -> int:
+    from lerobot.scripts import lerobot_eval
+
+    # The seam: eval_main calls these module-level names. Nothing else of lerobot-eval changes.
+    lerobot_eval.eval_policy_all = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
+    old_argv = sys.argv
+    sys.argv = ["lerobot-eval", *argv]
+    try:
+        lerobot_eval.main()
+    finally:
+        sys.argv = old_argv
+    return 0
