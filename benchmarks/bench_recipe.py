@@ -9,6 +9,7 @@ success and the stage breakdown). Rows build on each other in the order listed (
 ``--eval-seeds`` re-evaluates finished checkpoints with other episode seeds, which separates the
 evaluation's sampling spread from the training seed's.
 
+Each row's demos are generated on first use (seed 0; ``outputs/datasets/pick_object_<demos>[_noise<std>]``).
 Results accumulate in benchmarks/results/bc_recipe_PickObject-v0.json (written after every run; a run
 already there is skipped unless ``--force``), so the benchmark can be stopped and continued.
 """
@@ -22,6 +23,7 @@ from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train
 from benchmarks.common import RESULTS, cpu_model, write_result
+from fm_il_data_gen.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
 EMA = ("--policy.ema_decay=0.999",)
@@ -36,9 +38,15 @@ class Row:
     steps: int
     batch_size: int = 32
     flags: tuple[str, ...] = ()
-    dataset: str = "outputs/datasets/pick_object_100"
     demos: int = 100
+    action_noise: float = 0.0  # DART noise of the expert's executed actions while generating the demos
     builds_on: str | None = None
+
+    @property
+    def dataset(self) -> str:
+        """The demos (generated with seed 0 if missing: the 200-demo set starts with the 100-demo one)."""
+        noise = f"_noise{self.action_noise:g}" if self.action_noise else ""
+        return f"outputs/datasets/pick_object_{self.demos}{noise}"
 
 
 LEVER_STEPS = 15_000
@@ -52,28 +60,30 @@ ROWS: dict[str, Row] = {
         LEVER_STEPS,
         flags=COSINE + EMA + CHUNK,
         builds_on="cosine_ema",
-    ),  # fmt: skip
+    ),
     "cosine_ema_aug": Row(
         "+ point-cloud augmentation (jitter 3 mm, 10 % point dropout, frame noise 2 deg / 1 cm)",
         LEVER_STEPS,
         flags=COSINE + EMA + AUG,
         builds_on="cosine_ema",
-    ),  # fmt: skip
+    ),
     "cosine_ema_batch64": Row(
         "batch 64, the same number of samples",
         LEVER_STEPS // 2,
         batch_size=64,
         flags=COSINE + EMA,
         builds_on="cosine_ema",
-    ),  # fmt: skip
+    ),
     "cosine_ema_demos200": Row(
-        "200 demos instead of 100",
+        "200 demos instead of 100", LEVER_STEPS, flags=COSINE + EMA, demos=200, builds_on="cosine_ema"
+    ),
+    "cosine_ema_dart": Row(
+        "demos recorded with DART noise (std 0.05 on the executed action; the label is the expert's)",
         LEVER_STEPS,
         flags=COSINE + EMA,
-        dataset="outputs/datasets/pick_object_200",
-        demos=200,
+        action_noise=0.05,
         builds_on="cosine_ema",
-    ),  # fmt: skip
+    ),
 }
 NAME = "bc_recipe_PickObject-v0"
 
@@ -102,7 +112,8 @@ def main() -> None:
     p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
     args = p.parse_args()
     path = RESULTS / f"{NAME}.json"
-    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    previous = json.loads(path.read_text()) if path.exists() else {}
+    runs, datasets = previous.get("runs", []), previous.get("datasets", {})
 
     def save() -> None:
         write_result(NAME, {
@@ -110,12 +121,17 @@ def main() -> None:
             "rows": {k: {"description": r.description, "steps": r.steps, "batch_size": r.batch_size,
                          "flags": list(r.flags), "demos": r.demos, "builds_on": r.builds_on}
                      for k, r in ROWS.items()},
-            "runs": runs,
+            "datasets": datasets, "runs": runs,
         })  # fmt: skip
 
     for row_name in args.rows:
         row = ROWS[row_name]
         rargs = row_args(row, args)
+        # Generate (or finish) the row's demos; a complete dataset made with the same settings is kept.
+        gen = generate_dataset(args.task, row.dataset, n_episodes=row.demos, seed=0, action_noise=row.action_noise,
+                               resume=Path(row.dataset).exists(), progress=False)  # fmt: skip
+        datasets[row.dataset] = {"episodes": gen.episodes, "attempts": gen.attempts,
+                                 "expert_success": gen.success_rate, "action_noise": row.action_noise}  # fmt: skip
         for seed in args.seeds:
             for variant in args.variants:
                 key = (row_name, variant, seed)

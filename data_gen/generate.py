@@ -81,16 +81,27 @@ class _Interrupt:
             signal.signal(s, h)
 
 
-def _record_episode(env, expert, seed: int, task_text: str) -> list[dict] | None:
-    """Roll out the expert once; return the frames if it succeeded, else None."""
+def _record_episode(env, expert, seed: int, task_text: str, action_noise: float = 0.0) -> list[dict] | None:
+    """Roll out the expert once; return the frames if it succeeded, else None.
+
+    ``action_noise`` > 0 (DART-style noise injection): the env executes the expert's action plus
+    Gaussian noise of that standard deviation (clipped to [-1, 1]), while the dataset records the expert's
+    own action as the label. The demos then visit states slightly off the expert's path, labelled with how
+    the expert corrects from there, which a policy needs once its own errors push it off that path.
+    """
     obs, _ = env.reset(seed=seed)
     expert.reset()
+    noise_rng = np.random.default_rng([seed, 1])  # per episode, so a resumed run records the same
     frames = []
     while True:
         action = expert.act()
         frame = {POINT_CLOUD_KEY: obs["point_cloud"], STATE_KEY: obs["agent_pos"], GOAL_KEY: obs["goal_pos"]}
         frame.update({pose_key(k.removeprefix("pose.")): v for k, v in obs.items() if k.startswith("pose.")})
-        obs, reward, terminated, truncated, info = env.step(action)
+        executed = action
+        if action_noise > 0:
+            noise = noise_rng.normal(0.0, action_noise, size=action.shape)
+            executed = np.clip(action + noise, -1.0, 1.0).astype(action.dtype)
+        obs, reward, terminated, truncated, info = env.step(executed)
         frame.update(
             {
                 "action": action.astype(np.float32),
@@ -117,6 +128,7 @@ def generate_dataset(
     chunk_size: int = 10,
     max_attempts: int | None = None,
     progress: bool = True,
+    action_noise: float = 0.0,
 ) -> GenerationResult:
     check_task(task)
     root = Path(root)
@@ -133,10 +145,13 @@ def generate_dataset(
             f"{root} exists but has no {PROGRESS_FILE}: it was not made by `fm-il generate`"
         )
 
-    state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "attempts": 0, "episodes": 0}
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "action_noise": action_noise,
+             "attempts": 0, "episodes": 0}  # fmt: skip
     if resume and progress_path.exists():
-        saved = json.loads(progress_path.read_text())
-        for k in ("task", "seed", "split", "n_points"):
+        saved = {"action_noise": 0.0, **json.loads(progress_path.read_text())}
+        for k in ("task", "seed", "split", "n_points", "action_noise"):
             if saved[k] != state[k]:
                 raise ValueError(
                     f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
@@ -167,7 +182,7 @@ def generate_dataset(
                 ):
                     if stop.requested:
                         break
-                    frames = _record_episode(env, expert, seed + state["attempts"], task_text)
+                    frames = _record_episode(env, expert, seed + state["attempts"], task_text, action_noise)
                     if stop.requested:  # interrupted mid-episode: drop it, it is re-recorded on resume
                         break
                     state["attempts"] += 1

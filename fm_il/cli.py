@@ -74,6 +74,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     res = generate_dataset(
         args.task, args.root, n_episodes=args.episodes, seed=args.seed, repo_id=args.repo_id, split=args.split,
         n_points=args.n_points, resume=args.resume, overwrite=args.overwrite, chunk_size=args.chunk_size,
+        action_noise=args.action_noise,
     )  # fmt: skip
     state = "interrupted" if res.interrupted else "done"
     print(f"{state}: {res.episodes} episodes ({res.attempts} attempts, expert success "
@@ -130,7 +131,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     dataset = out / "dataset"
     rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
                                          repo_id=f"fm_il/{args.task}", split="train", n_points=1200,
-                                         resume=False, overwrite=False, chunk_size=10))  # fmt: skip
+                                         resume=False, overwrite=False, chunk_size=10, action_noise=0.0))  # fmt: skip
     if rc:
         return rc
     train_dir = out / "train"
@@ -171,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--split", default="train", choices=["train", "test"])
     g.add_argument("--n-points", type=int, default=1200)
     g.add_argument("--chunk-size", type=int, default=10, help="episodes between on-disk commits")
+    g.add_argument("--action-noise", type=float, default=0.0,
+                   help="std of Gaussian noise added to the executed expert action (DART); the label stays "
+                        "the expert's action")  # fmt: skip
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")
     g.add_argument("--overwrite", action="store_true", help="delete an existing dataset first")
     g.set_defaults(fn=cmd_generate)
@@ -194,25 +198,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    t = sub.add_parser(
-        "train",
-        help="lerobot-train (same arguments, same checkpoints) reading the dataset from memory",
-        description="Runs LeRobot's training loop with the dataset loaded into memory once (>10k "
-        "samples/s). Every argument is lerobot-train's, e.g. fm-il train --policy.type=frameminer_ma "
-        "--dataset.repo_id=fm_il/PickObject-v0 --dataset.root=DATASET --policy.device=cpu --steps=2000",
-    )
-    t.add_argument("lerobot_args", nargs=argparse.REMAINDER, help="lerobot-train arguments")
-    t.set_defaults(fn=cmd_train)
-
-    e = sub.add_parser(
-        "eval",
-        help="lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
-        description="Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: "
-        "per episode the first step of each task stage (reach, grasp, lift, at_goal, success) and a "
-        "breakdown of the episodes by the first stage they missed. Every argument is lerobot-eval's.",
-    )
-    e.add_argument("lerobot_args", nargs=argparse.REMAINDER, help="lerobot-eval arguments")
-    e.set_defaults(fn=cmd_eval)
+    passthrough = {
+        "train": (cmd_train, "lerobot-train (same arguments, same checkpoints) reading the dataset from memory",
+                  "Runs LeRobot's training loop with the dataset loaded into memory once (>10k samples/s). "
+                  "Every argument is lerobot-train's, e.g. fm-il train --policy.type=frameminer_ma "
+                  "--dataset.repo_id=fm_il/PickObject-v0 --dataset.root=DATASET --policy.device=cpu --steps=2000"),
+        "eval": (cmd_eval, "lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
+                 "Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: per "
+                 "episode the first step of each task stage (reach, grasp, lift, at_goal, hold) and the "
+                 "episodes counted by the first stage they missed. Every argument is lerobot-eval's."),
+    }  # fmt: skip
+    for name, (fn, help_text, description) in passthrough.items():
+        s = sub.add_parser(name, help=help_text, description=description)
+        s.add_argument("lerobot_args", nargs=argparse.REMAINDER, help=f"lerobot-{name} arguments")
+        s.set_defaults(fn=fn)
     return p
 
 

@@ -12,9 +12,10 @@ which a success rate cannot.
 
 from __future__ import annotations
 
-import sys
 from collections import Counter
 from typing import Any
+
+from fm_il.lerobot_cli import run_lerobot_main
 
 SUCCEEDED = "succeeded"
 
@@ -76,10 +77,4 @@ def main(argv: list[str]) -> int:
 
     # The seam: eval_main calls these module-level names. Nothing else of lerobot-eval changes.
     lerobot_eval.eval_policy_all = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
-    old_argv = sys.argv
-    sys.argv = ["lerobot-eval", *argv]
-    try:
-        lerobot_eval.main()
-    finally:
-        sys.argv = old_argv
-    return 0
+    return run_lerobot_main("lerobot-eval", lerobot_eval.main, argv)

@@ -10,7 +10,7 @@ faster than shipping batches between processes.
 
 from __future__ import annotations
 
-import sys
+from fm_il.lerobot_cli import run_lerobot_main
 
 
 def main(argv: list[str]) -> int:
@@ -24,10 +24,4 @@ def main(argv: list[str]) -> int:
     dataset_factory.LeRobotDataset = InMemoryLeRobotDataset
     if not any(a.startswith("--num_workers") for a in argv):
         argv = [*argv, "--num_workers=0"]
-    old_argv = sys.argv
-    sys.argv = ["lerobot-train", *argv]
-    try:
-        lerobot_train.main()
-    finally:
-        sys.argv = old_argv
-    return 0
+    return run_lerobot_main("lerobot-train", lerobot_train.main, argv)

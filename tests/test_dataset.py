@@ -94,3 +94,56 @@ def test_a_run_without_any_success_leaves_nothing_behind(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="only 0 successful episodes in 3 attempts"):
         gen.generate_dataset("PickObject-v0", root, n_episodes=1, max_attempts=3, progress=False)
     assert not root.exists()  # so the same command can simply be rerun
+
+
+class _RecordingEnv:
+    """A stand-in env that records the actions it executes and ends after five steps with success."""
+
+    def __init__(self):
+        self.executed = []
+
+    def reset(self, seed=None):
+        self.executed = []
+        return self._obs(), {}
+
+    def _obs(self):
+        return {"point_cloud": np.zeros((4, 9), np.float32), "agent_pos": np.zeros(3, np.float32),
+                "goal_pos": np.zeros(3, np.float32), "pose.world": np.zeros(7, np.float32)}  # fmt: skip
+
+    def step(self, action):
+        self.executed.append(action)
+        done = len(self.executed) == 5
+        return self._obs(), 0.0, done, False, {"is_success": done}
+
+
+class _ConstantExpert:
+    def reset(self):
+        pass
+
+    def act(self):
+        return np.array([0.5, -0.2, 0.0, 1.0], np.float32)
+
+
+def test_action_noise_perturbs_what_runs_and_records_the_experts_action():
+    from fm_il_data_gen.generate import _record_episode
+
+    env, expert = _RecordingEnv(), _ConstantExpert()
+    frames = _record_episode(env, expert, seed=3, task_text="t", action_noise=0.2)
+    executed = np.stack(env.executed)
+    for f in frames:  # the label is the expert's action ...
+        np.testing.assert_array_equal(f["action"], expert.act())
+    assert np.abs(executed - expert.act()).max() > 0.05  # ... what ran was perturbed, within the bounds
+    assert executed.min() >= -1.0 and executed.max() <= 1.0 and np.all(executed[:, 3] <= 1.0)
+    again = _RecordingEnv()
+    _record_episode(again, expert, seed=3, task_text="t", action_noise=0.2)
+    np.testing.assert_array_equal(np.stack(again.executed), executed)  # seeded per episode
+    clean = _RecordingEnv()
+    _record_episode(clean, expert, seed=3, task_text="t")
+    np.testing.assert_array_equal(np.stack(clean.executed), np.tile(expert.act(), (5, 1)))
+
+
+def test_resume_refuses_another_action_noise(tmp_path):
+    root = tmp_path / "noisy"
+    generate_dataset("PickObject-v0", root, n_episodes=1, seed=0, progress=False, action_noise=0.05)
+    with pytest.raises(ValueError, match="action_noise"):
+        generate_dataset("PickObject-v0", root, n_episodes=2, seed=0, progress=False, resume=True)

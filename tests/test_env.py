@@ -141,3 +141,31 @@ def test_gl_and_ray_backends_see_the_same_cloud():
     assert (cap.geom_ids == ray.geom_ids).mean() > 0.98
     same = cap.geom_ids == ray.geom_ids
     np.testing.assert_allclose(cap.points[same], ray.points[same], atol=2e-3)
+
+
+def test_lerobot_vector_env_keeps_a_finished_episode_frozen():
+    """fm-il's LeRobot env config freezes a sub-env at its episode's end (no same-step auto-reset into a
+    discarded episode), so the stage record read after the rollout is that episode's."""
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, FreezeAfterEpisodeEnd
+
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+
+    vec = FrameMiningEnvConfig(split="train").create_envs(n_envs=2)["frame_mining"][0]
+    try:
+        assert all(isinstance(e, FreezeAfterEpisodeEnd) for e in vec.envs)
+        vec.reset(seed=[0, 1], options={NEW_ROLLOUT_OPTION: True})
+        expert = PickObjectExpert(vec.envs[0].unwrapped)
+        done_at = None
+        for t in range(200):
+            action = np.stack([expert.act(), np.zeros(4, np.float32)])
+            _, _, terminated, _, _ = vec.step(action)
+            if terminated[0]:
+                done_at = t
+                break
+        assert done_at is not None
+        for _ in range(5):  # a terminated sub-env is auto-reset by the vector env: frozen, it is not
+            vec.step(np.zeros((2, 4), np.float32))
+        stages = vec.call("episode_stages")[0]
+        assert stages["hold"] == done_at + 1 and vec.envs[0].unwrapped.elapsed_steps == done_at + 1
+    finally:
+        vec.close()
