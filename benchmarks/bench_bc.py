@@ -75,9 +75,10 @@ def train(
 
 def evaluate(
     model: Path, out: Path, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (),
-    eval_seed: int | None = None,
+    eval_seed: int | None = None, split: str = "test",
 ) -> dict:  # fmt: skip
-    """``fm-il eval`` on the held-out objects; episode seeds start at ``eval_seed`` (default seed + 1000)."""
+    """``fm-il eval`` on the held-out objects (``split="train"``: the training objects); episode seeds
+    start at ``eval_seed`` (default seed + 1000)."""
     t0 = time.perf_counter()
     if out.exists():
         shutil.rmtree(out)
@@ -86,14 +87,14 @@ def evaluate(
     with open(out.parent / f"{out.name}.log", "w") as log_file:
         subprocess.run(
             eval_command(model, args.task, args.eval_episodes, args.eval_batch_size, output_dir=out,
-                         extra=("--env.split=test", f"--seed={eval_seed}", *extra)),
+                         extra=(f"--env.split={split}", f"--seed={eval_seed}", *extra)),
             check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
         )  # fmt: skip
     overall = eval_summary(out)
     stages = json.loads((out / "eval_info.json").read_text())["fm_il_stages"]
     return {"success_rate": overall["pc_success"] / 100.0, "n_episodes": overall["n_episodes"],
             "avg_max_reward": overall.get("avg_max_reward"), "eval_seconds": time.perf_counter() - t0,
-            "eval_seed": eval_seed,
+            "eval_seed": eval_seed, "eval_split": split,
             "stage_breakdown": stages["breakdown"],
             "episodes": [{"seed": e["seed"], "success": e["success"]} for e in stages["per_episode"]]}  # fmt: skip
 

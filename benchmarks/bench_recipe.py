@@ -7,7 +7,8 @@ variant, seed) is one ``fm-il train`` + ``fm-il eval`` run on 50 held-out episod
 success and the stage breakdown). Rows build on each other in the order listed (keep what helps);
 ``paper`` rows are the paper's recipe (single-step MSE, constant lr) at growing budgets.
 ``--eval-seeds`` re-evaluates finished checkpoints with other episode seeds, which separates the
-evaluation's sampling spread from the training seed's.
+evaluation's sampling spread from the training seed's; ``--train-objects`` evaluates them on the
+training objects too (a policy that fits its demos but fails on new objects overfits).
 
 Each row's demos are generated on first use (seed 0; ``outputs/datasets/pick_object_<demos>[_noise<std>]``).
 Results accumulate in benchmarks/results/bc_recipe_PickObject-v0.json (written after every run; a run
@@ -67,22 +68,33 @@ ROWS: dict[str, Row] = {
         flags=COSINE + EMA + AUG,
         builds_on="cosine_ema",
     ),
-    "cosine_ema_batch64": Row(
-        "batch 64, the same number of samples",
+    # Pending levers build on the best row so far (chunking): keep what helps.
+    "chunk_aug": Row(
+        "chunks + point-cloud augmentation",
+        LEVER_STEPS,
+        flags=COSINE + EMA + CHUNK + AUG,
+        builds_on="cosine_ema_chunk",
+    ),
+    "chunk_dart": Row(
+        "chunks, demos recorded with DART noise (std 0.05 on the executed action; the label is the expert's)",
+        LEVER_STEPS,
+        flags=COSINE + EMA + CHUNK,
+        action_noise=0.05,
+        builds_on="cosine_ema_chunk",
+    ),
+    "chunk_batch64": Row(
+        "chunks, batch 64 (the same number of samples)",
         LEVER_STEPS // 2,
         batch_size=64,
-        flags=COSINE + EMA,
-        builds_on="cosine_ema",
+        flags=COSINE + EMA + CHUNK,
+        builds_on="cosine_ema_chunk",
     ),
-    "cosine_ema_demos200": Row(
-        "200 demos instead of 100", LEVER_STEPS, flags=COSINE + EMA, demos=200, builds_on="cosine_ema"
-    ),
-    "cosine_ema_dart": Row(
-        "demos recorded with DART noise (std 0.05 on the executed action; the label is the expert's)",
+    "chunk_demos200": Row(
+        "chunks, 200 demos instead of 100",
         LEVER_STEPS,
-        flags=COSINE + EMA,
-        action_noise=0.05,
-        builds_on="cosine_ema",
+        flags=COSINE + EMA + CHUNK,
+        demos=200,
+        builds_on="cosine_ema_chunk",
     ),
 }
 NAME = "bc_recipe_PickObject-v0"
@@ -106,6 +118,8 @@ def main() -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[1000])
     p.add_argument("--eval-seeds", nargs="*", type=int, default=[],
                    help="extra episode-seed starts to re-evaluate each finished checkpoint with")  # fmt: skip
+    p.add_argument("--train-objects", action="store_true",
+                   help="also evaluate each finished checkpoint on the training objects (over- or under-fitting?)")  # fmt: skip
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", default="outputs/bench_recipe")
@@ -151,14 +165,21 @@ def main() -> None:
                         json.dumps({k: done[k] for k in ("row", "variant", "seed", "success_rate")}),
                         flush=True,
                     )
+                if args.train_objects and "train_objects" not in done:
+                    done["train_objects"] = evaluate(run / "train/checkpoints/last/pretrained_model",
+                                                     run / "eval_train_objects", rargs, seed, split="train")  # fmt: skip
+                    save()
+                    print(json.dumps({"row": row_name, "variant": variant, "seed": seed, "train_objects":
+                                      done["train_objects"]["success_rate"]}), flush=True)  # fmt: skip
                 for eval_seed in args.eval_seeds:
-                    if (
-                        any(e["eval_seed"] == eval_seed for e in done["reevaluations"])
-                        or eval_seed == done["eval_seed"]
-                    ):
+                    if any(e["eval_seed"] == eval_seed for e in done["reevaluations"]):
                         continue
                     res = evaluate(run / "train/checkpoints/last/pretrained_model", run / f"eval_{eval_seed}",
                                    rargs, seed, eval_seed=eval_seed)  # fmt: skip
+                    if (
+                        eval_seed == done["eval_seed"]
+                    ):  # the same episodes again: is evaluation deterministic?
+                        res["same_outcomes_as_first_eval"] = res["episodes"] == done["episodes"]
                     done["reevaluations"].append(res)
                     save()
                     print(json.dumps({"row": row_name, "variant": variant, "seed": seed, "eval_seed": eval_seed,

@@ -8,8 +8,6 @@ import platform
 import time
 from pathlib import Path
 
-import torch
-
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -37,8 +35,13 @@ def cpu_features() -> dict[str, bool]:
 
 
 def machine() -> dict:
-    return {"cpu_model": cpu_model(), **cpu_features(), "cpu_count": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(), "platform": platform.platform()}  # fmt: skip
+    # (Thread counts belong to each benchmark's own fields: a process may change them while it runs.)
+    return {
+        "cpu_model": cpu_model(),
+        **cpu_features(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+    }
 
 
 def write_result(name: str, payload: dict) -> Path:

@@ -207,13 +207,14 @@ def _recipe_tables() -> list[str]:
         runs = sorted(runs, key=lambda r: r["seed"])
         meta = rows_meta[row]
         rates = [100 * r["success_rate"] for r in runs]
+        on_train = [f"{100 * r['train_objects']['success_rate']:.0f}" for r in runs if "train_objects" in r]
         rows.append([f"`{row}`", meta["description"], BC_LABELS.get(variant, variant),
                      f"{meta['steps']} x {meta['batch_size']}, {meta['demos']} demos", _mean_std(rates),
-                     ", ".join(f"{x:.0f}" for x in rates), _stage_cell(runs),
-                     ", ".join(f"{r['final_train_loss']:.4f}" for r in runs),
+                     ", ".join(f"{x:.0f}" for x in rates), ", ".join(on_train) or "-", _stage_cell(runs),
+                     ", ".join(f"{r['final_train_loss']:.3f}" for r in runs),
                      ", ".join(f"{r['train_seconds'] / 60:.0f}" for r in runs)])  # fmt: skip
     header = ["row", "recipe", "policy", "steps x batch", "success (mean ± std over seeds)", "per seed %",
-              "failed episodes by first missed stage: reach / grasp / lift / at goal / hold",
+              "training objects: success %", "failed episodes by first missed stage: reach / grasp / lift / at goal / hold",
               "final training loss", "training minutes per run"]  # fmt: skip
     cpus = sorted({r.get("cpu", "?") for r in rec["runs"]})
     lines = [f"BC recipe on PickObject-v0 (held-out objects, {rec['runs'][0]['n_episodes']} episodes per run, "
@@ -230,13 +231,20 @@ def _recipe_tables() -> list[str]:
         for r in rec["runs"]:
             if not r.get("reevaluations"):
                 continue
-            rates = [100 * r["success_rate"]] + [100 * e["success_rate"] for e in r["reevaluations"]]
-            starts = [r["eval_seed"]] + [e["eval_seed"] for e in r["reevaluations"]]
+            others = [e for e in r["reevaluations"] if e["eval_seed"] != r["eval_seed"]]
+            rates = [100 * r["success_rate"]] + [100 * e["success_rate"] for e in others]
+            starts = [r["eval_seed"]] + [e["eval_seed"] for e in others]
+            repeat = [e for e in r["reevaluations"] if e["eval_seed"] == r["eval_seed"]]
+            same = (
+                "-"
+                if not repeat
+                else ("yes" if all(e["same_outcomes_as_first_eval"] for e in repeat) else "no")
+            )
             spread_rows.append([f"`{r['row']}`", BC_LABELS.get(r["variant"], r["variant"]), str(r["seed"]),
                                 ", ".join(f"{s}: {x:.0f}" for s, x in zip(starts, rates, strict=True)),
-                                _mean_std(rates).replace("(one seed)", "")])  # fmt: skip
-        lines += _table(["row", "policy", "training seed", "episode seeds from: success %", "mean ± std"],
-                        spread_rows)  # fmt: skip
+                                _mean_std(rates).replace(" (one seed)", ""), same])  # fmt: skip
+        lines += _table(["row", "policy", "training seed", "50 episodes from seed: success %", "mean ± std",
+                         "same episodes evaluated again: identical outcomes"], spread_rows)  # fmt: skip
     return lines + _source("bc_recipe_PickObject-v0", "bench_recipe")
 
 
