@@ -166,10 +166,7 @@ def _bc_table(name: str) -> list[str]:
         if not runs:
             continue
         rates = [100 * r["success_rate"] for r in runs]
-        mean = statistics.mean(rates)
-        cell = (
-            f"{mean:.0f} ± {statistics.stdev(rates):.0f} %" if len(rates) > 1 else f"{mean:.0f} % (one seed)"
-        )
+        cell = _mean_std(rates)
         sps = [r["train_samples_per_second"] for r in runs if "train_samples_per_second" in r]
         losses = [r["final_train_loss"] for r in runs if r.get("final_train_loss") is not None]
         rows.append([label, cell, ", ".join(f"{x:.0f}" for x in rates), str(runs[0]["n_episodes"]),

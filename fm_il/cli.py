@@ -157,6 +157,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# Subcommands that hand every argument to a LeRobot script: name -> (function, help, description).
+PASSTHROUGH = {
+    "train": (cmd_train, "lerobot-train (same arguments, same checkpoints) reading the dataset from memory",
+              "Runs LeRobot's training loop with the dataset loaded into memory once (>10k samples/s). "
+              "Every argument is lerobot-train's, e.g. fm-il train --policy.type=frameminer_ma "
+              "--dataset.repo_id=fm_il/PickObject-v0 --dataset.root=DATASET --policy.device=cpu --steps=2000"),
+    "eval": (cmd_eval, "lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
+             "Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: per "
+             "episode the first step of each task stage (reach, grasp, lift, at_goal, hold) and the "
+             "episodes counted by the first stage they missed. Every argument is lerobot-eval's."),
+}  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fm_il.envs import TASKS
 
@@ -198,17 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
-    passthrough = {
-        "train": (cmd_train, "lerobot-train (same arguments, same checkpoints) reading the dataset from memory",
-                  "Runs LeRobot's training loop with the dataset loaded into memory once (>10k samples/s). "
-                  "Every argument is lerobot-train's, e.g. fm-il train --policy.type=frameminer_ma "
-                  "--dataset.repo_id=fm_il/PickObject-v0 --dataset.root=DATASET --policy.device=cpu --steps=2000"),
-        "eval": (cmd_eval, "lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
-                 "Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: per "
-                 "episode the first step of each task stage (reach, grasp, lift, at_goal, hold) and the "
-                 "episodes counted by the first stage they missed. Every argument is lerobot-eval's."),
-    }  # fmt: skip
-    for name, (fn, help_text, description) in passthrough.items():
+    for name, (fn, help_text, description) in PASSTHROUGH.items():
         s = sub.add_parser(name, help=help_text, description=description)
         s.add_argument("lerobot_args", nargs=argparse.REMAINDER, help=f"lerobot-{name} arguments")
         s.set_defaults(fn=fn)
@@ -217,10 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    passthrough = {"train": cmd_train, "eval": cmd_eval}
-    if argv[:1] and argv[0] in passthrough and argv[1:2] not in (["-h"], ["--help"]):
+    if argv[:1] and argv[0] in PASSTHROUGH and argv[1:2] not in (["-h"], ["--help"]):
         # Everything after `train` / `eval` is lerobot's; argparse would try to parse its --flags.
-        return passthrough[argv[0]](argparse.Namespace(lerobot_args=argv[1:]))
+        return PASSTHROUGH[argv[0]][0](argparse.Namespace(lerobot_args=argv[1:]))
     args = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
     return int(args.fn(args) or 0)

@@ -216,8 +216,9 @@ class PickObjectEnv(PointCloudTaskEnv):
         self._hold = self._hold + 1 if success_now else 0
         success = self._hold >= HOLD_STEPS
         grasped = self.is_grasped()
-        self._record_stages(grasped, success_now, success)
-        reward = self._reward(success, grasped)
+        tcp_to_object = float(np.linalg.norm(self.tcp_pos - self.object_pos))
+        self._record_stages(tcp_to_object, grasped, success_now, success)
+        reward = self._reward(success, tcp_to_object, grasped)
         obs = self.get_obs()
         return obs, reward, success, False, self._info(success_now=success_now)
 
@@ -270,10 +271,10 @@ class PickObjectEnv(PointCloudTaskEnv):
         near = np.linalg.norm(self.object_pos - self.goal) < SUCCESS_RADIUS
         return bool(near and self.object_speed < STATIC_SPEED)
 
-    def _record_stages(self, grasped: bool, success_now: bool, success: bool) -> None:
+    def _record_stages(self, tcp_to_object: float, grasped: bool, success_now: bool, success: bool) -> None:
         """Note the first step at which each stage of ``STAGES`` was reached."""
         reached = {
-            "reach": np.linalg.norm(self.tcp_pos - self.object_pos) < REACH_RADIUS,
+            "reach": tcp_to_object < REACH_RADIUS,
             "grasp": grasped,
             "lift": grasped and self.object_pos[2] > self._object_start_z + LIFT_HEIGHT,
             "at_goal": success_now,
@@ -285,14 +286,14 @@ class PickObjectEnv(PointCloudTaskEnv):
 
     def episode_stages(self) -> dict[str, int | None]:
         """For each stage of ``STAGES``, the first step (1-based) at which it was reached in this episode,
-        or None. Read by ``fm_il.evaluation`` to say where failed episodes stopped."""
+        or None. Read by ``fm_il.evaluate`` (``fm-il eval``) to say where failed episodes stopped."""
         return dict(self._stages)
 
-    def _reward(self, success: bool, grasped: bool) -> float:
+    def _reward(self, success: bool, tcp_to_object: float, grasped: bool) -> float:
         """Staged dense reward in [0, 1]: reach, grasp, bring to the goal, hold."""
         if success:
             return 1.0
-        reach = 1.0 - np.tanh(5.0 * np.linalg.norm(self.tcp_pos - self.object_pos))
+        reach = 1.0 - np.tanh(5.0 * tcp_to_object)
         grasped = float(grasped)
         place = grasped * (1.0 - np.tanh(5.0 * np.linalg.norm(self.object_pos - self.goal)))
         return float((reach + grasped + 2.0 * place) / 5.0)
