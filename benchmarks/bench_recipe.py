@@ -29,6 +29,7 @@ from fm_il_data_gen.generate import generate_dataset
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
 EMA = ("--policy.ema_decay=0.999",)
 CHUNK = ("--policy.chunk_size=8", "--policy.temporal_ensemble_coeff=0.01")
+SCALE = ("--policy.geometry_scale=10",)
 AUG = ("--policy.aug_jitter_std=0.003", "--policy.aug_point_dropout=0.1",
        "--policy.aug_frame_rotation_deg=2", "--policy.aug_frame_translation=0.01")  # fmt: skip
 
@@ -82,6 +83,12 @@ ROWS: dict[str, Row] = {
         action_noise=0.05,
         builds_on="cosine_ema_chunk",
     ),
+    "chunk_scale": Row(
+        "chunks, xyz and goal in decimetres (geometry_scale 10) instead of metres",
+        LEVER_STEPS,
+        flags=COSINE + EMA + CHUNK + SCALE,
+        builds_on="cosine_ema_chunk",
+    ),
     "chunk_batch64": Row(
         "chunks, batch 64 (the same number of samples)",
         LEVER_STEPS // 2,
@@ -98,6 +105,16 @@ ROWS: dict[str, Row] = {
     ),
 }
 NAME = "bc_recipe_PickObject-v0"
+CONFIGS = RESULTS.parent.parent / "configs"
+
+
+def export_train_config(run: Path, dest: Path) -> None:
+    """A finished run's ``train_config.json`` (LeRobot's own) as a shipped config: the dataset features and
+    the run's paths left for LeRobot to fill in, so ``fm-il train --config_path=...`` reruns it."""
+    cfg = json.loads((run / "train/checkpoints/last/pretrained_model/train_config.json").read_text())
+    cfg["policy"]["input_features"], cfg["policy"]["output_features"] = {}, {}
+    cfg["output_dir"] = cfg["job_name"] = cfg["checkpoint_path"] = None
+    dest.write_text(json.dumps(cfg, indent=2) + "\n")
 
 
 def row_args(row: Row, args: argparse.Namespace) -> argparse.Namespace:
@@ -124,6 +141,9 @@ def main() -> None:
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", default="outputs/bench_recipe")
     p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
+    p.add_argument("--export-configs", action="store_true",
+                   help="write each run's train config to configs/pick_object_bc_<row>_<variant>.json "
+                        "(the first seed's)")  # fmt: skip
     args = p.parse_args()
     path = RESULTS / f"{NAME}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
@@ -171,6 +191,8 @@ def main() -> None:
                     save()
                     print(json.dumps({"row": row_name, "variant": variant, "seed": seed, "train_objects":
                                       done["train_objects"]["success_rate"]}), flush=True)  # fmt: skip
+                if args.export_configs and seed == args.seeds[0]:
+                    export_train_config(run, CONFIGS / f"pick_object_bc_{row_name}_{variant}.json")
                 for eval_seed in args.eval_seeds:
                     if any(e["eval_seed"] == eval_seed for e in done["reevaluations"]):
                         continue

@@ -161,6 +161,32 @@ def test_augmentation_runs_only_while_training():
     assert loss_a.item() != loss_b.item()
 
 
+# ---- geometry scale -------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", ["pointnet", "sparse_conv"])
+def test_geometry_scale_is_a_change_of_length_unit(backbone):
+    """A policy with geometry_scale s on clouds in metres acts exactly as the same weights with scale 1 on
+    clouds (and goals) whose lengths were multiplied by s, voxels included."""
+    extra = {"voxel_size": 0.02} if backbone == "sparse_conv" else {}
+    _, scaled, pre, _ = make(geometry_scale=10.0, backbone=backbone, **extra)
+    _, plain, _, _ = make(geometry_scale=1.0, backbone=backbone, voxel_size=0.2) if extra else make()
+    perturb(scaled)
+    plain.load_state_dict(scaled.state_dict())
+    batch = pre(make_batch())
+    in_decimetres = dict(batch)
+    for frame in ("base", "ee"):
+        cloud = batch[frame_cloud_key(frame)]
+        in_decimetres[frame_cloud_key(frame)] = torch.cat([cloud[..., :3] * 10.0, cloud[..., 3:]], dim=-1)
+        in_decimetres[frame_goal_key(frame)] = batch[frame_goal_key(frame)] * 10.0
+    scaled.eval()
+    plain.eval()
+    a = scaled.select_action(batch)
+    torch.testing.assert_close(plain.select_action(in_decimetres), a, rtol=1e-5, atol=1e-6)
+    plain.reset()
+    assert not torch.allclose(plain.select_action(batch), a)  # the unit matters to the same weights
+    with pytest.raises(ValueError, match="geometry_scale"):
+        make(geometry_scale=0.0)
+
+
 # ---- action chunking ------------------------------------------------------------------------------
 def chunk_batch(pre, k, b=3, pad_from=None):
     batch = pre(make_batch(b=b))
@@ -230,8 +256,9 @@ def test_chunk_settings_are_checked_and_a_missing_window_is_named():
 
 def test_recipe_fields_survive_a_checkpoint(tmp_path):
     cfg, policy, _, _ = make(lr_schedule="warmup_cosine", ema_decay=0.99, chunk_size=4, n_action_steps=2,
-                             aug_jitter_std=0.002)  # fmt: skip
+                             aug_jitter_std=0.002, geometry_scale=10.0)  # fmt: skip
     policy.save_pretrained(tmp_path)
     loaded = PreTrainedConfig.from_pretrained(tmp_path)
-    for name in ("lr_schedule", "ema_decay", "chunk_size", "n_action_steps", "aug_jitter_std"):
+    names = ("lr_schedule", "ema_decay", "chunk_size", "n_action_steps", "aug_jitter_std", "geometry_scale")
+    for name in names:
         assert getattr(loaded, name) == getattr(cfg, name)

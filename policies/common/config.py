@@ -42,6 +42,12 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     voxel_size: float = 0.05
     action_mlp: list[int] = field(default_factory=lambda: [192, 128])
     use_goal: bool = True
+    # Length unit of the network's geometric inputs: every point's xyz and the goal are multiplied by it
+    # before the backbone (10: decimetres). Clouds in metres span ~0.3 per axis in an end-effector frame
+    # and the decisions hinge on centimetres, so under Adam (a step of ~lr per weight whatever the input's
+    # size) weights on metre-scale inputs need many steps to grow; a fixed scale fixes the conditioning
+    # (per-channel dataset statistics cannot: they differ per frame). 1.0: metres, as in the paper.
+    geometry_scale: float = 1.0
     # The paper's ablation: a small network predicts a rigid transform applied before the backbone.
     learned_se3: bool = False
     # How the PointNet runs (one of backbones.pointnet.IMPLS), chosen per call from the tensor's device:
@@ -112,6 +118,8 @@ class PointCloudPolicyConfig(PreTrainedConfig):
             raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
         if not 0.0 <= self.aug_point_dropout < 1.0:
             raise ValueError(f"aug_point_dropout must be in [0, 1), got {self.aug_point_dropout}")
+        if not self.geometry_scale > 0:
+            raise ValueError(f"geometry_scale must be > 0, got {self.geometry_scale}")
         for name in ("aug_jitter_std", "aug_frame_rotation_deg", "aug_frame_translation", "lr_warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

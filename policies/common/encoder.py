@@ -20,18 +20,22 @@ class MultiFrameEncoder(nn.Module):
         super().__init__()
         self.frames = list(config.policy_frames())
         self.use_goal = config.use_goal
+        self.geometry_scale = config.geometry_scale
         n_frames, n_ch = len(self.frames), config.input_features[POINT_CLOUD_KEY].shape[-1]
         impl = config.pointnet_impl
         self.se3 = LearnedSE3(n_frames, n_ch, impl=impl) if config.learned_se3 else None
         if config.backbone == "pointnet":
             self.backbone = MultiFramePointNet(n_frames, n_ch, config.point_mlp, impl=impl)
         else:
-            self.backbone = MultiFrameSparseResNet(n_frames, n_ch, config.sparse_channels, config.voxel_size)
+            # voxel_size is in metres: in the scaled unit it is voxel_size * geometry_scale
+            voxel = config.voxel_size * config.geometry_scale
+            self.backbone = MultiFrameSparseResNet(n_frames, n_ch, config.sparse_channels, voxel)
         self.state_dim = config.input_features[OBS_STATE].shape[0] + (3 if config.use_goal else 0)
         self.feature_dim = self.backbone.out_dim + self.state_dim
 
     def inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Clouds ``(F, B, N, C)`` and per-frame low-dim inputs ``(F, B, S)`` from a preprocessed batch."""
+        """Clouds ``(F, B, N, C)`` and per-frame low-dim inputs ``(F, B, S)`` from a preprocessed batch
+        (xyz and goal multiplied by ``geometry_scale``)."""
         clouds, states = [], []
         for frame in self.frames:
             key = frame_cloud_key(frame)
@@ -50,7 +54,7 @@ class MultiFrameEncoder(nn.Module):
                     raise KeyError(
                         f"{goal_key!r} is missing: the batch has no {GOAL_KEY!r} to move into {frame!r}"
                     )
-                state.append(batch[goal_key])
+                state.append(batch[goal_key] * self.geometry_scale)
             states.append(torch.cat(state, dim=-1))
         try:
             stacked = torch.stack(clouds)
@@ -58,6 +62,8 @@ class MultiFrameEncoder(nn.Module):
             shapes = {f: tuple(c.shape) for f, c in zip(self.frames, clouds, strict=True)}
             raise ValueError(f"the frames' point clouds differ in shape: {shapes}") from exc
         check_point_cloud(stacked.flatten(0, 1), "the frames' point clouds")  # one finiteness pass
+        if self.geometry_scale != 1.0:
+            stacked = torch.cat([stacked[..., :3] * self.geometry_scale, stacked[..., 3:]], dim=-1)
         return stacked, torch.stack(states)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
