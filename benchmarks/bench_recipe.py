@@ -69,13 +69,6 @@ ROWS: dict[str, Row] = {
         flags=COSINE + EMA + AUG,
         builds_on="cosine_ema",
     ),
-    # Pending levers build on the best row so far (chunking): keep what helps.
-    "chunk_aug": Row(
-        "chunks + point-cloud augmentation",
-        LEVER_STEPS,
-        flags=COSINE + EMA + CHUNK + AUG,
-        builds_on="cosine_ema_chunk",
-    ),
     "chunk_dart": Row(
         "chunks, demos recorded with DART noise (std 0.05 on the executed action; the label is the expert's)",
         LEVER_STEPS,
@@ -84,27 +77,37 @@ ROWS: dict[str, Row] = {
         builds_on="cosine_ema_chunk",
     ),
     "chunk_scale": Row(
-        "chunks, xyz and goal in decimetres (geometry_scale 10) instead of metres",
+        "chunks, xyz and goal in decimetres (geometry_scale 10) instead of metres: the chosen recipe",
         LEVER_STEPS,
         flags=COSINE + EMA + CHUNK + SCALE,
         builds_on="cosine_ema_chunk",
     ),
-    "chunk_batch64": Row(
-        "chunks, batch 64 (the same number of samples)",
+    # Later levers build on the best row so far (chunk_scale): keep what helps.
+    "scale_aug": Row(
+        "chosen recipe + point-cloud augmentation",
+        LEVER_STEPS,
+        flags=COSINE + EMA + CHUNK + SCALE + AUG,
+        builds_on="chunk_scale",
+    ),
+    "scale_batch64": Row(
+        "chosen recipe at batch 64 (the same number of samples)",
         LEVER_STEPS // 2,
         batch_size=64,
-        flags=COSINE + EMA + CHUNK,
-        builds_on="cosine_ema_chunk",
+        flags=COSINE + EMA + CHUNK + SCALE,
+        builds_on="chunk_scale",
     ),
-    "chunk_demos200": Row(
-        "chunks, 200 demos instead of 100",
+    "scale_demos200": Row(
+        "chosen recipe on 200 demos instead of 100",
         LEVER_STEPS,
-        flags=COSINE + EMA + CHUNK,
+        flags=COSINE + EMA + CHUNK + SCALE,
         demos=200,
-        builds_on="cosine_ema_chunk",
+        builds_on="chunk_scale",
     ),
 }
 NAME = "bc_recipe_PickObject-v0"
+RECIPE = (
+    "chunk_scale"  # the row whose flags are the recommended recipe (configs/pick_object_bc_recipe_*.json)
+)
 CONFIGS = RESULTS.parent.parent / "configs"
 
 
@@ -142,8 +145,8 @@ def main() -> None:
     p.add_argument("--output-dir", default="outputs/bench_recipe")
     p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
     p.add_argument("--export-configs", action="store_true",
-                   help="write each run's train config to configs/pick_object_bc_<row>_<variant>.json "
-                        "(the first seed's)")  # fmt: skip
+                   help=f"write the {RECIPE} row's train config (first seed's run) to "
+                        "configs/pick_object_bc_recipe_<variant>.json")  # fmt: skip
     args = p.parse_args()
     path = RESULTS / f"{NAME}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
@@ -191,8 +194,8 @@ def main() -> None:
                     save()
                     print(json.dumps({"row": row_name, "variant": variant, "seed": seed, "train_objects":
                                       done["train_objects"]["success_rate"]}), flush=True)  # fmt: skip
-                if args.export_configs and seed == args.seeds[0]:
-                    export_train_config(run, CONFIGS / f"pick_object_bc_{row_name}_{variant}.json")
+                if args.export_configs and row_name == RECIPE and seed == args.seeds[0]:
+                    export_train_config(run, CONFIGS / f"pick_object_bc_recipe_{variant}.json")
                 for eval_seed in args.eval_seeds:
                     if any(e["eval_seed"] == eval_seed for e in done["reevaluations"]):
                         continue

@@ -35,7 +35,19 @@ def test_shipped_train_configs_parse_with_lerobot():
     import lerobot_policy_fm_il  # noqa: F401  (registers the policy types)
 
     configs = Path(__file__).resolve().parent.parent / "configs"
-    expected = {"pick_object_bc_ee.json": "fm_pointnet", "pick_object_bc_fm_ma.json": "frameminer_ma"}
+    expected = {"pick_object_bc_ee.json": "fm_pointnet", "pick_object_bc_fm_ma.json": "frameminer_ma",
+                "pick_object_bc_recipe_fm_ma.json": "frameminer_ma"}  # fmt: skip
     for name, policy_type in expected.items():
         cfg = draccus.parse(TrainPipelineConfig, config_path=str(configs / name), args=[])
         assert cfg.policy.type == policy_type and cfg.dataset.repo_id == "fm_il/PickObject-v0"
+    # The shipped recipe is the chosen row of benchmarks/bench_recipe.py, flag for flag, as LeRobot reads it.
+    from benchmarks.bench_recipe import RECIPE, ROWS
+
+    path = str(configs / "pick_object_bc_recipe_fm_ma.json")
+    recipe, row = draccus.parse(TrainPipelineConfig, config_path=path, args=[]), ROWS[RECIPE]
+    assert (recipe.steps, recipe.batch_size) == (row.steps, row.batch_size)
+    for flag in row.flags:
+        name, value = flag.removeprefix("--policy.").split("=")
+        field = getattr(recipe.policy, name)
+        assert field == (type(field)(value) if field is not None else value), flag
+    assert recipe.policy.action_delta_indices == list(range(recipe.policy.chunk_size))
