@@ -155,6 +155,7 @@ def main() -> None:
     def save() -> None:
         write_result(NAME, {
             "task": args.task, "eval_split": "test (held-out objects)", "training": "fm-il train (LeRobot loop)",
+            "recipe": RECIPE,
             "rows": {k: {"description": r.description, "steps": r.steps, "batch_size": r.batch_size,
                          "flags": list(r.flags), "demos": r.demos, "builds_on": r.builds_on}
                      for k, r in ROWS.items()},

@@ -119,6 +119,7 @@ def render() -> str:
             lines += ["", f"Fused kernel: a fresh build (empty extension cache) took "
                           f"{speed['fused_kernel_build_seconds']:.0f} s, once per machine."]  # fmt: skip
         lines += _source("speed", "bench_speed")
+    lines += _recipe_headline()
     lines += _recipe_tables()
     for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
         lines += _bc_table(name)
@@ -189,6 +190,45 @@ def _stage_cell(runs: list[dict]) -> str:
 def _mean_std(rates: list[float]) -> str:
     mean = statistics.mean(rates)
     return f"{mean:.0f} ± {statistics.stdev(rates):.0f} %" if len(rates) > 1 else f"{mean:.0f} % (one seed)"
+
+
+def _recipe_headline() -> list[str]:
+    """The chosen recipe on every single-frame / FM-MA variant beside the paper's recipe (6000-step table)."""
+    rec, paper = _load("bc_recipe_PickObject-v0"), _load("bc_PickObject-v0_steps6000")
+    if not rec or "recipe" not in rec:
+        return []
+    chosen = rec["recipe"]
+    rows = []
+    for variant in ("fm_ma", "ee", "base"):
+        runs = sorted(
+            (r for r in rec["runs"] if (r["row"], r["variant"]) == (chosen, variant)), key=lambda r: r["seed"]
+        )
+        if not runs:
+            continue
+        before = [100 * r["success_rate"] for r in (paper or {}).get("runs", []) if r["variant"] == variant]
+        rates = [100 * r["success_rate"] for r in runs]
+        rows.append([BC_LABELS.get(variant, variant),
+                     (_mean_std(before) + " (" + ", ".join(f"{x:.0f}" for x in before) + ")") if before else "-",
+                     _mean_std(rates) + " (" + ", ".join(f"{x:.0f}" for x in rates) + ")",
+                     ", ".join(str(r["seed"]) for r in runs), _stage_cell(runs),
+                     f"{max(r['train_seconds'] for r in runs) / 60:.0f}"])  # fmt: skip
+    meta = rec["rows"][chosen]
+    header = ["policy", "paper recipe, 6000 x 32: success (per seed)", f"recipe `{chosen}`, {meta['steps']} x "
+              f"{meta['batch_size']}: success (per seed)", "training seeds", "recipe: failed episodes by first missed "
+              "stage, all seeds: reach / grasp / lift / at goal / hold", "recipe: longest training run, minutes"]  # fmt: skip
+    flags = " ".join(f"`{f.removeprefix('--policy.')}`" for f in meta["flags"])
+    lines = [f"BC on PickObject-v0 with the recommended recipe (row `{chosen}`: {flags}) beside the paper's recipe "
+             "(single-step MSE, constant lr); held-out objects, 50 episodes per training seed, episode seeds from "
+             "training seed + 1000:", ""]  # fmt: skip
+    return (
+        lines
+        + _table(header, rows)
+        + _source("bc_recipe_PickObject-v0", "bench_recipe")
+        + [
+            "Paper-recipe column: `benchmarks/results/bc_PickObject-v0_steps6000.json` (`python -m benchmarks.bench_bc`).",
+            "",
+        ]
+    )
 
 
 def _recipe_tables() -> list[str]:
