@@ -87,10 +87,10 @@ def main() -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--out", default=str(RESULTS / "fm_ma_weights.png"))
     args = p.parse_args()
-    from fm_il.envs.lerobot_env import TASK_ACTION_GROUPS
+    from fm_il.tasks import task_spec
 
     record = record_episode(args.policy_path, args.task, args.seed, args.split)
-    groups = TASK_ACTION_GROUPS[args.task]
+    groups = {g: list(idx) for g, idx in task_spec(args.task).action_groups.items()}
     plot(record, groups, Path(args.out))
     w = torch.tensor(record["weights"])
     summary = {

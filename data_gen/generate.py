@@ -19,10 +19,9 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
-from fm_il.actions import action_names
-from fm_il.envs import check_task, make_env
-from fm_il.envs.lerobot_env import TASK_ACTION_GROUPS, TASK_SPECS
+from fm_il.envs import make_env
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, pose_key
+from fm_il.tasks import GOAL_DIM, task_spec
 from fm_il_data_gen.experts import EXPERTS
 
 PROGRESS_FILE = "fm_il_generation.json"
@@ -30,21 +29,17 @@ POSE_NAMES = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
 def dataset_features(task: str, n_points: int) -> dict:
-    action_dim, state_dim, frames, n_classes = TASK_SPECS[task]
+    spec = task_spec(task)
     feats = {
-        POINT_CLOUD_KEY: {"dtype": "float32", "shape": (n_points, 6 + n_classes), "names": None},
-        STATE_KEY: {"dtype": "float32", "shape": (state_dim,), "names": None},
-        GOAL_KEY: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        POINT_CLOUD_KEY: {"dtype": "float32", "shape": (n_points, spec.point_channels), "names": None},
+        STATE_KEY: {"dtype": "float32", "shape": (spec.state_dim,), "names": None},
+        GOAL_KEY: {"dtype": "float32", "shape": (GOAL_DIM,), "names": ["x", "y", "z"]},
         # "<group>.<k>" names record which dimensions drive which robot part (read by FM-TG).
-        "action": {
-            "dtype": "float32",
-            "shape": (action_dim,),
-            "names": action_names(TASK_ACTION_GROUPS[task], action_dim),
-        },  # fmt: skip
+        "action": {"dtype": "float32", "shape": (spec.action_dim,), "names": spec.action_names},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
     }
-    for f in frames:
+    for f in spec.frames:
         feats[pose_key(f)] = {"dtype": "float32", "shape": (7,), "names": POSE_NAMES}
     return feats
 
@@ -130,7 +125,7 @@ def generate_dataset(
     progress: bool = True,
     action_noise: float = 0.0,
 ) -> GenerationResult:
-    check_task(task)
+    spec = task_spec(task)
     root = Path(root)
     repo_id = repo_id or f"fm_il/{task}"
     progress_path = root / "meta" / PROGRESS_FILE
@@ -160,7 +155,7 @@ def generate_dataset(
 
     env = make_env(task, split=split, n_points=n_points, render_mode=None)
     expert = EXPERTS[task](env.unwrapped)
-    task_text = env.unwrapped.task_description
+    task_text = spec.description
     max_attempts = max_attempts or 5 * n_episodes
     start, frames_written = time.perf_counter(), 0
     bar = tqdm(total=n_episodes, initial=state["episodes"], desc=f"{task} demos", disable=not progress)
@@ -170,8 +165,7 @@ def generate_dataset(
             if root.exists():
                 ds = LeRobotDataset.resume(repo_id, root=root)
             else:
-                ds = LeRobotDataset.create(repo_id, fps=env.unwrapped.control_hz, root=root,
-                                           robot_type=env.unwrapped.robot_type,
+                ds = LeRobotDataset.create(repo_id, fps=spec.fps, root=root, robot_type=spec.robot_type,
                                            features=dataset_features(task, n_points), use_videos=False)  # fmt: skip
             try:
                 in_chunk = 0

@@ -67,13 +67,6 @@ def test_dataset_records_action_groups(tiny_dataset):
         groups_from_action_names(["x"])
 
 
-def test_env_action_groups_match_task_metadata():
-    from fm_il.envs.lerobot_env import TASK_ACTION_GROUPS
-    from fm_il.envs.pick_object import PickObjectEnv
-
-    assert PickObjectEnv.action_groups == TASK_ACTION_GROUPS["PickObject-v0"]
-
-
 def test_fm_il_train_writes_the_same_policy_as_lerobot_train(tiny_dataset, tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     args = ["--policy.type=frameminer_ma", "--policy.frames=[base,ee]", f"--dataset.repo_id={REPO}",

@@ -1,9 +1,12 @@
-"""What every fm-il MuJoCo task shares: point-cloud capture, frame poses, control timing, rendering.
+"""What every fm-il MuJoCo task shares: the episode loop, point-cloud capture, frame poses, rendering.
 
-A task subclass builds its scene with ``dm_control.mjcf`` and says which geoms belong to which
-segmentation class; this base class turns the simulator state into the fm-il observation dict:
-``point_cloud`` (N, 3 + 3 + K) in the world (capture) frame, ``agent_pos``, ``goal_pos`` and one
-``pose.<frame>`` per candidate frame.
+The base class is a template. It owns ``reset`` and ``step``: validate the action, hand it to the task's
+controllers, step the physics (controllers updated at ``controller_hz``), evaluate the success
+conditions, count the hold (``TaskSpec.hold_steps``), record the evaluation stages, compute the reward and
+build the observation: ``point_cloud`` (N, 3 + 3 + K) in the world (capture) frame, ``agent_pos``,
+``goal_pos`` and one ``pose.<frame>`` per candidate frame. A task (one file per task) declares its
+``TaskSpec`` and implements its scene and the hooks below: episode initialisation, action -> controller
+targets, controls, evaluation, reward, and the observation's parts.
 """
 
 from __future__ import annotations
@@ -14,7 +17,6 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from fm_il.frames import check_frames
 from fm_il.pointcloud import (
     REMOVED,
     UNLABELLED,
@@ -24,6 +26,7 @@ from fm_il.pointcloud import (
     geom_colours,
     sample_point_cloud,
 )
+from fm_il.tasks import GOAL_DIM, TaskSpec
 
 CAMERA_BACKENDS = ("ray", "gl")
 
@@ -32,11 +35,40 @@ class PointCloudTaskEnv(gym.Env):
     """Base class: subclasses set the class attributes and implement the scene and task hooks."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-    frames: tuple[str, ...] = ()
-    seg_classes: tuple[str, ...] = ()
+    task_spec: TaskSpec  # set by every task
     camera_names: tuple[str, ...] = ()
-    control_hz = 20
     sim_timestep = 0.002  # 500 Hz physics
+    controller_hz = 100  # low-level controllers (IK, gripper, base) update rate
+
+    # The spec's facts, under the names the rest of the env code reads.
+    @property
+    def frames(self) -> tuple[str, ...]:
+        return self.task_spec.frames
+
+    @property
+    def seg_classes(self) -> tuple[str, ...]:
+        return self.task_spec.seg_classes
+
+    @property
+    def state_dim(self) -> int:
+        return self.task_spec.state_dim
+
+    @property
+    def control_hz(self) -> int:
+        return self.task_spec.fps
+
+    @property
+    def task(self) -> str:
+        """The task's name (LeRobot's rollout reads ``env.task`` and ``env.task_description``)."""
+        return self.task_spec.name
+
+    @property
+    def robot_type(self) -> str:
+        return self.task_spec.robot_type
+
+    @property
+    def task_description(self) -> str:
+        return self.task_spec.description
 
     def __init__(
         self,
@@ -52,13 +84,13 @@ class PointCloudTaskEnv(gym.Env):
             raise ValueError(f"unknown camera_backend {camera_backend!r}; use one of {CAMERA_BACKENDS}")
         if n_points < 1:
             raise ValueError(f"n_points must be positive, got {n_points}")
-        check_frames(self.frames)
         self.n_points = n_points
         self.camera_backend = camera_backend
         self.camera_size = (camera_height, camera_width)
         self.render_mode = render_mode
         self.render_size = (render_height, render_width)
         self.n_substeps = int(round(1.0 / (self.control_hz * self.sim_timestep)))
+        self.control_every = int(round(1.0 / (self.controller_hz * self.sim_timestep)))
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._cameras: list[Any] = []
@@ -69,13 +101,96 @@ class PointCloudTaskEnv(gym.Env):
             {
                 "point_cloud": gym.spaces.Box(-np.inf, np.inf, (n_points, n_feat), np.float32),
                 "agent_pos": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                "goal_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
+                "goal_pos": gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
                 **{f"pose.{f}": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32) for f in self.frames},
             }
         )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.task_spec.action_dim,), np.float32)
+        self.elapsed_steps = 0
+        self._hold = 0
+        self._stages: dict[str, int | None] = dict.fromkeys(self.task_spec.stages)
 
-    # ---- hooks for subclasses -------------------------------------------------------------
-    state_dim: int = 0
+    # ---- the episode loop (template) -----------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.initialize_episode(self.np_random, options or {})
+        self.elapsed_steps = 0
+        self._hold = 0
+        self._stages = dict.fromkeys(self.task_spec.stages)
+        return self.get_obs(), self._info(success_now=False, task_info=self.task_info(None))
+
+    def step(self, action: np.ndarray):
+        action = self.check_action(action)
+        self.set_action(action)
+        for k in range(self.n_substeps):
+            if k % self.control_every == 0:
+                self.update_controls()
+            mujoco.mj_step(self.model, self.data)
+        self.elapsed_steps += 1
+
+        evaluation = self.evaluate()
+        success_now = bool(evaluation["success_now"])
+        self._hold = self._hold + 1 if success_now else 0
+        success = self._hold >= self.task_spec.hold_steps
+        self._record_stages({**evaluation["stages"], self.task_spec.stages[-1]: success})
+        reward = self.compute_reward(evaluation, success)
+        obs = self.get_obs()
+        return obs, reward, success, False, self._info(success_now, self.task_info(evaluation))
+
+    def check_action(self, action: np.ndarray) -> np.ndarray:
+        """The action as float64 of the task's shape, finite, clipped to [-1, 1]; else a clear error."""
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        expected = (self.task_spec.action_dim,)
+        if action.shape != expected:
+            raise ValueError(
+                f"{self.task_spec.name} expects an action of shape {expected}, got {action.shape}"
+            )
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action contains NaN or inf: {action}")
+        return np.clip(action, -1.0, 1.0)
+
+    def _record_stages(self, reached: dict[str, bool]) -> None:
+        """Note the first step at which each of the spec's stages was reached."""
+        for stage in self.task_spec.stages:
+            if reached[stage] and self._stages[stage] is None:
+                self._stages[stage] = self.elapsed_steps
+
+    def episode_stages(self) -> dict[str, int | None]:
+        """For each stage of the task's spec, the first step (1-based) at which it was reached in this
+        episode, or None. Read by ``fm_il.evaluate`` (``fm-il eval``) to say where failed episodes stopped."""
+        return dict(self._stages)
+
+    def _info(self, success_now: bool, task_info: dict) -> dict:
+        return {
+            "is_success": self._hold >= self.task_spec.hold_steps,
+            "success_now": success_now,
+            **task_info,
+        }
+
+    # ---- hooks for tasks ---------------------------------------------------------------------------
+    def initialize_episode(self, rng: np.random.Generator, options: dict) -> None:
+        """Choose the episode's object and place everything (``rng`` is the env's seeded generator)."""
+        raise NotImplementedError
+
+    def set_action(self, action: np.ndarray) -> None:
+        """Turn a validated action into the controllers' targets for this control step."""
+        raise NotImplementedError
+
+    def update_controls(self) -> None:
+        """Write ``data.ctrl`` from the controllers (called at ``controller_hz`` during the step)."""
+        raise NotImplementedError
+
+    def evaluate(self) -> dict:
+        """The task's success conditions now: ``{"success_now": bool, "stages": {stage: bool for every
+        stage but the last}, ...}`` plus whatever ``compute_reward`` and ``task_info`` read."""
+        raise NotImplementedError
+
+    def compute_reward(self, evaluation: dict, success: bool) -> float:
+        raise NotImplementedError
+
+    def task_info(self, evaluation: dict | None) -> dict:
+        """Task-specific entries of ``info`` (``evaluation`` is None at reset)."""
+        return {}
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
         """Class index (or ``UNLABELLED`` / ``REMOVED``) of every geom."""
@@ -90,7 +205,6 @@ class PointCloudTaskEnv(gym.Env):
     def goal_position(self) -> np.ndarray:
         raise NotImplementedError
 
-    robot_type: str | None = None  # LeRobotDataset metadata
     table_height: float = 0.0  # points at or below this z are the ground / table and are removed
 
     # ---- model switching ---------------------------------------------------------------------

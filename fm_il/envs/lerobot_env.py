@@ -10,19 +10,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from fm_il.envs import EPISODE_STEPS, TASKS, check_task
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, pose_key
-
-# Per task: (action dim, state dim, frames, number of segmentation classes).
-TASK_SPECS: dict[str, tuple[int, int, tuple[str, ...], int]] = {
-    "PickObject-v0": (4, 21, ("world", "base", "ee", "target"), 3),
-}
-# Per task: which action dimensions drive which part of the robot (equal to the env's ``action_groups``;
-# kept here so that writing a dataset or a policy config needs no simulator import).
-TASK_ACTION_GROUPS: dict[str, dict[str, list[int]]] = {
-    "PickObject-v0": {"arm": [0, 1, 2], "gripper": [3]},
-}
-assert set(TASK_SPECS) == set(TASKS) == set(TASK_ACTION_GROUPS)
+from fm_il.tasks import GOAL_DIM, task_spec
 
 
 @EnvConfig.register_subclass("frame_mining")
@@ -31,8 +20,8 @@ class FrameMiningEnvConfig(EnvConfig):
     """fm-il MuJoCo tasks. ``split=test`` (the default for evaluation) uses the held-out objects."""
 
     task: str | None = "PickObject-v0"
-    fps: int = 20
-    episode_length: int = EPISODE_STEPS
+    fps: int | None = None  # None: the task's (fm_il.tasks)
+    episode_length: int | None = None  # None: the task's
     split: str = "test"
     n_points: int = 1200
     camera_backend: str = "ray"
@@ -41,13 +30,15 @@ class FrameMiningEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        check_task(self.task)
-        action_dim, state_dim, frames, n_classes = TASK_SPECS[self.task]
+        spec = task_spec(self.task)
+        self.fps = spec.fps if self.fps is None else self.fps
+        self.episode_length = spec.episode_steps if self.episode_length is None else self.episode_length
+        frames = spec.frames
         self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
-            "point_cloud": PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 6 + n_classes)),
-            "goal_pos": PolicyFeature(type=FeatureType.STATE, shape=(3,)),
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(spec.action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(spec.state_dim,)),
+            "point_cloud": PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, spec.point_channels)),
+            "goal_pos": PolicyFeature(type=FeatureType.STATE, shape=(GOAL_DIM,)),
             **{f"pose.{f}": PolicyFeature(type=FeatureType.STATE, shape=(7,)) for f in frames},
         }
         self.features_map = {
@@ -86,7 +77,7 @@ class FrameMiningEnvConfig(EnvConfig):
 
     @property
     def gym_id(self) -> str:
-        return f"fm_il/{self.task}"
+        return task_spec(self.task).gym_id
 
     @property
     def gym_kwargs(self) -> dict:

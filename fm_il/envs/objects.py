@@ -11,9 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fm_il.tasks import PICK_OBJECT
+
 FAMILIES = ("box", "cylinder", "sphere", "capsule", "composite")
-N_TRAIN_OBJECTS = 50
-N_TEST_OBJECTS = 20
+N_TRAIN_OBJECTS, N_TEST_OBJECTS = PICK_OBJECT.objects
 _TRAIN_SEED, _TEST_SEED = 20221, 20222
 
 

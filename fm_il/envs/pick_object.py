@@ -9,7 +9,6 @@ Success: the object within 5 cm of the goal above the table and static, held for
 
 from __future__ import annotations
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from dm_control import mjcf
@@ -19,7 +18,9 @@ from dm_control.utils import inverse_kinematics
 
 from fm_il import se3
 from fm_il.envs.base import PointCloudTaskEnv, classify_geoms_by_body
+from fm_il.envs.controllers import EndEffectorIK, GripperController, joint_indices
 from fm_il.envs.objects import ObjectSpec, object_split
+from fm_il.tasks import PICK_OBJECT
 
 TABLE_Z = 0.4  # height of the table top
 ARM_MOUNT = np.array([0.0, 0.4, TABLE_Z])
@@ -30,12 +31,10 @@ MAX_TCP_DELTA = 0.02  # metres per control step at |action| = 1 (0.4 m/s)
 TCP_BOUNDS = np.array([[-0.3, -0.3, TABLE_Z + 0.01], [0.3, 0.35, TABLE_Z + 0.5]])
 SUCCESS_RADIUS = 0.05
 STATIC_SPEED = 0.05  # m/s
-HOLD_STEPS = 10  # 0.5 s at 20 Hz
 DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])  # pinch site z axis (approach direction) pointing down
-# Episode stages, in order, for failure analysis (``episode_stages``): the tool came within REACH_RADIUS
-# of the object centre; two fingers touched it; it rose LIFT_HEIGHT off its start while grasped; it was
-# at the goal and static (``success_now``); it stayed there HOLD_STEPS steps (the success condition).
-STAGES = ("reach", "grasp", "lift", "at_goal", "hold")
+DOWN_ROT = se3.quat_to_matrix(DOWN_QUAT)
+# Evaluation stages (PICK_OBJECT.stages, see ``evaluate``): reach within REACH_RADIUS, grasp, lift by
+# LIFT_HEIGHT, at the goal and static, held there for the spec's hold_steps (the success condition).
 REACH_RADIUS = 0.05
 LIFT_HEIGHT = 0.03
 
@@ -102,29 +101,19 @@ def compile_scene(obj: ObjectSpec) -> dm_mujoco.Physics:
 class PickObjectEnv(PointCloudTaskEnv):
     """Fixed-base arm, third-view camera; frames world, base, ee and target (the object)."""
 
-    frames = ("world", "base", "ee", "target")
-    seg_classes = ("object", "arm", "gripper")
+    task_spec = PICK_OBJECT
     camera_names = ("third_view",)
     render_camera = "viewer"
-    state_dim = 21  # sin/cos of 6 arm joints, 6 arm joint velocities, 3 finger positions in [0, 1]
     table_height = TABLE_Z
-    task = "PickObject-v0"
-    robot_type = "kinova_jaco"
-    task_description = "Pick up the object and hold it at the goal position."
-    # Which action dimensions drive which part of the robot (for grouped policies such as FM-TG).
-    action_groups = {"arm": [0, 1, 2], "gripper": [3]}
 
     def __init__(self, split: str = "train", **kwargs):
         super().__init__(**kwargs)
         self.split = split
         self.objects = object_split(split)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._physics: dm_mujoco.Physics | None = None
         # One compiled model per object, per env instance (vector envs must not share MjData).
         self._physics_cache: dict[str, dm_mujoco.Physics] = {}
         self.object_spec: ObjectSpec | None = None
-        self._hold = 0
-        self._stages: dict[str, int | None] = dict.fromkeys(STAGES)
         self._object_start_z = 0.0
 
     # ---- scene bookkeeping ------------------------------------------------------------------------
@@ -138,12 +127,11 @@ class PickObjectEnv(PointCloudTaskEnv):
         model, data = physics.model.ptr, physics.data.ptr
         self._use_model(model, data)
         self.object_spec = spec
-        self._arm_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in ARM_JOINTS])
-        self._arm_dof = np.array([model.jnt_dofadr[model.joint(j).id] for j in ARM_JOINTS])
-        self._finger_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in FINGER_JOINTS])
-        self._finger_range = model.jnt_range[[model.joint(j).id for j in FINGER_JOINTS]]
-        self._arm_ctrl_limit = model.actuator_ctrlrange[: len(ARM_JOINTS), 1].copy()
+        self._arm_qpos, self._arm_dof = joint_indices(model, ARM_JOINTS)
         self._tcp = model.site(TCP_SITE).id
+        self._ik = EndEffectorIK(model, TCP_SITE, ARM_JOINTS, model.actuator_ctrlrange[: len(ARM_JOINTS), 1])
+        self._gripper = GripperController(model, FINGER_JOINTS)
+        self._tcp_target = self.tcp_pos
         self._obj_body = model.body("object").id
         self._obj_qpos = model.jnt_qposadr[model.joint("object_joint").id]
         self._obj_dof = model.jnt_dofadr[model.joint("object_joint").id]
@@ -154,25 +142,21 @@ class PickObjectEnv(PointCloudTaskEnv):
             for i in (1, 2, 3):
                 if name in (f"{HAND}b_finger_{i}", f"{HAND}b_finger_tip_{i}"):
                     self._finger_geoms[g] = i
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
         rules = [("object", 0), (HAND, 2), (ARM, 1)]
         return classify_geoms_by_body(model, rules, removed=("floor", "table"))
 
-    # ---- gym API ----------------------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        rng = self.np_random
-        options = options or {}
+    # ---- episode ------------------------------------------------------------------------------------
+    def initialize_episode(self, rng: np.random.Generator, options: dict) -> None:
+        """A random object (or ``options["object_index"]``) at a random place and yaw on the table, a goal
+        above it, the hand open and pointing down at a random height above the workspace."""
         idx = options.get("object_index")
         idx = int(rng.integers(len(self.objects))) if idx is None else int(idx)
         self._load_object(self.objects[idx])
         self.seed_point_sampling(int(rng.integers(2**31)))
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        # Object: random position and yaw on the table.
         xy = rng.uniform(-OBJECT_XY_RANGE, OBJECT_XY_RANGE, size=2)
         d.qpos[self._obj_qpos : self._obj_qpos + 3] = [
             xy[0],
@@ -181,10 +165,9 @@ class PickObjectEnv(PointCloudTaskEnv):
         ]
         d.qpos[self._obj_qpos + 3 : self._obj_qpos + 7] = se3.yaw_to_quat(rng.uniform(-np.pi, np.pi))
         self.goal = np.array([xy[0], xy[1], TABLE_Z + rng.uniform(*GOAL_Z)])
-        # Arm: IK to a random tool position above the workspace, pointing down, hand open.
         tcp_target = np.array([*rng.uniform(-0.1, 0.1, size=2), TABLE_Z + rng.uniform(*TCP_INIT_Z)])
         d.qpos[self._arm_qpos] = [-1.72, 3.5, 1.38, -0.33, 1.2, -0.48]  # a pose above the table
-        d.qpos[self._finger_qpos] = self._finger_range[:, 0]
+        d.qpos[self._gripper.qpos] = self._gripper.range[:, 0]
         mujoco.mj_forward(m, d)
         ik = inverse_kinematics.qpos_from_site_pose(
             self._physics, TCP_SITE, target_pos=tcp_target, target_quat=DOWN_QUAT, joint_names=ARM_JOINTS,
@@ -193,55 +176,20 @@ class PickObjectEnv(PointCloudTaskEnv):
         d.qpos[self._arm_qpos] = ik.qpos[self._arm_qpos]
         d.qvel[:] = 0
         mujoco.mj_forward(m, d)
-        self._hold = 0
-        self.elapsed_steps = 0
-        self._stages = dict.fromkeys(STAGES)
         self._object_start_z = float(self.object_pos[2])
-        return self.get_obs(), self._info(success_now=False)
 
-    def step(self, action: np.ndarray):
-        action = np.asarray(action, dtype=np.float64).reshape(-1)
-        if action.shape != (4,):
-            raise ValueError(f"PickObject-v0 expects an action of shape (4,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action contains NaN or inf: {action}")
-        action = np.clip(action, -1.0, 1.0)
-        tcp_target = np.clip(self.tcp_pos + action[:3] * MAX_TCP_DELTA, TCP_BOUNDS[0], TCP_BOUNDS[1])
-        lo, hi = self._finger_range[:, 0], self._finger_range[:, 1]
-        finger_target = lo + (action[3] + 1.0) / 2.0 * (hi - lo)
-        self._run_controller(tcp_target, finger_target)
-        self.elapsed_steps += 1
+    # ---- control ------------------------------------------------------------------------------------
+    def set_action(self, action: np.ndarray) -> None:
+        """Tool-centre-point delta (2 cm per step at 1, kept in the workspace) and the gripper command."""
+        self._tcp_target = np.clip(self.tcp_pos + action[:3] * MAX_TCP_DELTA, TCP_BOUNDS[0], TCP_BOUNDS[1])
+        self._gripper.set_command(action[3])
 
-        success_now = self._success_now()
-        self._hold = self._hold + 1 if success_now else 0
-        success = self._hold >= HOLD_STEPS
-        grasped = self.is_grasped()
-        tcp_to_object = float(np.linalg.norm(self.tcp_pos - self.object_pos))
-        self._record_stages(tcp_to_object, grasped, success_now, success)
-        reward = self._reward(success, tcp_to_object, grasped)
-        obs = self.get_obs()
-        return obs, reward, success, False, self._info(success_now=success_now)
-
-    # ---- control ---------------------------------------------------------------------------------
-    def _run_controller(self, tcp_target: np.ndarray, finger_target: np.ndarray) -> None:
-        """100 Hz damped least-squares IK to the arm's velocity actuators; P control of the fingers."""
-        m, d = self.model, self.data
-        target_rot = se3.quat_to_matrix(DOWN_QUAT)
-        n_ctrl = len(ARM_JOINTS)
-        for k in range(self.n_substeps):
-            if k % 5 == 0:
-                mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self._tcp)
-                jac = np.vstack([self._jacp[:, self._arm_dof], self._jacr[:, self._arm_dof]])
-                rot = d.site_xmat[self._tcp].reshape(3, 3)
-                rot_err = 0.5 * np.cross(rot.T, target_rot.T).sum(axis=0)
-                twist = np.concatenate([20.0 * (tcp_target - d.site_xpos[self._tcp]), 5.0 * rot_err])
-                qd = jac.T @ np.linalg.solve(jac @ jac.T + 0.05**2 * np.eye(6), twist)
-                scale = np.max(np.abs(qd) / self._arm_ctrl_limit)
-                qd = qd / scale if scale > 1.0 else qd  # keep the direction, respect the speed limits
-                d.ctrl[:n_ctrl] = qd
-                qf = d.qpos[self._finger_qpos]
-                d.ctrl[n_ctrl:] = np.clip(10.0 * (finger_target - qf), -5.0, 5.0)
-            mujoco.mj_step(m, d)
+    def update_controls(self) -> None:
+        """Damped least-squares IK to the arm's velocity actuators (hand pointing down); P control of the
+        fingers."""
+        n_arm = len(ARM_JOINTS)
+        self.data.ctrl[:n_arm] = self._ik(self.data, self._tcp_target, DOWN_ROT)
+        self.data.ctrl[n_arm:] = self._gripper(self.data)
 
     # ---- task quantities -----------------------------------------------------------------------------
     @property
@@ -271,37 +219,38 @@ class PickObjectEnv(PointCloudTaskEnv):
         near = np.linalg.norm(self.object_pos - self.goal) < SUCCESS_RADIUS
         return bool(near and self.object_speed < STATIC_SPEED)
 
-    def _record_stages(self, tcp_to_object: float, grasped: bool, success_now: bool, success: bool) -> None:
-        """Note the first step at which each stage of ``STAGES`` was reached."""
-        reached = {
+    # ---- evaluation and reward -----------------------------------------------------------------------
+    def evaluate(self) -> dict:
+        """Success now: the object within SUCCESS_RADIUS of the goal and static. Stages: the tool came
+        within REACH_RADIUS of the object centre; two fingers touch it; it rose LIFT_HEIGHT off its start
+        while grasped; it is at the goal and static."""
+        success_now = self._success_now()
+        grasped = self.is_grasped()
+        tcp_to_object = float(np.linalg.norm(self.tcp_pos - self.object_pos))
+        stages = {
             "reach": tcp_to_object < REACH_RADIUS,
             "grasp": grasped,
             "lift": grasped and self.object_pos[2] > self._object_start_z + LIFT_HEIGHT,
             "at_goal": success_now,
-            "hold": success,
         }
-        for stage, now in reached.items():
-            if now and self._stages[stage] is None:
-                self._stages[stage] = self.elapsed_steps
+        return {
+            "success_now": success_now,
+            "stages": stages,
+            "grasped": grasped,
+            "tcp_to_object": tcp_to_object,
+        }
 
-    def episode_stages(self) -> dict[str, int | None]:
-        """For each stage of ``STAGES``, the first step (1-based) at which it was reached in this episode,
-        or None. Read by ``fm_il.evaluate`` (``fm-il eval``) to say where failed episodes stopped."""
-        return dict(self._stages)
-
-    def _reward(self, success: bool, tcp_to_object: float, grasped: bool) -> float:
+    def compute_reward(self, evaluation: dict, success: bool) -> float:
         """Staged dense reward in [0, 1]: reach, grasp, bring to the goal, hold."""
         if success:
             return 1.0
-        reach = 1.0 - np.tanh(5.0 * tcp_to_object)
-        grasped = float(grasped)
+        reach = 1.0 - np.tanh(5.0 * evaluation["tcp_to_object"])
+        grasped = float(evaluation["grasped"])
         place = grasped * (1.0 - np.tanh(5.0 * np.linalg.norm(self.object_pos - self.goal)))
         return float((reach + grasped + 2.0 * place) / 5.0)
 
-    def _info(self, success_now: bool) -> dict:
+    def task_info(self, evaluation: dict | None) -> dict:
         return {
-            "is_success": self._hold >= HOLD_STEPS,
-            "success_now": success_now,
             "object": self.object_spec.name,
             "object_to_goal": float(np.linalg.norm(self.object_pos - self.goal)),
         }
@@ -310,9 +259,7 @@ class PickObjectEnv(PointCloudTaskEnv):
     def robot_state(self) -> np.ndarray:
         q = self.data.qpos[self._arm_qpos]
         qd = self.data.qvel[self._arm_dof]
-        lo, hi = self._finger_range[:, 0], self._finger_range[:, 1]
-        fingers = (self.data.qpos[self._finger_qpos] - lo) / (hi - lo)
-        return np.concatenate([np.sin(q), np.cos(q), qd, fingers])
+        return np.concatenate([np.sin(q), np.cos(q), qd, self._gripper.opening(self.data)])
 
     def goal_position(self) -> np.ndarray:
         return self.goal

@@ -1,0 +1,113 @@
+"""Every fm-il task, declared once.
+
+A ``TaskSpec`` holds the facts about a task that the rest of fm-il needs without building its scene:
+gymnasium registration (``fm_il.envs``), the LeRobot env config's task list and features
+(``fm_il.envs.lerobot_env``), dataset features and the expert (``fm_il_data_gen``), FM-TG's action
+groups, the CLI's choices. The env class reads its frames, classes and dimensions from its spec too, so a
+task's dimensions live here and nowhere else. This module imports no simulator: configs and dataset
+writers can use it cheaply.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+from fm_il.actions import action_names, check_action_groups
+from fm_il.frames import check_frames
+
+GOAL_DIM = 3  # every task's goal is a 3-D position (PickObject: the object's target; cabinets: the handle's)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str  # gymnasium id without the "fm_il/" namespace, e.g. "PickObject-v0"
+    env: str  # "module:Class" of the env (imported only when the env is made)
+    expert: str  # "module:Class" of the privileged-state expert (fm_il_data_gen.experts)
+    description: str  # the LeRobot task string
+    robot_type: str  # LeRobotDataset metadata
+    # Which action dimensions drive which part of the robot, in action order (FM-TG reads the groups;
+    # datasets name their action dimensions "<group>.<k>" from them).
+    action_groups: dict[str, tuple[int, ...]]
+    frames: tuple[str, ...]  # candidate frames whose poses every observation carries
+    seg_classes: tuple[str, ...]  # one-hot segmentation channels of the cloud, in order
+    # observation.state, in order: (what, how many numbers)
+    state_layout: tuple[tuple[str, int], ...]
+    # Evaluation stages in order (``fm-il eval`` reports the first missed one); the last is the success.
+    stages: tuple[str, ...]
+    objects: tuple[int, int]  # procedurally generated (training, held-out) objects, fixed by seed
+    episode_steps: int = 200
+    fps: int = 20
+    hold_steps: int = 10  # consecutive steps the success condition must hold (0.5 s at 20 Hz)
+
+    def __post_init__(self):
+        check_frames(self.frames)
+        check_action_groups(self.action_groups, self.action_dim)
+        object.__setattr__(self, "action_groups", MappingProxyType(dict(self.action_groups)))
+
+    @property
+    def gym_id(self) -> str:
+        return f"fm_il/{self.name}"
+
+    @property
+    def action_dim(self) -> int:
+        return sum(len(idx) for idx in self.action_groups.values())
+
+    @property
+    def state_dim(self) -> int:
+        return sum(n for _, n in self.state_layout)
+
+    @property
+    def point_channels(self) -> int:
+        """xyz, rgb and one channel per segmentation class."""
+        return 6 + len(self.seg_classes)
+
+    @property
+    def action_names(self) -> list[str]:
+        return action_names({g: list(i) for g, i in self.action_groups.items()}, self.action_dim)
+
+    def load_env_class(self) -> type:
+        return _load(self.env)
+
+    def load_expert_class(self) -> type:
+        return _load(self.expert)
+
+
+def _load(target: str) -> Any:
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+PICK_OBJECT = TaskSpec(
+    name="PickObject-v0",
+    env="fm_il.envs.pick_object:PickObjectEnv",
+    expert="fm_il_data_gen.experts.pick_object:PickObjectExpert",
+    description="Pick up the object and hold it at the goal position.",
+    robot_type="kinova_jaco",
+    action_groups={"arm": (0, 1, 2), "gripper": (3,)},
+    frames=("world", "base", "ee", "target"),
+    seg_classes=("object", "arm", "gripper"),
+    state_layout=(
+        ("sin of the 6 arm joints", 6),
+        ("cos of the 6 arm joints", 6),
+        ("arm joint velocities", 6),
+        ("finger positions in [0, 1]", 3),
+    ),  # fmt: skip
+    stages=("reach", "grasp", "lift", "at_goal", "hold"),
+    objects=(50, 20),
+)
+
+TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (PICK_OBJECT,)}
+
+
+def check_task(task: str) -> None:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; fm-il tasks are {sorted(TASKS)}")
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The spec of ``task``, with a clear error for an unknown name."""
+    check_task(task)
+    return TASKS[task]

@@ -1,0 +1,56 @@
+"""Each task is declared once (fm_il.tasks); registration, the LeRobot env config, dataset features, the
+experts and the env itself derive from its spec and agree with what the env produces."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from fm_il.envs import make_env
+from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.tasks import TASKS, TaskSpec, task_spec
+from fm_il_data_gen.experts import EXPERTS
+from fm_il_data_gen.generate import dataset_features
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_everything_derives_from_the_spec(name):
+    spec = task_spec(name)
+    assert gym.registry[spec.gym_id].max_episode_steps == spec.episode_steps
+    env = make_env(name)
+    try:
+        obs, info = env.reset(seed=0)
+        raw = env.unwrapped
+        assert raw.task_spec is spec and env.action_space.shape == (spec.action_dim,)
+        cfg = FrameMiningEnvConfig(task=name)
+        assert (cfg.fps, cfg.episode_length) == (spec.fps, spec.episode_steps)
+        features = dataset_features(name, raw.n_points)
+        for key, value in obs.items():
+            # the env's observation, the LeRobot env features and the dataset features: same shapes
+            assert cfg.features[key].shape == value.shape, key
+            dataset_key = cfg.features_map[key]
+            assert tuple(features[dataset_key]["shape"]) == value.shape, key
+        assert features["action"]["shape"] == (spec.action_dim,)
+        assert features["action"]["names"] == spec.action_names
+        assert set(raw.episode_stages()) == set(spec.stages) and list(raw.episode_stages()) == list(
+            spec.stages
+        )
+        assert EXPERTS[name] is spec.load_expert_class()
+        _, _, _, _, info = env.step(np.zeros(spec.action_dim))
+        assert {"is_success", "success_now"} <= set(info)
+    finally:
+        env.close()
+
+
+def test_specs_check_themselves():
+    spec = TASKS["PickObject-v0"]
+    assert spec.state_dim == 21 and spec.action_dim == 4 and spec.point_channels == 9
+    assert spec.action_names == ["arm.0", "arm.1", "arm.2", "gripper.0"]
+    fields = {k: getattr(spec, k) for k in spec.__dataclass_fields__}
+    with pytest.raises(ValueError, match="exactly once"):
+        TaskSpec(**{**fields, "action_groups": {"arm": (0, 1, 2), "gripper": (2,)}})
+    with pytest.raises(ValueError, match="frame"):
+        TaskSpec(**{**fields, "frames": ("world", "hand")})
+    with pytest.raises(TypeError):
+        spec.action_groups["base"] = (4,)  # read-only
+    with pytest.raises(ValueError, match="unknown task .*PickObject-v0"):
+        task_spec("PickCube-v9")
