@@ -46,28 +46,72 @@ class CameraCapture:
 
 
 class RayCastCamera:
-    """Depth camera made of ``mj_multiRay`` rays: needs no OpenGL and gives exact geom ids."""
+    """Depth camera made of ``mj_multiRay`` rays: needs no OpenGL and gives exact geom ids.
 
-    def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int, max_depth: float = 5.0):
+    ``skip_geoms`` (a boolean mask over geoms) names geoms whose points are dropped anyway (the table,
+    the floor: class ``REMOVED``). A ray that misses the bounding sphere of every other geom can only hit
+    those or nothing, so it is not cast: in a table-top scene most rays end on the table, and casting
+    only the rest gives the same points (same rays, same scene, same order) for a fraction of the time.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        camera: str,
+        height: int,
+        width: int,
+        max_depth: float = 5.0,
+        skip_geoms: np.ndarray | None = None,
+    ):
         self.model = model
         self.cam_id = model.camera(camera).id
         self.n_rays = height * width
         self.max_depth = max_depth
         self._dirs_cam = camera_ray_directions(height, width, float(model.cam_fovy[self.cam_id]))
+        self._units_cam = self._dirs_cam / np.linalg.norm(self._dirs_cam, axis=1, keepdims=True)
         self._geom_ids = np.zeros(self.n_rays, dtype=np.int32)
         self._dist = np.zeros(self.n_rays, dtype=np.float64)
+        keep = np.ones(model.ngeom, dtype=bool) if skip_geoms is None else ~np.asarray(skip_geoms, dtype=bool)
+        # Planes (rbound 0: unbounded) that are kept make every ray a candidate.
+        self._culled = np.flatnonzero(keep) if np.all(model.geom_rbound[keep] > 0) else None
+        self._radius_sq = (
+            (model.geom_rbound[self._culled] * (1 + 1e-6) + 1e-9) ** 2 if self._culled is not None else None
+        )
+
+    def candidate_rays(self, data: mujoco.MjData, pos: np.ndarray, rot: np.ndarray) -> np.ndarray | None:
+        """Indices of the rays that pass within the bounding sphere of a kept geom (None: all rays)."""
+        if self._culled is None:
+            return None
+        centres = data.geom_xpos[self._culled] - pos  # (K, 3), from the camera
+        outside = np.einsum("ij,ij->i", centres, centres) - self._radius_sq  # > 0: camera outside sphere k
+        if np.any(outside <= 0):
+            return None
+        # A unit ray u from the camera meets sphere k iff u . c_k > sqrt(|c_k|^2 - r_k^2) (the sphere's
+        # tangent cone); one (N, 3) x (3, K) product tests every ray against every sphere.
+        units = self._units_cam @ rot.T
+        return np.flatnonzero((units @ centres.T > np.sqrt(outside) * (1 - 1e-9)).any(axis=1))
 
     def capture(self, data: mujoco.MjData) -> CameraCapture:
         pos = data.cam_xpos[self.cam_id].copy()
-        dirs = self._dirs_cam @ data.cam_xmat[self.cam_id].reshape(3, 3).T
-        mujoco.mj_multiRay(
-            self.model, data, pos, dirs.reshape(-1), None, 1, -1,
-            self._geom_ids, self._dist, None, self.n_rays, self.max_depth,
-        )  # fmt: skip
-        hit = self._geom_ids >= 0
-        return CameraCapture(
-            points=pos + dirs[hit] * self._dist[hit, None], geom_ids=self._geom_ids[hit].copy()
-        )
+        rot = data.cam_xmat[self.cam_id].reshape(3, 3)
+        dirs = self._dirs_cam @ rot.T
+        rays = self.candidate_rays(data, pos, rot)
+        if rays is None:
+            mujoco.mj_multiRay(
+                self.model, data, pos, dirs.reshape(-1), None, 1, -1,
+                self._geom_ids, self._dist, None, self.n_rays, self.max_depth,
+            )  # fmt: skip
+            geom_ids, dist, ray_dirs = self._geom_ids, self._dist, dirs
+        else:
+            geom_ids, dist = self._geom_ids[: len(rays)], self._dist[: len(rays)]
+            ray_dirs = np.ascontiguousarray(dirs[rays])
+            if len(rays):
+                mujoco.mj_multiRay(
+                    self.model, data, pos, ray_dirs.reshape(-1), None, 1, -1,
+                    geom_ids, dist, None, len(rays), self.max_depth,
+                )  # fmt: skip
+        hit = geom_ids >= 0
+        return CameraCapture(points=pos + ray_dirs[hit] * dist[hit, None], geom_ids=geom_ids[hit].copy())
 
 
 class GLDepthCamera:

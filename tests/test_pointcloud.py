@@ -74,3 +74,29 @@ def test_fuse_removes_table_and_removed_geoms_and_builds_onehot():
     np.testing.assert_array_equal(feats[0, 6:], [1, 0])
     np.testing.assert_array_equal(feats[1, 6:], [0, 0])
     np.testing.assert_array_equal(feats[0, 3:6], rgb[0])
+
+
+def test_ray_camera_skips_only_rays_that_cannot_reach_a_kept_geom():
+    """Not casting the rays that miss every kept geom's bounding sphere changes no kept point."""
+    from fm_il.envs import make_env
+    from fm_il.pointcloud import REMOVED, RayCastCamera
+
+    env = make_env("PickObject-v0", split="test", render_mode=None)
+    try:
+        for seed in (0, 5):
+            env.reset(seed=seed)
+            raw = env.unwrapped
+            for _ in range(15):  # the arm moves, so the candidate rays change
+                raw.step(np.array([0.3, -0.2, -0.5, 0.0]))
+            model, data, removed = raw.model, raw.data, raw._geom_class == REMOVED
+            every = RayCastCamera(model, "third_view", 64, 80).capture(data)
+            culled_cam = RayCastCamera(model, "third_view", 64, 80, skip_geoms=removed)
+            culled = culled_cam.capture(data)
+            kept = ~removed[every.geom_ids]
+            np.testing.assert_array_equal(culled.geom_ids[~removed[culled.geom_ids]], every.geom_ids[kept])
+            np.testing.assert_array_equal(culled.points[~removed[culled.geom_ids]], every.points[kept])
+            rays = culled_cam.candidate_rays(data, data.cam_xpos[culled_cam.cam_id],
+                                             data.cam_xmat[culled_cam.cam_id].reshape(3, 3))  # fmt: skip
+            assert 0 < len(rays) < culled_cam.n_rays / 2  # most rays end on the table and are not cast
+    finally:
+        env.close()

@@ -217,8 +217,11 @@ class PointCloudTaskEnv(gym.Env):
         self._geom_class = self.geom_class(model)
         self._geom_rgb = geom_colours(model)
         h, w = self.camera_size
-        cam_cls = RayCastCamera if self.camera_backend == "ray" else GLDepthCamera
-        self._cameras = [cam_cls(model, name, h, w) for name in self.camera_names]
+        if self.camera_backend == "ray":
+            skip = self._geom_class == REMOVED  # rays that can only end on removed geoms are not cast
+            self._cameras = [RayCastCamera(model, name, h, w, skip_geoms=skip) for name in self.camera_names]
+        else:
+            self._cameras = [GLDepthCamera(model, name, h, w) for name in self.camera_names]
 
     def _close_cameras(self) -> None:
         for cam in self._cameras:

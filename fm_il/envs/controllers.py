@@ -48,17 +48,20 @@ class EndEffectorIK:
         self.velocity_limit = np.asarray(velocity_limit, dtype=np.float64)
         self.pos_gain, self.rot_gain = pos_gain, rot_gain
         self.damping_eye = damping**2 * np.eye(6)
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
+        self._jac = np.zeros((6, model.nv))  # rows 0-2 translational, 3-5 rotational Jacobian
+        self._twist = np.zeros(6)
 
     def __call__(self, data: mujoco.MjData, target_pos: np.ndarray, target_rot: np.ndarray) -> np.ndarray:
-        mujoco.mj_jacSite(self.model, data, self._jacp, self._jacr, self.site)
-        jac = np.vstack([self._jacp[:, self.dof], self._jacr[:, self.dof]])
+        mujoco.mj_jacSite(self.model, data, self._jac[:3], self._jac[3:], self.site)
+        jac = self._jac[:, self.dof]
         rot = data.site_xmat[self.site].reshape(3, 3)
-        rot_err = 0.5 * np.cross(rot.T, target_rot.T).sum(axis=0)
-        twist = np.concatenate(
-            [self.pos_gain * (target_pos - data.site_xpos[self.site]), self.rot_gain * rot_err]
-        )
+        # Orientation error 0.5 * sum_i r_i x t_i over the columns of the current and target rotations,
+        # written out (np.cross on 3-vectors costs more in argument handling than in arithmetic).
+        twist = self._twist
+        twist[:3] = self.pos_gain * (target_pos - data.site_xpos[self.site])
+        twist[3] = self.rot_gain * (0.5 * (rot[1] * target_rot[2] - rot[2] * target_rot[1]).sum())
+        twist[4] = self.rot_gain * (0.5 * (rot[2] * target_rot[0] - rot[0] * target_rot[2]).sum())
+        twist[5] = self.rot_gain * (0.5 * (rot[0] * target_rot[1] - rot[1] * target_rot[0]).sum())
         qd = jac.T @ np.linalg.solve(jac @ jac.T + self.damping_eye, twist)
         scale = np.max(np.abs(qd) / self.velocity_limit)
         return qd / scale if scale > 1.0 else qd  # keep the direction, respect the speed limits

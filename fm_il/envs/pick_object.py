@@ -135,13 +135,14 @@ class PickObjectEnv(PointCloudTaskEnv):
         self._obj_body = model.body("object").id
         self._obj_qpos = model.jnt_qposadr[model.joint("object_joint").id]
         self._obj_dof = model.jnt_dofadr[model.joint("object_joint").id]
-        self._obj_geoms = {g for g in range(model.ngeom) if model.geom_bodyid[g] == self._obj_body}
-        self._finger_geoms = {}
+        # Per geom: part of the object? which finger (1-3, 0: none)? (lookup tables for is_grasped)
+        self._is_object_geom = model.geom_bodyid == self._obj_body
+        self._finger_of_geom = np.zeros(model.ngeom, dtype=np.int64)
         for g in range(model.ngeom):
             name = model.body(model.geom_bodyid[g]).name
             for i in (1, 2, 3):
                 if name in (f"{HAND}b_finger_{i}", f"{HAND}b_finger_tip_{i}"):
-                    self._finger_geoms[g] = i
+                    self._finger_of_geom[g] = i
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
         rules = [("object", 0), (HAND, 2), (ARM, 1)]
@@ -206,14 +207,11 @@ class PickObjectEnv(PointCloudTaskEnv):
 
     def is_grasped(self) -> bool:
         """At least two different fingers touch the object."""
-        touching = set()
-        for c in self.data.contact[: self.data.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if g1 in self._obj_geoms and g2 in self._finger_geoms:
-                touching.add(self._finger_geoms[g2])
-            elif g2 in self._obj_geoms and g1 in self._finger_geoms:
-                touching.add(self._finger_geoms[g1])
-        return len(touching) >= 2
+        pairs = self.data.contact.geom[: self.data.ncon]  # (ncon, 2) geom ids
+        finger_a, finger_b = self._finger_of_geom[pairs[:, 1]], self._finger_of_geom[pairs[:, 0]]
+        touching = np.concatenate([finger_a[self._is_object_geom[pairs[:, 0]]],
+                                   finger_b[self._is_object_geom[pairs[:, 1]]]])  # fmt: skip
+        return len(set(touching[touching > 0].tolist())) >= 2
 
     def _success_now(self) -> bool:
         near = np.linalg.norm(self.object_pos - self.goal) < SUCCESS_RADIUS
