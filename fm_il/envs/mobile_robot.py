@@ -99,6 +99,7 @@ def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.Root
     if camera_mount not in CAMERA_MOUNTS:
         raise ValueError(f"unknown camera_mount {camera_mount!r}; choose one of {sorted(CAMERA_MOUNTS)}")
     root = mjcf.RootElement(model="robot")
+    root.compiler.angle = "radian"  # MJCF's default is degrees (the attached Jaco uses radians too)
     base = root.worldbody.add("body", name="base", pos=[0, 0, BASE_SIZE[2] + 0.03])
     # Slides first, then the hinge: x and y move in world axes (see the module docstring).
     base.add("joint", name="root_x", type="slide", axis=[1, 0, 0], damping=50.0)
