@@ -99,6 +99,36 @@ PICK_OBJECT = TaskSpec(
     objects=(50, 20),
 )
 
+_MOBILE_ONE_ARM_GROUPS = {"base": (0, 1, 2, 3), "arm": tuple(range(4, 10)), "gripper": (10,)}
+_MOBILE_ONE_ARM_STATE = (("base velocity in the base frame (forward, left, yaw rate)", 3),
+                         ("lift height and speed", 2), ("sin of the arm joints", 6), ("cos of the arm joints", 6),
+                         ("arm joint velocities", 6), ("finger positions in [0, 1]", 3))  # fmt: skip
+_CABINET = dict(
+    robot_type="mobile_jaco",
+    action_groups=_MOBILE_ONE_ARM_GROUPS,
+    frames=("world", "base", "ee", "target"),
+    seg_classes=("handle", "target_link", "robot", "cabinet"),
+    state_layout=_MOBILE_ONE_ARM_STATE,
+    stages=("reach", "grasp", "open_half", "open", "hold"),
+    objects=(40, 15),
+)
+OPEN_CABINET_DOOR = TaskSpec(
+    name="OpenCabinetDoor-v0",
+    env="fm_il.envs.open_cabinet:OpenCabinetDoorEnv",
+    expert="fm_il_data_gen.experts.open_cabinet:OpenCabinetExpert",
+    description="Open the cabinet door with the marked handle.",
+    **_CABINET,
+)
+OPEN_CABINET_DRAWER = TaskSpec(
+    name="OpenCabinetDrawer-v0",
+    env="fm_il.envs.open_cabinet:OpenCabinetDrawerEnv",
+    expert="fm_il_data_gen.experts.open_cabinet:OpenCabinetExpert",
+    description="Open the cabinet drawer with the marked handle.",
+    **_CABINET,
+)
+
+# Registered tasks. The cabinet tasks join when their expert lands (issue 9, in progress): every
+# registered task must be generatable with `fm-il generate`.
 TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (PICK_OBJECT,)}
 
 

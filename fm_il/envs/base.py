@@ -37,6 +37,7 @@ class PointCloudTaskEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
     task_spec: TaskSpec  # set by every task
     camera_names: tuple[str, ...] = ()
+    camera_resolution: tuple[int, int] = (64, 80)  # rays per camera (height, width), the task's default
     sim_timestep = 0.002  # 500 Hz physics
     controller_hz = 100  # low-level controllers (IK, gripper, base) update rate
 
@@ -74,8 +75,8 @@ class PointCloudTaskEnv(gym.Env):
         self,
         n_points: int = 1200,
         camera_backend: str = "ray",
-        camera_height: int = 64,
-        camera_width: int = 80,
+        camera_height: int | None = None,
+        camera_width: int | None = None,
         render_mode: str | None = "rgb_array",
         render_height: int = 240,
         render_width: int = 320,
@@ -86,7 +87,10 @@ class PointCloudTaskEnv(gym.Env):
             raise ValueError(f"n_points must be positive, got {n_points}")
         self.n_points = n_points
         self.camera_backend = camera_backend
-        self.camera_size = (camera_height, camera_width)
+        self.camera_size = (
+            camera_height or self.camera_resolution[0],
+            camera_width or self.camera_resolution[1],
+        )
         self.render_mode = render_mode
         self.render_size = (render_height, render_width)
         self.n_substeps = int(round(1.0 / (self.control_hz * self.sim_timestep)))
@@ -222,6 +226,14 @@ class PointCloudTaskEnv(gym.Env):
             self._cameras = [RayCastCamera(model, name, h, w, skip_geoms=skip) for name in self.camera_names]
         else:
             self._cameras = [GLDepthCamera(model, name, h, w) for name in self.camera_names]
+
+    def relabel_geoms(self) -> None:
+        """Recompute the geom classes (tasks whose classes change per episode, e.g. which part is the
+        target, call it after choosing). The removed geoms must stay the same: the cameras skip them."""
+        classes = self.geom_class(self.model)
+        if not np.array_equal(classes == REMOVED, self._geom_class == REMOVED):
+            raise ValueError("relabel_geoms may not change which geoms are removed")
+        self._geom_class = classes
 
     def _close_cameras(self) -> None:
         for cam in self._cameras:

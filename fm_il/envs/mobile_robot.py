@@ -135,7 +135,9 @@ def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.Root
         fwd = np.array([np.cos(yaw) * np.cos(tilt), np.sin(yaw) * np.cos(tilt), -np.sin(tilt)])
         right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
         up = np.cross(right, fwd)
-        head.add("camera", name=f"camera_{i}", pos=[0, 0, 0], fovy=CAMERA_FOVY_DEG, xyaxes=[*right, *up])
+        # just outside the head's box, so that no ray starts inside a geom
+        pos = [0.08 * np.cos(yaw), 0.08 * np.sin(yaw), 0.0]
+        head.add("camera", name=f"camera_{i}", pos=pos, fovy=CAMERA_FOVY_DEG, xyaxes=[*right, *up])
     for j in ("root_x", "root_y"):
         root.actuator.add("velocity", name=j, joint=j, kv=3000.0, ctrlrange=[-MAX_BASE_SPEED, MAX_BASE_SPEED])
     root.actuator.add(

@@ -1,0 +1,69 @@
+"""OpenCabinetDoor / OpenCabinetDrawer (not registered yet: their expert is pending): reset, step, success
+only after the hold, determinism by seed, placement, the target's classes."""
+
+import numpy as np
+import pytest
+
+from fm_il.envs.open_cabinet import ROBOT_DISTANCE, OpenCabinetDoorEnv, OpenCabinetDrawerEnv
+
+
+@pytest.fixture(scope="module", params=[OpenCabinetDoorEnv, OpenCabinetDrawerEnv], ids=["door", "drawer"])
+def env(request):
+    e = request.param(split="train", render_mode=None)
+    yield e
+    e.close()
+
+
+def test_reset_and_step_match_the_spec(env):
+    spec = env.task_spec
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert obs["point_cloud"].shape == (1200, spec.point_channels) and obs["agent_pos"].shape == (
+        spec.state_dim,
+    )
+    assert env.cabinet.parts[env.target].kind == env.part_kind and info["open_amount"] == 0.0
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs) and 0.0 <= reward <= 1.0 and not terminated
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(4))
+
+
+def test_robot_starts_in_front_of_the_cabinet_facing_it(env):
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        base = obs["pose.base"]
+        distance = np.linalg.norm(base[:2])
+        assert ROBOT_DISTANCE[0] - 1e-6 <= distance <= ROBOT_DISTANCE[1] + 1e-6 and base[0] > 0
+        yaw = 2 * np.arctan2(base[6], base[3])
+        towards_cabinet = np.arctan2(-base[1], -base[0])
+        assert abs(np.angle(np.exp(1j * (yaw - towards_cabinet)))) <= 0.05 * np.pi + 1e-6
+
+
+def test_reset_is_deterministic_given_seed(env):
+    a, _ = env.reset(seed=11)
+    b, _ = env.reset(seed=11)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_forcing_the_target_open_succeeds_only_after_the_hold(env):
+    env.reset(seed=4)
+    env.data.qpos[env._target_qpos] = env.model.jnt_range[env._target_joint, 1]
+    steps, terminated = 0, False
+    while not terminated and steps < env.task_spec.hold_steps + 3:
+        *_, terminated, _, info = env.step(np.zeros(env.task_spec.action_dim))
+        steps += 1
+    assert terminated and info["is_success"] and steps == env.task_spec.hold_steps
+    stages = env.episode_stages()
+    assert stages["open"] == 1 and stages["hold"] == env.task_spec.hold_steps
+
+
+def test_the_target_part_gets_its_own_classes(env):
+    env.reset(seed=0, options={"cabinet_index": 0})
+    for part in env.cabinet.part_indices(env.part_kind):
+        env.reset(seed=0, options={"cabinet_index": 0, "part_index": part})
+        classes = env._geom_class
+        handle = [env.model.geom(g).name for g in np.flatnonzero(classes == 0)]
+        assert handle and all(n.startswith(f"cabinet/{env.part_kind}_{part}_handle") for n in handle)
+        target = {env.model.body(env.model.geom_bodyid[g]).name for g in np.flatnonzero(classes == 1)}
+        assert target == {f"cabinet/{env.part_kind}_{part}"}
