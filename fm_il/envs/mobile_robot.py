@@ -51,7 +51,9 @@ CAMERA_FOVY_DEG = 60.0
 ARM_SIDES = {1: ("",), 2: ("left_", "right_")}
 JACO_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
 JACO_FINGERS = tuple(f"jaco_hand/finger_{i}" for i in range(1, 4))
-ARM_REST_QPOS = (-1.72, 3.5, 1.38, -0.33, 1.2, -0.48)  # PickObject's start: the hand in front, pointing down
+# The hand low in front of the body, the arm below the head cameras' view (found with dm_control's IK
+# for the tool 0.55 m ahead of the base centre at 0.75 m height, pointing forward).
+ARM_REST_QPOS = (-2.518, 4.886, 0.662, 0.179, -3.007, -1.132)
 
 
 @dataclass(frozen=True)
