@@ -127,9 +127,9 @@ OPEN_CABINET_DRAWER = TaskSpec(
     **_CABINET,
 )
 
-# Registered tasks. The cabinet tasks join when their expert lands (issue 9, in progress): every
-# registered task must be generatable with `fm-il generate`.
-TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (PICK_OBJECT,)}
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec for spec in (PICK_OBJECT, OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER)
+}
 
 
 def check_task(task: str) -> None:

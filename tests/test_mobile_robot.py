@@ -7,6 +7,7 @@ from dm_control import mjcf
 
 from fm_il.envs.mobile_robot import (
     CAMERA_MOUNTS,
+    LIFT_RANGE,
     MAX_BASE_SPEED,
     MobileRobot,
     MobileRobotLayout,
@@ -59,15 +60,18 @@ def test_base_drives_ego_centric_and_lifts():
     robot.reset_pose(data, np.zeros(2), yaw)
     action = np.zeros(11)
     action[0] = 1.0  # forward
-    action[3] = -1.0  # lift down (already at its lowest: stays)
+    action[3] = -1.0  # lift down, to its lowest
     drive(model, data, robot, action, 1.0)
+    assert data.qpos[robot.lift_qpos] == pytest.approx(
+        LIFT_RANGE[0], abs=0.01
+    )  # gravity compensated, limited
     x, y, z = robot.base_pose(data)[:3]
     assert abs(x) < 0.01 and 0.9 * MAX_BASE_SPEED < y <= MAX_BASE_SPEED  # forward = +y at yaw pi/2
     action[:4] = [0.0, 1.0, 0.0, 1.0]  # left, and lift up
     drive(model, data, robot, action, 0.5)
     x2, y2, _ = robot.base_pose(data)[:3]
     assert x2 < -0.2 and abs(y2 - y) < 0.05  # left of a robot facing +y is -x
-    assert data.qpos[robot.lift_qpos] > 0.2
+    assert data.qpos[robot.lift_qpos] > LIFT_RANGE[0] + 0.2
     action[:4] = [0.0, 0.0, 0.5, 0.0]  # turn
     drive(model, data, robot, action, 0.5)
     assert data.qpos[robot.base.qpos[2]] > yaw + 0.5

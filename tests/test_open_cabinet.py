@@ -1,5 +1,5 @@
-"""OpenCabinetDoor / OpenCabinetDrawer (not registered yet: their expert is pending): reset, step, success
-only after the hold, determinism by seed, placement, the target's classes."""
+"""OpenCabinetDoor / OpenCabinetDrawer: reset, step, success only after the hold, determinism by seed,
+placement, the target's classes, the expert."""
 
 import numpy as np
 import pytest
@@ -67,3 +67,28 @@ def test_the_target_part_gets_its_own_classes(env):
         assert handle and all(n.startswith(f"cabinet/{env.part_kind}_{part}_handle") for n in handle)
         target = {env.model.body(env.model.geom_bodyid[g]).name for g in np.flatnonzero(classes == 1)}
         assert target == {f"cabinet/{env.part_kind}_{part}"}
+
+
+@pytest.mark.parametrize("name", ["OpenCabinetDoor-v0", "OpenCabinetDrawer-v0"])
+def test_expert_opens_the_target_on_registered_envs(name):
+    from fm_il.envs import make_env
+    from fm_il_data_gen.experts import EXPERTS
+
+    env = make_env(name, split="test", camera_height=8, camera_width=8, render_mode=None)  # few rays: fast
+    try:
+        expert = EXPERTS[name](env.unwrapped)
+        wins = 0
+        for seed in range(3):
+            env.reset(seed=seed)
+            expert.reset()
+            for _ in range(env.unwrapped.task_spec.episode_steps):
+                *_, terminated, truncated, info = env.step(expert.act())
+                if terminated or truncated:
+                    break
+            wins += int(terminated and info["is_success"])
+            stages = list(env.unwrapped.episode_stages().values())
+            if terminated:
+                assert None not in stages and stages == sorted(stages)
+        assert wins >= 2
+    finally:
+        env.close()

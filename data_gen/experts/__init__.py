@@ -1,8 +1,9 @@
 """Privileged-state experts, one per task (each task's spec in ``fm_il.tasks`` names its expert)."""
 
 from fm_il.tasks import TASKS
+from fm_il_data_gen.experts.open_cabinet import OpenCabinetExpert
 from fm_il_data_gen.experts.pick_object import PickObjectExpert
 
 EXPERTS = {name: spec.load_expert_class() for name, spec in TASKS.items()}
 
-__all__ = ["EXPERTS", "PickObjectExpert"]
+__all__ = ["EXPERTS", "OpenCabinetExpert", "PickObjectExpert"]

@@ -30,7 +30,9 @@ def joint_indices(model: mujoco.MjModel, joints: Sequence[str]) -> tuple[np.ndar
 class EndEffectorIK:
     """Joint velocities that drive a site toward a target position and orientation:
     ``qd = J^T (J J^T + damping^2 I)^-1 [pos_gain * dp; rot_gain * dr]``, scaled down as a whole when a
-    joint would exceed its velocity limit."""
+    joint would exceed its velocity limit. ``respect_joint_limits``: a joint at a position limit that the
+    solution would push further is left out and the rest solved again (whole-body IK with a lift or
+    limited arm joints)."""
 
     def __init__(
         self,
@@ -41,10 +43,15 @@ class EndEffectorIK:
         pos_gain: float = 20.0,
         rot_gain: float = 5.0,
         damping: float = 0.05,
+        respect_joint_limits: bool = False,
     ):
         self.model = model
         self.site = model.site(site).id
-        _, self.dof = joint_indices(model, joints)
+        self.qpos, self.dof = joint_indices(model, joints)
+        ids = [model.joint(j).id for j in joints]
+        limited = model.jnt_limited[ids].astype(bool)
+        self.joint_range = np.where(limited[:, None], model.jnt_range[ids], [-np.inf, np.inf])
+        self.respect_joint_limits = respect_joint_limits
         self.velocity_limit = np.asarray(velocity_limit, dtype=np.float64)
         self.pos_gain, self.rot_gain = pos_gain, rot_gain
         self.damping_eye = damping**2 * np.eye(6)
@@ -63,6 +70,15 @@ class EndEffectorIK:
         twist[4] = self.rot_gain * (0.5 * (rot[2] * target_rot[0] - rot[0] * target_rot[2]).sum())
         twist[5] = self.rot_gain * (0.5 * (rot[0] * target_rot[1] - rot[1] * target_rot[0]).sum())
         qd = jac.T @ np.linalg.solve(jac @ jac.T + self.damping_eye, twist)
+        if self.respect_joint_limits:
+            # A joint at a limit that the solution pushes further cannot move: solve again without it.
+            q = data.qpos[self.qpos]
+            blocked = ((q <= self.joint_range[:, 0] + 1e-4) & (qd < 0)) | (
+                (q >= self.joint_range[:, 1] - 1e-4) & (qd > 0)
+            )
+            if blocked.any():
+                jac = jac * ~blocked
+                qd = jac.T @ np.linalg.solve(jac @ jac.T + self.damping_eye, twist)
         scale = np.max(np.abs(qd) / self.velocity_limit)
         return qd / scale if scale > 1.0 else qd  # keep the direction, respect the speed limits
 

@@ -43,7 +43,7 @@ LIFT_JOINT = "robot/lift"
 MAX_BASE_SPEED = 0.5  # m/s
 MAX_YAW_RATE = np.pi  # rad/s
 MAX_LIFT_SPEED = 0.5  # m/s
-LIFT_RANGE = (0.0, 0.4)  # metres the body rises above its lowest position
+LIFT_RANGE = (-0.3, 0.3)  # metres the body moves from its start height (lowest: the arms reach low drawers)
 BASE_SIZE = (0.3, 0.25, 0.12)  # half extents of the base box
 CAMERA_MOUNTS = {"head": 1.5, "base": 0.6}  # camera height above the floor (lift at its lowest)
 CAMERA_TILT_DEG = 35.0  # below the horizon
@@ -112,12 +112,19 @@ def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.Root
         base.add("geom", name=f"wheel_{i}", type="cylinder", size=[0.05, 0.02], pos=[x, y, -BASE_SIZE[2]],
                  euler=[np.pi / 2, 0, 0], rgba=[0.1, 0.1, 0.1, 1], mass=1.0, contype=0, conaffinity=0)  # fmt: skip
     body = base.add("body", name="body", pos=[0, 0, BASE_SIZE[2]])
+    # Everything the lift carries is gravity compensated, as on real mobile manipulators: velocity
+    # actuators alone would let the body and the arms sag at m g / kv.
+    body.gravcomp = 1.0
     body.add("joint", name="lift", type="slide", axis=[0, 0, 1], range=list(LIFT_RANGE), damping=100.0)
+    # the column telescopes into the base as the lift lowers: it does not collide
     body.add("geom", name="column", type="box", size=[0.08, 0.08, 0.45], pos=[-0.18, 0, 0.45], mass=10.0,
-             rgba=[0.3, 0.32, 0.36, 1])  # fmt: skip
-    shoulder_z, shoulder_x = 0.42, 0.12  # the arms in front of the column, the head above and behind them
+             rgba=[0.3, 0.32, 0.36, 1], contype=0, conaffinity=0)  # fmt: skip
+    shoulder_z, shoulder_x = 0.42, 0.26  # the arms in front of the column, the head above and behind them
     for side, y in zip(ARM_SIDES[n_arms], (0.0,) if n_arms == 1 else (0.2, -0.2), strict=True):
         arm, hand = JacoArm(name=f"{side}jaco_arm"), JacoHand(use_pinch_site_as_tcp=True)
+        for part in (arm, hand):  # gravity compensation for everything the lift carries (see below)
+            for link in part.mjcf_model.find_all("body", exclude_attachments=True):
+                link.gravcomp = 1.0
         arm.attach(hand, arm.wrist_site)
         # Upright, as on PickObject's table, turned so that the arm works in front of the robot (+x).
         mount = body.add(
