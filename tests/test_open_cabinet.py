@@ -92,3 +92,25 @@ def test_expert_opens_the_target_on_registered_envs(name):
         assert wins >= 2
     finally:
         env.close()
+
+
+def test_hundred_random_resets_are_finite_and_free_of_interpenetration(env):
+    for seed in range(100):
+        obs, _ = env.reset(seed=seed)
+        assert all(np.isfinite(v).all() for v in obs.values()), seed
+        d = env.data
+        depth = [-float(c.dist) for c in d.contact[: d.ncon]]
+        assert max(depth, default=0.0) < 0.005, (seed, env.cabinet.name, max(depth))
+
+
+def test_every_camera_back_projects_onto_the_floor_plane(env):
+    """Each head camera's rays that end on the floor give points at z = 0 (intrinsics and pose agree)."""
+    from fm_il.pointcloud import RayCastCamera
+
+    env.reset(seed=1)
+    floor = env.model.geom("floor").id
+    for name in env.camera_names:
+        capture = RayCastCamera(env.model, name, 24, 60).capture(env.data)
+        on_floor = capture.points[capture.geom_ids == floor]
+        assert len(on_floor) > 100
+        np.testing.assert_allclose(on_floor[:, 2], 0.0, atol=1e-6)
