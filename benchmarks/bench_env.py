@@ -1,9 +1,10 @@
-"""PickObject env speed with point-cloud observations, per camera backend.
+"""Env speed with point-cloud observations, per task and camera backend.
 
-    .venv/bin/python -m benchmarks.bench_env --steps 300 --repeats 5
+    .venv/bin/python -m benchmarks.bench_env --tasks PickObject-v0 OpenCabinetDrawer-v0 --steps 300 --repeats 5
 
-Reports the median over repeats of control steps per second (physics + controller + point cloud),
-and the point-cloud capture alone (ms per observation). Writes benchmarks/results/env_PickObject-v0.json.
+Reports the median over repeats of control steps per second (physics + controller + point cloud, random
+actions), and the point-cloud capture alone (ms per observation). Writes
+benchmarks/results/env_<task>.json per task.
 """
 
 from __future__ import annotations
@@ -16,15 +17,16 @@ import numpy as np
 
 from benchmarks.common import write_result
 from fm_il.envs import make_env
+from fm_il.tasks import TASKS
 
 
-def measure(backend: str, steps: int, repeats: int) -> dict:
-    env = make_env("PickObject-v0", camera_backend=backend, render_mode=None)
+def measure(task: str, backend: str, steps: int, repeats: int) -> dict:
+    env = make_env(task, camera_backend=backend, render_mode=None)
     rng = np.random.default_rng(0)
     rates, capture_ms = [], []
     for r in range(repeats):
         env.reset(seed=r)
-        actions = rng.uniform(-1, 1, size=(steps, 4))
+        actions = rng.uniform(-1, 1, size=(steps, env.action_space.shape[0]))
         t0 = time.perf_counter()
         for a in actions:
             _, _, terminated, truncated, _ = env.step(a)
@@ -43,12 +45,18 @@ def measure(backend: str, steps: int, repeats: int) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=sorted(TASKS), choices=sorted(TASKS))
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args()
-    results = [measure(b, args.steps, args.repeats) for b in ("ray", "gl")]
-    write_result("env_PickObject-v0", {"task": "PickObject-v0", "camera": "64x80 third view", "n_points": 1200,
-                                       "sim_hz": 500, "control_hz": 20, "backends": results})  # fmt: skip
+    for task in args.tasks:
+        results = [measure(task, b, args.steps, args.repeats) for b in ("ray", "gl")]
+        env = make_env(task).unwrapped
+        cameras = f"{len(env.camera_names)} x {env.camera_size[0]}x{env.camera_size[1]} ({', '.join(env.camera_names)})"
+        write_result(f"env_{task}", {"task": task, "camera": cameras, "n_points": env.n_points,
+                                     "sim_hz": round(1 / env.sim_timestep), "control_hz": env.control_hz,
+                                     "backends": results})  # fmt: skip
+        env.close()
 
 
 if __name__ == "__main__":
