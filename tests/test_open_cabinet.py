@@ -1,0 +1,116 @@
+"""OpenCabinetDoor / OpenCabinetDrawer: reset, step, success only after the hold, determinism by seed,
+placement, the target's classes, the expert."""
+
+import numpy as np
+import pytest
+
+from fm_il.envs.open_cabinet import ROBOT_DISTANCE, OpenCabinetDoorEnv, OpenCabinetDrawerEnv
+
+
+@pytest.fixture(scope="module", params=[OpenCabinetDoorEnv, OpenCabinetDrawerEnv], ids=["door", "drawer"])
+def env(request):
+    e = request.param(split="train", render_mode=None)
+    yield e
+    e.close()
+
+
+def test_reset_and_step_match_the_spec(env):
+    spec = env.task_spec
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert obs["point_cloud"].shape == (1200, spec.point_channels) and obs["agent_pos"].shape == (
+        spec.state_dim,
+    )
+    assert env.cabinet.parts[env.target].kind == env.part_kind and info["open_amount"] == 0.0
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs) and 0.0 <= reward <= 1.0 and not terminated
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(4))
+
+
+def test_robot_starts_in_front_of_the_cabinet_facing_it(env):
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        base = obs["pose.base"]
+        distance = np.linalg.norm(base[:2])
+        assert ROBOT_DISTANCE[0] - 1e-6 <= distance <= ROBOT_DISTANCE[1] + 1e-6 and base[0] > 0
+        yaw = 2 * np.arctan2(base[6], base[3])
+        towards_cabinet = np.arctan2(-base[1], -base[0])
+        assert abs(np.angle(np.exp(1j * (yaw - towards_cabinet)))) <= 0.05 * np.pi + 1e-6
+
+
+def test_reset_is_deterministic_given_seed(env):
+    a, _ = env.reset(seed=11)
+    b, _ = env.reset(seed=11)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_forcing_the_target_open_succeeds_only_after_the_hold(env):
+    env.reset(seed=4)
+    env.data.qpos[env._target_qpos] = env.model.jnt_range[env._target_joint, 1]
+    steps, terminated = 0, False
+    while not terminated and steps < env.task_spec.hold_steps + 3:
+        *_, terminated, _, info = env.step(np.zeros(env.task_spec.action_dim))
+        steps += 1
+    assert terminated and info["is_success"] and steps == env.task_spec.hold_steps
+    stages = env.episode_stages()
+    assert stages["open"] == 1 and stages["hold"] == env.task_spec.hold_steps
+
+
+def test_the_target_part_gets_its_own_classes(env):
+    env.reset(seed=0, options={"cabinet_index": 0})
+    for part in env.cabinet.part_indices(env.part_kind):
+        env.reset(seed=0, options={"cabinet_index": 0, "part_index": part})
+        classes = env._geom_class
+        handle = [env.model.geom(g).name for g in np.flatnonzero(classes == 0)]
+        assert handle and all(n.startswith(f"cabinet/{env.part_kind}_{part}_handle") for n in handle)
+        target = {env.model.body(env.model.geom_bodyid[g]).name for g in np.flatnonzero(classes == 1)}
+        assert target == {f"cabinet/{env.part_kind}_{part}"}
+
+
+@pytest.mark.parametrize("name", ["OpenCabinetDoor-v0", "OpenCabinetDrawer-v0"])
+def test_expert_opens_the_target_on_registered_envs(name):
+    from fm_il.envs import make_env
+    from fm_il_data_gen.experts import EXPERTS
+
+    env = make_env(name, split="test", camera_height=8, camera_width=8, render_mode=None)  # few rays: fast
+    try:
+        expert = EXPERTS[name](env.unwrapped)
+        wins = 0
+        for seed in range(3):
+            env.reset(seed=seed)
+            expert.reset()
+            for _ in range(env.unwrapped.task_spec.episode_steps):
+                *_, terminated, truncated, info = env.step(expert.act())
+                if terminated or truncated:
+                    break
+            wins += int(terminated and info["is_success"])
+            stages = list(env.unwrapped.episode_stages().values())
+            if terminated:
+                assert None not in stages and stages == sorted(stages)
+        assert wins >= 2
+    finally:
+        env.close()
+
+
+def test_hundred_random_resets_are_finite_and_free_of_interpenetration(env):
+    for seed in range(100):
+        obs, _ = env.reset(seed=seed)
+        assert all(np.isfinite(v).all() for v in obs.values()), seed
+        d = env.data
+        depth = [-float(c.dist) for c in d.contact[: d.ncon]]
+        assert max(depth, default=0.0) < 0.005, (seed, env.cabinet.name, max(depth))
+
+
+def test_every_camera_back_projects_onto_the_floor_plane(env):
+    """Each head camera's rays that end on the floor give points at z = 0 (intrinsics and pose agree)."""
+    from fm_il.pointcloud import RayCastCamera
+
+    env.reset(seed=1)
+    floor = env.model.geom("floor").id
+    for name in env.camera_names:
+        capture = RayCastCamera(env.model, name, 24, 60).capture(env.data)
+        on_floor = capture.points[capture.geom_ids == floor]
+        assert len(on_floor) > 100
+        np.testing.assert_allclose(on_floor[:, 2], 0.0, atol=1e-6)
