@@ -91,7 +91,36 @@ class RayCastCamera:
         units = self._units_cam @ rot.T
         return np.flatnonzero((units @ centres.T > np.sqrt(outside) * (1 - 1e-9)).any(axis=1))
 
-    def capture(self, data: mujoco.MjData) -> CameraCapture:
+    def fovea_directions(
+        self, pos: np.ndarray, rot: np.ndarray, centres: np.ndarray, radii: np.ndarray, n: int
+    ) -> np.ndarray:
+        """An ``n x n`` grid of ray directions (world frame) over the image-plane box that holds the spheres
+        ``(centres, radii)``, clipped to the camera's field of view; empty when they are behind it."""
+        local = (centres - pos) @ rot  # camera frame: looking along -z
+        depth = -local[:, 2]
+        front = depth > radii
+        if not front.any():
+            return np.zeros((0, 3))
+        local, depth, radii = local[front], depth[front], radii[front]
+        # Every point of a sphere has x in [cx - r, cx + r] and depth in [d - r, d + r] (> 0), so its image-plane
+        # (z = -1) coordinate x / depth lies between the extremes of those bounds: a conservative box.
+        near, far = (depth - radii)[:, None], (depth + radii)[:, None]
+        low, high = local[:, :2] - radii[:, None], local[:, :2] + radii[:, None]
+        lo = np.minimum(low / near, low / far).min(axis=0)
+        hi = np.maximum(high / near, high / far).max(axis=0)
+        edge = np.abs(self._dirs_cam[:, :2]).max(axis=0)  # the field of view's half extent at z = -1
+        lo, hi = np.maximum(lo, -edge), np.minimum(hi, edge)
+        if np.any(hi <= lo):
+            return np.zeros((0, 3))
+        xs, ys = (lo[k] + (np.arange(n) + 0.5) * (hi[k] - lo[k]) / n for k in (0, 1))
+        u, v = np.meshgrid(xs, ys)
+        dirs_cam = np.stack([u.ravel(), v.ravel(), -np.ones(n * n)], axis=-1)
+        return dirs_cam @ rot.T
+
+    def capture(self, data: mujoco.MjData, fovea: tuple[np.ndarray, np.ndarray] | None = None,
+                fovea_rays: int = 32) -> CameraCapture:  # fmt: skip
+        """The camera's points; ``fovea`` = (sphere centres, radii): also cast a ``fovea_rays`` squared grid
+        over the image region those spheres cover (a small part seen at a higher resolution)."""
         pos = data.cam_xpos[self.cam_id].copy()
         rot = data.cam_xmat[self.cam_id].reshape(3, 3)
         dirs = self._dirs_cam @ rot.T
@@ -111,7 +140,17 @@ class RayCastCamera:
                     geom_ids, dist, None, len(rays), self.max_depth,
                 )  # fmt: skip
         hit = geom_ids >= 0
-        return CameraCapture(points=pos + ray_dirs[hit] * dist[hit, None], geom_ids=geom_ids[hit].copy())
+        points, ids = pos + ray_dirs[hit] * dist[hit, None], geom_ids[hit].copy()
+        if fovea is not None:
+            extra = np.ascontiguousarray(self.fovea_directions(pos, rot, *fovea, fovea_rays))
+            if len(extra):
+                fid, fdist = np.zeros(len(extra), dtype=np.int32), np.zeros(len(extra))
+                mujoco.mj_multiRay(self.model, data, pos, extra.reshape(-1), None, 1, -1, fid, fdist, None,
+                                   len(extra), self.max_depth)  # fmt: skip
+                fhit = fid >= 0
+                points = np.concatenate([points, pos + extra[fhit] * fdist[fhit, None]])
+                ids = np.concatenate([ids, fid[fhit]])
+        return CameraCapture(points=points, geom_ids=ids)
 
 
 class GLDepthCamera:

@@ -114,3 +114,15 @@ def test_every_camera_back_projects_onto_the_floor_plane(env):
         on_floor = capture.points[capture.geom_ids == floor]
         assert len(on_floor) > 100
         np.testing.assert_allclose(on_floor[:, 2], 0.0, atol=1e-6)
+
+
+def test_every_class_keeps_50_distinct_points_at_the_start(env):
+    """At the start pose (the farthest from the handle) every class has >= 50 distinct points; the handle
+    gets them from the cameras' fovea."""
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        cloud = obs["point_cloud"]
+        classes = np.argmax(cloud[:, 6:], axis=1)
+        for k, name in enumerate(env.task_spec.seg_classes):
+            distinct = len(np.unique(cloud[classes == k][:, :3], axis=0))
+            assert distinct >= 50, (seed, name, distinct)

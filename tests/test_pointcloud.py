@@ -100,3 +100,34 @@ def test_ray_camera_skips_only_rays_that_cannot_reach_a_kept_geom():
             assert 0 < len(rays) < culled_cam.n_rays / 2  # most rays end on the table and are not cast
     finally:
         env.close()
+
+
+def test_fovea_grid_covers_the_spheres_it_is_given():
+    """Every point of the spheres projects inside the fovea's ray grid; spheres behind give no rays."""
+    from fm_il.envs import make_env
+    from fm_il.pointcloud import RayCastCamera
+
+    env = make_env("PickObject-v0", render_mode=None)
+    try:
+        env.reset(seed=0)
+        raw = env.unwrapped
+        cam = RayCastCamera(raw.model, "third_view", 64, 80)
+        pos, rot = raw.data.cam_xpos[cam.cam_id], raw.data.cam_xmat[cam.cam_id].reshape(3, 3)
+        rng = np.random.default_rng(0)
+        # three small spheres 0.5-0.7 m in front of the camera, near its optical axis (camera frame: -z)
+        local_centres = np.array([[0.02, 0.01, -0.5], [-0.04, 0.03, -0.6], [0.03, -0.02, -0.7]])
+        centres, radii = pos + local_centres @ rot.T, np.array([0.02, 0.05, 0.03])
+        grid = cam.fovea_directions(pos, rot, centres, radii, 16) @ rot  # back to the camera frame, z = -1
+        assert grid.shape == (256, 3)
+        np.testing.assert_allclose(grid[:, 2], -1.0)
+        lo, hi = grid[:, :2].min(0), grid[:, :2].max(0)
+        half_cell = (hi - lo) / 30  # grid points sit at cell centres
+        unit = rng.normal(size=(3, 200, 3))
+        unit /= np.linalg.norm(unit, axis=-1, keepdims=True)
+        surface = (local_centres[:, None] + radii[:, None, None] * unit).reshape(-1, 3)
+        image = surface[:, :2] / -surface[:, 2:3]
+        assert np.all(image >= lo - half_cell - 1e-9) and np.all(image <= hi + half_cell + 1e-9)
+        behind = pos + np.array([0.0, 0.0, 0.5]) @ rot.T
+        assert len(cam.fovea_directions(pos, rot, behind[None], np.array([0.01]), 8)) == 0
+    finally:
+        env.close()

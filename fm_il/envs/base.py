@@ -38,6 +38,10 @@ class PointCloudTaskEnv(gym.Env):
     task_spec: TaskSpec  # set by every task
     camera_names: tuple[str, ...] = ()
     camera_resolution: tuple[int, int] = (64, 80)  # rays per camera (height, width), the task's default
+    # A segmentation class too small to get enough points at camera_resolution (the cabinets' handle):
+    # the ray cameras also cast a fovea_rays x fovea_rays grid over the image region its geoms cover.
+    fovea_class: str | None = None
+    fovea_rays: int = 32
     sim_timestep = 0.002  # 500 Hz physics
     controller_hz = 100  # low-level controllers (IK, gripper, base) update rate
 
@@ -245,8 +249,21 @@ class PointCloudTaskEnv(gym.Env):
             self._renderer = None
 
     # ---- observation ---------------------------------------------------------------------------
+    def fovea_spheres(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Bounding spheres (centres, radii) of the ``fovea_class`` geoms, or None."""
+        if self.fovea_class is None or self.camera_backend != "ray":
+            return None
+        geoms = np.flatnonzero(self._geom_class == self.seg_classes.index(self.fovea_class))
+        if not len(geoms):
+            return None
+        return self.data.geom_xpos[geoms], self.model.geom_rbound[geoms]
+
     def capture_point_cloud(self) -> np.ndarray:
-        captures = [cam.capture(self.data) for cam in self._cameras]
+        fovea = self.fovea_spheres()
+        if fovea is None:
+            captures = [cam.capture(self.data) for cam in self._cameras]
+        else:
+            captures = [cam.capture(self.data, fovea, self.fovea_rays) for cam in self._cameras]
         feats, classes = fuse_captures(
             captures, self._geom_class, self._geom_rgb, len(self.seg_classes), min_z=self.table_height + 1e-3
         )

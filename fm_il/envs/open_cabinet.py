@@ -62,6 +62,8 @@ class OpenCabinetEnv(PointCloudTaskEnv):
 
     part_kind: str = ""
     camera_resolution = (48, 120)
+    # At 48 x 120 rays per camera a handle 1.7 m away is 1-3 rays: the cameras see it through a 32 x 32 fovea.
+    fovea_class = "handle"
     render_camera = "viewer"
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
