@@ -50,3 +50,33 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
         assert e["success"] == (e["stages"]["hold"] is not None)
         assert all(1 <= step <= 30 for step in e["stages"].values() if step is not None)
     assert sum(block["breakdown"]["first_missed_stage"].values()) == 3
+
+
+def test_cabinet_task_through_generate_train_and_eval(tmp_path):
+    """OpenCabinetDrawer: fm-il generate (2 demos) -> fm-il train (3 steps, FM-MA base+ee+target) ->
+    fm-il eval through LeRobot's env factory, with a video and the task's stages."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    fm_il = _lerobot_script("fm-il")
+    data = tmp_path / "drawer_tiny"
+    subprocess.run([fm_il, "generate", "--task", "OpenCabinetDrawer-v0", "--episodes", "2", "--root", str(data)],
+                   check=True, env=env, capture_output=True)  # fmt: skip
+    train_dir = tmp_path / "train"
+    subprocess.run(
+        [fm_il, "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee,target]",
+         "--dataset.repo_id=fm_il/OpenCabinetDrawer-v0", f"--dataset.root={data}", "--policy.device=cpu",
+         "--policy.push_to_hub=false", "--steps=3", "--batch_size=4", "--save_freq=3", "--log_freq=1",
+         f"--output_dir={train_dir}", "--wandb.enable=false"],
+        check=True, env=env, capture_output=True,
+    )  # fmt: skip
+    model = train_dir / "checkpoints" / "last" / "pretrained_model"
+    eval_dir = tmp_path / "eval"
+    subprocess.run(
+        [fm_il, "eval", f"--policy.path={model}", "--env.type=frame_mining", "--env.task=OpenCabinetDrawer-v0",
+         "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+         "--seed=3", f"--output_dir={eval_dir}"],
+        check=True, env=env, capture_output=True,
+    )  # fmt: skip
+    info = json.loads(Path(eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert info["fm_il_stages"]["stages"] == ["reach", "grasp", "open_half", "open", "hold"]
+    assert list((eval_dir / "videos").rglob("*.mp4"))
