@@ -1,6 +1,7 @@
 """OpenCabinetDoor / OpenCabinetDrawer: reset, step, success only after the hold, determinism by seed,
 placement, the target's classes, the expert."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -126,3 +127,34 @@ def test_every_class_keeps_50_distinct_points_at_the_start(env):
         for k, name in enumerate(env.task_spec.seg_classes):
             distinct = len(np.unique(cloud[classes == k][:, :3], axis=0))
             assert distinct >= 50, (seed, name, distinct)
+
+
+def test_cameras_see_the_same_world_points_from_the_same_pose(env):
+    """Camera fusion: turn the robot by 120 degrees about its head and camera_1 takes camera_0's place: it
+    sees the same world points (same rays; positions within float rounding; a ray grazing an edge may flip)."""
+    from fm_il.pointcloud import RayCastCamera
+
+    env.reset(seed=2)
+    m, d = env.model, env.data
+    first = RayCastCamera(m, env.camera_names[0], 24, 60).capture(d)
+    first_pos = d.cam_xpos[m.camera(env.camera_names[0]).id].copy()
+    head = d.xpos[m.body("robot/head").id][:2].copy()
+    x, y, yaw = d.qpos[env.robot.base.qpos]
+    turn = -2 * np.pi / 3
+    c, s = np.cos(turn), np.sin(turn)
+    offset = np.array([x, y]) - head  # rotate the base's position about the head's vertical axis
+    d.qpos[env.robot.base.qpos] = [*(head + np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])),
+                                   yaw + turn]  # fmt: skip
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.cam_xpos[m.camera(env.camera_names[1]).id], first_pos, atol=1e-9)
+    second = RayCastCamera(m, env.camera_names[1], 24, 60).capture(d)
+    robot = env._geom_class == env.task_spec.seg_classes.index("robot")  # turns with the cameras: left out
+    first, second = (
+        type(c)(c.points[~robot[c.geom_ids]], c.geom_ids[~robot[c.geom_ids]]) for c in (first, second)
+    )
+    assert len(first.points) > 100  # (the arm, turned away, uncovers some floor: the counts differ a little)
+    gaps = np.linalg.norm(second.points[:, None] - first.points[None], axis=-1)
+    nearest = gaps.argmin(axis=1)
+    matched = gaps[np.arange(len(nearest)), nearest] < 1e-6
+    assert matched.mean() > 0.95
+    np.testing.assert_array_equal(second.geom_ids[matched], first.geom_ids[nearest[matched]])
