@@ -33,16 +33,16 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 def render() -> str:
     lines = []
-    gen = _load("generate_PickObject-v0")
-    if gen:
+    for name in sorted(p.stem for p in RESULTS.glob("generate_*.json")):
+        gen = _load(name)
         h = gen["expert_success_heldout"]
-        lines += _table(["dataset generation (PickObject-v0, scripted expert)", "value"], [
+        lines += _table([f"dataset generation ({gen['task']}, scripted expert)", "value"], [
             ["demos written / attempts", f"{gen['episodes']} / {gen['attempts']}"],
             [f"time to generate {gen['episodes']} demos", f"{gen['generate_seconds']:.0f} s "
              f"({gen['frames']} frames, {gen['frames_per_second']:.0f} frames/s)"],
             ["expert success, training objects", f"{100 * gen['expert_success_train']:.0f} %"],
             ["expert success, held-out objects", f"{100 * h['success_rate']:.0f} % ({h['episodes']} episodes)"],
-        ]) + _source("generate_PickObject-v0", "bench_generate")  # fmt: skip
+        ]) + _source(name, "bench_generate")  # fmt: skip
     demo = _load("demo")
     if demo:
         lines += [
@@ -51,12 +51,13 @@ def render() -> str:
             "(a smoke test, not a result). Source: `benchmarks/results/demo.json` (`python -m benchmarks.bench_demo`).",
             "",
         ]
-    env = _load("env_PickObject-v0")
-    if env:
+    for name in sorted(p.stem for p in RESULTS.glob("env_*.json")):
+        env = _load(name)
         rows = [[f"camera backend `{b['backend']}`", f"{b['steps_per_second_median']:.0f}",
                  f"{b['point_cloud_ms_median']:.2f}"] for b in env["backends"]]  # fmt: skip
-        header = ["env speed (PickObject-v0, 1200-point cloud every step)", "steps/s (median)", "cloud ms"]
-        lines += _table(header, rows) + _source("env_PickObject-v0", "bench_env")
+        header = [f"env speed ({env['task']}, {env['n_points']}-point cloud every step; cameras: {env['camera']})",
+                  "steps/s (median)", "cloud ms"]  # fmt: skip
+        lines += _table(header, rows) + _source(name, "bench_env")
     speed = _load("speed")
     if speed:
         labels = {
