@@ -158,3 +158,22 @@ def test_cameras_see_the_same_world_points_from_the_same_pose(env):
     matched = gaps[np.arange(len(nearest)), nearest] < 1e-6
     assert matched.mean() > 0.95
     np.testing.assert_array_equal(second.geom_ids[matched], first.geom_ids[nearest[matched]])
+
+
+def test_camera_mount_option_reaches_the_env_through_the_lerobot_config():
+    from fm_il.envs import make_env
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+    from fm_il.envs.mobile_robot import CAMERA_MOUNTS
+
+    cfg = FrameMiningEnvConfig(task="OpenCabinetDrawer-v0", camera_mount="base")
+    kwargs = {k: v for k, v in cfg.gym_kwargs.items() if k != "max_episode_steps"}
+    env = make_env(cfg.task, **{**kwargs, "render_mode": None})
+    try:
+        env.reset(seed=0)
+        raw = env.unwrapped
+        heights = [raw.data.cam_xpos[raw.model.camera(c).id][2] for c in raw.camera_names]
+        np.testing.assert_allclose(heights, CAMERA_MOUNTS["base"], atol=1e-6)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="camera_mount"):
+        FrameMiningEnvConfig(task="PickObject-v0", camera_mount="base")

@@ -25,12 +25,16 @@ class FrameMiningEnvConfig(EnvConfig):
     split: str = "test"
     n_points: int = 1200
     camera_backend: str = "ray"
+    # Mobile-robot tasks: "head" (default) or "base" (the paper's ablation: the camera rig on the base).
+    camera_mount: str | None = None
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
         spec = task_spec(self.task)
+        if self.camera_mount is not None and spec.robot_type != "mobile_jaco":
+            raise ValueError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
         self.fps = spec.fps if self.fps is None else self.fps
         self.episode_length = spec.episode_steps if self.episode_length is None else self.episode_length
         frames = spec.frames
@@ -81,10 +85,13 @@ class FrameMiningEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {
+        kwargs = {
             "split": self.split,
             "n_points": self.n_points,
             "camera_backend": self.camera_backend,
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,
         }
+        if self.camera_mount is not None:
+            kwargs["camera_mount"] = self.camera_mount
+        return kwargs
