@@ -193,6 +193,12 @@ def _mean_std(rates: list[float]) -> str:
     return f"{mean:.0f} ± {statistics.stdev(rates):.0f} %" if len(rates) > 1 else f"{mean:.0f} % (one seed)"
 
 
+def _with_seeds(rates: list[float]) -> str:
+    """``mean ± std % (per seed)``, or ``x % (one seed)``."""
+    per_seed = " (" + ", ".join(f"{x:.0f}" for x in rates) + ")" if len(rates) > 1 else ""
+    return _mean_std(rates) + per_seed
+
+
 def _recipe_headline() -> list[str]:
     """The chosen recipe on every single-frame / FM-MA variant beside the paper's recipe (6000-step table)."""
     rec, paper = _load("bc_recipe_PickObject-v0"), _load("bc_PickObject-v0_steps6000")
@@ -208,9 +214,7 @@ def _recipe_headline() -> list[str]:
             continue
         before = [100 * r["success_rate"] for r in (paper or {}).get("runs", []) if r["variant"] == variant]
         rates = [100 * r["success_rate"] for r in runs]
-        rows.append([BC_LABELS.get(variant, variant),
-                     (_mean_std(before) + " (" + ", ".join(f"{x:.0f}" for x in before) + ")") if before else "-",
-                     _mean_std(rates) + " (" + ", ".join(f"{x:.0f}" for x in rates) + ")",
+        rows.append([BC_LABELS.get(variant, variant), _with_seeds(before) if before else "-", _with_seeds(rates),
                      ", ".join(str(r["seed"]) for r in runs), _stage_cell(runs),
                      f"{max(r['train_seconds'] for r in runs) / 60:.0f}"])  # fmt: skip
     meta = rec["rows"][chosen]
