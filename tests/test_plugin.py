@@ -36,7 +36,8 @@ def test_shipped_train_configs_parse_with_lerobot():
 
     configs = Path(__file__).resolve().parent.parent / "configs"
     expected = {"pick_object_bc_ee.json": "fm_pointnet", "pick_object_bc_fm_ma.json": "frameminer_ma",
-                "pick_object_bc_recipe_fm_ma.json": "frameminer_ma", "pick_object_bc_recipe_ee.json": "fm_pointnet"}  # fmt: skip
+                "pick_object_bc_recipe_fm_ma.json": "frameminer_ma", "pick_object_bc_recipe_ee.json": "fm_pointnet",
+                "pick_object_bc_recipe_base.json": "fm_pointnet"}  # fmt: skip
     for name, policy_type in expected.items():
         cfg = draccus.parse(TrainPipelineConfig, config_path=str(configs / name), args=[])
         assert cfg.policy.type == policy_type and cfg.dataset.repo_id == "fm_il/PickObject-v0"
