@@ -24,13 +24,6 @@ def test_reset_and_step_match_spaces(env):
     assert "is_success" in info and not terminated
 
 
-def test_reset_is_deterministic_given_seed(env):
-    a, _ = env.reset(seed=11)
-    b, _ = env.reset(seed=11)
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k])
-
-
 def test_points_above_table_and_each_class_seen(env):
     obs, _ = env.reset(seed=5)
     pc = obs["point_cloud"]

@@ -40,13 +40,6 @@ def test_robot_starts_in_front_of_the_cabinet_facing_it(env):
         assert abs(np.angle(np.exp(1j * (yaw - towards_cabinet)))) <= 0.05 * np.pi + 1e-6
 
 
-def test_reset_is_deterministic_given_seed(env):
-    a, _ = env.reset(seed=11)
-    b, _ = env.reset(seed=11)
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k])
-
-
 def test_forcing_the_target_open_succeeds_only_after_the_hold(env):
     env.reset(seed=4)
     env.data.qpos[env._target_qpos] = env.model.jnt_range[env._target_joint, 1]

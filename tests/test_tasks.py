@@ -41,6 +41,20 @@ def test_everything_derives_from_the_spec(name):
         env.close()
 
 
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_reset_is_deterministic_given_seed(name):
+    env = make_env(name, render_mode=None)
+    try:
+        a, _ = env.reset(seed=11)
+        b, _ = env.reset(seed=11)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+        c, _ = env.reset(seed=12)
+        assert not np.array_equal(a["point_cloud"], c["point_cloud"])
+    finally:
+        env.close()
+
+
 def test_specs_check_themselves():
     spec = TASKS["PickObject-v0"]
     assert spec.state_dim == 21 and spec.action_dim == 4 and spec.point_channels == 9
