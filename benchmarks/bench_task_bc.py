@@ -1,0 +1,78 @@
+"""BC on any task with the recommended recipe: the paper's frame comparison on a new task.
+
+    .venv/bin/python -m benchmarks.bench_task_bc --task OpenCabinetDrawer-v0 \
+        --variants base ee target fm_ma fm_ma_target --seeds 1000 1001 1002
+
+Generates the task's 100 expert demos on first use (seed 0, ``outputs/datasets/<task>_100``), then for
+every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[RECIPE]`` and one
+``fm-il eval`` on 50 held-out episodes (episode seeds from training seed + 1000; success and the stage
+breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there is
+skipped unless ``--force``), so a long table can be built over several sessions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from benchmarks.bench_bc import VARIANTS, evaluate, train
+from benchmarks.bench_recipe import RECIPE, ROWS
+from benchmarks.common import RESULTS, cpu_model, write_result
+from fm_il.tasks import TASKS
+from fm_il_data_gen.generate import generate_dataset
+
+TASK_VARIANTS = ("base", "ee", "target", "fm_ma", "fm_ma_target")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
+    p.add_argument("--variants", nargs="+", default=list(TASK_VARIANTS), choices=sorted(VARIANTS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002])
+    p.add_argument("--demos", type=int, default=100)
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-batch-size", type=int, default=5)
+    p.add_argument("--output-dir", default=None, help="default outputs/bench_task_bc/<task>")
+    p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
+    args = p.parse_args()
+    recipe = ROWS[RECIPE]
+    name = f"bc_{args.task}" + ("" if args.steps is None else f"_steps{args.steps}")
+    dataset = Path(f"outputs/datasets/{args.task}_{args.demos}")
+    out = Path(args.output_dir or f"outputs/bench_task_bc/{args.task}")
+    path = RESULTS / f"{name}.json"
+    previous = json.loads(path.read_text()) if path.exists() else {}
+    runs = previous.get("runs", [])
+    gen = generate_dataset(
+        args.task, dataset, n_episodes=args.demos, seed=0, resume=dataset.exists(), progress=False
+    )
+    steps = args.steps or recipe.steps
+    rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=steps, batch_size=recipe.batch_size,
+                               eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
+                               output_dir=str(out))  # fmt: skip
+
+    def save() -> None:
+        write_result(name, {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags),
+                            "steps": steps, "batch_size": recipe.batch_size, "eval_split": "test",
+                            "dataset": {"root": str(dataset), "episodes": gen.episodes, "attempts": gen.attempts,
+                                        "expert_success": gen.success_rate},
+                            "runs": runs})  # fmt: skip
+
+    for seed in args.seeds:
+        for variant in args.variants:
+            if any((r["variant"], r["seed"]) == (variant, seed) for r in runs) and not args.force:
+                continue
+            run = out / f"{variant}_seed{seed}"
+            info = train(variant, rargs, seed, extra=recipe.flags, run=run)
+            info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
+            runs = [r for r in runs if (r["variant"], r["seed"]) != (variant, seed)]
+            runs.append({"variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
+                         "frames": VARIANTS[variant][1], "cpu": cpu_model(), **info})  # fmt: skip
+            save()
+            print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
+                              "success_rate": info["success_rate"]}), flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
