@@ -99,16 +99,38 @@ PICK_OBJECT = TaskSpec(
     objects=(50, 20),
 )
 
-_MOBILE_ONE_ARM_GROUPS = {"base": (0, 1, 2, 3), "arm": tuple(range(4, 10)), "gripper": (10,)}
-_MOBILE_ONE_ARM_STATE = (("base velocity in the base frame (forward, left, yaw rate)", 3),
-                         ("lift height and speed", 2), ("sin of the arm joints", 6), ("cos of the arm joints", 6),
-                         ("arm joint velocities", 6), ("finger positions in [0, 1]", 3))  # fmt: skip
+# The mobile robot's action and state layout (fm_il.envs.mobile_robot builds the robot to match): one or
+# two Jaco arms of 6 joints and a 3-finger hand each; arm prefixes "" or "left_" / "right_".
+MOBILE_ARM_SIDES = {1: ("",), 2: ("left_", "right_")}
+MOBILE_ARM_JOINTS, MOBILE_FINGERS = 6, 3
+
+
+def mobile_action_groups(n_arms: int) -> dict[str, tuple[int, ...]]:
+    """base (forward, left, yaw rate, lift), then per arm its joint velocities and one gripper command."""
+    groups: dict[str, tuple[int, ...]] = {"base": (0, 1, 2, 3)}
+    i = 4
+    for side in MOBILE_ARM_SIDES[n_arms]:
+        groups[f"{side}arm"] = tuple(range(i, i + MOBILE_ARM_JOINTS))
+        groups[f"{side}gripper"] = (i + MOBILE_ARM_JOINTS,)
+        i += MOBILE_ARM_JOINTS + 1
+    return groups
+
+
+def mobile_state_layout(n_arms: int) -> tuple[tuple[str, int], ...]:
+    """The mobile robot's state (``MobileRobot.state``): what, how many."""
+    layout = [("base velocity in the base frame (forward, left, yaw rate)", 3), ("lift height and speed", 2)]
+    for side in MOBILE_ARM_SIDES[n_arms]:
+        layout += [(f"{side}sin of the arm joints", MOBILE_ARM_JOINTS), (f"{side}cos of the arm joints", MOBILE_ARM_JOINTS),
+                   (f"{side}arm joint velocities", MOBILE_ARM_JOINTS), (f"{side}finger positions in [0, 1]", MOBILE_FINGERS)]  # fmt: skip
+    return tuple(layout)
+
+
 _CABINET = dict(
     robot_type="mobile_jaco",
-    action_groups=_MOBILE_ONE_ARM_GROUPS,
+    action_groups=mobile_action_groups(1),
     frames=("world", "base", "ee", "target"),
     seg_classes=("handle", "target_link", "robot", "cabinet"),
-    state_layout=_MOBILE_ONE_ARM_STATE,
+    state_layout=mobile_state_layout(1),
     stages=("reach", "grasp", "open_half", "open", "hold"),
     objects=(40, 15),
 )

@@ -12,8 +12,8 @@ from fm_il.envs.mobile_robot import (
     MobileRobot,
     MobileRobotLayout,
     build_mobile_robot,
-    state_layout,
 )
+from fm_il.tasks import mobile_state_layout
 
 
 def compile_robot(n_arms: int, camera_mount: str = "head"):
@@ -44,7 +44,7 @@ def test_action_layout_state_and_poses(n_arms):
     assert sorted(i for idx in groups.values() for i in idx) == list(range(action_dim))
     robot.reset_pose(data, np.array([0.3, -0.2]), 0.7)
     mujoco.mj_forward(model, data)
-    assert robot.state(data).shape == (sum(n for _, n in state_layout(n_arms)),)
+    assert robot.state(data).shape == (sum(n for _, n in mobile_state_layout(n_arms)),)
     base = robot.base_pose(data)
     np.testing.assert_allclose(base[:3], [0.3, -0.2, 0.0])
     np.testing.assert_allclose(base[3:], [np.cos(0.35), 0, 0, np.sin(0.35)])

@@ -37,6 +37,13 @@ from fm_il.envs.controllers import (
     JointVelocityController,
     joint_indices,
 )
+from fm_il.tasks import (
+    MOBILE_ARM_JOINTS,
+    MOBILE_ARM_SIDES,
+    MOBILE_FINGERS,
+    mobile_action_groups,
+    mobile_state_layout,
+)
 
 BASE_JOINTS = ("robot/root_x", "robot/root_y", "robot/root_yaw")
 LIFT_JOINT = "robot/lift"
@@ -48,9 +55,9 @@ BASE_SIZE = (0.3, 0.25, 0.12)  # half extents of the base box
 CAMERA_MOUNTS = {"head": 1.5, "base": 0.6}  # camera height above the floor (lift at its lowest)
 CAMERA_TILT_DEG = 35.0  # below the horizon
 CAMERA_FOVY_DEG = 60.0
-ARM_SIDES = {1: ("",), 2: ("left_", "right_")}
-JACO_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
-JACO_FINGERS = tuple(f"jaco_hand/finger_{i}" for i in range(1, 4))
+ARM_SIDES = MOBILE_ARM_SIDES
+JACO_JOINTS = tuple(f"joint_{i}" for i in range(1, MOBILE_ARM_JOINTS + 1))
+JACO_FINGERS = tuple(f"jaco_hand/finger_{i}" for i in range(1, MOBILE_FINGERS + 1))
 # The hand low in front of the body, the arm below the head cameras' view (found with dm_control's IK
 # for the tool 0.55 m ahead of the base centre at 0.75 m height, pointing forward).
 ARM_REST_QPOS = (-2.518, 4.886, 0.662, 0.179, -3.007, -1.132)
@@ -85,13 +92,7 @@ class MobileRobotLayout:
 
     @property
     def action_groups(self) -> dict[str, tuple[int, ...]]:
-        groups: dict[str, tuple[int, ...]] = {"base": (0, 1, 2, 3)}
-        i = 4
-        for side in self.sides:
-            groups[f"{side}arm"] = tuple(range(i, i + len(JACO_JOINTS)))
-            groups[f"{side}gripper"] = (i + len(JACO_JOINTS),)
-            i += len(JACO_JOINTS) + 1
-        return groups
+        return mobile_action_groups(self.n_arms)
 
 
 def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.RootElement:
@@ -233,13 +234,4 @@ class MobileRobot:
 
     @property
     def state_layout(self) -> tuple[tuple[str, int], ...]:
-        return state_layout(self.layout.n_arms)
-
-
-def state_layout(n_arms: int) -> tuple[tuple[str, int], ...]:
-    """``MobileRobot.state``'s layout (what, how many), for the task specs."""
-    layout = [("base velocity in the base frame (forward, left, yaw rate)", 3), ("lift height and speed", 2)]
-    for side in ARM_SIDES[n_arms]:
-        layout += [(f"{side}sin of the arm joints", 6), (f"{side}cos of the arm joints", 6),
-                   (f"{side}arm joint velocities", 6), (f"{side}finger positions in [0, 1]", 3)]  # fmt: skip
-    return tuple(layout)
+        return mobile_state_layout(self.layout.n_arms)
