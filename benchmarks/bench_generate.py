@@ -1,8 +1,10 @@
-"""Time to generate a PickObject dataset with the scripted expert, and the expert's success rate.
+"""Time to generate a task's dataset with its scripted expert, and the expert's success rate.
 
-    .venv/bin/python benchmarks/bench_generate.py --episodes 100 --root outputs/datasets/pick_object_100
+    .venv/bin/python -m benchmarks.bench_generate --task OpenCabinetDoor-v0 --episodes 100
 
-Writes benchmarks/results/generate_PickObject-v0.json. The expert's success rate on the training
+Writes benchmarks/results/generate_<task>.json. The default root is PickObject's
+``outputs/datasets/pick_object_100`` (bench_recipe's) and ``outputs/datasets/<task>_<episodes>`` (bench_task_bc's)
+for the other tasks, so the benchmarks train on the very demos timed here. The expert's success rate on the training
 objects is the fraction of attempts kept; on held-out objects it is measured by separate rollouts.
 """
 
@@ -13,7 +15,8 @@ import time
 
 import numpy as np
 
-from benchmarks.common import write_result
+from benchmarks.bench_recipe import RECIPE, ROWS
+from benchmarks.common import task_dataset_root, write_result
 from fm_il.envs import make_env
 from fm_il_data_gen.experts import EXPERTS
 from fm_il_data_gen.generate import generate_dataset
@@ -41,11 +44,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="PickObject-v0")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--root", default="outputs/datasets/pick_object_100")
+    p.add_argument(
+        "--root", default=None, help="dataset folder (default: the one the BC benchmarks train on)"
+    )
     p.add_argument("--heldout-episodes", type=int, default=50)
     p.add_argument("--overwrite", action="store_true")
     args = p.parse_args()
 
+    if args.root is None:
+        pick = args.task == "PickObject-v0"
+        args.root = ROWS[RECIPE].dataset if pick else str(task_dataset_root(args.task, args.episodes))
     t0 = time.perf_counter()
     res = generate_dataset(args.task, args.root, n_episodes=args.episodes, overwrite=args.overwrite)
     gen_s = time.perf_counter() - t0

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train
 from benchmarks.bench_recipe import RECIPE, ROWS
-from benchmarks.common import RESULTS, cpu_model, write_result
+from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result
 from fm_il.tasks import TASKS
 from fm_il_data_gen.generate import generate_dataset
 
@@ -39,7 +39,7 @@ def main() -> None:
     args = p.parse_args()
     recipe = ROWS[RECIPE]
     name = f"bc_{args.task}" + ("" if args.steps is None else f"_steps{args.steps}")
-    dataset = Path(f"outputs/datasets/{args.task}_{args.demos}")
+    dataset = task_dataset_root(args.task, args.demos)
     out = Path(args.output_dir or f"outputs/bench_task_bc/{args.task}")
     path = RESULTS / f"{name}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}

@@ -11,6 +11,11 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def task_dataset_root(task: str, demos: int = 100) -> Path:
+    """Where a task benchmark keeps its expert demos (seed 0): shared by bench_generate and bench_task_bc."""
+    return Path("outputs/datasets") / f"{task}_{demos}"
+
+
 def cpu_model() -> str:
     """The CPU's model name as ``lscpu`` shows it (from /proc/cpuinfo), else what platform knows."""
     try:

@@ -1,7 +1,7 @@
 """Action metadata: which action dimensions drive which part of the robot.
 
 Each env declares ``action_groups`` (e.g. PickObject ``{"arm": [0, 1, 2], "gripper": [3]}``; the mobile
-robots will have base / right arm / left arm). Datasets store the grouping in the action feature's names
+robot base / arm or base / left_arm / right_arm). Datasets store the grouping in the action feature's names
 (``"arm.0"``, ``"arm.1"``, ..., ``"gripper.0"``) so that a grouped policy (FM-TG) trained from a dataset
 alone recovers it, with no hard-coded indices.
 """

@@ -38,6 +38,7 @@ class TaskSpec:
     # Evaluation stages in order (``fm-il eval`` reports the first missed one); the last is the success.
     stages: tuple[str, ...]
     objects: tuple[int, int]  # procedurally generated (training, held-out) objects, fixed by seed
+    mobile: bool = False  # the robot is the mobile manipulator (its camera rig has the camera_mount option)
     episode_steps: int = 200
     fps: int = 20
     hold_steps: int = 10  # consecutive steps the success condition must hold (0.5 s at 20 Hz)
@@ -106,12 +107,12 @@ MOBILE_ARM_JOINTS, MOBILE_FINGERS = 6, 3
 
 
 def mobile_action_groups(n_arms: int) -> dict[str, tuple[int, ...]]:
-    """base (forward, left, yaw rate, lift), then per arm its joint velocities and one gripper command."""
+    """base (forward, left, yaw rate, lift), then per arm its joint velocities and, last, its gripper
+    command: the paper's groups for FM-TG (base and one group per arm, the gripper with its arm)."""
     groups: dict[str, tuple[int, ...]] = {"base": (0, 1, 2, 3)}
     i = 4
     for side in MOBILE_ARM_SIDES[n_arms]:
-        groups[f"{side}arm"] = tuple(range(i, i + MOBILE_ARM_JOINTS))
-        groups[f"{side}gripper"] = (i + MOBILE_ARM_JOINTS,)
+        groups[f"{side}arm"] = tuple(range(i, i + MOBILE_ARM_JOINTS + 1))
         i += MOBILE_ARM_JOINTS + 1
     return groups
 
@@ -127,6 +128,7 @@ def mobile_state_layout(n_arms: int) -> tuple[tuple[str, int], ...]:
 
 _CABINET = dict(
     robot_type="mobile_jaco",
+    mobile=True,
     action_groups=mobile_action_groups(1),
     frames=("world", "base", "ee", "target"),
     seg_classes=("handle", "target_link", "robot", "cabinet"),
@@ -149,8 +151,26 @@ OPEN_CABINET_DRAWER = TaskSpec(
     **_CABINET,
 )
 
+_DUAL_ARM = dict(
+    robot_type="mobile_dual_jaco",
+    mobile=True,
+    action_groups=mobile_action_groups(2),
+    frames=("world", "base", "ee_left", "ee_right", "target"),
+)
+PUSH_CHAIR = TaskSpec(
+    name="PushChair-v0",
+    env="fm_il.envs.push_chair:PushChairEnv",
+    expert="fm_il_data_gen.experts.push_chair:PushChairExpert",
+    description="Push the swivel chair onto the marked spot on the floor.",
+    seg_classes=("seat", "chair_base", "robot"),
+    state_layout=mobile_state_layout(2) + (("goal in the base frame (forward, left)", 2),),
+    stages=("reach", "halfway", "at_goal", "hold"),
+    objects=(20, 10),
+    **_DUAL_ARM,
+)
+
 TASKS: dict[str, TaskSpec] = {
-    spec.name: spec for spec in (PICK_OBJECT, OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER)
+    spec.name: spec for spec in (PICK_OBJECT, OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER, PUSH_CHAIR)
 }
 
 

@@ -5,7 +5,10 @@ import os
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from fm_il.cli import _lerobot_script
+from fm_il.tasks import TASKS
 
 
 def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
@@ -52,18 +55,24 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
     assert sum(block["breakdown"]["first_missed_stage"].values()) == 3
 
 
-def test_cabinet_task_through_generate_train_and_eval(tmp_path):
-    """OpenCabinetDrawer: fm-il generate (2 demos) -> fm-il train (3 steps, FM-MA base+ee+target) ->
-    fm-il eval through LeRobot's env factory, with a video and the task's stages."""
+@pytest.mark.parametrize(
+    ("task", "policy", "frames"),
+    [("OpenCabinetDrawer-v0", "frameminer_ma", "[base,ee,target]"),
+     ("PushChair-v0", "frameminer_tg", "[base,ee_left,ee_right]")],
+)  # fmt: skip
+def test_mobile_task_through_generate_train_and_eval(tmp_path, task, policy, frames):
+    """A mobile task: fm-il generate (2 demos) -> fm-il train (3 steps; FM-TG reads the dual-arm robot's
+    action groups from the dataset) -> fm-il eval through LeRobot's env factory, with a video and the
+    task's stages."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     fm_il = _lerobot_script("fm-il")
-    data = tmp_path / "drawer_tiny"
-    subprocess.run([fm_il, "generate", "--task", "OpenCabinetDrawer-v0", "--episodes", "2", "--root", str(data)],
+    data = tmp_path / "tiny"
+    subprocess.run([fm_il, "generate", "--task", task, "--episodes", "2", "--root", str(data)],
                    check=True, env=env, capture_output=True)  # fmt: skip
     train_dir = tmp_path / "train"
     subprocess.run(
-        [fm_il, "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee,target]",
-         "--dataset.repo_id=fm_il/OpenCabinetDrawer-v0", f"--dataset.root={data}", "--policy.device=cpu",
+        [fm_il, "train", f"--policy.type={policy}", f"--policy.frames={frames}",
+         f"--dataset.repo_id=fm_il/{task}", f"--dataset.root={data}", "--policy.device=cpu",
          "--policy.push_to_hub=false", "--steps=3", "--batch_size=4", "--save_freq=3", "--log_freq=1",
          f"--output_dir={train_dir}", "--wandb.enable=false"],
         check=True, env=env, capture_output=True,
@@ -71,12 +80,15 @@ def test_cabinet_task_through_generate_train_and_eval(tmp_path):
     model = train_dir / "checkpoints" / "last" / "pretrained_model"
     eval_dir = tmp_path / "eval"
     subprocess.run(
-        [fm_il, "eval", f"--policy.path={model}", "--env.type=frame_mining", "--env.task=OpenCabinetDrawer-v0",
+        [fm_il, "eval", f"--policy.path={model}", "--env.type=frame_mining", f"--env.task={task}",
          "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
          "--seed=3", f"--output_dir={eval_dir}"],
         check=True, env=env, capture_output=True,
     )  # fmt: skip
     info = json.loads(Path(eval_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
-    assert info["fm_il_stages"]["stages"] == ["reach", "grasp", "open_half", "open", "hold"]
+    assert info["fm_il_stages"]["stages"] == list(TASKS[task].stages)
+    config = json.loads((model / "config.json").read_text())
+    if policy == "frameminer_tg":
+        assert config["action_groups"] == {g: list(i) for g, i in TASKS[task].action_groups.items()}
     assert list((eval_dir / "videos").rglob("*.mp4"))

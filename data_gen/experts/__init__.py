@@ -3,7 +3,8 @@
 from fm_il.tasks import TASKS
 from fm_il_data_gen.experts.open_cabinet import OpenCabinetExpert
 from fm_il_data_gen.experts.pick_object import PickObjectExpert
+from fm_il_data_gen.experts.push_chair import PushChairExpert
 
 EXPERTS = {name: spec.load_expert_class() for name, spec in TASKS.items()}
 
-__all__ = ["EXPERTS", "OpenCabinetExpert", "PickObjectExpert"]
+__all__ = ["EXPERTS", "OpenCabinetExpert", "PickObjectExpert", "PushChairExpert"]

@@ -33,7 +33,7 @@ class FrameMiningEnvConfig(EnvConfig):
 
     def __post_init__(self):
         spec = task_spec(self.task)
-        if self.camera_mount is not None and spec.robot_type != "mobile_jaco":
+        if self.camera_mount is not None and not spec.mobile:
             raise ValueError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
         self.fps = spec.fps if self.fps is None else self.fps
         self.episode_length = spec.episode_steps if self.episode_length is None else self.episode_length

@@ -18,8 +18,8 @@ wheels. Deviations, and why:
   down, vertical field of view 60 degrees (1.047 rad) as ManiSkill's; resolution is the env's choice.
 
 Action, normalised to [-1, 1] as in ManiSkill 1: base forward, base left, yaw rate, lift, then per arm its
-joint velocities and one gripper command (``action_groups``: ``base``, ``arm`` / ``gripper`` for one arm,
-``base``, ``left_arm``, ``left_gripper``, ``right_arm``, ``right_gripper`` for two).
+joint velocities and one gripper command (``action_groups``: ``base`` and ``arm`` for one arm, ``base``,
+``left_arm`` and ``right_arm`` for two; an arm's group ends with its gripper, as the paper groups them).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ MAX_YAW_RATE = np.pi  # rad/s
 MAX_LIFT_SPEED = 0.5  # m/s
 LIFT_RANGE = (-0.3, 0.3)  # metres the body moves from its start height (lowest: the arms reach low drawers)
 BASE_SIZE = (0.3, 0.25, 0.12)  # half extents of the base box
+SHOULDER_HEIGHT = 0.69  # the arms' mounts above the floor with the lift at 0
 CAMERA_MOUNTS = {"head": 1.5, "base": 0.6}  # camera height above the floor (lift at its lowest)
 CAMERA_TILT_DEG = 35.0  # below the horizon
 CAMERA_FOVY_DEG = 60.0
@@ -95,8 +96,11 @@ class MobileRobotLayout:
         return mobile_action_groups(self.n_arms)
 
 
-def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.RootElement:
-    """The robot as an MJCF model (attach it to a scene's worldbody; its names get the prefix ``robot/``)."""
+def build_mobile_robot(
+    n_arms: int = 1, camera_mount: str = "head", head_height: float | None = None
+) -> mjcf.RootElement:
+    """The robot as an MJCF model (attach it to a scene's worldbody; its names get the prefix ``robot/``).
+    ``head_height`` moves the head rig (default ``CAMERA_MOUNTS["head"]``; PushChair's is 2 m)."""
     if n_arms not in ARM_SIDES:
         raise ValueError(f"n_arms must be 1 or 2, got {n_arms}")
     if camera_mount not in CAMERA_MOUNTS:
@@ -120,7 +124,7 @@ def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.Root
     # the column telescopes into the base as the lift lowers: it does not collide
     body.add("geom", name="column", type="box", size=[0.08, 0.08, 0.45], pos=[-0.18, 0, 0.45], mass=10.0,
              rgba=[0.3, 0.32, 0.36, 1], contype=0, conaffinity=0)  # fmt: skip
-    shoulder_z, shoulder_x = 0.42, 0.26  # the arms in front of the column, the head above and behind them
+    shoulder_z, shoulder_x = SHOULDER_HEIGHT - 2 * BASE_SIZE[2] - 0.03, 0.26  # in front of the column
     for side, y in zip(ARM_SIDES[n_arms], (0.0,) if n_arms == 1 else (0.2, -0.2), strict=True):
         arm, hand = JacoArm(name=f"{side}jaco_arm"), JacoHand(use_pinch_site_as_tcp=True)
         for part in (arm, hand):  # gravity compensation for everything the lift carries (see below)
@@ -133,9 +137,10 @@ def build_mobile_robot(n_arms: int = 1, camera_mount: str = "head") -> mjcf.Root
         )
         mount.attach(arm.mjcf_model)
     cam_parent = body if camera_mount == "head" else base
-    cam_z = (
-        CAMERA_MOUNTS[camera_mount] - (BASE_SIZE[2] + 0.03) - (BASE_SIZE[2] if camera_mount == "head" else 0)
-    )
+    if head_height is not None and camera_mount != "head":
+        raise ValueError(f"head_height moves the head rig; camera_mount is {camera_mount!r}")
+    height = head_height if head_height is not None else CAMERA_MOUNTS[camera_mount]
+    cam_z = height - (BASE_SIZE[2] + 0.03) - (BASE_SIZE[2] if camera_mount == "head" else 0)
     head = cam_parent.add("body", name="head", pos=[-0.18, 0, cam_z])
     head.add("geom", name="head_box", type="box", size=[0.06, 0.06, 0.04], mass=1.0, rgba=[0.2, 0.2, 0.22, 1],
              contype=0, conaffinity=0)  # fmt: skip
@@ -189,8 +194,9 @@ class MobileRobot:
         groups = self.layout.action_groups
         self._command = action[list(groups["base"])]
         for side in self.layout.sides:
-            self._arm_command[side] = action[list(groups[f"{side}arm"])]
-            self.grippers[side].set_command(float(action[groups[f"{side}gripper"][0]]))
+            arm = groups[f"{side}arm"]  # the joints, then the gripper
+            self._arm_command[side] = action[list(arm[:-1])]
+            self.grippers[side].set_command(float(action[arm[-1]]))
 
     def update_controls(self, data: mujoco.MjData) -> None:
         data.ctrl[self.base_ctrl] = self.base(data, self._command[:3])

@@ -25,9 +25,8 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from fm_il.envs.base import PointCloudTaskEnv
 from fm_il.envs.cabinets import CabinetSpec, build_cabinet, cabinet_split
-from fm_il.envs.mobile_robot import MobileRobot, MobileRobotLayout, build_mobile_robot
+from fm_il.envs.mobile_task import MobileTaskEnv, mobile_room
 from fm_il.pointcloud import REMOVED
 from fm_il.tasks import OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER, TaskSpec
 
@@ -41,58 +40,33 @@ TARGET_FRICTION = (0.05, 0.15)
 TARGET_DAMPING = (5.0, 20.0)
 
 
-def build_scene(cabinet: CabinetSpec, camera_mount: str = "head") -> mjcf.RootElement:
-    root = mjcf.RootElement(model="open_cabinet")
-    root.compiler.angle = "radian"
-    root.option.timestep = PointCloudTaskEnv.sim_timestep
-    root.option.integrator = "implicitfast"  # stiff velocity actuators on the base
-    root.visual.quality.shadowsize = 0
-    root.visual.headlight.ambient = [0.4, 0.4, 0.4]
-    root.worldbody.add("light", pos=[0, 0, 3.0], dir=[0, 0, -1], castshadow=False)
-    root.worldbody.add("geom", name="floor", type="plane", size=[6, 6, 0.1], rgba=[0.35, 0.35, 0.38, 1])
-    root.worldbody.add("site", name="cabinet_mount", pos=[0, 0, 0]).attach(build_cabinet(cabinet))
-    root.worldbody.attach(build_mobile_robot(n_arms=1, camera_mount=camera_mount))
-    root.worldbody.add("camera", name="viewer", pos=[2.6, -2.2, 2.0], fovy=45,
-                       xyaxes=[0.646, 0.763, 0.0, -0.33, 0.28, 0.9])  # fmt: skip
-    return root
-
-
-class OpenCabinetEnv(PointCloudTaskEnv):
+class OpenCabinetEnv(MobileTaskEnv):
     """Shared by the door and drawer tasks; ``part_kind`` says which parts are targets."""
 
     part_kind: str = ""
     camera_resolution = (48, 120)
     # At 48 x 120 rays per camera a handle 1.7 m away is 1-3 rays: the cameras see it through a 32 x 32 fovea.
     fovea_class = "handle"
-    render_camera = "viewer"
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
-        super().__init__(**kwargs)
-        self.split = split
-        self.camera_mount = camera_mount
-        self.layout = MobileRobotLayout(n_arms=1, camera_mount=camera_mount)
+        super().__init__(split=split, camera_mount=camera_mount, **kwargs)
         self.cabinets = cabinet_split(self.part_kind, split)
-        self._models: dict[str, tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self.cabinet: CabinetSpec | None = None
         self.target = 0
 
-    @property
-    def camera_names(self) -> tuple[str, ...]:
-        return self.layout.camera_names
-
     # ---- scene ------------------------------------------------------------------------------------
+    def build_scene(self, cabinet: CabinetSpec) -> mjcf.RootElement:
+        root = mobile_room("open_cabinet")
+        root.worldbody.add("site", name="cabinet_mount", pos=[0, 0, 0]).attach(build_cabinet(cabinet))
+        root.worldbody.add("camera", name="viewer", pos=[2.6, -2.2, 2.0], fovy=45,
+                           xyaxes=[0.646, 0.763, 0.0, -0.33, 0.28, 0.9])  # fmt: skip
+        return root
+
     def _load_cabinet(self, cabinet: CabinetSpec) -> None:
-        if cabinet.name not in self._models:
-            root = build_scene(cabinet, self.camera_mount)
-            model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
-            self._models[cabinet.name] = (model, mujoco.MjData(model))
-        model, data = self._models[cabinet.name]
-        if model is self.model:
-            return
-        self.cabinet = cabinet
-        self.target = cabinet.part_indices(self.part_kind)[0]  # geom_class reads it; the episode picks one
-        self._use_model(model, data)
-        self.robot = MobileRobot(model, self.layout)
+        if cabinet is not self.cabinet:
+            self.cabinet = cabinet  # geom_class reads it
+            self.target = cabinet.part_indices(self.part_kind)[0]  # the episode picks one
+        self.load_scene(cabinet.name, lambda: self.build_scene(cabinet))
 
     def _part_prefix(self, index: int) -> str:
         return f"cabinet/{self.cabinet.parts[index].name(index)}"
@@ -146,16 +120,6 @@ class OpenCabinetEnv(PointCloudTaskEnv):
         self.goal = d.geom_xpos[self._handle_grip].copy()
         d.qpos[self._target_qpos] = 0.0
         mujoco.mj_forward(m, d)
-        self._finger_geoms = {
-            g for g in range(m.ngeom) if "jaco_hand/b_finger" in m.body(m.geom_bodyid[g]).name
-        }  # finger and finger-tip links
-
-    # ---- control ------------------------------------------------------------------------------------
-    def set_action(self, action: np.ndarray) -> None:
-        self.robot.set_action(action)
-
-    def update_controls(self) -> None:
-        self.robot.update_controls(self.data)
 
     # ---- task quantities -----------------------------------------------------------------------------
     @property
@@ -163,30 +127,15 @@ class OpenCabinetEnv(PointCloudTaskEnv):
         """The target joint's position as a fraction of its range (0 closed, 1 fully open)."""
         return float(self.data.qpos[self._target_qpos] / self.model.jnt_range[self._target_joint, 1])
 
-    def tcp_pos(self) -> np.ndarray:
-        return self.data.site_xpos[self.robot.tcp[""]].copy()
-
     def handle_pos(self) -> np.ndarray:
         return self.data.geom_xpos[self._handle_grip].copy()
 
     def fingers_on_handle(self) -> int:
-        pairs = self.data.contact.geom[: self.data.ncon]
-        fingers = set()
-        for g1, g2 in pairs.tolist():
-            if g1 in self._finger_geoms and g2 in self._handle_geoms:
-                fingers.add(self.model.geom_bodyid[g1])
-            elif g2 in self._finger_geoms and g1 in self._handle_geoms:
-                fingers.add(self.model.geom_bodyid[g2])
-        return len(fingers)
-
-    def target_speed(self) -> tuple[float, float]:
-        vel = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, self._target_body, vel, 0)
-        return float(np.linalg.norm(vel[3:])), float(np.linalg.norm(vel[:3]))
+        return self.fingers_touching(self._handle_geoms)
 
     # ---- evaluation and reward -----------------------------------------------------------------------
     def evaluate(self) -> dict:
-        linear, angular = self.target_speed()
+        linear, angular = self.body_speed(self._target_body)
         opened = self.data.qpos[self._target_qpos] >= self._open_at
         success_now = bool(opened and linear <= STATIC_LINEAR and angular <= STATIC_ANGULAR)
         tcp_to_handle = float(np.linalg.norm(self.tcp_pos() - self.handle_pos()))
@@ -218,21 +167,13 @@ class OpenCabinetEnv(PointCloudTaskEnv):
                 "open_amount": self.open_amount}  # fmt: skip
 
     # ---- observation hooks --------------------------------------------------------------------------
-    def robot_state(self) -> np.ndarray:
-        return self.robot.state(self.data)
-
     def goal_position(self) -> np.ndarray:
         return self.goal
 
-    def frame_poses(self) -> dict[str, np.ndarray]:
+    def target_pose(self) -> np.ndarray:
+        """The handle's grip position with the target link's orientation."""
         d = self.data
-        target_quat = d.xquat[self._target_body]
-        return {
-            "world": np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64),
-            "base": self.robot.base_pose(d),
-            "ee": self.robot.ee_pose(d, ""),
-            "target": np.concatenate([d.geom_xpos[self._handle_grip], target_quat]),
-        }
+        return np.concatenate([d.geom_xpos[self._handle_grip], d.xquat[self._target_body]])
 
 
 class OpenCabinetDoorEnv(OpenCabinetEnv):

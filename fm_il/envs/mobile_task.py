@@ -1,0 +1,122 @@
+"""What the mobile-manipulation tasks share: the scene's room, the robot, one compiled model per object.
+
+A mobile task (cabinets, chair, bucket) has one procedural object per episode; each object's scene
+(room + object + robot) is compiled once and cached, so a reset only switches models. The robot is the
+mobile manipulator of ``mobile_robot.py`` with as many arms as the task's action groups name, and the
+frames ``world``, ``base`` and one ``ee`` per arm (``ee`` for one arm, ``ee_left`` / ``ee_right`` for
+two); a task adds its ``target`` frame, its object and its success conditions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from fm_il.envs.base import PointCloudTaskEnv
+from fm_il.envs.mobile_robot import CAMERA_MOUNTS, MobileRobot, MobileRobotLayout, build_mobile_robot
+
+WORLD_POSE = np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64)
+
+
+def mobile_room(name: str, floor_friction: float = 1.0) -> mjcf.RootElement:
+    """The room every mobile task starts from: options, light and floor (the task adds its object and a
+    ``viewer`` camera; ``MobileTaskEnv.load_scene`` adds the robot)."""
+    root = mjcf.RootElement(model=name)
+    root.compiler.angle = "radian"
+    root.option.timestep = PointCloudTaskEnv.sim_timestep
+    root.option.integrator = "implicitfast"  # stiff velocity actuators on the base
+    root.visual.quality.shadowsize = 0
+    root.visual.headlight.ambient = [0.4, 0.4, 0.4]
+    root.worldbody.add("light", pos=[0, 0, 3.0], dir=[0, 0, -1], castshadow=False)
+    root.worldbody.add("geom", name="floor", type="plane", size=[6, 6, 0.1], rgba=[0.35, 0.35, 0.38, 1],
+                       friction=[floor_friction, 0.005, 0.0001])  # fmt: skip
+    return root
+
+
+class MobileTaskEnv(PointCloudTaskEnv):
+    """Base of the mobile tasks: subclasses build the scene for an object and run the episode."""
+
+    render_camera = "viewer"
+    head_height: float = CAMERA_MOUNTS["head"]  # the head rig's height (PushChair: 2 m, as ManiSkill 1)
+
+    def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
+        super().__init__(**kwargs)
+        self.split = split
+        self.camera_mount = camera_mount
+        self.layout = MobileRobotLayout(n_arms=self.n_arms, camera_mount=camera_mount)
+        self._models: dict[str, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+
+    @property
+    def n_arms(self) -> int:
+        return sum(group.endswith("arm") for group in self.task_spec.action_groups)
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return self.layout.camera_names
+
+    def load_scene(self, key: str, build: Callable[[], mjcf.RootElement]) -> bool:
+        """Switch to the compiled scene ``key``: on first use ``build()`` gives the room with the task's
+        object (``mobile_room`` + object + viewer camera) and the robot is attached to it. Returns whether
+        the model changed (the task then re-reads its ids)."""
+        if key not in self._models:
+            root = build()
+            head = self.head_height if self.camera_mount == "head" else None
+            root.worldbody.attach(build_mobile_robot(self.n_arms, self.camera_mount, head_height=head))
+            model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
+            self._models[key] = (model, mujoco.MjData(model))
+        model, data = self._models[key]
+        if model is self.model:
+            return False
+        self._use_model(model, data)
+        self.robot = MobileRobot(model, self.layout)
+        self._finger_geoms = {
+            g for g in range(model.ngeom) if "jaco_hand/b_finger" in model.body(model.geom_bodyid[g]).name
+        }  # finger and finger-tip links of every hand
+        return True
+
+    # ---- control ------------------------------------------------------------------------------------
+    def set_action(self, action: np.ndarray) -> None:
+        self.robot.set_action(action)
+
+    def update_controls(self) -> None:
+        self.robot.update_controls(self.data)
+
+    # ---- quantities tasks read ----------------------------------------------------------------------
+    def tcp_pos(self, side: str = "") -> np.ndarray:
+        return self.data.site_xpos[self.robot.tcp[side]].copy()
+
+    def fingers_touching(self, geoms: set[int] | np.ndarray) -> int:
+        """How many finger links (of any hand) are in contact with one of ``geoms``."""
+        geoms = set(np.asarray(list(geoms)).tolist())
+        fingers = set()
+        for g1, g2 in self.data.contact.geom[: self.data.ncon].tolist():
+            if g1 in self._finger_geoms and g2 in geoms:
+                fingers.add(self.model.geom_bodyid[g1])
+            elif g2 in self._finger_geoms and g1 in geoms:
+                fingers.add(self.model.geom_bodyid[g2])
+        return len(fingers)
+
+    def body_speed(self, body: int) -> tuple[float, float]:
+        """(linear, angular) speed of a body in the world."""
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)
+        return float(np.linalg.norm(vel[3:])), float(np.linalg.norm(vel[:3]))
+
+    # ---- observation hooks --------------------------------------------------------------------------
+    def robot_state(self) -> np.ndarray:
+        return self.robot.state(self.data)
+
+    def target_pose(self) -> np.ndarray:
+        """(x, y, z, qw, qx, qy, qz) of the task's target part."""
+        raise NotImplementedError
+
+    def frame_poses(self) -> dict[str, np.ndarray]:
+        d = self.data
+        poses = {"world": WORLD_POSE, "base": self.robot.base_pose(d)}
+        for side in self.layout.sides:
+            poses["ee" if not side else f"ee_{side.rstrip('_')}"] = self.robot.ee_pose(d, side)
+        poses["target"] = self.target_pose()
+        return poses
