@@ -156,6 +156,7 @@ _DUAL_ARM = dict(
     mobile=True,
     action_groups=mobile_action_groups(2),
     frames=("world", "base", "ee_left", "ee_right", "target"),
+    state_layout=mobile_state_layout(2) + (("goal in the base frame (forward, left)", 2),),
 )
 PUSH_CHAIR = TaskSpec(
     name="PushChair-v0",
@@ -163,8 +164,17 @@ PUSH_CHAIR = TaskSpec(
     expert="fm_il_data_gen.experts.push_chair:PushChairExpert",
     description="Push the swivel chair onto the marked spot on the floor.",
     seg_classes=("seat", "chair_base", "robot"),
-    state_layout=mobile_state_layout(2) + (("goal in the base frame (forward, left)", 2),),
     stages=("reach", "halfway", "at_goal", "hold"),
+    objects=(20, 10),
+    **_DUAL_ARM,
+)
+MOVE_BUCKET = TaskSpec(
+    name="MoveBucket-v0",
+    env="fm_il.envs.move_bucket:MoveBucketEnv",
+    expert="fm_il_data_gen.experts.move_bucket:MoveBucketExpert",
+    description="Lift the bucket with the ball in it onto the platform.",
+    seg_classes=("bucket", "ball", "platform", "robot"),
+    stages=("reach", "lift", "on_platform", "placed", "hold"),
     objects=(20, 10),
     **_DUAL_ARM,
 )

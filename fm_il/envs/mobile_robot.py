@@ -62,6 +62,11 @@ JACO_FINGERS = tuple(f"jaco_hand/finger_{i}" for i in range(1, MOBILE_FINGERS + 
 # The hand low in front of the body, the arm below the head cameras' view (found with dm_control's IK
 # for the tool 0.55 m ahead of the base centre at 0.75 m height, pointing forward).
 ARM_REST_QPOS = (-2.518, 4.886, 0.662, 0.179, -3.007, -1.132)
+# The right arm of two: the mirror image of that pose through the robot's vertical centre plane (found by
+# least squares on the mirrored hand pose). The two arms are the same Jaco, so without it the right arm
+# would reach out the way the left one does and the pair could not do anything symmetric (clamp a bucket).
+ARM_REST_QPOS_MIRRORED = (-0.591, 4.98, 0.63, -3.253, 3.028, 1.261)
+REST_QPOS = {"": ARM_REST_QPOS, "left_": ARM_REST_QPOS, "right_": ARM_REST_QPOS_MIRRORED}
 
 
 @dataclass(frozen=True)
@@ -209,7 +214,7 @@ class MobileRobot:
         data.qpos[self.base.qpos] = [xy[0], xy[1], yaw]
         data.qpos[self.lift_qpos] = lift
         for side in self.layout.sides:
-            data.qpos[self.arm_qpos[side]] = ARM_REST_QPOS
+            data.qpos[self.arm_qpos[side]] = REST_QPOS[side]
             data.qpos[self.grippers[side].qpos] = self.grippers[side].range[:, 0]
 
     def base_pose(self, data: mujoco.MjData) -> np.ndarray:

@@ -109,6 +109,13 @@ class MobileTaskEnv(PointCloudTaskEnv):
     def robot_state(self) -> np.ndarray:
         return self.robot.state(self.data)
 
+    def goal_in_base_frame(self) -> np.ndarray:
+        """The goal's (forward, left) offset from the base: the dual-arm tasks' state ends with it."""
+        x, y, yaw = self.data.qpos[self.robot.base.qpos]
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = self.goal_position()[:2] - (x, y)
+        return np.array([c * dx + s * dy, -s * dx + c * dy])
+
     def target_pose(self) -> np.ndarray:
         """(x, y, z, qw, qx, qy, qz) of the task's target part."""
         raise NotImplementedError

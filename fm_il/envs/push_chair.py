@@ -197,11 +197,7 @@ class PushChairEnv(MobileTaskEnv):
 
     # ---- observation hooks --------------------------------------------------------------------------
     def robot_state(self) -> np.ndarray:
-        """The robot's state, then the goal in the base frame (forward, left)."""
-        x, y, yaw = self.data.qpos[self.robot.base.qpos]
-        c, s = np.cos(yaw), np.sin(yaw)
-        dx, dy = GOAL[0] - x, GOAL[1] - y
-        return np.concatenate([self.robot.state(self.data), [c * dx + s * dy, -s * dx + c * dy]])
+        return np.concatenate([self.robot.state(self.data), self.goal_in_base_frame()])
 
     def goal_position(self) -> np.ndarray:
         return GOAL

@@ -1,0 +1,185 @@
+"""A scripted expert for MoveBucket from privileged state: clamp the bucket between both fists, lift it
+with the robot's lift, carry it over the platform, set it down and let go.
+
+The arms follow targets given in the base frame by differential IK per arm, the hands' approach axes
+pointing at each other (as ManiSkill's reward asks: grippers at the bucket, facing each other), fingers
+closed. The robot turns so that the handle's hinge runs along its forward axis (the handle's lugs are
+then in front of and behind the bucket, clear of the hands), choosing the one of the two such headings
+nearer to facing the platform. Phases:
+
+1. ``approach``: lift down, hands spread wider than the bucket at 70 % of its height, drive until the
+   bucket is between the hands;
+2. ``clamp``: hands inward, pressing into the wall;
+3. ``carry``: lift up until the bucket's bottom clears the platform, then drive the bucket (accelerating
+   gently: it swings in the clamp) to a point 0.15 m short of the platform's centre (the robot's front
+   stays clear of the platform);
+4. ``lower``: lift down until the bucket rests on the platform; ``release``: hands outward, wait.
+
+Status: in progress, not yet registered (``fm_il.tasks.TASKS`` lacks MoveBucket-v0 until its expert
+reaches the issue's 80 %): a quick trial succeeded on 6 of 20 training episodes. Failures: the fists'
+two-point clamp lets the bucket turn about the line between them and slip out while lifting, and the
+approach knocks some buckets over when the robot has to turn a long way round them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fm_il.envs.buckets import WALL
+from fm_il.envs.controllers import EndEffectorIK
+from fm_il.envs.mobile_robot import LIFT_RANGE, MAX_BASE_SPEED, MAX_LIFT_SPEED, MAX_YAW_RATE
+from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
+
+CLOSED = 1.0
+HAND_FORWARD = 0.6  # the bucket's axis this far ahead of the base centre (m)
+GRIP_AT = 0.7  # fraction of the bucket's height the hands clamp at
+FIST_REACH = 0.023  # the closed fist's front is this far short of the pinch site
+CLEARANCE = 0.07  # fists this far off the wall while approaching
+SQUEEZE = 0.02  # and pressed this far into it when clamping
+CLAMP_STEPS = 10
+SHORT_OF_CENTRE = 0.15  # the bucket is set down this far before the platform's centre (m)
+CARRY_SPEED, CARRY_GAIN = 0.4, 1.5
+LIFT_CARRY = 0.1  # lift height while carrying (the bucket's bottom ~0.4 m up)
+CLEAR_PLATFORM = 0.08  # the bucket's bottom this far above the platform's top before it moves
+MAX_ACCEL = 0.5  # m/s^2 while carrying
+BASE_GAIN, YAW_GAIN, LIFT_GAIN = 3.0, 3.0, 4.0
+AT = 0.02
+HANDS_READY = 0.015  # both hands this close to their open targets before clamping
+RELEASE_STEPS = 8
+
+
+def _wrap(angle: float) -> float:
+    return float(np.angle(np.exp(1j * angle)))
+
+
+class MoveBucketExpert:
+    def __init__(self, env: MoveBucketEnv):
+        self.env = env
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = "approach"
+        self._iks = None
+        self._count = 0
+        self._heading = None
+        self._speed = 0.0
+        self._arm_error = np.inf  # the farther hand's distance to its target (set by _arm_actions)
+
+    def _setup(self) -> None:
+        env = self.env
+        self._iks, self._arm_limit = {}, {}
+        for side in env.layout.sides:
+            limit = env.model.actuator_ctrlrange[env.robot.arm_ctrl[side], 1]
+            self._arm_limit[side] = limit
+            self._iks[side] = EndEffectorIK(env.model, env.layout.tcp_site(side), env.layout.arm_joints(side), limit,
+                                            pos_gain=6.0, rot_gain=2.0, damping=0.05, respect_joint_limits=True)  # fmt: skip
+        self._model_id = id(env.model)
+        b = env.bucket
+        self._grip_z = WALL + GRIP_AT * b.height  # above the bucket's bottom
+        self._wall = b.radius_at(self._grip_z) + WALL  # outer radius there
+        # the lift low enough that the shoulders are near the clamping height
+        self._lift_low = LIFT_RANGE[0]
+
+    # ---- frames -------------------------------------------------------------------------------------
+    def _base(self) -> tuple[np.ndarray, float]:
+        x, y, yaw = self.env.data.qpos[self.env.robot.base.qpos]
+        return np.array([x, y]), float(yaw)
+
+    def _choose_heading(self) -> float:
+        """Along the handle's hinge, the one of its two directions nearer to facing the platform."""
+        d, env = self.env.data, self.env
+        hinge = d.xmat[env._shell].reshape(3, 3)[:2, 1]
+        to_platform = GOAL[:2] - env.bucket_pos()[:2]
+        direction = hinge if hinge @ to_platform >= 0 else -hinge
+        return float(np.arctan2(direction[1], direction[0]))
+
+    # ---- arms ----------------------------------------------------------------------------------------
+    def _arm_actions(self, spread: float, height: float) -> list[np.ndarray]:
+        """Pinch sites ``spread`` left and right of the bucket's axis line (``HAND_FORWARD`` ahead), at
+        ``height`` above the floor, pointing at each other."""
+        env, d = self.env, self.env.data
+        p, yaw = self._base()
+        fwd, left = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+        out, errors = [], []
+        for side, sign in zip(env.layout.sides, (1.0, -1.0), strict=True):
+            target = np.array([p[0], p[1], height]) + HAND_FORWARD * fwd + sign * spread * left
+            z = -sign * left
+            rot = np.column_stack([fwd, np.cross(z, fwd), z])
+            qd = self._iks[side](d, target, rot)
+            out.append(np.concatenate([qd / self._arm_limit[side], [CLOSED]]))
+            errors.append(float(np.linalg.norm(env.tcp_pos(side) - target)))
+        self._arm_error = max(errors)
+        return out
+
+    # ---- base ----------------------------------------------------------------------------------------
+    def _drive(self, velocity: np.ndarray, heading: float, lift: float) -> np.ndarray:
+        env, d = self.env, self.env.data
+        _, yaw = self._base()
+        velocity = velocity * min(1.0, MAX_BASE_SPEED / max(np.linalg.norm(velocity), 1e-9))
+        cs, sn = np.cos(yaw), np.sin(yaw)
+        forward, left = cs * velocity[0] + sn * velocity[1], -sn * velocity[0] + cs * velocity[1]
+        yaw_rate = YAW_GAIN * _wrap(heading - yaw)
+        lift_rate = LIFT_GAIN * (lift - d.qpos[env.robot.lift_qpos])
+        return np.array([forward / MAX_BASE_SPEED, left / MAX_BASE_SPEED, yaw_rate / MAX_YAW_RATE,
+                         lift_rate / MAX_LIFT_SPEED])  # fmt: skip
+
+    def act(self) -> np.ndarray:
+        env, d = self.env, self.env.data
+        if self._iks is None or self._model_id != id(env.model):
+            self._setup()
+        p, yaw = self._base()
+        bucket = env.bucket_pos()
+        if self._heading is None:
+            self._heading = self._choose_heading()
+        heading = self._heading
+        fwd = np.array([np.cos(heading), np.sin(heading)])
+        lift_now = d.qpos[env.robot.lift_qpos]
+        # the hands' height follows the lift: they clamp at the bucket's height, then ride up with it
+        height = bucket[2] + self._grip_z if self.phase != "approach" else self._grip_z
+        open_spread = self._wall + FIST_REACH + CLEARANCE
+        grip_spread = self._wall + FIST_REACH - SQUEEZE
+        if self.phase == "approach":
+            behind = bucket[:2] - HAND_FORWARD * fwd
+            ready = np.linalg.norm(behind - p) < AT and abs(_wrap(heading - yaw)) < 0.03
+            if ready and lift_now < self._lift_low + 0.02 and self._arm_error < HANDS_READY:
+                self.phase = "clamp"
+            base = self._drive(BASE_GAIN * (behind - p), heading, self._lift_low)
+            spread = open_spread
+        elif self.phase == "clamp":
+            self._count += 1
+            if self._count >= CLAMP_STEPS:
+                self.phase, self._held_height = "carry", height - lift_now
+            base = self._drive(np.zeros(2), heading, self._lift_low)
+            spread = grip_spread
+        elif self.phase == "carry":
+            height = self._held_height + lift_now
+            target = GOAL[:2] - SHORT_OF_CENTRE * fwd
+            to_target = target - bucket[:2]
+            distance = float(np.linalg.norm(to_target))
+            speed = min(CARRY_SPEED, CARRY_GAIN * distance)
+            lifted = bucket[2] > GOAL[2] + CLEAR_PLATFORM
+            # lift first; then accelerate gently (the clamped bucket swings like a pendulum)
+            speed = min(speed, self._speed + MAX_ACCEL / env.control_hz) if lifted else 0.0
+            self._speed = speed
+            velocity = to_target / max(distance, 1e-9) * speed
+            if distance < AT and lifted:
+                self.phase = "lower"
+            base = self._drive(velocity, heading, LIFT_CARRY)
+            spread = grip_spread
+        elif self.phase == "lower":
+            height = self._held_height + lift_now
+            target = GOAL[:2] - SHORT_OF_CENTRE * fwd
+            if bucket[2] < GOAL[2] + 0.003:
+                self.phase = "release"
+            base = self._drive(BASE_GAIN * (target - bucket[:2]), heading, self._lift_low)
+            spread = grip_spread
+        else:  # release: open the clamp and stay
+            height = self._held_height + lift_now
+            self._count += 1
+            base = self._drive(np.zeros(2), heading, lift_now)
+            spread = open_spread
+        action = np.concatenate([base, *self._arm_actions(spread, height)])
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+__all__ = ["MoveBucketExpert"]
