@@ -91,3 +91,17 @@ def test_three_cameras_120_degrees_apart_tilted_down(mount):
         assert a[2] < -0.3  # tilted down
     headings = sorted(np.rad2deg(np.arctan2(a[1], a[0])) % 360 for a in axes)
     np.testing.assert_allclose(np.diff(headings), [120, 120], atol=1e-6)
+
+
+def test_the_two_arms_rest_as_mirror_images():
+    """The right arm's rest pose mirrors the left's through the robot's vertical centre plane, so the pair
+    can reach symmetric targets (the two arms are the same Jaco)."""
+    model, data, robot = compile_robot(2)
+    robot.reset_pose(data, np.zeros(2), 0.0)
+    mujoco.mj_forward(model, data)
+    left, right = robot.ee_pose(data, "left_")[:3], robot.ee_pose(data, "right_")[:3]
+    np.testing.assert_allclose(right, left * [1, -1, 1], atol=1e-3)
+    robot_geoms = {
+        g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("robot/")
+    }
+    assert not [c for c in data.contact[: data.ncon] if c.geom1 in robot_geoms and c.geom2 in robot_geoms]

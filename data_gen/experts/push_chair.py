@@ -103,7 +103,7 @@ class PushChairExpert:
             self.phase = "push"
         elif self.phase == "push" and abs(angle_error) > 2 * ORBIT_TOLERANCE and distance > 2 * GOAL_RADIUS:
             self.phase = "orbit"  # the chair got away sideways: go round it again
-        passed = to_goal @ u <= 0.0 and distance < GOAL_RADIUS - 0.02
+        passed = to_goal @ u <= 0.0 and distance < GOAL_RADIUS - 0.04
         if self.phase == "push" and (distance <= ARRIVED or passed):
             self.phase = "arrived"
         if self.phase == "orbit":
@@ -118,9 +118,10 @@ class PushChairExpert:
             running_ahead = env.chair_velocity() @ u > wanted
             along = min(PUSH_SPEED, wanted + (0.0 if running_ahead else BASE_GAIN * gap))
             velocity = along * u + LATERAL_GAIN * ((c - p) @ lateral) * lateral
-        else:  # let go and wait for the chair to stop
-            velocity = float(np.clip(BASE_GAIN * (gap - BACK_OFF), -0.2, 0.0)) * u
-        return velocity, float(np.arctan2(u[1], u[0])), PUSH_YAW_RATE
+            return velocity, float(np.arctan2(u[1], u[0])), PUSH_YAW_RATE
+        # arrived: let go, without turning (that swings the arms into the back rest), and wait
+        velocity = float(np.clip(BASE_GAIN * (gap - BACK_OFF), -0.2, 0.0)) * u
+        return velocity, float(d.qpos[env.robot.base.qpos[2]]), PUSH_YAW_RATE
 
     def _base_action(self) -> np.ndarray:
         env, d = self.env, self.env.data
