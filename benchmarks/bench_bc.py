@@ -26,19 +26,35 @@ from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
 from fm_il.cli import eval_command, eval_summary, lerobot_train_command, policy_flags
+from fm_il.frames import check_frames
+from fm_il.tasks import task_spec
 
+# (policy type, frames); "hands" stands for every end-effector frame of the task (``ee``, or ``ee_left``
+# and ``ee_right`` on the dual-arm robot): see ``variant_frames``.
 VARIANTS: dict[str, tuple[str, list[str]]] = {
     "base": ("fm_pointnet", ["base"]),
     "ee": ("fm_pointnet", ["ee"]),
+    "ee_left": ("fm_pointnet", ["ee_left"]),
+    "ee_right": ("fm_pointnet", ["ee_right"]),
     "target": ("fm_pointnet", ["target"]),
-    "fm_fc": ("frameminer_fc", ["base", "ee"]),
-    "fm_ma": ("frameminer_ma", ["base", "ee"]),
-    "fm_ma_target": ("frameminer_ma", ["base", "ee", "target"]),
-    "fm_tg": ("frameminer_tg", ["base", "ee"]),
-    "fm_ma_mw": ("frameminer_ma", ["base", "ee"]),  # fm_ma's checkpoints, evaluated with arg-max mixing
-    "fm_ma_bf16": ("frameminer_ma", ["base", "ee"]),  # fm_ma trained and evaluated with bf16 matmuls
-    "fm_ma_bf16_eval": ("frameminer_ma", ["base", "ee"]),  # fm_ma's (fp32) checkpoints, bf16 inference
+    "fm_fc": ("frameminer_fc", ["base", "hands"]),
+    "fm_ma": ("frameminer_ma", ["base", "hands"]),
+    "fm_ma_target": ("frameminer_ma", ["base", "hands", "target"]),
+    "fm_tg": ("frameminer_tg", ["base", "hands"]),
+    "fm_ma_mw": ("frameminer_ma", ["base", "hands"]),  # fm_ma's checkpoints, evaluated with arg-max mixing
+    "fm_ma_bf16": ("frameminer_ma", ["base", "hands"]),  # fm_ma trained and evaluated with bf16 matmuls
+    "fm_ma_bf16_eval": ("frameminer_ma", ["base", "hands"]),  # fm_ma's (fp32) checkpoints, bf16 inference
 }
+
+
+def variant_frames(variant: str, task: str) -> list[str]:
+    """A variant's frames on ``task``, "hands" replaced by the task's end-effector frames."""
+    hands = [f for f in task_spec(task).frames if f.startswith("ee")]
+    frames = [h for f in VARIANTS[variant][1] for h in (hands if f == "hands" else [f])]
+    check_frames(frames, task_spec(task).frames)
+    return frames
+
+
 # Variants that only evaluate another variant's checkpoints: (source variant, extra lerobot-eval flags).
 EVAL_ONLY: dict[str, tuple[str, tuple[str, ...]]] = {
     "fm_ma_mw": ("fm_ma", ("--policy.eval_mixing=mw",)),
@@ -53,7 +69,7 @@ def train(
     variant: str, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (), run: Path | None = None
 ) -> dict:
     """``fm-il train`` of one variant and seed (``extra``: more lerobot-train flags, e.g. a recipe's)."""
-    policy_type, frames = VARIANTS[variant]
+    policy_type, frames = VARIANTS[variant][0], variant_frames(variant, args.task)
     run = run or Path(args.output_dir) / f"{variant}_seed{seed}"
     run.mkdir(parents=True, exist_ok=True)
     if (run / "train").exists():  # an interrupted earlier attempt: lerobot-train refuses to overwrite
@@ -100,7 +116,7 @@ def evaluate(
 
 
 def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[dict]) -> dict:
-    policy_type, frames = VARIANTS[variant]
+    policy_type, frames = VARIANTS[variant][0], variant_frames(variant, args.task)
     if variant in EVAL_ONLY:
         source, flags = EVAL_ONLY[variant]
         src = next((r for r in runs if (r["variant"], r["seed"]) == (source, seed)), None)

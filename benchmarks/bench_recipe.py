@@ -22,7 +22,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from benchmarks.bench_bc import VARIANTS, evaluate, train
+from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
 from benchmarks.common import RESULTS, cpu_model, write_result
 from fm_il_data_gen.generate import generate_dataset
 
@@ -181,7 +181,7 @@ def main() -> None:
                         run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed
                     )
                     done = {"row": row_name, "variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
-                            "frames": VARIANTS[variant][1], "steps": row.steps, "batch_size": row.batch_size,
+                            "frames": variant_frames(variant, args.task), "steps": row.steps, "batch_size": row.batch_size,
                             "demos": row.demos, "cpu": cpu_model(), **info, "reevaluations": []}  # fmt: skip
                     runs = [r for r in runs if (r["row"], r["variant"], r["seed"]) != key] + [done]
                     save()

@@ -16,19 +16,27 @@ import argparse
 import json
 from pathlib import Path
 
-from benchmarks.bench_bc import VARIANTS, evaluate, train
+from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result
-from fm_il.tasks import TASKS
+from fm_il.tasks import TASKS, task_spec
 from fm_il_data_gen.generate import generate_dataset
 
-TASK_VARIANTS = ("base", "ee", "target", "fm_ma", "fm_ma_target")
+
+def task_variants(task: str) -> list[str]:
+    """The paper's comparison on a task: every single frame, FM-MA with and without the target frame, and on
+    the dual-arm tasks FM-FC and FM-TG too."""
+    hands = [f for f in task_spec(task).frames if f.startswith("ee")]
+    fusions = ["fm_ma", "fm_ma_target"] + (["fm_fc", "fm_tg"] if len(hands) > 1 else [])
+    return ["base", *hands, "target", *fusions]
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=sorted(TASKS))
-    p.add_argument("--variants", nargs="+", default=list(TASK_VARIANTS), choices=sorted(VARIANTS))
+    p.add_argument(
+        "--variants", nargs="+", default=None, choices=sorted(VARIANTS), help="default: task_variants"
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002])
     p.add_argument("--demos", type=int, default=100)
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
@@ -37,6 +45,7 @@ def main() -> None:
     p.add_argument("--output-dir", default=None, help="default outputs/bench_task_bc/<task>")
     p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
     args = p.parse_args()
+    args.variants = args.variants or task_variants(args.task)
     recipe = ROWS[RECIPE]
     name = f"bc_{args.task}" + ("" if args.steps is None else f"_steps{args.steps}")
     dataset = task_dataset_root(args.task, args.demos)
@@ -68,7 +77,7 @@ def main() -> None:
             info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
             runs = [r for r in runs if (r["variant"], r["seed"]) != (variant, seed)]
             runs.append({"variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
-                         "frames": VARIANTS[variant][1], "cpu": cpu_model(), **info})  # fmt: skip
+                         "frames": variant_frames(variant, args.task), "cpu": cpu_model(), **info})  # fmt: skip
             save()
             print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
                               "success_rate": info["success_rate"]}), flush=True)  # fmt: skip

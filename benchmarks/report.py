@@ -124,6 +124,8 @@ def render() -> str:
     lines += _recipe_tables()
     for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
         lines += _bc_table(name)
+    for task in sorted(PAPER_BC):
+        lines += _task_bc_table(task)
     weights = _load("fm_ma_weights")
     if weights:
         mean = weights["mean_weight_per_group"]
@@ -177,6 +179,53 @@ def _bc_table(name: str) -> list[str]:
     header = ["variant", "success (mean ± std over seeds)", "per seed %", "episodes per seed",
               "final training loss per seed", "training samples/s (wall clock, shared CPU)"]  # fmt: skip
     return lines + _table(header, rows) + _source(name, "bench_bc")
+
+
+# The paper's BC table (success %, mean ± std over 5 seeds, 100 demos per task), quoted for comparison from
+# the Frame Mining paper via ../shared/notes/frame-mining-reference.md: not fm-il measurements.
+PAPER_BC = {
+    "OpenCabinetDoor-v0": {"base": "50 ± 3", "ee": "85 ± 3", "fm_ma": "83 ± 4"},
+    "OpenCabinetDrawer-v0": {"base": "72 ± 4", "ee": "88 ± 2", "fm_ma": "88 ± 2"},
+    "PushChair-v0": {"base": "38 ± 3", "ee": "28 ± 2", "fm_ma": "42 ± 4"},
+    "MoveBucket-v0": {"base": "76 ± 4", "ee": "80 ± 2", "fm_ma": "91 ± 2"},
+}
+
+
+POLICY_NAMES = {"frameminer_ma": "FM-MA", "frameminer_fc": "FM-FC", "frameminer_tg": "FM-TG"}
+
+
+def _policy_label(policy: str, frames: list[str]) -> str:
+    """E.g. "single frame: ee_left", "FM-MA (base + ee_left + ee_right)"."""
+    if policy == "fm_pointnet":
+        return f"single frame: {frames[0]}"
+    return f"{POLICY_NAMES[policy]} ({' + '.join(frames)})"
+
+
+def _task_bc_table(task: str) -> list[str]:
+    """``bench_task_bc``'s frame comparison on one task, the paper's numbers beside it."""
+    bc = _load(f"bc_{task}")
+    if not bc or not bc.get("runs"):
+        return []
+    by_variant: dict[str, list[dict]] = {}
+    for r in bc["runs"]:
+        by_variant.setdefault(r["variant"], []).append(r)
+    rows = []
+    for variant, runs in by_variant.items():
+        runs = sorted(runs, key=lambda r: r["seed"])
+        rates = [100 * r["success_rate"] for r in runs]
+        label = _policy_label(runs[0]["policy"], runs[0]["frames"])
+        paper = PAPER_BC[task].get(variant, "-")
+        rows.append([label, _with_seeds(rates), ", ".join(str(r["seed"]) for r in runs), f"{paper} %" if paper != "-"
+                     else "-", _stage_cell(runs), f"{max(r['train_seconds'] for r in runs) / 60:.0f}"])  # fmt: skip
+    stages = " / ".join(next(iter(bc["runs"]))["stage_breakdown"]["first_missed_stage"])
+    stages = stages.removesuffix(" / succeeded")
+    ds = bc["dataset"]
+    header = ["policy", "success (per seed)", "training seeds", "paper (BC, 5 seeds)",
+              f"failed episodes by first missed stage, all seeds: {stages}", "longest training run, minutes"]  # fmt: skip
+    lines = [f"BC on {task} with the recommended recipe (`{bc['recipe']}`, {bc['steps']} x {bc['batch_size']}) from "
+             f"{ds['episodes']} expert demos (expert success {100 * ds['expert_success']:.0f} % while generating); "
+             "held-out objects, 50 episodes per training seed:", ""]  # fmt: skip
+    return lines + _table(header, rows) + _source(f"bc_{task}", "bench_task_bc")
 
 
 def _stage_cell(runs: list[dict]) -> str:
