@@ -3,22 +3,26 @@ with the robot's lift, carry it over the platform, set it down and let go.
 
 The arms follow targets given in the base frame by differential IK per arm, the hands' approach axes
 pointing at each other (as ManiSkill's reward asks: grippers at the bucket, facing each other), fingers
-closed. The robot turns so that the handle's hinge runs along its forward axis (the handle's lugs are
-then in front of and behind the bucket, clear of the hands), choosing the one of the two such headings
-nearer to facing the platform. Phases:
+closed, at half the bucket's height (below the handle's lugs whichever way the handle's hinge points).
+Phases:
 
-1. ``approach``: lift down, hands spread wider than the bucket at 70 % of its height, drive until the
-   bucket is between the hands;
+1. ``descend``: facing the bucket from where the robot starts, back off 15 cm while the lift goes down and
+   the hands come down beside the bucket (spread wider than it, at half its height); ``insert``: drive
+   forward until the bucket is between the hands;
 2. ``clamp``: hands inward, pressing into the wall;
 3. ``carry``: lift up until the bucket's bottom clears the platform, then drive the bucket (accelerating
    gently: it swings in the clamp) to a point 0.15 m short of the platform's centre (the robot's front
    stays clear of the platform);
-4. ``lower``: lift down until the bucket rests on the platform; ``release``: hands outward, wait.
+4. ``set_down``: lift down until the bucket's bottom is 12 cm above the platform, then ``release``: hands
+   outward (the bucket drops level onto the platform), wait.
 
 Status: in progress, not yet registered (``fm_il.tasks.TASKS`` lacks MoveBucket-v0 until its expert
-reaches the issue's 80 %): a quick trial succeeded on 6 of 20 training episodes. Failures: the fists'
-two-point clamp lets the bucket turn about the line between them and slip out while lifting, and the
-approach knocks some buckets over when the robot has to turn a long way round them.
+reaches the issue's 80 %): a quick trial succeeded on 14 of 20 training episodes. The failures: the
+bucket turns about the line between the two fists while it is lifted and carried (0.6-1 rad), then sticks
+on the platform or lands tipped. Tried: holding the fists' roll with a stiffer IK orientation gain (the
+tilt goes, but the squeeze weakens and the bucket is not lifted at all); clamping at 55 / 70 % of the
+height (no better); lowering the bucket onto the platform instead of letting go 12 cm above it (worse:
+a tilted bucket catches the platform's edge).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
 
 CLOSED = 1.0
 HAND_FORWARD = 0.6  # the bucket's axis this far ahead of the base centre (m)
-GRIP_AT = 0.7  # fraction of the bucket's height the hands clamp at
+GRIP_AT = 0.5  # fraction of the bucket's height the hands clamp at
 FIST_REACH = 0.023  # the closed fist's front is this far short of the pinch site
 CLEARANCE = 0.07  # fists this far off the wall while approaching
 SQUEEZE = 0.02  # and pressed this far into it when clamping
@@ -44,7 +48,10 @@ CLEAR_PLATFORM = 0.08  # the bucket's bottom this far above the platform's top b
 MAX_ACCEL = 0.5  # m/s^2 while carrying
 BASE_GAIN, YAW_GAIN, LIFT_GAIN = 3.0, 3.0, 4.0
 AT = 0.02
-HANDS_READY = 0.015  # both hands this close to their open targets before clamping
+DROP_HEIGHT = 0.12  # the bucket's bottom this far above the platform: open the clamp
+AT_PLATFORM = 0.05  # the bucket this close to its set-down point: lower it
+HANDS_READY = 0.03  # both hands this close to their open targets before clamping
+BACK_OFF = 0.15  # the base waits this far back while the hands come down beside the bucket
 RELEASE_STEPS = 8
 
 
@@ -58,10 +65,10 @@ class MoveBucketExpert:
         self.reset()
 
     def reset(self) -> None:
-        self.phase = "approach"
+        self.phase = "descend"
         self._iks = None
         self._count = 0
-        self._heading = None
+        self._heading = None  # fixed at the first step
         self._speed = 0.0
         self._arm_error = np.inf  # the farther hand's distance to its target (set by _arm_actions)
 
@@ -84,14 +91,6 @@ class MoveBucketExpert:
     def _base(self) -> tuple[np.ndarray, float]:
         x, y, yaw = self.env.data.qpos[self.env.robot.base.qpos]
         return np.array([x, y]), float(yaw)
-
-    def _choose_heading(self) -> float:
-        """Along the handle's hinge, the one of its two directions nearer to facing the platform."""
-        d, env = self.env.data, self.env
-        hinge = d.xmat[env._shell].reshape(3, 3)[:2, 1]
-        to_platform = GOAL[:2] - env.bucket_pos()[:2]
-        direction = hinge if hinge @ to_platform >= 0 else -hinge
-        return float(np.arctan2(direction[1], direction[0]))
 
     # ---- arms ----------------------------------------------------------------------------------------
     def _arm_actions(self, spread: float, height: float) -> list[np.ndarray]:
@@ -129,27 +128,33 @@ class MoveBucketExpert:
             self._setup()
         p, yaw = self._base()
         bucket = env.bucket_pos()
-        if self._heading is None:
-            self._heading = self._choose_heading()
+        if self._heading is None:  # straight at the bucket from where the robot starts
+            to_bucket = bucket[:2] - p
+            self._heading = float(np.arctan2(to_bucket[1], to_bucket[0]))
         heading = self._heading
         fwd = np.array([np.cos(heading), np.sin(heading)])
         lift_now = d.qpos[env.robot.lift_qpos]
         # the hands' height follows the lift: they clamp at the bucket's height, then ride up with it
-        height = bucket[2] + self._grip_z if self.phase != "approach" else self._grip_z
+        height = bucket[2] + self._grip_z if self.phase not in ("descend", "insert") else self._grip_z
         open_spread = self._wall + FIST_REACH + CLEARANCE
         grip_spread = self._wall + FIST_REACH - SQUEEZE
-        if self.phase == "approach":
-            behind = bucket[:2] - HAND_FORWARD * fwd
-            ready = np.linalg.norm(behind - p) < AT and abs(_wrap(heading - yaw)) < 0.03
+        behind = bucket[:2] - HAND_FORWARD * fwd  # base position with the bucket between the hands
+        spread = open_spread
+        if self.phase == "descend":  # back off a little while the lift and the hands come down
+            waypoint = behind - BACK_OFF * fwd
+            ready = np.linalg.norm(waypoint - p) < AT and abs(_wrap(heading - yaw)) < 0.03
             if ready and lift_now < self._lift_low + 0.02 and self._arm_error < HANDS_READY:
+                self.phase = "insert"
+            base = self._drive(BASE_GAIN * (waypoint - p), heading, self._lift_low)
+        elif self.phase == "insert":
+            if np.linalg.norm(behind - p) < AT:
                 self.phase = "clamp"
             base = self._drive(BASE_GAIN * (behind - p), heading, self._lift_low)
-            spread = open_spread
         elif self.phase == "clamp":
             self._count += 1
             if self._count >= CLAMP_STEPS:
                 self.phase, self._held_height = "carry", height - lift_now
-            base = self._drive(np.zeros(2), heading, self._lift_low)
+            base = self._drive(BASE_GAIN * (behind - p), heading, self._lift_low)
             spread = grip_spread
         elif self.phase == "carry":
             height = self._held_height + lift_now
@@ -162,14 +167,14 @@ class MoveBucketExpert:
             speed = min(speed, self._speed + MAX_ACCEL / env.control_hz) if lifted else 0.0
             self._speed = speed
             velocity = to_target / max(distance, 1e-9) * speed
-            if distance < AT and lifted:
-                self.phase = "lower"
+            if distance < AT_PLATFORM and lifted:
+                self.phase = "set_down"
             base = self._drive(velocity, heading, LIFT_CARRY)
             spread = grip_spread
-        elif self.phase == "lower":
+        elif self.phase == "set_down":
             height = self._held_height + lift_now
             target = GOAL[:2] - SHORT_OF_CENTRE * fwd
-            if bucket[2] < GOAL[2] + 0.003:
+            if bucket[2] < GOAL[2] + DROP_HEIGHT:  # let go just above the platform: it lands level
                 self.phase = "release"
             base = self._drive(BASE_GAIN * (target - bucket[:2]), heading, self._lift_low)
             spread = grip_spread
