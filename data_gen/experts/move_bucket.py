@@ -22,7 +22,11 @@ bucket turns about the line between the two fists while it is lifted and carried
 on the platform or lands tipped. Tried: holding the fists' roll with a stiffer IK orientation gain (the
 tilt goes, but the squeeze weakens and the bucket is not lifted at all); clamping at 55 / 70 % of the
 height (no better); lowering the bucket onto the platform instead of letting go 12 cm above it (worse:
-a tilted bucket catches the platform's edge).
+a tilted bucket catches the platform's edge). A likely cause to try next: the squeeze target lies 2 cm
+inside the wall, out of reach, and pivoting a fist about its contact point is the IK's cheapest way to
+move the pinch site (2.3 cm past the fist's front) inward, so both fists pitch and the bucket turns with
+them: a squeeze target just inside the wall with a stiff orientation gain from the start (not switched
+on at the clamp, which jerks the wrists off the bucket).
 """
 
 from __future__ import annotations
