@@ -1,8 +1,8 @@
 """Procedural cabinets for OpenCabinetDoor and OpenCabinetDrawer, with a fixed train / held-out split.
 
 A cabinet is a carcass (box shell with shelves) on the floor whose front is a grid of cells; each cell
-holds a door (hinged on its left or right edge) or a drawer, each with a handle (a bar, a U-shaped bar or
-a knob). Sizes, the grid, the part in each cell, handle shapes and placement and the colours are drawn
+holds a door (hinged on its left or right edge) or a drawer, each with a handle (a bar, a U-shaped bar or,
+on drawers, a knob). Sizes, the grid, the part in each cell, handle shapes and placement and the colours are drawn
 from a seeded generator, so a split always means the same cabinets. Door cabinets have at least one door,
 drawer cabinets at least one drawer (ManiSkill 1 drew them from PartNet-Mobility; fm-il builds them from
 primitives because no wheel ships those meshes).
@@ -23,6 +23,9 @@ WALL = 0.018  # carcass wall and shelf thickness
 FRONT = 0.02  # door / drawer front panel thickness
 GAP = 0.004  # clearance between a front panel and its cell
 HANDLE_KINDS = ("bar", "u_bar", "knob")
+# Doors get bars only: a 4 cm knob gives a three-finger hand nothing to swing a door round its hinge by
+# (closed round the ball the fingers slip off it as the door turns; the scripted expert failed on most).
+DOOR_HANDLE_KINDS = ("bar", "u_bar")
 PART_KINDS = ("door", "drawer")
 SPLIT_SIZES = {"train": 40, "test": 15}
 _SEEDS = {
@@ -71,7 +74,7 @@ class CabinetSpec:
 
 
 def _handle(rng: np.random.Generator, kind_of_part: str, cell_w: float, cell_h: float) -> HandleSpec:
-    kind = str(rng.choice(HANDLE_KINDS))
+    kind = str(rng.choice(HANDLE_KINDS if kind_of_part == "drawer" else DOOR_HANDLE_KINDS))
     along = cell_h if kind_of_part == "door" else cell_w
     length = 0.04 if kind == "knob" else float(rng.uniform(0.3, 0.6) * min(along, 0.45))
     if kind_of_part == "door":

@@ -179,6 +179,7 @@ class OpenCabinetEnv(MobileTaskEnv):
 class OpenCabinetDoorEnv(OpenCabinetEnv):
     task_spec: TaskSpec = OPEN_CABINET_DOOR
     part_kind = "door"
+    fovea_rays = 40  # a door's handle is a thin vertical bar: 32 x 32 fovea rays leave some under 50 points
 
 
 class OpenCabinetDrawerEnv(OpenCabinetEnv):
