@@ -34,9 +34,9 @@ from __future__ import annotations
 import numpy as np
 
 from fm_il.envs.buckets import WALL
-from fm_il.envs.controllers import EndEffectorIK
-from fm_il.envs.mobile_robot import LIFT_RANGE, MAX_BASE_SPEED, MAX_LIFT_SPEED, MAX_YAW_RATE
+from fm_il.envs.mobile_robot import LIFT_RANGE
 from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
+from fm_il_data_gen.experts.mobile import ArmsIK, base_command, wrap_angle
 
 CLOSED = 1.0
 HAND_FORWARD = 0.6  # the bucket's axis this far ahead of the base centre (m)
@@ -59,10 +59,6 @@ BACK_OFF = 0.15  # the base waits this far back while the hands come down beside
 RELEASE_STEPS = 8
 
 
-def _wrap(angle: float) -> float:
-    return float(np.angle(np.exp(1j * angle)))
-
-
 class MoveBucketExpert:
     def __init__(self, env: MoveBucketEnv):
         self.env = env
@@ -70,21 +66,14 @@ class MoveBucketExpert:
 
     def reset(self) -> None:
         self.phase = "descend"
-        self._iks = None
+        self._arms = None
         self._count = 0
         self._heading = None  # fixed at the first step
         self._speed = 0.0
-        self._arm_error = np.inf  # the farther hand's distance to its target (set by _arm_actions)
 
     def _setup(self) -> None:
         env = self.env
-        self._iks, self._arm_limit = {}, {}
-        for side in env.layout.sides:
-            limit = env.model.actuator_ctrlrange[env.robot.arm_ctrl[side], 1]
-            self._arm_limit[side] = limit
-            self._iks[side] = EndEffectorIK(env.model, env.layout.tcp_site(side), env.layout.arm_joints(side), limit,
-                                            pos_gain=6.0, rot_gain=2.0, damping=0.05, respect_joint_limits=True)  # fmt: skip
-        self._model_id = id(env.model)
+        self._arms = ArmsIK(env, rot_gain=2.0)
         b = env.bucket
         self._grip_z = WALL + GRIP_AT * b.height  # above the bucket's bottom
         self._wall = b.radius_at(self._grip_z) + WALL  # outer radius there
@@ -100,35 +89,23 @@ class MoveBucketExpert:
     def _arm_actions(self, spread: float, height: float) -> list[np.ndarray]:
         """Pinch sites ``spread`` left and right of the bucket's axis line (``HAND_FORWARD`` ahead), at
         ``height`` above the floor, pointing at each other."""
-        env, d = self.env, self.env.data
         p, yaw = self._base()
         fwd, left = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-        out, errors = [], []
-        for side, sign in zip(env.layout.sides, (1.0, -1.0), strict=True):
-            target = np.array([p[0], p[1], height]) + HAND_FORWARD * fwd + sign * spread * left
-            z = -sign * left
-            rot = np.column_stack([fwd, np.cross(z, fwd), z])
-            qd = self._iks[side](d, target, rot)
-            out.append(np.concatenate([qd / self._arm_limit[side], [CLOSED]]))
-            errors.append(float(np.linalg.norm(env.tcp_pos(side) - target)))
-        self._arm_error = max(errors)
-        return out
+        centre = np.array([p[0], p[1], height]) + HAND_FORWARD * fwd
+        signs = (1.0, -1.0)  # left hand, right hand
+        rots = [np.column_stack([fwd, np.cross(-sign * left, fwd), -sign * left]) for sign in signs]
+        return self._arms([centre + sign * spread * left for sign in signs], rots, CLOSED)
 
     # ---- base ----------------------------------------------------------------------------------------
     def _drive(self, velocity: np.ndarray, heading: float, lift: float) -> np.ndarray:
         env, d = self.env, self.env.data
         _, yaw = self._base()
-        velocity = velocity * min(1.0, MAX_BASE_SPEED / max(np.linalg.norm(velocity), 1e-9))
-        cs, sn = np.cos(yaw), np.sin(yaw)
-        forward, left = cs * velocity[0] + sn * velocity[1], -sn * velocity[0] + cs * velocity[1]
-        yaw_rate = YAW_GAIN * _wrap(heading - yaw)
-        lift_rate = LIFT_GAIN * (lift - d.qpos[env.robot.lift_qpos])
-        return np.array([forward / MAX_BASE_SPEED, left / MAX_BASE_SPEED, yaw_rate / MAX_YAW_RATE,
-                         lift_rate / MAX_LIFT_SPEED])  # fmt: skip
+        yaw_rate = YAW_GAIN * wrap_angle(heading - yaw)
+        return base_command(env, velocity, yaw_rate, LIFT_GAIN * (lift - d.qpos[env.robot.lift_qpos]))
 
     def act(self) -> np.ndarray:
         env, d = self.env, self.env.data
-        if self._iks is None or self._model_id != id(env.model):
+        if self._arms is None or self._arms.model_id != id(env.model):
             self._setup()
         p, yaw = self._base()
         bucket = env.bucket_pos()
@@ -146,8 +123,8 @@ class MoveBucketExpert:
         spread = open_spread
         if self.phase == "descend":  # back off a little while the lift and the hands come down
             waypoint = behind - BACK_OFF * fwd
-            ready = np.linalg.norm(waypoint - p) < AT and abs(_wrap(heading - yaw)) < 0.03
-            if ready and lift_now < self._lift_low + 0.02 and self._arm_error < HANDS_READY:
+            ready = np.linalg.norm(waypoint - p) < AT and abs(wrap_angle(heading - yaw)) < 0.03
+            if ready and lift_now < self._lift_low + 0.02 and self._arms.error < HANDS_READY:
                 self.phase = "insert"
             base = self._drive(BASE_GAIN * (waypoint - p), heading, self._lift_low)
         elif self.phase == "insert":

@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from fm_il.envs.controllers import EndEffectorIK
-from fm_il.envs.mobile_robot import LIFT_RANGE, MAX_BASE_SPEED, MAX_LIFT_SPEED, MAX_YAW_RATE, SHOULDER_HEIGHT
+from fm_il.envs.mobile_robot import LIFT_RANGE, MAX_YAW_RATE, SHOULDER_HEIGHT
 from fm_il.envs.push_chair import GOAL, GOAL_RADIUS, PushChairEnv
+from fm_il_data_gen.experts.mobile import ArmsIK, base_command, wrap_angle
 
 CLOSED = 1.0
 HAND_FORWARD = 0.6  # hands ahead of the base centre (m)
@@ -42,10 +42,6 @@ BASE_GAIN, YAW_GAIN, LATERAL_GAIN, LIFT_GAIN = 3.0, 3.0, 0.8, 4.0
 PUSH_YAW_RATE = 0.6  # rad/s
 
 
-def _wrap(angle: float) -> float:
-    return float(np.angle(np.exp(1j * angle)))
-
-
 class PushChairExpert:
     def __init__(self, env: PushChairEnv):
         self.env = env
@@ -53,18 +49,12 @@ class PushChairExpert:
 
     def reset(self) -> None:
         self.phase = "orbit"
-        self._iks = None
+        self._arms = None
         self._push_dir = None
 
     def _setup(self) -> None:
         env = self.env
-        self._iks, self._arm_limit = {}, {}
-        for side in env.layout.sides:
-            limit = env.model.actuator_ctrlrange[env.robot.arm_ctrl[side], 1]
-            self._arm_limit[side] = limit
-            self._iks[side] = EndEffectorIK(env.model, env.layout.tcp_site(side), env.layout.arm_joints(side), limit,
-                                            pos_gain=6.0, rot_gain=1.0, damping=0.05, respect_joint_limits=True)  # fmt: skip
-        self._model_id = id(env.model)
+        self._arms = ArmsIK(env, rot_gain=1.0)
         chair = env.chair
         # base centre to column when the hands touch the back rest (its rear face) head on
         self.contact = HAND_FORWARD + chair.back_offset + chair.back_size[0]
@@ -78,12 +68,9 @@ class PushChairExpert:
         x, y, yaw = d.qpos[env.robot.base.qpos]
         fwd, left = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([-np.sin(yaw), np.cos(yaw), 0.0])
         rot = np.column_stack([left, np.cross(fwd, left), fwd])  # approach forward, closing axis sideways
-        out = []
-        for side, sign in zip(env.layout.sides, (1.0, -1.0), strict=True):
-            target = np.array([x, y, self._hand_height]) + HAND_FORWARD * fwd + sign * HAND_SPREAD * left
-            qd = self._iks[side](d, target, rot)
-            out.append(np.concatenate([qd / self._arm_limit[side], [CLOSED]]))
-        return out
+        centre = np.array([x, y, self._hand_height]) + HAND_FORWARD * fwd
+        targets = [centre + sign * HAND_SPREAD * left for sign in (1.0, -1.0)]
+        return self._arms(targets, [rot, rot], CLOSED)
 
     # ---- base ----------------------------------------------------------------------------------------
     def _base_velocity(self) -> tuple[np.ndarray, float, float]:
@@ -98,7 +85,7 @@ class PushChairExpert:
         u = self._push_dir
         rel = p - c
         r = float(np.linalg.norm(rel))
-        angle_error = _wrap(np.arctan2(-u[1], -u[0]) - np.arctan2(rel[1], rel[0]))
+        angle_error = wrap_angle(np.arctan2(-u[1], -u[0]) - np.arctan2(rel[1], rel[0]))
         if self.phase == "orbit" and abs(angle_error) < ORBIT_TOLERANCE:
             self.phase = "push"
         elif self.phase == "push" and abs(angle_error) > 2 * ORBIT_TOLERANCE and distance > 2 * GOAL_RADIUS:
@@ -126,17 +113,14 @@ class PushChairExpert:
     def _base_action(self) -> np.ndarray:
         env, d = self.env, self.env.data
         velocity, heading, max_yaw_rate = self._base_velocity()
-        velocity = velocity * min(1.0, MAX_BASE_SPEED / max(np.linalg.norm(velocity), 1e-9))
         yaw = d.qpos[env.robot.base.qpos[2]]
-        cs, sn = np.cos(yaw), np.sin(yaw)
-        forward, left = cs * velocity[0] + sn * velocity[1], -sn * velocity[0] + cs * velocity[1]
-        yaw_rate = float(np.clip(YAW_GAIN * _wrap(heading - yaw), -max_yaw_rate, max_yaw_rate))
-        lift = LIFT_GAIN * (self._lift_target - d.qpos[env.robot.lift_qpos])
-        return np.array([forward / MAX_BASE_SPEED, left / MAX_BASE_SPEED, yaw_rate / MAX_YAW_RATE,
-                         lift / MAX_LIFT_SPEED])  # fmt: skip
+        yaw_rate = float(np.clip(YAW_GAIN * wrap_angle(heading - yaw), -max_yaw_rate, max_yaw_rate))
+        return base_command(
+            env, velocity, yaw_rate, LIFT_GAIN * (self._lift_target - d.qpos[env.robot.lift_qpos])
+        )
 
     def act(self) -> np.ndarray:
-        if self._iks is None or self._model_id != id(self.env.model):
+        if self._arms is None or self._arms.model_id != id(self.env.model):
             self._setup()
         action = np.concatenate([self._base_action(), *self._arm_actions()])
         return np.clip(action, -1.0, 1.0).astype(np.float32)
