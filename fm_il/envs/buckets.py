@@ -18,6 +18,8 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
+from fm_il.envs.procedural import random_rgba, seeded_split
+
 SPLIT_SIZES = {"train": 20, "test": 10}
 _SEEDS = {"train": 51001, "test": 51002}
 WALL = 0.008  # wall and bottom thickness
@@ -47,10 +49,6 @@ class BucketSpec:
         return self.radius + self.flare * float(np.clip(z / self.height, 0.0, 1.0))
 
 
-def _colour(rng: np.random.Generator, lo: float, hi: float) -> tuple[float, float, float, float]:
-    return (*(float(c) for c in rng.uniform(lo, hi, size=3)), 1.0)
-
-
 def generate_bucket(rng: np.random.Generator, name: str) -> BucketSpec:
     """One random bucket: 20-32 cm across at the bottom, 20-30 cm high, wide enough for the ball."""
     return BucketSpec(
@@ -62,17 +60,14 @@ def generate_bucket(rng: np.random.Generator, name: str) -> BucketSpec:
         handle_height=float(rng.uniform(0.06, 0.14)),
         handle_radius=float(rng.uniform(0.005, 0.009)),
         mass=float(rng.uniform(0.6, 1.5)),
-        rgba=_colour(rng, 0.15, 0.95),
-        handle_rgba=_colour(rng, 0.1, 0.6),
+        rgba=random_rgba(rng, 0.15, 0.95),
+        handle_rgba=random_rgba(rng, 0.1, 0.6),
     )  # fmt: skip
 
 
 def bucket_split(split: str) -> list[BucketSpec]:
     """The fixed training (20) or held-out (10) buckets."""
-    if split not in SPLIT_SIZES:
-        raise ValueError(f"unknown split {split!r}; choose one of {sorted(SPLIT_SIZES)}")
-    rng = np.random.default_rng(_SEEDS[split])
-    return [generate_bucket(rng, f"{split}_bucket_{i:03d}") for i in range(SPLIT_SIZES[split])]
+    return seeded_split(split, SPLIT_SIZES, _SEEDS.get(split), generate_bucket, "bucket")
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------

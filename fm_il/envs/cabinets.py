@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from dm_control import mjcf
 
+from fm_il.envs.procedural import random_rgba, seeded_split
+
 WALL = 0.018  # carcass wall and shelf thickness
 FRONT = 0.02  # door / drawer front panel thickness
 GAP = 0.004  # clearance between a front panel and its cell
@@ -85,10 +87,6 @@ def _handle(rng: np.random.Generator, kind_of_part: str, cell_w: float, cell_h: 
                       standoff=float(rng.uniform(0.035, 0.055)), offset=offset)  # fmt: skip
 
 
-def _colour(rng: np.random.Generator, lo: float, hi: float) -> tuple[float, float, float, float]:
-    return (*(float(c) for c in rng.uniform(lo, hi, size=3)), 1.0)
-
-
 def _rows(inner_h: float, heights: list[float]) -> list[tuple[float, float]]:
     """Stack rows of the given relative heights into ``inner_h`` (shelves between them)."""
     usable = inner_h - (len(heights) - 1) * WALL
@@ -134,18 +132,16 @@ def generate_cabinet(rng: np.random.Generator, kind: str, name: str) -> CabinetS
             parts.append(PartSpec(kind=row_kind, cell=cell, hinge=hinge, handle=_handle(rng, row_kind, w, h),
                                   open_limit=limit))  # fmt: skip
     return CabinetSpec(name=name, width=width, depth=depth, height=height, plinth=plinth, parts=tuple(parts),
-                       body_rgba=_colour(rng, 0.3, 0.9), front_rgba=_colour(rng, 0.3, 0.95),
-                       handle_rgba=_colour(rng, 0.55, 0.8))  # fmt: skip
+                       body_rgba=random_rgba(rng, 0.3, 0.9), front_rgba=random_rgba(rng, 0.3, 0.95),
+                       handle_rgba=random_rgba(rng, 0.55, 0.8))  # fmt: skip
 
 
 def cabinet_split(kind: str, split: str) -> list[CabinetSpec]:
     """The fixed training (40) or held-out (15) cabinets of a task kind ("door" or "drawer")."""
     if kind not in PART_KINDS:
         raise ValueError(f"unknown cabinet kind {kind!r}; choose one of {PART_KINDS}")
-    if split not in SPLIT_SIZES:
-        raise ValueError(f"unknown split {split!r}; choose one of {sorted(SPLIT_SIZES)}")
-    rng = np.random.default_rng(_SEEDS[(kind, split)])
-    return [generate_cabinet(rng, kind, f"{split}_{kind}_{i:03d}") for i in range(SPLIT_SIZES[split])]
+    return seeded_split(split, SPLIT_SIZES, _SEEDS.get((kind, split)),
+                        lambda rng, name: generate_cabinet(rng, kind, name), kind)  # fmt: skip
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------

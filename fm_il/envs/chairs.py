@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from dm_control import mjcf
 
+from fm_il.envs.procedural import random_rgba, seeded_split
+
 SPLIT_SIZES = {"train": 20, "test": 10}
 _SEEDS = {"train": 41001, "test": 41002}
 FORK_HEIGHT = 0.025  # from the wheel's top to the caster's swivel axis
@@ -55,10 +57,6 @@ class ChairSpec:
         return self.seat_height + 2 * self.back_size[2]
 
 
-def _colour(rng: np.random.Generator, lo: float, hi: float) -> tuple[float, float, float, float]:
-    return (*(float(c) for c in rng.uniform(lo, hi, size=3)), 1.0)
-
-
 def generate_chair(rng: np.random.Generator, name: str) -> ChairSpec:
     """One random office chair (dimensions of common office chairs)."""
     seat_depth, seat_width = rng.uniform(0.2, 0.25), rng.uniform(0.225, 0.275)
@@ -78,17 +76,14 @@ def generate_chair(rng: np.random.Generator, name: str) -> ChairSpec:
         arm_rests=bool(rng.random() < 0.5),
         base_mass=float(rng.uniform(3.0, 5.0)),
         seat_mass=float(rng.uniform(5.0, 9.0)),
-        rgba=_colour(rng, 0.1, 0.9),
-        frame_rgba=_colour(rng, 0.05, 0.4),
+        rgba=random_rgba(rng, 0.1, 0.9),
+        frame_rgba=random_rgba(rng, 0.05, 0.4),
     )  # fmt: skip
 
 
 def chair_split(split: str) -> list[ChairSpec]:
     """The fixed training (20) or held-out (10) chairs."""
-    if split not in SPLIT_SIZES:
-        raise ValueError(f"unknown split {split!r}; choose one of {sorted(SPLIT_SIZES)}")
-    rng = np.random.default_rng(_SEEDS[split])
-    return [generate_chair(rng, f"{split}_chair_{i:03d}") for i in range(SPLIT_SIZES[split])]
+    return seeded_split(split, SPLIT_SIZES, _SEEDS.get(split), generate_chair, "chair")
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------
