@@ -151,12 +151,14 @@ OPEN_CABINET_DRAWER = TaskSpec(
     **_CABINET,
 )
 
+# The dual-arm tasks' state ends with the goal relative to the base, as the paper's (MobileTaskEnv reads it).
+GOAL_IN_BASE_STATE = ("goal in the base frame (forward, left)", 2)
 _DUAL_ARM = dict(
     robot_type="mobile_dual_jaco",
     mobile=True,
     action_groups=mobile_action_groups(2),
     frames=("world", "base", "ee_left", "ee_right", "target"),
-    state_layout=mobile_state_layout(2) + (("goal in the base frame (forward, left)", 2),),
+    state_layout=mobile_state_layout(2) + (GOAL_IN_BASE_STATE,),
 )
 PUSH_CHAIR = TaskSpec(
     name="PushChair-v0",

@@ -17,6 +17,7 @@ from dm_control import mjcf
 
 from fm_il.envs.base import PointCloudTaskEnv
 from fm_il.envs.mobile_robot import CAMERA_MOUNTS, MobileRobot, MobileRobotLayout, build_mobile_robot
+from fm_il.tasks import GOAL_IN_BASE_STATE
 
 WORLD_POSE = np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64)
 
@@ -99,18 +100,31 @@ class MobileTaskEnv(PointCloudTaskEnv):
                 fingers.add(self.model.geom_bodyid[g2])
         return len(fingers)
 
-    def body_speed(self, body: int) -> tuple[float, float]:
-        """(linear, angular) speed of a body in the world."""
+    def body_velocity(self, body: int) -> np.ndarray:
+        """(angular xyz, linear xyz) velocity of a body in the world frame (MuJoCo's order)."""
         vel = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)
+        return vel
+
+    def body_speed(self, body: int) -> tuple[float, float]:
+        """(linear, angular) speed of a body in the world."""
+        vel = self.body_velocity(body)
         return float(np.linalg.norm(vel[3:])), float(np.linalg.norm(vel[:3]))
+
+    def body_tilt(self, body: int) -> float:
+        """Angle between a body's up axis and the world's."""
+        return float(np.arccos(np.clip(self.data.xmat[body][8], -1.0, 1.0)))
 
     # ---- observation hooks --------------------------------------------------------------------------
     def robot_state(self) -> np.ndarray:
-        return self.robot.state(self.data)
+        """The robot's state, then the goal in the base frame where the task's state layout has it."""
+        state = self.robot.state(self.data)
+        if GOAL_IN_BASE_STATE in self.task_spec.state_layout:
+            state = np.concatenate([state, self.goal_in_base_frame()])
+        return state
 
     def goal_in_base_frame(self) -> np.ndarray:
-        """The goal's (forward, left) offset from the base: the dual-arm tasks' state ends with it."""
+        """The goal's (forward, left) offset from the base (``GOAL_IN_BASE_STATE``)."""
         x, y, yaw = self.data.qpos[self.robot.base.qpos]
         c, s = np.cos(yaw), np.sin(yaw)
         dx, dy = self.goal_position()[:2] - (x, y)

@@ -134,7 +134,7 @@ class MoveBucketEnv(MobileTaskEnv):
         return float(np.linalg.norm(self.bucket_pos()[:2] - GOAL[:2]))
 
     def bucket_tilt(self) -> float:
-        return float(np.arccos(np.clip(self.data.xmat[self._shell][8], -1.0, 1.0)))
+        return self.body_tilt(self._shell)
 
     def ball_in_bucket(self) -> bool:
         """The ball's centre inside the bucket's shell (in the bucket's frame)."""
@@ -197,9 +197,6 @@ class MoveBucketEnv(MobileTaskEnv):
                 "ball_in_bucket": self.ball_in_bucket()}  # fmt: skip
 
     # ---- observation hooks --------------------------------------------------------------------------
-    def robot_state(self) -> np.ndarray:
-        return np.concatenate([self.robot.state(self.data), self.goal_in_base_frame()])
-
     def goal_position(self) -> np.ndarray:
         return GOAL
 

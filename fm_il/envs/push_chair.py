@@ -147,16 +147,14 @@ class PushChairEnv(MobileTaskEnv):
 
     def chair_velocity(self) -> np.ndarray:
         """The column's velocity in the floor plane."""
-        vel = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, self._seat_body, vel, 0)
-        return vel[3:5].copy()
+        return self.body_velocity(self._seat_body)[3:5]
 
     def chair_distance(self) -> float:
         return float(np.linalg.norm(self.chair_xy() - GOAL[:2]))
 
     def seat_tilt(self) -> float:
         """Angle between the seat's up axis and the world's."""
-        return float(np.arccos(np.clip(self.data.xmat[self._seat_body][8], -1.0, 1.0)))
+        return self.body_tilt(self._seat_body)
 
     def hands_to_back(self) -> float:
         """The nearer hand's distance to the back rest."""
@@ -196,9 +194,6 @@ class PushChairEnv(MobileTaskEnv):
         return {"chair": self.chair.name, "distance": self.chair_distance(), "tilt": self.seat_tilt()}
 
     # ---- observation hooks --------------------------------------------------------------------------
-    def robot_state(self) -> np.ndarray:
-        return np.concatenate([self.robot.state(self.data), self.goal_in_base_frame()])
-
     def goal_position(self) -> np.ndarray:
         return GOAL
 
