@@ -182,7 +182,7 @@ MOVE_BUCKET = TaskSpec(
 )
 
 TASKS: dict[str, TaskSpec] = {
-    spec.name: spec for spec in (PICK_OBJECT, OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER, PUSH_CHAIR)
+    spec.name: spec for spec in (PICK_OBJECT, OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER, PUSH_CHAIR, MOVE_BUCKET)
 }
 
 

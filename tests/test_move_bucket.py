@@ -1,13 +1,14 @@
-"""MoveBucket-v0's scene and its procedural buckets: physics, placement and success (the task is not
-registered yet: its expert is in progress)."""
+"""MoveBucket-v0 and its procedural buckets: physics, placement, success, the expert."""
 
 import mujoco
 import numpy as np
 import pytest
 
+from fm_il.envs import make_env
 from fm_il.envs.buckets import BALL_RADIUS, SPLIT_SIZES, WALL, bucket_split
 from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
 from fm_il.tasks import MOVE_BUCKET
+from fm_il_data_gen.experts import EXPERTS
 
 
 @pytest.fixture(scope="module")
@@ -105,3 +106,22 @@ def test_what_is_not_a_success(env, case):
         d.qpos[env._ball_qpos : env._ball_qpos + 3] = [0.0, 0.5, 0.5]  # beside the platform, above the floor
         mujoco.mj_forward(env.model, d)
     assert not env.evaluate()["success_now"]
+
+
+def test_expert_puts_the_bucket_on_the_platform_on_the_registered_env():
+    env = make_env("MoveBucket-v0", render_mode=None, n_points=64)
+    expert = EXPERTS["MoveBucket-v0"](env.unwrapped)
+    try:
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            expert.reset()
+            for _ in range(MOVE_BUCKET.episode_steps):
+                _, _, terminated, truncated, info = env.step(expert.act())
+                if terminated or truncated:
+                    break
+            assert info["is_success"], seed
+            stages = env.unwrapped.episode_stages()
+            assert all(step is not None for step in stages.values()), stages
+            assert info["ball_in_bucket"]
+    finally:
+        env.close()

@@ -1,9 +1,14 @@
-"""A scripted expert for MoveBucket from privileged state: clamp the bucket between both fists, lift it
-with the robot's lift, carry it over the platform, set it down and let go.
+"""A scripted expert for MoveBucket from privileged state: clamp the bucket between both open hands, lift
+it with the robot's lift, carry it over the platform, set it down and let go.
 
 The arms follow targets given in the base frame by differential IK per arm, the hands' approach axes
-pointing at each other (as ManiSkill's reward asks: grippers at the bucket, facing each other), fingers
-closed, at half the bucket's height (below the handle's lugs whichever way the handle's hinge points).
+pointing at each other (as ManiSkill's reward asks: grippers at the bucket, facing each other), at half
+the bucket's height (below the handle's lugs whichever way the handle's hinge points). The hands are open
+and turned so that their fingers spread vertically: each hand presses on the wall with its thumb tip
+above and its two finger tips below (15 cm apart), so the clamp resists the bucket turning about the line
+between the hands. Two closed fists touched the round wall at one point each, and the lifted bucket swung
+about that line by 0.6-1 rad (MuJoCo's default contacts have no torsional friction), then stuck on the
+platform or landed tipped: 14 of 20 training episodes.
 Phases:
 
 1. ``descend``: facing the bucket from where the robot starts, back off 15 cm while the lift goes down and
@@ -11,22 +16,10 @@ Phases:
    forward until the bucket is between the hands;
 2. ``clamp``: hands inward, pressing into the wall;
 3. ``carry``: lift up until the bucket's bottom clears the platform, then drive the bucket (accelerating
-   gently: it swings in the clamp) to a point 0.15 m short of the platform's centre (the robot's front
-   stays clear of the platform);
+   at most 1 m/s^2: it still swings a little in the clamp) to a point 0.15 m short of the platform's
+   centre (the robot's front stays clear of the platform);
 4. ``set_down``: lift down until the bucket's bottom is 12 cm above the platform, then ``release``: hands
    outward (the bucket drops level onto the platform), wait.
-
-Status: in progress, not yet registered (``fm_il.tasks.TASKS`` lacks MoveBucket-v0 until its expert
-reaches the issue's 80 %): a quick trial succeeded on 14 of 20 training episodes. The failures: the
-bucket turns about the line between the two fists while it is lifted and carried (0.6-1 rad), then sticks
-on the platform or lands tipped. Tried: holding the fists' roll with a stiffer IK orientation gain (the
-tilt goes, but the squeeze weakens and the bucket is not lifted at all); clamping at 55 / 70 % of the
-height (no better); lowering the bucket onto the platform instead of letting go 12 cm above it (worse:
-a tilted bucket catches the platform's edge). A likely cause to try next: the squeeze target lies 2 cm
-inside the wall, out of reach, and pivoting a fist about its contact point is the IK's cheapest way to
-move the pinch site (2.3 cm past the fist's front) inward, so both fists pitch and the bucket turns with
-them: a squeeze target just inside the wall with a stiff orientation gain from the start (not switched
-on at the clamp, which jerks the wrists off the bucket).
 """
 
 from __future__ import annotations
@@ -38,18 +31,18 @@ from fm_il.envs.mobile_robot import LIFT_RANGE
 from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
 from fm_il_data_gen.experts.mobile import ArmsIK, base_command, wrap_angle
 
-CLOSED = 1.0
+OPEN = -1.0
 HAND_FORWARD = 0.6  # the bucket's axis this far ahead of the base centre (m)
 GRIP_AT = 0.5  # fraction of the bucket's height the hands clamp at
-FIST_REACH = 0.023  # the closed fist's front is this far short of the pinch site
-CLEARANCE = 0.07  # fists this far off the wall while approaching
-SQUEEZE = 0.02  # and pressed this far into it when clamping
+TIP_SETBACK = 0.02  # the open hand's fingertips are this far behind its pinch site
+CLEARANCE = 0.07  # fingertips this far off the wall while approaching
+SQUEEZE = 0.015  # and pressed this far into it when clamping
 CLAMP_STEPS = 10
 SHORT_OF_CENTRE = 0.15  # the bucket is set down this far before the platform's centre (m)
-CARRY_SPEED, CARRY_GAIN = 0.4, 1.5
+CARRY_SPEED, CARRY_GAIN = 0.5, 1.5
 LIFT_CARRY = 0.1  # lift height while carrying (the bucket's bottom ~0.4 m up)
 CLEAR_PLATFORM = 0.08  # the bucket's bottom this far above the platform's top before it moves
-MAX_ACCEL = 0.5  # m/s^2 while carrying
+MAX_ACCEL = 1.0  # m/s^2 while carrying
 BASE_GAIN, YAW_GAIN, LIFT_GAIN = 3.0, 3.0, 4.0
 AT = 0.02
 DROP_HEIGHT = 0.12  # the bucket's bottom this far above the platform: open the clamp
@@ -77,6 +70,7 @@ class MoveBucketExpert:
         b = env.bucket
         self._grip_z = WALL + GRIP_AT * b.height  # above the bucket's bottom
         self._wall = b.radius_at(self._grip_z) + WALL  # outer radius there
+        self._lean = float(np.arctan2(b.flare, b.height))
         # the lift low enough that the shoulders are near the clamping height
         self._lift_low = LIFT_RANGE[0]
 
@@ -88,13 +82,17 @@ class MoveBucketExpert:
     # ---- arms ----------------------------------------------------------------------------------------
     def _arm_actions(self, spread: float, height: float) -> list[np.ndarray]:
         """Pinch sites ``spread`` left and right of the bucket's axis line (``HAND_FORWARD`` ahead), at
-        ``height`` above the floor, pointing at each other."""
+        ``height`` above the floor, pointing at each other, the fingers spread vertically (site x up)."""
         p, yaw = self._base()
         fwd, left = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([-np.sin(yaw), np.cos(yaw), 0.0])
         centre = np.array([p[0], p[1], height]) + HAND_FORWARD * fwd
         signs = (1.0, -1.0)  # left hand, right hand
-        rots = [np.column_stack([fwd, np.cross(-sign * left, fwd), -sign * left]) for sign in signs]
-        return self._arms([centre + sign * spread * left for sign in signs], rots, CLOSED)
+        up, rots = np.array([0.0, 0.0, 1.0]), []
+        for sign in signs:  # the fingers' line along the wall, which leans outward by the flare
+            along = np.cos(self._lean) * up + np.sin(self._lean) * sign * left
+            into = -np.cos(self._lean) * sign * left + np.sin(self._lean) * up
+            rots.append(np.column_stack([along, np.cross(into, along), into]))
+        return self._arms([centre + sign * spread * left for sign in signs], rots, OPEN)
 
     # ---- base ----------------------------------------------------------------------------------------
     def _drive(self, velocity: np.ndarray, heading: float, lift: float) -> np.ndarray:
@@ -117,8 +115,8 @@ class MoveBucketExpert:
         lift_now = d.qpos[env.robot.lift_qpos]
         # the hands' height follows the lift: they clamp at the bucket's height, then ride up with it
         height = bucket[2] + self._grip_z if self.phase not in ("descend", "insert") else self._grip_z
-        open_spread = self._wall + FIST_REACH + CLEARANCE
-        grip_spread = self._wall + FIST_REACH - SQUEEZE
+        open_spread = self._wall - TIP_SETBACK + CLEARANCE
+        grip_spread = self._wall - TIP_SETBACK - SQUEEZE
         behind = bucket[:2] - HAND_FORWARD * fwd  # base position with the bucket between the hands
         spread = open_spread
         if self.phase == "descend":  # back off a little while the lift and the hands come down
