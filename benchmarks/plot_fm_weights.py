@@ -2,11 +2,15 @@
 
     .venv/bin/python -m benchmarks.plot_fm_weights \
         --policy-path outputs/bench_bc/fm_ma_seed1000/train/checkpoints/last/pretrained_model
+    .venv/bin/python -m benchmarks.plot_fm_weights --task MoveBucket-v0 \
+        --policy-path outputs/bench_task_bc/MoveBucket-v0/fm_ma_seed1000/train/checkpoints/last/pretrained_model
 
-Rolls the checkpoint out with LeRobot's own ``rollout`` (the code path of ``lerobot-eval``) on one
-held-out episode, records ``policy.last_weights`` after every action, averages them over each action
-group's dimensions (PickObject: arm = end-effector xyz, gripper) and plots one panel per group with one
-line per frame. Writes benchmarks/results/fm_ma_weights.png and fm_ma_weights.json.
+Rolls the checkpoint out with LeRobot's own ``rollout`` (the code path of ``lerobot-eval``) on held-out
+episodes from ``--seed`` on until one succeeds (at most ``--tries``; the paper shows a successful one),
+records ``policy.last_weights`` after every action, averages them over each action group's dimensions
+(PickObject: arm = end-effector xyz, gripper; MoveBucket: base, left arm, right arm) and plots one panel
+per group with one line per frame, the task's stages (grasp, lift, ...) marked where the episode reached
+them. Writes benchmarks/results/fm_ma_weights.png / .json (PickObject) or fm_ma_weights_<task>.png / .json.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ def record_episode(policy_path: str, task: str, seed: int, split: str) -> dict:
     policy.select_action = select_and_record
     with torch.no_grad():
         out = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed])
+    stages = env.call("episode_stages")[0]
     env.close()
     done = out["done"][0]
     n_steps = int(done.float().argmax()) + 1 if done.any() else len(done)
@@ -59,6 +64,8 @@ def record_episode(policy_path: str, task: str, seed: int, split: str) -> dict:
         "weights": torch.stack(weights)[:n_steps].tolist(),  # (T, n_frames, action_dim)
         "success": bool(out["success"][0, :n_steps].any()),
         "n_steps": n_steps,
+        "seed": seed,
+        "stages": dict(stages),
     }
 
 
@@ -72,9 +79,23 @@ def plot(record: dict, groups: dict[str, list[int]], out: Path) -> None:
         ax.set_title(f"{group} (action dims {idx})")
         ax.set_xlabel("control step")
         ax.axhline(1 / len(record["frames"]), color="grey", lw=0.5, ls=":")
+        for stage, step in record["stages"].items():
+            if step is not None:  # steps count from 1; the plot's x from 0
+                ax.axvline(step - 1, color="black", lw=0.6, ls="--")
+                ax.text(
+                    step - 1,
+                    1.0,
+                    f" {stage}",
+                    rotation=90,
+                    va="top",
+                    fontsize=7,
+                    transform=ax.get_xaxis_transform(),
+                )
     axes[0][0].set_ylabel("FM-MA weight")
     axes[0][-1].legend()
-    fig.suptitle(f"FM-MA frame weights along one held-out episode (success: {record['success']})")
+    fig.suptitle(
+        f"FM-MA frame weights along one held-out episode (seed {record['seed']}, success: {record['success']})"
+    )
     fig.tight_layout()
     fig.savefig(out, dpi=120)
 
@@ -83,13 +104,20 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy-path", required=True)
     p.add_argument("--task", default="PickObject-v0")
-    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=1000, help="the first episode seed to try")
+    p.add_argument("--tries", type=int, default=10, help="episodes to try until one succeeds")
     p.add_argument("--split", default="test")
-    p.add_argument("--out", default=str(RESULTS / "fm_ma_weights.png"))
+    p.add_argument("--out", default=None, help="default benchmarks/results/fm_ma_weights[_<task>].png")
     args = p.parse_args()
     from fm_il.tasks import task_spec
 
-    record = record_episode(args.policy_path, args.task, args.seed, args.split)
+    if args.out is None:
+        name = "fm_ma_weights" if args.task == "PickObject-v0" else f"fm_ma_weights_{args.task}"
+        args.out = str(RESULTS / f"{name}.png")
+    for seed in range(args.seed, args.seed + args.tries):
+        record = record_episode(args.policy_path, args.task, seed, args.split)
+        if record["success"]:
+            break
     groups = {g: list(idx) for g, idx in task_spec(args.task).action_groups.items()}
     plot(record, groups, Path(args.out))
     w = torch.tensor(record["weights"])
@@ -97,7 +125,7 @@ def main() -> None:
         group: {frame: float(w[:, f][:, idx].mean()) for f, frame in enumerate(record["frames"])}
         for group, idx in groups.items()
     }
-    write_result("fm_ma_weights", {"policy_path": args.policy_path, "task": args.task, "seed": args.seed,
+    write_result(Path(args.out).stem, {"policy_path": args.policy_path, "task": args.task,
                                    "split": args.split, "png": os.path.relpath(args.out, RESULTS.parent.parent), "mean_weight_per_group": summary,
                                    **record})  # fmt: skip
     print(f"wrote {args.out}")

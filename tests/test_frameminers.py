@@ -224,7 +224,8 @@ def test_weight_plot_writes_a_png(tmp_path):
     from benchmarks.plot_fm_weights import plot
 
     w = torch.softmax(torch.randn(30, 2, 4), dim=1)
-    record = {"frames": ["base", "ee"], "weights": w.tolist(), "success": True, "n_steps": 30}
+    record = {"frames": ["base", "ee"], "weights": w.tolist(), "success": True, "n_steps": 30, "seed": 3,
+              "stages": {"reach": 4, "grasp": 9, "lift": None}}  # fmt: skip
     out = tmp_path / "w.png"
     plot(record, GROUPS, out)
     assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b"\x89PNG"
