@@ -3,6 +3,7 @@
 import mujoco
 import numpy as np
 import pytest
+from rollouts import expert_episode
 
 from fm_il.envs import make_env
 from fm_il.envs.buckets import BALL_RADIUS, SPLIT_SIZES, WALL, bucket_split
@@ -113,12 +114,7 @@ def test_expert_puts_the_bucket_on_the_platform_on_the_registered_env():
     expert = EXPERTS["MoveBucket-v0"](env.unwrapped)
     try:
         for seed in (0, 1):
-            env.reset(seed=seed)
-            expert.reset()
-            for _ in range(MOVE_BUCKET.episode_steps):
-                _, _, terminated, truncated, info = env.step(expert.act())
-                if terminated or truncated:
-                    break
+            info = expert_episode(env, expert, seed)
             assert info["is_success"], seed
             stages = env.unwrapped.episode_stages()
             assert all(step is not None for step in stages.values()), stages

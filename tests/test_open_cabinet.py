@@ -4,6 +4,7 @@ placement, the target's classes, the expert."""
 import mujoco
 import numpy as np
 import pytest
+from rollouts import expert_episode
 
 from fm_il.envs.open_cabinet import ROBOT_DISTANCE, OpenCabinetDoorEnv, OpenCabinetDrawerEnv
 
@@ -71,19 +72,10 @@ def test_expert_opens_the_target_on_registered_envs(name):
     env = make_env(name, split="test", camera_height=8, camera_width=8, render_mode=None)  # few rays: fast
     try:
         expert = EXPERTS[name](env.unwrapped)
-        wins = 0
         for seed in range(3):
-            env.reset(seed=seed)
-            expert.reset()
-            for _ in range(env.unwrapped.task_spec.episode_steps):
-                *_, terminated, truncated, info = env.step(expert.act())
-                if terminated or truncated:
-                    break
-            wins += int(terminated and info["is_success"])
+            assert expert_episode(env, expert, seed)["is_success"], seed
             stages = list(env.unwrapped.episode_stages().values())
-            if terminated:
-                assert None not in stages and stages == sorted(stages)
-        assert wins >= 2
+            assert None not in stages and stages == sorted(stages)
     finally:
         env.close()
 

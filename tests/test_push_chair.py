@@ -3,6 +3,7 @@
 import mujoco
 import numpy as np
 import pytest
+from rollouts import expert_episode
 
 from fm_il.envs import make_env
 from fm_il.envs.chairs import SPLIT_SIZES, chair_split
@@ -163,17 +164,9 @@ def test_expert_pushes_the_chair_onto_the_goal_on_the_registered_env():
     env = make_env("PushChair-v0", render_mode=None, n_points=64)
     expert = EXPERTS["PushChair-v0"](env.unwrapped)
     try:
-        wins = 0
         for seed in (0, 1):
-            env.reset(seed=seed)
-            expert.reset()
-            for _ in range(PUSH_CHAIR.episode_steps):
-                _, _, terminated, truncated, info = env.step(expert.act())
-                if terminated or truncated:
-                    break
-            wins += info["is_success"]
+            assert expert_episode(env, expert, seed)["is_success"], seed
             stages = list(env.unwrapped.episode_stages().values())
             assert stages[0] is not None  # the hands reached the back rest
-        assert wins == 2
     finally:
         env.close()
