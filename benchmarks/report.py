@@ -126,20 +126,22 @@ def render() -> str:
         lines += _bc_table(name)
     for task in sorted(PAPER_BC):
         lines += _task_bc_table(task)
-    weights = _load("fm_ma_weights")
-    if weights:
-        mean = weights["mean_weight_per_group"]
-        parts = "; ".join(
-            f"{g}: " + ", ".join(f"{f} {w:.2f}" for f, w in fw.items()) for g, fw in mean.items()
-        )
-        lines += [
-            f"FM-MA's frame weights along one held-out episode (seed {weights['seed']}, success: "
-            f"{weights['success']}, {weights['n_steps']} steps; checkpoint `{weights['policy_path']}`); "
-            f"mean weight per joint group: {parts}.",
-            "",
-            f"![FM-MA weights]({weights['png']})",
-        ] + _source("fm_ma_weights", "plot_fm_weights")  # fmt: skip
+    for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
+        lines += _weights_block(name)
     return "\n".join(lines)
+
+
+def _weights_block(name: str) -> list[str]:
+    weights = _load(name)
+    mean = weights["mean_weight_per_group"]
+    parts = "; ".join(f"{g}: " + ", ".join(f"{f} {w:.2f}" for f, w in fw.items()) for g, fw in mean.items())
+    return [
+        f"FM-MA's frame weights on {weights['task']} along one held-out episode (seed {weights['seed']}, "
+        f"success: {weights['success']}, {weights['n_steps']} steps; checkpoint `{weights['policy_path']}`); "
+        f"mean weight per joint group: {parts}.",
+        "",
+        f"![FM-MA weights on {weights['task']}]({weights['png']})",
+    ] + _source(name, "plot_fm_weights")  # fmt: skip
 
 
 BC_LABELS = {
