@@ -49,7 +49,6 @@ DROP_HEIGHT = 0.12  # the bucket's bottom this far above the platform: open the 
 AT_PLATFORM = 0.05  # the bucket this close to its set-down point: lower it
 HANDS_READY = 0.03  # both hands this close to their open targets before clamping
 BACK_OFF = 0.15  # the base waits this far back while the hands come down beside the bucket
-RELEASE_STEPS = 8
 
 
 class MoveBucketExpert:
@@ -159,7 +158,6 @@ class MoveBucketExpert:
             spread = grip_spread
         else:  # release: open the clamp and stay
             height = self._held_height + lift_now
-            self._count += 1
             base = self._drive(np.zeros(2), heading, lift_now)
             spread = open_spread
         action = np.concatenate([base, *self._arm_actions(spread, height)])
