@@ -117,6 +117,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return eval_main(list(args.lerobot_args))
 
 
+def cmd_finetune(args: argparse.Namespace) -> int:
+    from fm_il.rl.finetune import main as finetune_main
+
+    return finetune_main(list(args.lerobot_args))
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Small end-to-end run: a few demos, brief lerobot-train, lerobot-eval, then where results are."""
     out = Path(args.output_dir)
@@ -167,6 +173,9 @@ PASSTHROUGH = {
              "Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: per "
              "episode the first step of each task stage (reach, grasp, lift, at_goal, hold) and the "
              "episodes counted by the first stage they missed. Every argument is lerobot-eval's."),
+    "finetune": (cmd_finetune, "PPO fine-tuning of a BC checkpoint (skrl's PPO; LeRobot checkpoints and evaluation)",
+                 "fm-il finetune --policy.path=<pretrained_model> --env.task=PickObject-v0 --output_dir=DIR "
+                 "[--ppo.total_env_steps=100000 --eval_freq=20000 --resume=true]: see fm_il/rl/finetune.py"),
 }  # fmt: skip
 
 

@@ -1,0 +1,1 @@
+"""Reinforcement learning for fm-il policies: PPO fine-tuning of BC checkpoints (``fm-il finetune``)."""

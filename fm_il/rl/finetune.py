@@ -1,0 +1,449 @@
+"""``fm-il finetune``: PPO fine-tuning of a BC-trained fm-il policy on its task (skrl's PPO).
+
+    fm-il finetune --policy.path=outputs/.../pretrained_model --env.task=PickObject-v0 \
+        --ppo.total_env_steps=100000 --output_dir=outputs/finetune/pick_fm_ma
+
+The policy is any fm-il type (``fm_pointnet``, ``frameminer_ma``, ``frameminer_fc``, ``frameminer_tg``).
+Its action becomes the mean of a Gaussian (``fm_il.rl.actor_critic``); skrl's PPO updates it from
+rollouts on the task's training objects in ``ppo.num_envs`` gymnasium async envs (one process each, so
+both cores simulate while the learner waits). Every ``eval_freq`` env steps the policy is evaluated with
+LeRobot's own ``eval_policy_all`` (the code path of ``lerobot-eval``, deterministic: the mean action) on
+held-out objects, always the same episode seeds, and a checkpoint is written:
+``checkpoints/<env steps>/pretrained_model`` is an ordinary LeRobot policy folder (``lerobot-eval
+--policy.path=...`` loads it as it is) and ``training_state.pt`` beside it holds what only RL needs (log-std,
+value head, optimiser, value scaler, counters, learning curve, RNG). ``--resume=true`` with the same
+output dir continues from ``checkpoints/last`` (episodes in flight when it stopped are started anew).
+
+Why the loop is ours and not skrl's ``SequentialTrainer``: the sampled action lives in the policy's
+normalised space and must pass the policy's LeRobot postprocessor (unnormalise) before the env, the
+terminal observation of an auto-reset sub-env must reach PPO's time-limit bootstrap, and the
+evaluations / checkpoints are LeRobot's. The algorithm (GAE, clipped surrogate, value clipping, KL early
+stop, value normalisation, minibatches) is skrl's, unchanged.
+
+Defaults are the paper's PPO settings (gamma 0.95, GAE lambda 0.95, clip 0.2, 2 epochs, minibatch 330,
+grad-norm clip 0.5, max KL 0.2, entropy 0, lr 3e-4 / FM-TG 1e-4, reward scale 0.3, log-std -1, a critic
+warm-up of 4 epochs) with the sample counts scaled to a 2-core CPU: 2 envs x 500 steps = 1 000 samples per
+update instead of 40 000 over 5 workers, and a budget of 10^5 env steps instead of 4-20 M.
+"""
+
+# No `from __future__ import annotations`: LeRobot's parser.wrap reads the config class from the real annotation.
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+import gymnasium as gym
+import numpy as np
+import torch
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+from tqdm import tqdm
+
+import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy configs with LeRobot)
+from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+
+CHECKPOINTS = "checkpoints"
+PRETRAINED = "pretrained_model"
+TRAINING_STATE = "training_state.pt"
+CURVE = "curve.json"
+
+
+@dataclass
+class PPOConfig:
+    """PPO's settings (the paper's, sample counts scaled to this CPU; see the module docstring)."""
+
+    total_env_steps: int = 100_000  # the fine-tuning budget, summed over the envs
+    num_envs: int = 2  # async env processes
+    rollout_steps: int = 500  # steps per env between updates (num_envs * rollout_steps samples)
+    epochs: int = 2
+    minibatch_size: int = 330
+    gamma: float = 0.95
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    value_clip: float = 0.2
+    max_kl: float = 0.2  # an epoch stops at the first minibatch whose approximate KL exceeds it
+    grad_norm_clip: float = 0.5
+    lr: float | None = None  # None: 3e-4, or 1e-4 for frameminer_tg (3e-4 was unstable in the paper)
+    value_loss_scale: float = 0.5
+    entropy_loss_scale: float = 0.0
+    reward_scale: float = 0.3
+    initial_log_std: float = -1.0
+    critic_warmup_updates: int = 2  # updates (of `epochs` epochs each) that train the critic only
+
+    @property
+    def samples_per_update(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    def learning_rate(self, policy_type: str) -> float:
+        if self.lr is not None:
+            return self.lr
+        return 1e-4 if policy_type == "frameminer_tg" else 3e-4
+
+    def validate(self) -> None:
+        for name in ("total_env_steps", "num_envs", "rollout_steps", "epochs", "minibatch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.critic_warmup_updates < 0:
+            raise ValueError(f"ppo.critic_warmup_updates must be >= 0, got {self.critic_warmup_updates}")
+
+
+def _default_env() -> FrameMiningEnvConfig:
+    return FrameMiningEnvConfig(split="train")  # fine-tune on the training objects, evaluate on held-out
+
+
+@dataclass
+class FinetuneConfig:
+    # The BC checkpoint: --policy.path=<pretrained_model dir or Hub repo id> (a LeRobot path field).
+    policy: PreTrainedConfig | None = None
+    env: FrameMiningEnvConfig = field(default_factory=_default_env)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    output_dir: Path | None = None
+    resume: bool = False
+    seed: int = 1000
+    eval_freq: int = (
+        20_000  # env steps between evaluations and checkpoints (and one at the start and the end)
+    )
+    eval_episodes: int = 10
+    eval_batch_size: int = 5
+    eval_seed: int = 2000  # the held-out episodes' first seed, the same at every evaluation
+
+    def __post_init__(self) -> None:
+        policy_path = parser.get_path_arg("policy")
+        if policy_path:
+            overrides = parser.get_cli_overrides("policy") or []
+            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
+            self.policy.pretrained_path = Path(policy_path)
+
+    def validate(self) -> None:
+        if self.policy is None or self.policy.pretrained_path is None:
+            raise ValueError("fm-il finetune needs a trained policy: --policy.path=<pretrained_model dir>")
+        if not self.policy.type or self.policy.type not in FM_IL_POLICY_TYPES:
+            raise ValueError(
+                f"fm-il finetune fine-tunes fm-il policies ({sorted(FM_IL_POLICY_TYPES)}), got {self.policy.type!r}"
+            )
+        if self.output_dir is None:
+            raise ValueError("--output_dir is required (checkpoints and the learning curve go there)")
+        self.ppo.validate()
+        for name in ("eval_freq", "eval_episodes", "eval_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+FM_IL_POLICY_TYPES = {"fm_pointnet", "frameminer_ma", "frameminer_fc", "frameminer_tg"}
+
+
+# ---- the policy ---------------------------------------------------------------------------------------
+def load_policy_for_rl(policy_cfg: PreTrainedConfig, weights: Path | str, device: torch.device):
+    """The checkpoint's policy, ready for PPO, and its LeRobot pre/post-processors.
+
+    A BC policy may carry a weight EMA (its evaluation used the average, so RL starts from the average and
+    trains without one) and action chunks executed ``n_action_steps`` at a time or temporally ensembled.
+    PPO's Gaussian is over the chunk's first action at every step, so the fine-tuned policy executes
+    exactly that: ``n_action_steps=1``, no ensembling. The chunk head itself is kept (its weights).
+    """
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    policy_cls = get_policy_class(policy_cfg.type)
+    trained = policy_cls.from_pretrained(str(weights), config=policy_cfg)
+    trained.eval()  # swaps the EMA average (if any) into the parameters
+    state = {k: v for k, v in trained.state_dict().items() if not k.startswith("ema.")}
+    rl_cfg = dataclasses.replace(
+        policy_cfg, ema_decay=None, n_action_steps=1, temporal_ensemble_coeff=None, device=str(device)
+    )
+    policy = policy_cls(rl_cfg)
+    policy.load_state_dict(state, strict=True)
+    policy.to(device).eval()
+    pre, post = make_pre_post_processors(
+        rl_cfg,
+        pretrained_path=str(weights),
+        preprocessor_overrides={"device_processor": {"device": str(device)}},
+    )
+    return policy, pre, post
+
+
+def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
+    """Env observations (dict of batched tensors, env keys) -> the policy's preprocessed batch."""
+    keys = env_cfg.features_map
+
+    def to_batch(obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        unknown = sorted(set(obs) - set(keys))
+        if unknown:
+            raise KeyError(f"observation keys {unknown} are not features of {env_cfg.task}")
+        return preprocessor({keys[k]: v.float() for k, v in obs.items()})
+
+    return to_batch
+
+
+# ---- the envs -------------------------------------------------------------------------------------------
+def make_train_envs(env_cfg: FrameMiningEnvConfig, num_envs: int) -> gym.vector.VectorEnv:
+    """Auto-resetting vector env on the training objects. ``SAME_STEP``: the observation returned with
+    a finished episode is the next episode's first, the finished one's is in ``info["final_obs"]`` (what
+    PPO's transitions need: no step of the vector env is a reset step that ignores the action)."""
+    from gymnasium.vector import AutoresetMode
+
+    kwargs = env_cfg.gym_kwargs | {"render_mode": None}
+
+    def make_one() -> gym.Env:
+        return gym.make(env_cfg.gym_id, disable_env_checker=True, **kwargs)
+
+    fns = [make_one] * num_envs
+    if num_envs == 1:
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")
+
+
+def flatten_observations(space: gym.spaces.Dict, obs: dict[str, np.ndarray], device) -> torch.Tensor:
+    from skrl.utils.spaces.torch import flatten_tensorized_space, tensorize_space
+
+    return flatten_tensorized_space(tensorize_space(space, obs, device=device))
+
+
+def terminal_observations(
+    space: gym.spaces.Dict, next_flat: torch.Tensor, info: dict[str, Any], device
+) -> torch.Tensor:
+    """``next_flat`` with the rows of the sub-envs whose episode just ended replaced by that episode's
+    last observation (``info["final_obs"]``), for bootstrapping truncated episodes with their own value."""
+    mask = info.get("_final_obs")
+    if mask is None or not np.any(mask):
+        return next_flat
+    out = next_flat.clone()
+    for i in np.flatnonzero(mask):
+        single = {k: np.asarray(v)[None] for k, v in info["final_obs"][i].items()}
+        out[i] = flatten_observations(space, single, device)[0]
+    return out
+
+
+def finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[bool]:
+    """Success flags of the episodes that ended this step (from ``final_info``)."""
+    final = info.get("final_info", {})
+    flags = final.get("is_success", np.zeros(len(done), dtype=bool))
+    return [bool(flags[i]) for i in np.flatnonzero(done)]
+
+
+# ---- the agent ------------------------------------------------------------------------------------------
+def build_agent(model, obs_space, action_space, cfg: FinetuneConfig, device: torch.device):
+    from skrl.agents.torch.ppo import PPO, PPO_CFG
+    from skrl.memories.torch import RandomMemory
+    from skrl.resources.preprocessors.torch import RunningStandardScaler
+
+    ppo = cfg.ppo
+    scale = ppo.reward_scale
+    agent_cfg = PPO_CFG(
+        rollouts=ppo.rollout_steps,
+        learning_epochs=ppo.epochs,
+        mini_batches=max(1, math.ceil(ppo.samples_per_update / ppo.minibatch_size)),
+        discount_factor=ppo.gamma,
+        gae_lambda=ppo.gae_lambda,
+        learning_rate=ppo.learning_rate(cfg.policy.type),
+        value_preprocessor=RunningStandardScaler,  # the value targets are normalised (running mean / std)
+        value_preprocessor_kwargs={"size": 1, "device": device},
+        grad_norm_clip=ppo.grad_norm_clip,
+        ratio_clip=ppo.clip,
+        value_clip=ppo.value_clip,
+        entropy_loss_scale=ppo.entropy_loss_scale,
+        value_loss_scale=ppo.value_loss_scale,
+        kl_threshold=ppo.max_kl,
+        time_limit_bootstrap=True,
+        rewards_shaper=lambda rewards, *_: rewards * scale,
+        experiment={"directory": str(cfg.output_dir), "write_interval": 0, "checkpoint_interval": 0},
+    )
+    memory = RandomMemory(memory_size=ppo.rollout_steps, num_envs=ppo.num_envs, device=device)
+    agent = PPO(models={"policy": model, "value": model}, memory=memory, observation_space=obs_space,
+                action_space=action_space, device=device, cfg=agent_cfg)  # fmt: skip
+    agent.init()
+    agent.enable_training_mode(
+        True
+    )  # what skrl's trainers do: without it act() computes no values, no updates
+    return agent
+
+
+# ---- checkpoints -------------------------------------------------------------------------------------------
+def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
+    """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it."""
+    ckpt = out / CHECKPOINTS / f"{env_steps:09d}"
+    model_dir = ckpt / PRETRAINED
+    policy.save_pretrained(model_dir)
+    pre.save_pretrained(model_dir)
+    post.save_pretrained(model_dir)
+    with open(model_dir / "finetune_config.json", "w") as f:
+        draccus.dump(cfg, f, indent=2)
+    torch.save(
+        {
+            "log_std": model.log_std.detach().cpu(),
+            "value_head": model.value_head.state_dict(),
+            "optimizer": agent.optimizer.state_dict(),
+            "value_preprocessor": agent._value_preprocessor.state_dict(),
+            "progress": progress,
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": np.random.get_state(),
+        },
+        ckpt / TRAINING_STATE,
+    )
+    last = out / CHECKPOINTS / "last"
+    if last.is_symlink() or last.exists():
+        last.unlink()
+    last.symlink_to(ckpt.name)
+    return ckpt
+
+
+def load_training_state(ckpt: Path, model, agent) -> dict:
+    state = torch.load(ckpt / TRAINING_STATE, map_location=model.device, weights_only=False)
+    with torch.no_grad():
+        model.log_std.copy_(state["log_std"])
+    model.value_head.load_state_dict(state["value_head"])
+    agent.optimizer.load_state_dict(state["optimizer"])
+    agent._value_preprocessor.load_state_dict(state["value_preprocessor"])
+    torch.set_rng_state(state["torch_rng"])
+    np.random.set_state(state["numpy_rng"])
+    return state["progress"]
+
+
+# ---- evaluation ------------------------------------------------------------------------------------------
+def evaluate(policy, pre, post, env_cfg: FrameMiningEnvConfig, cfg: FinetuneConfig) -> dict:
+    """LeRobot's ``eval_policy_all`` on the held-out objects (deterministic: the policy's own action). It
+    closes the envs it is given, so each evaluation makes its own."""
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import eval_policy_all
+
+    eval_envs = make_env(env_cfg, n_envs=cfg.eval_batch_size, use_async_envs=cfg.eval_batch_size > 1)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    with torch.no_grad():
+        info = eval_policy_all(eval_envs, policy, env_pre, env_post, pre, post,
+                               n_episodes=cfg.eval_episodes, start_seed=cfg.eval_seed)  # fmt: skip
+    overall = info["overall"]
+    return {"pc_success": float(overall["pc_success"]), "avg_sum_reward": float(overall["avg_sum_reward"])}
+
+
+# ---- the loop ------------------------------------------------------------------------------------------------
+def finetune(cfg: FinetuneConfig) -> dict:
+    """Fine-tune and return the learning curve (also written to ``<output_dir>/curve.json``)."""
+    from lerobot.utils.random_utils import set_seed
+
+    from fm_il.rl.actor_critic import PointCloudActorCritic
+
+    cfg.validate()
+    out = Path(cfg.output_dir)
+    last = out / CHECKPOINTS / "last"
+    if out.exists() and any(out.iterdir()) and not cfg.resume:
+        raise FileExistsError(
+            f"{out} exists and is not empty: pass --resume=true to continue it, or another --output_dir"
+        )
+    if cfg.resume and not last.exists():
+        raise FileNotFoundError(f"--resume=true but {last} does not exist: nothing to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    device = torch.device(cfg.policy.device or "cpu")
+    set_seed(cfg.seed)
+
+    weights = (last / PRETRAINED) if cfg.resume else cfg.policy.pretrained_path
+    policy, pre, post = load_policy_for_rl(cfg.policy, weights, device)
+    envs = make_train_envs(cfg.env, cfg.ppo.num_envs)
+    eval_env_cfg = dataclasses.replace(cfg.env, split="test")
+    obs_space, action_space = envs.single_observation_space, envs.single_action_space
+    model = PointCloudActorCritic(policy, observation_batcher(cfg.env, pre), obs_space, action_space, device,
+                                  initial_log_std=cfg.ppo.initial_log_std)  # fmt: skip
+    agent = build_agent(model, obs_space, action_space, cfg, device)
+    progress = {"env_steps": 0, "updates": 0, "wall_s": 0.0, "curve": [], "train_episodes": []}
+    if cfg.resume:
+        progress = load_training_state(last, model, agent)
+
+    def log_point(extra: dict) -> None:
+        recent = progress["train_episodes"][-20:]
+        point = {"env_steps": progress["env_steps"], "updates": progress["updates"], "wall_s": progress["wall_s"],
+                 "train_return_mean": float(np.mean([r for r, _ in recent])) if recent else None,
+                 "train_success": float(np.mean([s for _, s in recent])) if recent else None,
+                 "log_std_mean": float(model.log_std.detach().mean()), **extra}  # fmt: skip
+        progress["curve"].append(point)
+        (out / CURVE).write_text(json.dumps(progress["curve"], indent=1))
+
+    def evaluate_and_save(stats: dict | None = None) -> None:
+        """One point of the learning curve (the last update's losses and speeds, the evaluation) + a checkpoint."""
+        log_point({"eval": evaluate(policy, pre, post, eval_env_cfg, cfg), "update": stats})
+        save_checkpoint(out, progress["env_steps"], policy, pre, post, model, agent, progress, cfg)
+
+    if not progress["curve"]:
+        evaluate_and_save()  # the BC policy itself: the curve's first point
+
+    ppo = cfg.ppo
+    n_updates = math.ceil(ppo.total_env_steps / ppo.samples_per_update)
+    obs, _ = envs.reset(seed=cfg.seed + 1_000_003 * progress["updates"])  # new episodes after a resume
+    flat = flatten_observations(obs_space, obs, device)
+    returns = np.zeros(ppo.num_envs)
+    as_column = lambda x, dtype: torch.as_tensor(x, device=device, dtype=dtype).view(-1, 1)  # noqa: E731
+
+    def collect_and_update(flat: torch.Tensor) -> tuple[torch.Tensor, float, float]:
+        """``rollout_steps`` steps of every env into PPO's memory; skrl updates after the last one.
+        Returns the next observations and the seconds spent collecting and updating."""
+        collect_s = update_s = 0.0
+        for step in range(ppo.rollout_steps):
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                actions, _ = agent.act(flat, None, timestep=step, timesteps=ppo.rollout_steps)
+                env_actions = post(actions).numpy()
+            next_obs, rewards, terminated, truncated, info = envs.step(env_actions)
+            next_flat = flatten_observations(obs_space, next_obs, device)
+            returns[:] += rewards
+            done = np.logical_or(terminated, truncated)
+            for i, success in zip(np.flatnonzero(done), finished_episodes(info, done), strict=True):
+                progress["train_episodes"].append((float(returns[i]), success))
+                returns[i] = 0.0
+            agent.record_transition(
+                observations=flat, states=None, actions=actions, rewards=as_column(rewards, torch.float32),
+                next_observations=terminal_observations(obs_space, next_flat, info, device), next_states=None,
+                terminated=as_column(terminated, torch.bool), truncated=as_column(truncated, torch.bool),
+                infos=info, timestep=step, timesteps=ppo.rollout_steps,
+            )  # fmt: skip
+            t1 = time.perf_counter()
+            agent.post_interaction(timestep=step, timesteps=ppo.rollout_steps)
+            collect_s, update_s = collect_s + t1 - t0, update_s + time.perf_counter() - t1
+            flat = next_flat
+            bar.update(ppo.num_envs)
+        return flat, collect_s, update_s
+
+    bar = tqdm(
+        total=n_updates * ppo.samples_per_update, initial=progress["env_steps"], desc="PPO", unit="step"
+    )
+    t_start = time.perf_counter() - progress["wall_s"]
+    while progress["updates"] < n_updates:
+        model.actor_frozen = progress["updates"] < ppo.critic_warmup_updates
+        flat, collect_s, update_s = collect_and_update(flat)
+        progress["updates"] += 1
+        progress["env_steps"] += ppo.samples_per_update
+        progress["wall_s"] = time.perf_counter() - t_start
+        stats = {k: float(np.mean(v)) for k, v in agent.tracking_data.items() if k.startswith("Loss")}
+        stats |= {"collect_steps_per_s": ppo.samples_per_update / collect_s, "update_s": update_s}
+        agent.tracking_data.clear()
+        recent = progress["train_episodes"][-20:]
+        bar.set_postfix(train_success=f"{np.mean([s for _, s in recent]):.2f}" if recent else "-",
+                        log_std=f"{float(model.log_std.detach().mean()):.2f}")  # fmt: skip
+        crossed = (
+            progress["env_steps"] // cfg.eval_freq
+            > (progress["env_steps"] - ppo.samples_per_update) // cfg.eval_freq
+        )
+        if crossed or progress["updates"] == n_updates:
+            evaluate_and_save(stats)
+    bar.close()
+    envs.close()
+    return {"curve": progress["curve"], "env_steps": progress["env_steps"], "wall_s": progress["wall_s"]}
+
+
+@parser.wrap()
+def finetune_main(cfg: FinetuneConfig) -> dict:
+    logging.basicConfig(level=logging.INFO)
+    return finetune(cfg)
+
+
+def main(argv: list[str]) -> int:
+    from fm_il.lerobot_cli import run_lerobot_main
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    return run_lerobot_main("fm-il finetune", finetune_main, argv)
