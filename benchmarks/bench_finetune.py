@@ -1,0 +1,149 @@
+"""PPO fine-tuning of BC policies: held-out success before and after a fixed budget, and learning curves.
+
+    .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --seeds 1000 1001
+    .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001
+
+For every seed: the BC checkpoint of ``--variant`` (default FM-MA) trained with the recommended recipe and
+that seed (taken from ``bench_recipe`` (PickObject) or ``bench_task_bc`` (other tasks) when it exists,
+trained the same way otherwise), then ``fm-il finetune`` for ``--env-steps`` on the training objects
+(resumed if an earlier run stopped), then ``fm-il eval`` on 50 held-out episodes (seeds from training
+seed + 1000, as the BC tables) of (a) the fine-tuning's starting point (the BC weights executing one
+action per step, as PPO acts) and (b) the fine-tuned checkpoint. The BC checkpoint's own success (chunks
+executed ``n_action_steps`` at a time) is copied from its BC results for reference. Results accumulate in
+benchmarks/results/finetune_<task>.json (a finished seed is skipped unless ``--force``); the learning
+curves (periodic 10-episode held-out evaluations and the training episodes' returns against env steps)
+go to benchmarks/results/finetune_<task>.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
+from benchmarks.bench_recipe import RECIPE, ROWS  # noqa: E402
+from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result  # noqa: E402
+from fm_il.cli import _lerobot_script  # noqa: E402
+from fm_il.rl.finetune import CHECKPOINTS, CURVE, PRETRAINED  # noqa: E402
+from fm_il.tasks import TASKS  # noqa: E402
+
+MODEL = "train/checkpoints/last/pretrained_model"
+
+
+def bc_run(task: str, variant: str, seed: int) -> dict | None:
+    """The recipe's BC run of (variant, seed) from its results JSON, if there is one."""
+    name, key = (f"bc_recipe_{task}", "row") if task == "PickObject-v0" else (f"bc_{task}", None)
+    path = RESULTS / f"{name}.json"
+    if not path.exists():
+        return None
+    runs = json.loads(path.read_text())["runs"]
+    match = (
+        r for r in runs if (r["variant"], r["seed"]) == (variant, seed) and (key is None or r[key] == RECIPE)
+    )
+    return next(match, None)
+
+
+def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
+    """(pretrained_model dir, BC result) of the recipe's BC run; trains it when it does not exist."""
+    run = bc_run(args.task, args.variant, seed)
+    if run is not None and (Path(run["run_dir"]) / MODEL).exists():
+        return Path(run["run_dir"]) / MODEL, run
+    recipe = ROWS[RECIPE]
+    dataset = task_dataset_root(args.task, recipe.demos)
+    rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
+                               eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
+                               output_dir=str(args.output_dir / "bc"))  # fmt: skip
+    from fm_il_data_gen.generate import generate_dataset
+
+    generate_dataset(
+        args.task, dataset, n_episodes=recipe.demos, seed=0, resume=dataset.exists(), progress=False
+    )
+    run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}"
+    info = train(args.variant, rargs, seed, extra=recipe.flags, run=run_dir)
+    info |= evaluate(run_dir / MODEL, run_dir / "eval", rargs, seed)
+    return run_dir / MODEL, info
+
+
+def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path) -> list[dict]:
+    """``fm-il finetune`` to ``--env-steps`` (continuing an interrupted run); returns its learning curve."""
+    done = out / CURVE
+    if done.exists() and json.loads(done.read_text())[-1]["env_steps"] >= args.env_steps:
+        return json.loads(done.read_text())
+    resume = (out / CHECKPOINTS / "last").exists()
+    cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
+           f"--output_dir={out}", f"--seed={seed}", f"--ppo.total_env_steps={args.env_steps}",
+           f"--eval_freq={args.eval_freq}", f"--eval_seed={seed + 1000}", "--policy.device=cpu",
+           f"--resume={str(resume).lower()}"]  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f"{out.name}.log", "a") as log:
+        subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)
+    return json.loads(done.read_text())
+
+
+def plot(task: str, runs: list[dict], path: Path) -> None:
+    fig, (ax_s, ax_r) = plt.subplots(1, 2, figsize=(10, 3.4))
+    for run in runs:
+        curve = run["curve"]
+        steps = [p["env_steps"] for p in curve]
+        ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=f"seed {run['seed']}")
+        train = [
+            (p["env_steps"], p["train_return_mean"]) for p in curve if p["train_return_mean"] is not None
+        ]
+        ax_r.plot(*zip(*train, strict=True), marker=".", label=f"seed {run['seed']}")
+    ax_s.set(
+        xlabel="env steps", ylabel="held-out success (%)", title=f"{task}: periodic evaluation (10 episodes)"
+    )
+    ax_r.set(xlabel="env steps", ylabel="episode return", title="training episodes (last 20)")
+    ax_s.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
+    p.add_argument("--variant", default="fm_ma", choices=sorted(VARIANTS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001])
+    p.add_argument("--env-steps", type=int, default=100_000, help="the fine-tuning budget per seed")
+    p.add_argument("--eval-freq", type=int, default=20_000)
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-batch-size", type=int, default=5)
+    p.add_argument("--output-dir", type=Path, default=None, help="default outputs/bench_finetune/<task>")
+    p.add_argument("--force", action="store_true")
+    args = p.parse_args()
+    args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
+    name = f"finetune_{args.task}"
+    path = RESULTS / f"{name}.json"
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    for seed in args.seeds:
+        if any(r["seed"] == seed and r["env_steps"] == args.env_steps for r in runs) and not args.force:
+            continue
+        model, bc = bc_checkpoint(args, seed)
+        out = args.output_dir / f"{args.variant}_seed{seed}"
+        curve = finetune(args, model, seed, out)
+        ckpts = sorted(d for d in (out / CHECKPOINTS).iterdir() if d.name != "last")
+        eargs = argparse.Namespace(
+            task=args.task, eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size
+        )
+        before = evaluate(ckpts[0] / PRETRAINED, out / "eval_start", eargs, seed)
+        after = evaluate(ckpts[-1] / PRETRAINED, out / "eval_final", eargs, seed)
+        runs = [r for r in runs if r["seed"] != seed]
+        runs.append({"seed": seed, "variant": args.variant, "policy": VARIANTS[args.variant][0],
+                     "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
+                     "bc_checkpoint": str(model), "bc_success_rate": bc.get("success_rate"),
+                     "start": before, "final": after, "curve": curve,
+                     "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
+        runs.sort(key=lambda r: r["seed"])
+        write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
+        plot(args.task, runs, RESULTS / f"{name}.png")
+
+
+if __name__ == "__main__":
+    main()
