@@ -38,6 +38,9 @@ class TaskSpec:
     # Evaluation stages in order (``fm-il eval`` reports the first missed one); the last is the success.
     stages: tuple[str, ...]
     objects: tuple[int, int]  # procedurally generated (training, held-out) objects, fixed by seed
+    # What a state-based RL expert reads beyond the robot state, frame poses and goal (the env's
+    # ``privileged_extras``), all in the robot-base frame: (what, how many numbers).
+    privileged_extras: tuple[tuple[str, int], ...] = ()
     mobile: bool = False  # the robot is the mobile manipulator (its camera rig has the camera_mount option)
     episode_steps: int = 200
     fps: int = 20
@@ -59,6 +62,19 @@ class TaskSpec:
     @property
     def state_dim(self) -> int:
         return sum(n for _, n in self.state_layout)
+
+    @property
+    def privileged_layout(self) -> tuple[tuple[str, int], ...]:
+        """The env's ``privileged_state()`` (``observation="state"``), in order: the robot state, each
+        candidate frame but world and base as its position and rotation's x and y axes, the goal, the
+        task's extras; everything in the robot-base frame."""
+        poses = tuple((f"{f} in the base frame (position, rotation x axis, y axis)", 9) for f in self.frames
+                      if f not in ("world", "base"))  # fmt: skip
+        return self.state_layout + poses + (("goal in the base frame", GOAL_DIM),) + self.privileged_extras
+
+    @property
+    def privileged_dim(self) -> int:
+        return sum(n for _, n in self.privileged_layout)
 
     @property
     def point_channels(self) -> int:
@@ -98,6 +114,7 @@ PICK_OBJECT = TaskSpec(
     ),  # fmt: skip
     stages=("reach", "grasp", "lift", "at_goal", "hold"),
     objects=(50, 20),
+    privileged_extras=(("object velocity", 3), ("object grasped (two fingers on it)", 1)),
 )
 
 # The mobile robot's action and state layout (fm_il.envs.mobile_robot builds the robot to match): one or
@@ -135,6 +152,7 @@ _CABINET = dict(
     state_layout=mobile_state_layout(1),
     stages=("reach", "grasp", "open_half", "open", "hold"),
     objects=(40, 15),
+    privileged_extras=(("target joint: opening in [0, 1], velocity", 2), ("fingers on the handle / 3", 1)),
 )
 OPEN_CABINET_DOOR = TaskSpec(
     name="OpenCabinetDoor-v0",
@@ -168,6 +186,7 @@ PUSH_CHAIR = TaskSpec(
     seg_classes=("seat", "chair_base", "robot"),
     stages=("reach", "halfway", "at_goal", "hold"),
     objects=(20, 10),
+    privileged_extras=(("seat velocity (linear, angular)", 6), ("seat tilt", 1)),
     **_DUAL_ARM,
 )
 MOVE_BUCKET = TaskSpec(
@@ -178,6 +197,8 @@ MOVE_BUCKET = TaskSpec(
     seg_classes=("bucket", "ball", "platform", "robot"),
     stages=("reach", "lift", "on_platform", "placed", "hold"),
     objects=(20, 10),
+    privileged_extras=(("ball relative to the bucket", 3), ("bucket velocity (linear, angular)", 6),
+                       ("ball in the bucket", 1)),  # fmt: skip
     **_DUAL_ARM,
 )
 

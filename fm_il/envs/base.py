@@ -17,6 +17,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from fm_il import se3
 from fm_il.pointcloud import (
     REMOVED,
     UNLABELLED,
@@ -29,6 +30,9 @@ from fm_il.pointcloud import (
 from fm_il.tasks import GOAL_DIM, TaskSpec
 
 CAMERA_BACKENDS = ("ray", "gl")
+# What an observation holds: the point-cloud observation of the policies (point cloud, robot state, goal,
+# frame poses), or only the privileged state that state-based RL experts read (no camera is rendered).
+OBSERVATIONS = ("point_cloud", "state")
 
 
 class PointCloudTaskEnv(gym.Env):
@@ -84,12 +88,16 @@ class PointCloudTaskEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         render_height: int = 240,
         render_width: int = 320,
+        observation: str = "point_cloud",
     ):
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"unknown observation {observation!r}; use one of {OBSERVATIONS}")
         if camera_backend not in CAMERA_BACKENDS:
             raise ValueError(f"unknown camera_backend {camera_backend!r}; use one of {CAMERA_BACKENDS}")
         if n_points < 1:
             raise ValueError(f"n_points must be positive, got {n_points}")
         self.n_points = n_points
+        self.observation = observation
         self.camera_backend = camera_backend
         self.camera_size = (
             camera_height or self.camera_resolution[0],
@@ -104,15 +112,19 @@ class PointCloudTaskEnv(gym.Env):
         self._cameras: list[Any] = []
         self._renderer: mujoco.Renderer | None = None
         self._np_random_pc = np.random.default_rng(0)
-        n_feat = 6 + len(self.seg_classes)
-        self.observation_space = gym.spaces.Dict(
-            {
-                "point_cloud": gym.spaces.Box(-np.inf, np.inf, (n_points, n_feat), np.float32),
-                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                "goal_pos": gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
-                **{f"pose.{f}": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32) for f in self.frames},
-            }
-        )
+        if observation == "state":
+            dim = self.task_spec.privileged_dim
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        else:
+            n_feat = 6 + len(self.seg_classes)
+            self.observation_space = gym.spaces.Dict(
+                {
+                    "point_cloud": gym.spaces.Box(-np.inf, np.inf, (n_points, n_feat), np.float32),
+                    "agent_pos": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
+                    "goal_pos": gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
+                    **{f"pose.{f}": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32) for f in self.frames},
+                }
+            )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.task_spec.action_dim,), np.float32)
         self.elapsed_steps = 0
         self._hold = 0
@@ -269,7 +281,9 @@ class PointCloudTaskEnv(gym.Env):
         )
         return sample_point_cloud(feats, classes, self.n_points, self._np_random_pc)
 
-    def get_obs(self) -> dict[str, np.ndarray]:
+    def get_obs(self) -> dict[str, np.ndarray] | np.ndarray:
+        if self.observation == "state":
+            return self.privileged_state()
         obs = {
             "point_cloud": self.capture_point_cloud(),
             "agent_pos": self.robot_state().astype(np.float32),
@@ -278,6 +292,25 @@ class PointCloudTaskEnv(gym.Env):
         for name, pose in self.frame_poses().items():
             obs[f"pose.{name}"] = pose.astype(np.float32)
         return obs
+
+    def privileged_state(self) -> np.ndarray:
+        """Simulator truth for state-based RL experts, in the robot-base frame (so it does not depend on
+        where the robot stands): ``TaskSpec.privileged_layout``."""
+        poses = self.frame_poses()
+        to_base = se3.invert(se3.pose_to_matrix(poses["base"]))
+        parts = [self.robot_state()]
+        for name in self.frames:
+            if name not in ("world", "base"):
+                rel = to_base @ se3.pose_to_matrix(poses[name])
+                parts += [rel[:3, 3], rel[:3, 0], rel[:3, 1]]
+        parts.append(se3.transform_points(to_base, self.goal_position()[None])[0])
+        parts.append(np.asarray(self.privileged_extras(to_base[:3, :3]), dtype=np.float64).reshape(-1))
+        return np.concatenate(parts).astype(np.float32)
+
+    def privileged_extras(self, world_to_base: np.ndarray) -> np.ndarray:
+        """The task's ``TaskSpec.privileged_extras`` (``world_to_base`` rotates world vectors into the base
+        frame)."""
+        raise NotImplementedError
 
     def seed_point_sampling(self, seed: int | None) -> None:
         self._np_random_pc = np.random.default_rng(seed)

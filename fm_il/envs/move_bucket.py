@@ -200,6 +200,12 @@ class MoveBucketEnv(MobileTaskEnv):
     def goal_position(self) -> np.ndarray:
         return GOAL
 
+    def privileged_extras(self, world_to_base: np.ndarray) -> np.ndarray:
+        ball = world_to_base @ (self.data.xpos[self._ball] - self.bucket_pos())
+        angular, linear = np.split(self.body_velocity(self._shell), 2)
+        velocity = np.concatenate([world_to_base @ linear, world_to_base @ angular])
+        return np.concatenate([ball, velocity, [float(self.ball_in_bucket())]])
+
     def target_pose(self) -> np.ndarray:
         d = self.data
         return np.concatenate([d.xpos[self._shell], d.xquat[self._shell]])

@@ -170,6 +170,10 @@ class OpenCabinetEnv(MobileTaskEnv):
     def goal_position(self) -> np.ndarray:
         return self.goal
 
+    def privileged_extras(self, world_to_base: np.ndarray) -> np.ndarray:
+        speed = self.data.qvel[self._target_dof] / self.model.jnt_range[self._target_joint, 1]
+        return np.array([self.open_amount, speed, self.fingers_on_handle() / 3.0])
+
     def target_pose(self) -> np.ndarray:
         """The handle's grip position with the target link's orientation."""
         d = self.data

@@ -262,6 +262,10 @@ class PickObjectEnv(PointCloudTaskEnv):
     def goal_position(self) -> np.ndarray:
         return self.goal
 
+    def privileged_extras(self, world_to_base: np.ndarray) -> np.ndarray:
+        velocity = world_to_base @ self.data.qvel[self._obj_dof : self._obj_dof + 3]
+        return np.concatenate([velocity, [float(self.is_grasped())]])
+
     def frame_poses(self) -> dict[str, np.ndarray]:
         d = self.data
         tcp_quat = np.zeros(4)

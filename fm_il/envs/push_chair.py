@@ -197,6 +197,10 @@ class PushChairEnv(MobileTaskEnv):
     def goal_position(self) -> np.ndarray:
         return GOAL
 
+    def privileged_extras(self, world_to_base: np.ndarray) -> np.ndarray:
+        angular, linear = np.split(self.body_velocity(self._seat_body), 2)
+        return np.concatenate([world_to_base @ linear, world_to_base @ angular, [self.seat_tilt()]])
+
     def target_pose(self) -> np.ndarray:
         d = self.data
         return np.concatenate([d.xpos[self._seat_body], d.xquat[self._seat_body]])

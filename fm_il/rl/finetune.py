@@ -14,31 +14,21 @@ held-out objects, always the same episode seeds, and a checkpoint is written:
 value head, optimiser, value scaler, counters, learning curve, RNG). ``--resume=true`` with the same
 output dir continues from ``checkpoints/last`` (episodes in flight when it stopped are started anew).
 
-Why the loop is ours and not skrl's ``SequentialTrainer``: the sampled action lives in the policy's
-normalised space and must pass the policy's LeRobot postprocessor (unnormalise) before the env, the
-terminal observation of an auto-reset sub-env must reach PPO's time-limit bootstrap, and the
-evaluations / checkpoints are LeRobot's. The algorithm (GAE, clipped surrogate, value clipping, KL early
-stop, value normalisation, minibatches) is skrl's, unchanged.
-
-Defaults are the paper's PPO settings (gamma 0.95, GAE lambda 0.95, clip 0.2, 2 epochs, minibatch 330,
-grad-norm clip 0.5, max KL 0.2, entropy 0, lr 3e-4 / FM-TG 1e-4, reward scale 0.3, log-std -1, a critic
-warm-up of 4 epochs) with the sample counts scaled to a 2-core CPU: 2 envs x 500 steps = 1 000 samples per
-update instead of 40 000 over 5 workers, and a budget of 10^5 env steps instead of 4-20 M.
+The PPO settings, the vector envs and the collection loop are ``fm_il.rl.ppo``'s (shared with the
+state-based experts): the paper's settings with the sample counts scaled to a 2-core CPU, and a default
+budget of 10^5 env steps instead of the paper's 4-20 M.
 """
 
 # No `from __future__ import annotations`: LeRobot's parser.wrap reads the config class from the real annotation.
 import dataclasses
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import draccus
-import gymnasium as gym
 import numpy as np
 import torch
 from lerobot.configs import parser
@@ -47,50 +37,12 @@ from tqdm import tqdm
 
 import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy configs with LeRobot)
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.rl.ppo import PPOConfig, Rollouts, build_agent, make_vector_env, recent_episodes
 
 CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained_model"
 TRAINING_STATE = "training_state.pt"
 CURVE = "curve.json"
-
-
-@dataclass
-class PPOConfig:
-    """PPO's settings (the paper's, sample counts scaled to this CPU; see the module docstring)."""
-
-    total_env_steps: int = 100_000  # the fine-tuning budget, summed over the envs
-    num_envs: int = 2  # async env processes
-    rollout_steps: int = 500  # steps per env between updates (num_envs * rollout_steps samples)
-    epochs: int = 2
-    minibatch_size: int = 330
-    gamma: float = 0.95
-    gae_lambda: float = 0.95
-    clip: float = 0.2
-    value_clip: float = 0.2
-    max_kl: float = 0.2  # an epoch stops at the first minibatch whose approximate KL exceeds it
-    grad_norm_clip: float = 0.5
-    lr: float | None = None  # None: 3e-4, or 1e-4 for frameminer_tg (3e-4 was unstable in the paper)
-    value_loss_scale: float = 0.5
-    entropy_loss_scale: float = 0.0
-    reward_scale: float = 0.3
-    initial_log_std: float = -1.0
-    critic_warmup_updates: int = 2  # updates (of `epochs` epochs each) that train the critic only
-
-    @property
-    def samples_per_update(self) -> int:
-        return self.num_envs * self.rollout_steps
-
-    def learning_rate(self, policy_type: str) -> float:
-        if self.lr is not None:
-            return self.lr
-        return 1e-4 if policy_type == "frameminer_tg" else 3e-4
-
-    def validate(self) -> None:
-        for name in ("total_env_steps", "num_envs", "rollout_steps", "epochs", "minibatch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
-        if self.critic_warmup_updates < 0:
-            raise ValueError(f"ppo.critic_warmup_updates must be >= 0, got {self.critic_warmup_updates}")
 
 
 def _default_env() -> FrameMiningEnvConfig:
@@ -185,88 +137,6 @@ def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
 
 
 # ---- the envs -------------------------------------------------------------------------------------------
-def make_train_envs(env_cfg: FrameMiningEnvConfig, num_envs: int) -> gym.vector.VectorEnv:
-    """Auto-resetting vector env on the training objects. ``SAME_STEP``: the observation returned with
-    a finished episode is the next episode's first, the finished one's is in ``info["final_obs"]`` (what
-    PPO's transitions need: no step of the vector env is a reset step that ignores the action)."""
-    from gymnasium.vector import AutoresetMode
-
-    kwargs = env_cfg.gym_kwargs | {"render_mode": None}
-
-    def make_one() -> gym.Env:
-        return gym.make(env_cfg.gym_id, disable_env_checker=True, **kwargs)
-
-    fns = [make_one] * num_envs
-    if num_envs == 1:
-        return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
-    return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")
-
-
-def flatten_observations(space: gym.spaces.Dict, obs: dict[str, np.ndarray], device) -> torch.Tensor:
-    from skrl.utils.spaces.torch import flatten_tensorized_space, tensorize_space
-
-    return flatten_tensorized_space(tensorize_space(space, obs, device=device))
-
-
-def terminal_observations(
-    space: gym.spaces.Dict, next_flat: torch.Tensor, info: dict[str, Any], device
-) -> torch.Tensor:
-    """``next_flat`` with the rows of the sub-envs whose episode just ended replaced by that episode's
-    last observation (``info["final_obs"]``), for bootstrapping truncated episodes with their own value."""
-    mask = info.get("_final_obs")
-    if mask is None or not np.any(mask):
-        return next_flat
-    out = next_flat.clone()
-    for i in np.flatnonzero(mask):
-        single = {k: np.asarray(v)[None] for k, v in info["final_obs"][i].items()}
-        out[i] = flatten_observations(space, single, device)[0]
-    return out
-
-
-def finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[bool]:
-    """Success flags of the episodes that ended this step (from ``final_info``)."""
-    final = info.get("final_info", {})
-    flags = final.get("is_success", np.zeros(len(done), dtype=bool))
-    return [bool(flags[i]) for i in np.flatnonzero(done)]
-
-
-# ---- the agent ------------------------------------------------------------------------------------------
-def build_agent(model, obs_space, action_space, cfg: FinetuneConfig, device: torch.device):
-    from skrl.agents.torch.ppo import PPO, PPO_CFG
-    from skrl.memories.torch import RandomMemory
-    from skrl.resources.preprocessors.torch import RunningStandardScaler
-
-    ppo = cfg.ppo
-    scale = ppo.reward_scale
-    agent_cfg = PPO_CFG(
-        rollouts=ppo.rollout_steps,
-        learning_epochs=ppo.epochs,
-        mini_batches=max(1, math.ceil(ppo.samples_per_update / ppo.minibatch_size)),
-        discount_factor=ppo.gamma,
-        gae_lambda=ppo.gae_lambda,
-        learning_rate=ppo.learning_rate(cfg.policy.type),
-        value_preprocessor=RunningStandardScaler,  # the value targets are normalised (running mean / std)
-        value_preprocessor_kwargs={"size": 1, "device": device},
-        grad_norm_clip=ppo.grad_norm_clip,
-        ratio_clip=ppo.clip,
-        value_clip=ppo.value_clip,
-        entropy_loss_scale=ppo.entropy_loss_scale,
-        value_loss_scale=ppo.value_loss_scale,
-        kl_threshold=ppo.max_kl,
-        time_limit_bootstrap=True,
-        rewards_shaper=lambda rewards, *_: rewards * scale,
-        experiment={"directory": str(cfg.output_dir), "write_interval": 0, "checkpoint_interval": 0},
-    )
-    memory = RandomMemory(memory_size=ppo.rollout_steps, num_envs=ppo.num_envs, device=device)
-    agent = PPO(models={"policy": model, "value": model}, memory=memory, observation_space=obs_space,
-                action_space=action_space, device=device, cfg=agent_cfg)  # fmt: skip
-    agent.init()
-    agent.enable_training_mode(
-        True
-    )  # what skrl's trainers do: without it act() computes no values, no updates
-    return agent
-
-
 # ---- checkpoints -------------------------------------------------------------------------------------------
 def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
     """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it."""
@@ -346,22 +216,21 @@ def finetune(cfg: FinetuneConfig) -> dict:
 
     weights = (last / PRETRAINED) if cfg.resume else cfg.policy.pretrained_path
     policy, pre, post = load_policy_for_rl(cfg.policy, weights, device)
-    envs = make_train_envs(cfg.env, cfg.ppo.num_envs)
+    envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, cfg.ppo.num_envs)
     eval_env_cfg = dataclasses.replace(cfg.env, split="test")
     obs_space, action_space = envs.single_observation_space, envs.single_action_space
     model = PointCloudActorCritic(policy, observation_batcher(cfg.env, pre), obs_space, action_space, device,
                                   initial_log_std=cfg.ppo.initial_log_std)  # fmt: skip
-    agent = build_agent(model, obs_space, action_space, cfg, device)
+    lr = cfg.ppo.learning_rate(cfg.policy.type)
+    agent = build_agent(model, model, obs_space, action_space, cfg.ppo, lr, str(out), device)
     progress = {"env_steps": 0, "updates": 0, "wall_s": 0.0, "curve": [], "train_episodes": []}
     if cfg.resume:
         progress = load_training_state(last, model, agent)
 
     def log_point(extra: dict) -> None:
-        recent = progress["train_episodes"][-20:]
         point = {"env_steps": progress["env_steps"], "updates": progress["updates"], "wall_s": progress["wall_s"],
-                 "train_return_mean": float(np.mean([r for r, _ in recent])) if recent else None,
-                 "train_success": float(np.mean([s for _, s in recent])) if recent else None,
-                 "log_std_mean": float(model.log_std.detach().mean()), **extra}  # fmt: skip
+                 **recent_episodes(progress["train_episodes"]), "log_std_mean": float(model.log_std.detach().mean()),
+                 **extra}  # fmt: skip
         progress["curve"].append(point)
         (out / CURVE).write_text(json.dumps(progress["curve"], indent=1))
 
@@ -374,62 +243,28 @@ def finetune(cfg: FinetuneConfig) -> dict:
         evaluate_and_save()  # the BC policy itself: the curve's first point
 
     ppo = cfg.ppo
-    n_updates = math.ceil(ppo.total_env_steps / ppo.samples_per_update)
-    obs, _ = envs.reset(seed=cfg.seed + 1_000_003 * progress["updates"])  # new episodes after a resume
-    flat = flatten_observations(obs_space, obs, device)
-    returns = np.zeros(ppo.num_envs)
-    as_column = lambda x, dtype: torch.as_tensor(x, device=device, dtype=dtype).view(-1, 1)  # noqa: E731
-
-    def collect_and_update(flat: torch.Tensor) -> tuple[torch.Tensor, float, float]:
-        """``rollout_steps`` steps of every env into PPO's memory; skrl updates after the last one.
-        Returns the next observations and the seconds spent collecting and updating."""
-        collect_s = update_s = 0.0
-        for step in range(ppo.rollout_steps):
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                actions, _ = agent.act(flat, None, timestep=step, timesteps=ppo.rollout_steps)
-                env_actions = post(actions).numpy()
-            next_obs, rewards, terminated, truncated, info = envs.step(env_actions)
-            next_flat = flatten_observations(obs_space, next_obs, device)
-            returns[:] += rewards
-            done = np.logical_or(terminated, truncated)
-            for i, success in zip(np.flatnonzero(done), finished_episodes(info, done), strict=True):
-                progress["train_episodes"].append((float(returns[i]), success))
-                returns[i] = 0.0
-            agent.record_transition(
-                observations=flat, states=None, actions=actions, rewards=as_column(rewards, torch.float32),
-                next_observations=terminal_observations(obs_space, next_flat, info, device), next_states=None,
-                terminated=as_column(terminated, torch.bool), truncated=as_column(truncated, torch.bool),
-                infos=info, timestep=step, timesteps=ppo.rollout_steps,
-            )  # fmt: skip
-            t1 = time.perf_counter()
-            agent.post_interaction(timestep=step, timesteps=ppo.rollout_steps)
-            collect_s, update_s = collect_s + t1 - t0, update_s + time.perf_counter() - t1
-            flat = next_flat
-            bar.update(ppo.num_envs)
-        return flat, collect_s, update_s
-
     bar = tqdm(
-        total=n_updates * ppo.samples_per_update, initial=progress["env_steps"], desc="PPO", unit="step"
+        total=ppo.n_updates * ppo.samples_per_update, initial=progress["env_steps"], desc="PPO", unit="step"
     )
+    # New episodes after a resume (the ones in flight when it stopped are not restored).
+    rollouts = Rollouts(envs, agent, ppo, device, lambda actions: post(actions).numpy(),
+                        progress["train_episodes"], seed=cfg.seed + 1_000_003 * progress["updates"])  # fmt: skip
     t_start = time.perf_counter() - progress["wall_s"]
-    while progress["updates"] < n_updates:
+    while progress["updates"] < ppo.n_updates:
         model.actor_frozen = progress["updates"] < ppo.critic_warmup_updates
-        flat, collect_s, update_s = collect_and_update(flat)
+        stats = rollouts.collect_and_update(bar.update)
         progress["updates"] += 1
         progress["env_steps"] += ppo.samples_per_update
         progress["wall_s"] = time.perf_counter() - t_start
-        stats = {k: float(np.mean(v)) for k, v in agent.tracking_data.items() if k.startswith("Loss")}
-        stats |= {"collect_steps_per_s": ppo.samples_per_update / collect_s, "update_s": update_s}
-        agent.tracking_data.clear()
-        recent = progress["train_episodes"][-20:]
-        bar.set_postfix(train_success=f"{np.mean([s for _, s in recent]):.2f}" if recent else "-",
-                        log_std=f"{float(model.log_std.detach().mean()):.2f}")  # fmt: skip
-        crossed = (
-            progress["env_steps"] // cfg.eval_freq
-            > (progress["env_steps"] - ppo.samples_per_update) // cfg.eval_freq
+        recent = recent_episodes(progress["train_episodes"])
+        bar.set_postfix(
+            train_success=recent["train_success"], log_std=f"{float(model.log_std.detach().mean()):.2f}"
         )
-        if crossed or progress["updates"] == n_updates:
+        steps, per_update = progress["env_steps"], ppo.samples_per_update
+        if (
+            steps // cfg.eval_freq > (steps - per_update) // cfg.eval_freq
+            or progress["updates"] == ppo.n_updates
+        ):
             evaluate_and_save(stats)
     bar.close()
     envs.close()
