@@ -22,7 +22,7 @@ from tqdm import tqdm
 from fm_il.envs import make_env
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, pose_key
 from fm_il.tasks import GOAL_DIM, task_spec
-from fm_il_data_gen.experts import EXPERTS
+from fm_il_data_gen.experts import default_expert, make_expert
 
 PROGRESS_FILE = "fm_il_generation.json"
 POSE_NAMES = ["x", "y", "z", "qw", "qx", "qy", "qz"]
@@ -124,8 +124,11 @@ def generate_dataset(
     max_attempts: int | None = None,
     progress: bool = True,
     action_noise: float = 0.0,
+    expert: str | None = None,
 ) -> GenerationResult:
+    """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``)."""
     spec = task_spec(task)
+    expert = expert or default_expert(task)
     root = Path(root)
     repo_id = repo_id or f"fm_il/{task}"
     progress_path = root / "meta" / PROGRESS_FILE
@@ -143,10 +146,11 @@ def generate_dataset(
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "action_noise": action_noise,
-             "attempts": 0, "episodes": 0}  # fmt: skip
+             "expert": expert, "attempts": 0, "episodes": 0}  # fmt: skip
     if resume and progress_path.exists():
-        saved = {"action_noise": 0.0, **json.loads(progress_path.read_text())}
-        for k in ("task", "seed", "split", "n_points", "action_noise"):
+        # Datasets written before these options existed had no noise and the scripted expert.
+        saved = {"action_noise": 0.0, "expert": "scripted", **json.loads(progress_path.read_text())}
+        for k in ("task", "seed", "split", "n_points", "action_noise", "expert"):
             if saved[k] != state[k]:
                 raise ValueError(
                     f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
@@ -154,7 +158,7 @@ def generate_dataset(
         state = saved
 
     env = make_env(task, split=split, n_points=n_points, render_mode=None)
-    expert = EXPERTS[task](env.unwrapped)
+    actor = make_expert(task, expert, env.unwrapped)
     task_text = spec.description
     max_attempts = max_attempts or 5 * n_episodes
     start, frames_written = time.perf_counter(), 0
@@ -176,7 +180,7 @@ def generate_dataset(
                 ):
                     if stop.requested:
                         break
-                    frames = _record_episode(env, expert, seed + state["attempts"], task_text, action_noise)
+                    frames = _record_episode(env, actor, seed + state["attempts"], task_text, action_noise)
                     if stop.requested:  # interrupted mid-episode: drop it, it is re-recorded on resume
                         break
                     state["attempts"] += 1

@@ -74,7 +74,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     res = generate_dataset(
         args.task, args.root, n_episodes=args.episodes, seed=args.seed, repo_id=args.repo_id, split=args.split,
         n_points=args.n_points, resume=args.resume, overwrite=args.overwrite, chunk_size=args.chunk_size,
-        action_noise=args.action_noise,
+        action_noise=args.action_noise, expert=args.expert,
     )  # fmt: skip
     state = "interrupted" if res.interrupted else "done"
     print(f"{state}: {res.episodes} episodes ({res.attempts} attempts, expert success "
@@ -137,7 +137,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     dataset = out / "dataset"
     rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
                                          repo_id=f"fm_il/{args.task}", split="train", n_points=1200,
-                                         resume=False, overwrite=False, chunk_size=10, action_noise=0.0))  # fmt: skip
+                                         resume=False, overwrite=False, chunk_size=10, action_noise=0.0,
+                                         expert=None))  # fmt: skip
     if rc:
         return rc
     train_dir = out / "train"
@@ -197,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--action-noise", type=float, default=0.0,
                    help="std of Gaussian noise added to the executed expert action (DART); the label stays "
                         "the expert's action")  # fmt: skip
+    g.add_argument("--expert", default=None, choices=["scripted", "rl"],
+                   help="who demonstrates: the scripted expert or the shipped RL expert (fm-il expert); "
+                        "default: rl where its success is at least the scripted one's, else scripted")  # fmt: skip
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")
     g.add_argument("--overwrite", action="store_true", help="delete an existing dataset first")
     g.set_defaults(fn=cmd_generate)
@@ -219,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--output-dir", default="outputs/demo")
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(fn=cmd_demo)
+
+    from fm_il.rl.expert import add_arguments as add_expert_arguments
+
+    add_expert_arguments(sub)
 
     for name, (fn, help_text, description) in PASSTHROUGH.items():
         s = sub.add_parser(name, help=help_text, description=description)

@@ -197,8 +197,11 @@ MOVE_BUCKET = TaskSpec(
     seg_classes=("bucket", "ball", "platform", "robot"),
     stages=("reach", "lift", "on_platform", "placed", "hold"),
     objects=(20, 10),
-    privileged_extras=(("ball relative to the bucket", 3), ("bucket velocity (linear, angular)", 6),
-                       ("ball in the bucket", 1)),  # fmt: skip
+    privileged_extras=(
+        ("ball relative to the bucket", 3),
+        ("bucket velocity (linear, angular)", 6),
+        ("ball in the bucket", 1),
+    ),  # fmt: skip
     **_DUAL_ARM,
 )
 

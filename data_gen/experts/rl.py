@@ -1,0 +1,53 @@
+"""A learned state-based expert (``fm-il expert train``): acts from the env's privileged state alone."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+WEIGHTS = Path(__file__).parent / "rl_weights"  # <task>/: config.json, model.safetensors, comparison.json
+
+
+def shipped_expert(task: str) -> Path | None:
+    """The package's trained RL expert of ``task``, if one is shipped."""
+    path = WEIGHTS / task
+    return path if (path / "config.json").exists() else None
+
+
+def rl_is_default(task: str) -> bool:
+    """The shipped RL expert succeeds at least as often as the scripted one on the same training-object
+    episodes (measured by ``fm-il expert install``, kept in its ``comparison.json``)."""
+    path = shipped_expert(task)
+    if path is None:
+        return False
+    comparison = json.loads((path / "comparison.json").read_text())
+    return comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"]
+
+
+class RLExpert:
+    """The same interface as the scripted experts (``reset()``, ``act()``) over a ``StatePolicy``."""
+
+    def __init__(self, env, weights: str | Path | None = None):
+        from fm_il.rl.state_policy import StatePolicy
+
+        path = Path(weights) if weights is not None else shipped_expert(env.task)
+        if path is None:
+            raise FileNotFoundError(
+                f"no RL expert is shipped for {env.task}: train one (fm-il expert train --task {env.task}) "
+                "and install it, or use the scripted expert"
+            )
+        self.env = env
+        self.policy = StatePolicy.from_pretrained(path).eval()
+        if self.policy.task and self.policy.task != env.task:
+            raise ValueError(f"the RL expert at {path} was trained on {self.policy.task}, not {env.task}")
+
+    def reset(self) -> None:
+        pass
+
+    @torch.no_grad()
+    def act(self) -> np.ndarray:
+        state = torch.as_tensor(self.env.privileged_state())[None]
+        return np.clip(self.policy(state)[0].numpy(), -1.0, 1.0)

@@ -1,0 +1,280 @@
+"""``fm-il expert``: state-based RL experts trained on the simulator's privileged state.
+
+    fm-il expert train --task OpenCabinetDrawer-v0 --output-dir outputs/experts/OpenCabinetDrawer-v0
+    fm-il expert eval --task OpenCabinetDrawer-v0 --expert rl --split test --episodes 50
+    fm-il expert install --task OpenCabinetDrawer-v0 --run outputs/experts/OpenCabinetDrawer-v0
+
+What fits a 2-core CPU (the paper trained its experts with 10^7 samples per task): the actor is first
+cloned from the scripted expert (MSE on the successful episodes of ``--demos`` attempts on the training
+objects, the env in ``observation="state"`` mode so that no camera is rendered), then improved with skrl's
+PPO (``fm_il.rl.ppo``: the paper's settings) on the task's dense reward, also on the training objects.
+Every ``--eval-freq`` env steps the deterministic policy (the Gaussian's mean) is evaluated on
+``--eval-episodes`` episodes of the training objects and as many of the held-out ones, and a checkpoint
+is written; ``best/`` keeps the one with the highest training-object success (the held-out objects are
+for reporting, never for choosing). ``--resume`` continues from ``checkpoints/last``. The result acts on
+its own: ``fm_il_data_gen.experts.rl.RLExpert`` reads only ``env.privileged_state()``.
+
+``install`` copies a run's ``best/`` into the package (``fm_il_data_gen/experts/rl_weights/<task>``) with
+the success of both experts on the same training-object episodes; ``fm-il generate`` then defaults to the
+RL expert wherever that success is at least the scripted one's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from fm_il.rl.ppo import PPOConfig, Rollouts, build_agent, make_vector_env, recent_episodes
+from fm_il.rl.state_policy import StateActor, StateCritic, StatePolicy
+from fm_il.tasks import TASKS, task_spec
+
+CHECKPOINTS, BEST, POLICY, TRAINING_STATE = "checkpoints", "best", "policy", "training_state.pt"
+PROGRESS = "progress.json"
+SCRIPTED_SEED = 10_000  # first seed of the scripted demos (the datasets use 0...)
+EVAL_SEED = 20_000  # first seed of every periodic evaluation (the same episodes each time)
+
+
+def state_env(task: str, split: str = "train", **kwargs) -> gym.Env:
+    return gym.make(task_spec(task).gym_id, split=split, observation="state", render_mode=None,
+                    disable_env_checker=True, **kwargs)  # fmt: skip
+
+
+def run_episodes(task: str, act: Callable[[gym.Env, np.ndarray], np.ndarray] | None, split: str, episodes: int,
+                 seed: int, record: bool = False) -> dict:  # fmt: skip
+    """``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...); ``act(env, state)`` gives the action, None:
+    the scripted expert. Returns the success rate, mean return and, with ``record``, every successful
+    episode's (states, actions)."""
+    from fm_il_data_gen.experts import EXPERTS
+
+    env = state_env(task, split)
+    scripted = EXPERTS[task](env.unwrapped) if act is None else None
+    successes, returns, states, actions = [], [], [], []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        if scripted is not None:
+            scripted.reset()
+        ep_s, ep_a, total, success, done = [], [], 0.0, False, False
+        while not done:
+            action = scripted.act() if scripted is not None else act(env, obs)
+            ep_s.append(obs), ep_a.append(np.asarray(action, dtype=np.float32))
+            obs, reward, terminated, truncated, info = env.step(action)
+            total, success, done = total + reward, bool(info["is_success"]), terminated or truncated
+        successes.append(success), returns.append(total)
+        if record and success:
+            states.append(np.stack(ep_s)), actions.append(np.stack(ep_a))
+    env.close()
+    out = {
+        "success_rate": float(np.mean(successes)),
+        "mean_return": float(np.mean(returns)),
+        "episodes": episodes,
+    }
+    if record:
+        out["states"], out["actions"] = states, actions
+    return out
+
+
+def policy_actor(policy: StatePolicy) -> Callable[[gym.Env, np.ndarray], np.ndarray]:
+    def act(env: gym.Env, state: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return policy(torch.as_tensor(state)[None])[0].numpy()
+
+    return act
+
+
+def behaviour_clone(policy: StatePolicy, states: torch.Tensor, actions: torch.Tensor, epochs: int,
+                    batch_size: int = 256, lr: float = 1e-3, seed: int = 0) -> float:  # fmt: skip
+    """Regress the scripted actions (MSE); sets the policy's state normalisation from ``states``."""
+    policy.set_normalisation(states)
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    loss = torch.tensor(float("nan"))
+    for _ in tqdm(range(epochs), desc="BC from the scripted expert", unit="epoch"):
+        for idx in torch.randperm(len(states), generator=g).split(batch_size):
+            loss = torch.nn.functional.mse_loss(policy(states[idx]), actions[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return float(loss.detach())
+
+
+def evaluate_policy(task: str, policy: StatePolicy, episodes: int) -> dict:
+    policy.eval()
+    act = policy_actor(policy)
+    return {split: run_episodes(task, act, split, episodes, EVAL_SEED) for split in ("train", "test")}
+
+
+def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, progress: dict) -> Path:
+    """``checkpoints/<steps>/`` (policy folder, RL training state, progress), ``last`` -> it, and ``best/``
+    replaced when this evaluation's training-object success is the highest so far."""
+    ckpt = out / CHECKPOINTS / f"{steps:09d}"
+    actor.policy.save_pretrained(ckpt / POLICY)
+    torch.save({"log_std": actor.log_std.detach().cpu(), "critic": critic.state_dict(),
+                "optimizer": agent.optimizer.state_dict(), "value_preprocessor": agent._value_preprocessor.state_dict(),
+                "torch_rng": torch.get_rng_state()}, ckpt / TRAINING_STATE)  # fmt: skip
+    point = progress["curve"][-1]
+    success = point["eval"]["train"]["success_rate"]
+    if progress["best"] is None or success > progress["best"]["train_success"]:
+        progress["best"] = {"env_steps": steps, "train_success": success}
+        shutil.rmtree(out / BEST, ignore_errors=True)
+        shutil.copytree(ckpt / POLICY, out / BEST)
+        (out / BEST / "evaluation.json").write_text(json.dumps(point, indent=1))
+    (ckpt / PROGRESS).write_text(json.dumps(progress, indent=1))
+    last = out / CHECKPOINTS / "last"
+    if last.is_symlink() or last.exists():
+        last.unlink()
+    last.symlink_to(ckpt.name)
+    return ckpt
+
+
+def train(args: argparse.Namespace) -> dict:
+    spec = task_spec(args.task)
+    out = Path(args.output_dir or f"outputs/experts/{args.task}")
+    last = out / CHECKPOINTS / "last"
+    if out.exists() and any(out.iterdir()) and not args.resume:
+        raise FileExistsError(
+            f"{out} exists and is not empty: pass --resume to continue it, or another --output-dir"
+        )
+    if args.resume and not last.exists():
+        raise FileNotFoundError(f"--resume but {last} does not exist: nothing to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    ppo = PPOConfig(total_env_steps=args.env_steps, num_envs=args.num_envs, rollout_steps=args.rollout_steps,
+                    initial_log_std=args.initial_log_std)  # fmt: skip
+    ppo.validate()
+    envs = make_vector_env(
+        spec.gym_id, {"split": "train", "observation": "state", "render_mode": None}, ppo.num_envs
+    )
+    obs_space, action_space = envs.single_observation_space, envs.single_action_space
+    if args.resume:
+        policy = StatePolicy.from_pretrained(last / POLICY)
+        progress = json.loads((last / PROGRESS).read_text())
+    else:
+        policy = StatePolicy(spec.privileged_dim, spec.action_dim, args.hidden, task=args.task)
+        t0 = time.perf_counter()
+        demos = run_episodes(args.task, None, "train", args.demos, SCRIPTED_SEED, record=True)
+        states, actions = (
+            torch.as_tensor(np.concatenate(demos["states"])),
+            torch.as_tensor(np.concatenate(demos["actions"])),
+        )
+        bc_loss = behaviour_clone(policy, states, actions, args.bc_epochs, seed=args.seed)
+        progress = {"task": args.task, "env_steps": 0, "updates": 0, "wall_s": 0.0, "best": None, "curve": [],
+                    "train_episodes": [], "scripted_demos": {"attempts": args.demos, "kept": len(demos["states"]),
+                    "samples": len(states), "success_rate": demos["success_rate"]}, "bc_loss": bc_loss,
+                    "bc_seconds": time.perf_counter() - t0}  # fmt: skip
+    actor = StateActor(policy, obs_space, action_space, "cpu", ppo.initial_log_std)
+    critic = StateCritic(policy, obs_space, action_space, "cpu", args.hidden)
+    agent = build_agent(actor, critic, obs_space, action_space, ppo, ppo.learning_rate(), str(out), "cpu")
+    if args.resume:
+        state = torch.load(last / TRAINING_STATE, weights_only=False)
+        with torch.no_grad():
+            actor.log_std.copy_(state["log_std"])
+        critic.load_state_dict(state["critic"])
+        agent.optimizer.load_state_dict(state["optimizer"])
+        agent._value_preprocessor.load_state_dict(state["value_preprocessor"])
+        torch.set_rng_state(state["torch_rng"])
+
+    def evaluate_and_save(stats: dict | None) -> None:
+        point = {"env_steps": progress["env_steps"], "wall_s": progress["wall_s"], **recent_episodes(progress["train_episodes"]),
+                 "log_std_mean": float(actor.log_std.detach().mean()), "update": stats,
+                 "eval": evaluate_policy(args.task, policy, args.eval_episodes)}  # fmt: skip
+        progress["curve"].append(point)
+        save(out, progress["env_steps"], actor, critic, agent, progress)
+
+    if not progress["curve"]:
+        evaluate_and_save(None)  # the cloned policy
+    bar = tqdm(
+        total=ppo.n_updates * ppo.samples_per_update, initial=progress["env_steps"], desc="PPO", unit="step"
+    )
+    rollouts = Rollouts(envs, agent, ppo, "cpu", lambda a: a.numpy(), progress["train_episodes"],
+                        seed=args.seed + 1_000_003 * progress["updates"])  # fmt: skip
+    t_start = time.perf_counter() - progress["wall_s"]
+    while progress["updates"] < ppo.n_updates:
+        actor.frozen = progress["updates"] < ppo.critic_warmup_updates
+        stats = rollouts.collect_and_update(bar.update)
+        progress["updates"] += 1
+        progress["env_steps"] += ppo.samples_per_update
+        progress["wall_s"] = time.perf_counter() - t_start
+        bar.set_postfix(train_success=recent_episodes(progress["train_episodes"])["train_success"])
+        steps = progress["env_steps"]
+        if (
+            steps // args.eval_freq > (steps - ppo.samples_per_update) // args.eval_freq
+            or progress["updates"] == ppo.n_updates
+        ):
+            evaluate_and_save(stats)
+    bar.close()
+    envs.close()
+    return progress
+
+
+def shipped_dir(task: str) -> Path:
+    """Where the package keeps a task's trained RL expert."""
+    from fm_il_data_gen.experts.rl import WEIGHTS
+
+    return WEIGHTS / task
+
+
+def install(task: str, run: Path, episodes: int) -> Path:
+    """Copy ``run/best`` into the package with both experts' success on the same training-object episodes."""
+    policy = StatePolicy.from_pretrained(run / BEST)
+    comparison = {"episodes": episodes, "split": "train", "seed": EVAL_SEED,
+                  "rl": run_episodes(task, policy_actor(policy), "train", episodes, EVAL_SEED),
+                  "scripted": run_episodes(task, None, "train", episodes, EVAL_SEED)}  # fmt: skip
+    dest = shipped_dir(task)
+    shutil.rmtree(dest, ignore_errors=True)
+    shutil.copytree(run / BEST, dest)
+    (dest / "comparison.json").write_text(json.dumps(comparison, indent=1))
+    return dest
+
+
+def add_arguments(sub: argparse._SubParsersAction) -> None:
+    e = sub.add_parser("expert", help="state-based RL experts: train, evaluate, install into the package")
+    esub = e.add_subparsers(dest="expert_command", required=True)
+    t = esub.add_parser("train", help="clone the scripted expert, then PPO on the privileged state")
+    t.add_argument("--task", required=True, choices=sorted(TASKS))
+    t.add_argument("--output-dir", default=None, help="default outputs/experts/<task>")
+    t.add_argument("--demos", type=int, default=200, help="scripted episodes to clone (successful ones kept)")
+    t.add_argument("--bc-epochs", type=int, default=30)
+    t.add_argument("--env-steps", type=int, default=500_000, help="the PPO budget")
+    t.add_argument("--num-envs", type=int, default=2)
+    t.add_argument("--rollout-steps", type=int, default=500, help="steps per env between PPO updates")
+    t.add_argument("--initial-log-std", type=float, default=PPOConfig.initial_log_std)
+    t.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    t.add_argument("--eval-freq", type=int, default=50_000)
+    t.add_argument("--eval-episodes", type=int, default=20)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--resume", action="store_true")
+    t.set_defaults(fn=lambda a: print(json.dumps(train(a)["best"])))
+    v = esub.add_parser("eval", help="success of an expert on training or held-out objects")
+    v.add_argument("--task", required=True, choices=sorted(TASKS))
+    v.add_argument("--expert", choices=["rl", "scripted"], default="rl")
+    v.add_argument("--weights", default=None, help="a StatePolicy folder (default: the one shipped)")
+    v.add_argument("--split", choices=["train", "test"], default="test")
+    v.add_argument("--episodes", type=int, default=50)
+    v.add_argument("--seed", type=int, default=EVAL_SEED)
+    v.set_defaults(fn=cmd_eval)
+    i = esub.add_parser("install", help="ship a run's best policy with the package")
+    i.add_argument("--task", required=True, choices=sorted(TASKS))
+    i.add_argument("--run", type=Path, required=True)
+    i.add_argument("--episodes", type=int, default=50)
+    i.set_defaults(fn=lambda a: print(f"installed {install(a.task, a.run, a.episodes)}"))
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    act = None
+    if args.expert == "rl":
+        path = Path(args.weights) if args.weights else shipped_dir(args.task)
+        if not (path / "config.json").exists():
+            raise FileNotFoundError(
+                f"no RL expert at {path}: train one (fm-il expert train --task {args.task})"
+            )
+        act = policy_actor(StatePolicy.from_pretrained(path))
+    print(json.dumps(run_episodes(args.task, act, args.split, args.episodes, args.seed)))
