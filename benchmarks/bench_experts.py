@@ -1,0 +1,73 @@
+"""Scripted vs RL experts per task: success on training and held-out objects, RL training steps and time.
+
+    .venv/bin/python -m benchmarks.bench_experts --tasks PickObject-v0 OpenCabinetDrawer-v0
+    .venv/bin/python -m benchmarks.bench_experts --tasks PickObject-v0 --install
+
+For every task: ``fm-il expert train`` (clone the scripted expert, then PPO for ``--env-steps`` on the
+privileged state; resumed if an earlier run stopped) into outputs/bench_experts/<task>, then both experts
+on ``--episodes`` episodes of the training objects and as many of the held-out ones (the same seeds for
+both). ``--install`` ships the run's best policy in the package (``fm-il expert install``), after which
+``fm-il generate`` uses it by default wherever it is at least as good as the scripted expert. Results
+accumulate in benchmarks/results/experts.json (a finished task is skipped unless ``--force``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+from pathlib import Path
+
+from benchmarks.bench_bc import ENV
+from benchmarks.common import RESULTS, cpu_model, write_result
+from fm_il.cli import _lerobot_script
+from fm_il.rl.expert import BEST, CHECKPOINTS, PROGRESS, install, policy_actor, run_episodes
+from fm_il.rl.state_policy import StatePolicy
+from fm_il.tasks import TASKS
+
+SEED = 30_000  # the comparison's first episode seed (not the training's periodic-evaluation seeds)
+
+
+def train(task: str, out: Path, env_steps: int) -> dict:
+    last = out / CHECKPOINTS / "last"
+    if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
+        return json.loads((last / PROGRESS).read_text())
+    cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
+           "--env-steps", str(env_steps)] + (["--resume"] if last.exists() else [])  # fmt: skip
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f"{out.name}.log", "a") as log:
+        subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)
+    return json.loads((last / PROGRESS).read_text())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=sorted(TASKS), choices=sorted(TASKS))
+    p.add_argument("--env-steps", type=int, default=500_000)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--install", action="store_true", help="ship each run's best policy in the package")
+    p.add_argument("--force", action="store_true")
+    args = p.parse_args()
+    path = RESULTS / "experts.json"
+    rows = json.loads(path.read_text())["tasks"] if path.exists() else {}
+    for task in args.tasks:
+        if task in rows and rows[task]["rl"]["env_steps"] >= args.env_steps and not args.force:
+            continue
+        out = Path("outputs/bench_experts") / task
+        progress = train(task, out, args.env_steps)
+        rl = policy_actor(StatePolicy.from_pretrained(out / BEST))
+        results = {
+            kind: {split: run_episodes(task, act, split, args.episodes, SEED) for split in ("train", "test")}
+            for kind, act in (("scripted", None), ("rl", rl))
+        }
+        results["rl"] |= {"env_steps": progress["env_steps"], "best_at_env_steps": progress["best"]["env_steps"],
+                          "ppo_wall_s": progress["wall_s"], "bc_wall_s": progress["bc_seconds"],
+                          "scripted_demos": progress["scripted_demos"], "run_dir": str(out)}  # fmt: skip
+        if args.install:
+            results["rl"]["installed"] = str(install(task, out, args.episodes))
+        rows[task] = results | {"cpu": cpu_model()}
+        write_result("experts", {"episodes": args.episodes, "seed": SEED, "tasks": rows})
+
+
+if __name__ == "__main__":
+    main()
