@@ -128,7 +128,48 @@ def render() -> str:
         lines += _task_bc_table(task)
     for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
         lines += _weights_block(name)
+    lines += _experts_table()
+    for name in sorted(p.stem for p in RESULTS.glob("finetune_*.json")):
+        lines += _finetune_table(name)
     return "\n".join(lines)
+
+
+def _experts_table() -> list[str]:
+    experts = _load("experts")
+    if not experts:
+        return []
+    rows = []
+    for task, r in sorted(experts["tasks"].items()):
+        rl = r["rl"]
+        rows.append([task, *(f"{100 * r[k][s]['success_rate']:.0f} %" for k in ("scripted", "rl") for s in ("train", "test")),
+                     f"{rl['env_steps']:,} (best at {rl['best_at_env_steps']:,})",
+                     f"{(rl['bc_wall_s'] + rl['ppo_wall_s']) / 60:.0f} min", "yes" if rl.get("installed") else "no"])  # fmt: skip
+    header = ["task", "scripted, training objects", "scripted, held-out", "RL, training objects", "RL, held-out",
+              "RL training env steps", "RL training time (clone + PPO)", "shipped"]  # fmt: skip
+    return (
+        [f"Experts on {experts['episodes']} episodes per split (the same seeds for both experts):", ""]
+        + _table(header, rows)
+        + _source("experts", "bench_experts")
+    )
+
+
+def _finetune_table(name: str) -> list[str]:
+    ft = _load(name)
+    rows = []
+    for r in ft["runs"]:
+        speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
+        rows.append([str(r["seed"]), f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
+                     f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
+                     f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
+                     f"{statistics.median(speeds):.0f}" if speeds else "-"])  # fmt: skip
+    policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
+    header = [f"PPO fine-tuning, {ft['task']}, {policy} (seed)", "BC as trained", "start (one action per step)",
+              "after fine-tuning", "env steps", "time", "collection env steps/s (median)"]  # fmt: skip
+    return (
+        _table(header, rows)
+        + ["", f"![fine-tuning curves, {ft['task']}](benchmarks/results/{name}.png)"]
+        + _source(name, "bench_finetune")
+    )
 
 
 def _weights_block(name: str) -> list[str]:

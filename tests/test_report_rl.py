@@ -1,0 +1,26 @@
+"""The README renders the RL benchmarks' JSON (shaped as bench_experts / bench_finetune write it)."""
+
+import json
+
+from benchmarks import report
+
+
+def test_rl_tables_render(tmp_path, monkeypatch):
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    split = {"success_rate": 0.9, "mean_return": 10.0, "episodes": 50}
+    experts = {"episodes": 50, "seed": 30000, "tasks": {"PickObject-v0": {
+        "scripted": {"train": split, "test": split},
+        "rl": {"train": {**split, "success_rate": 0.94}, "test": split, "env_steps": 500000,
+               "best_at_env_steps": 450000, "ppo_wall_s": 1800.0, "bc_wall_s": 60.0}}}}  # fmt: skip
+    (tmp_path / "experts.json").write_text(json.dumps(experts))
+    point = {"env_steps": 1000, "update": {"collect_steps_per_s": 80.0}}
+    run = {"seed": 1000, "policy": "frameminer_ma", "frames": ["base", "ee"], "bc_success_rate": 0.82,
+           "start": {"success_rate": 0.8}, "final": {"success_rate": 0.86}, "env_steps": 100000,
+           "finetune_wall_s": 1500.0, "curve": [{"env_steps": 0, "update": None}, point]}  # fmt: skip
+    (tmp_path / "finetune_PickObject-v0.json").write_text(
+        json.dumps({"task": "PickObject-v0", "runs": [run]})
+    )
+    lines = "\n".join(report._experts_table() + report._finetune_table("finetune_PickObject-v0"))
+    assert "| PickObject-v0 | 90 % | 90 % | 94 % | 90 % | 500,000 (best at 450,000) | 31 min | no |" in lines
+    assert "| 1000 | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |" in lines
+    assert "finetune_PickObject-v0.png" in lines
