@@ -21,7 +21,8 @@ from pathlib import Path
 from benchmarks.bench_bc import ENV
 from benchmarks.common import RESULTS, cpu_model, write_result
 from fm_il.cli import _lerobot_script
-from fm_il.rl.expert import BEST, CHECKPOINTS, PROGRESS, install, policy_actor, run_episodes
+from fm_il.rl.expert import BEST, PROGRESS, install, policy_actor, run_episodes
+from fm_il.rl.ppo import CHECKPOINTS
 from fm_il.rl.state_policy import StatePolicy
 from fm_il.tasks import TASKS
 

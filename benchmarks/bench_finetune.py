@@ -3,7 +3,7 @@
     .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --seeds 1000 1001
     .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001
 
-For every seed: the BC checkpoint of ``--variant`` (default FM-MA) trained with the recommended recipe and
+For every PPO setting (``--settings``, see ``SETTINGS``) and seed: the BC checkpoint of ``--variant`` (default FM-MA) trained with the recommended recipe and
 that seed (taken from ``bench_recipe`` (PickObject) or ``bench_task_bc`` (other tasks) when it exists,
 trained the same way otherwise), then ``fm-il finetune`` for ``--env-steps`` on the training objects
 (resumed if an earlier run stopped), then ``fm-il eval`` on 50 held-out episodes (seeds from training
@@ -31,10 +31,17 @@ from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  
 from benchmarks.bench_recipe import RECIPE, ROWS  # noqa: E402
 from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result  # noqa: E402
 from fm_il.cli import _lerobot_script  # noqa: E402
-from fm_il.rl.finetune import CHECKPOINTS, CURVE, PRETRAINED  # noqa: E402
+from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
+from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
 from fm_il.tasks import TASKS  # noqa: E402
 
 MODEL = "train/checkpoints/last/pretrained_model"
+# PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
+# settings, made for training from scratch. "gentle": a smaller learning rate and exploration noise, for a
+# BC policy that already succeeds: with the paper's log-std of -1 (a standard deviation of 0.37 in the
+# normalised action space) a diagnostic run's PickObject training episodes never succeeded (the object is
+# never static at the goal while the hand jitters) and its first update wrecked the policy.
+SETTINGS = {"paper": (), "gentle": ("--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5")}
 
 
 def bc_run(task: str, variant: str, seed: int) -> dict | None:
@@ -71,7 +78,7 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     return run_dir / MODEL, info
 
 
-def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path) -> list[dict]:
+def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settings: str) -> list[dict]:
     """``fm-il finetune`` to ``--env-steps`` (continuing an interrupted run); returns its learning curve."""
     done = out / CURVE
     if done.exists() and json.loads(done.read_text())[-1]["env_steps"] >= args.env_steps:
@@ -80,7 +87,7 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path) -> lis
     cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
            f"--output_dir={out}", f"--seed={seed}", f"--ppo.total_env_steps={args.env_steps}",
            f"--eval_freq={args.eval_freq}", f"--eval_seed={seed + 1000}", "--policy.device=cpu",
-           f"--resume={str(resume).lower()}"]  # fmt: skip
+           f"--resume={str(resume).lower()}", *SETTINGS[settings]]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     with open(out.parent / f"{out.name}.log", "a") as log:
         subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)
@@ -111,6 +118,7 @@ def main() -> None:
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--variant", default="fm_ma", choices=sorted(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001])
+    p.add_argument("--settings", nargs="+", default=["gentle"], choices=sorted(SETTINGS))
     p.add_argument("--env-steps", type=int, default=100_000, help="the fine-tuning budget per seed")
     p.add_argument("--eval-freq", type=int, default=20_000)
     p.add_argument("--eval-episodes", type=int, default=50)
@@ -122,27 +130,32 @@ def main() -> None:
     name = f"finetune_{args.task}"
     path = RESULTS / f"{name}.json"
     runs = json.loads(path.read_text())["runs"] if path.exists() else []
-    for seed in args.seeds:
-        if any(r["seed"] == seed and r["env_steps"] == args.env_steps for r in runs) and not args.force:
-            continue
-        model, bc = bc_checkpoint(args, seed)
-        out = args.output_dir / f"{args.variant}_seed{seed}"
-        curve = finetune(args, model, seed, out)
-        ckpts = sorted(d for d in (out / CHECKPOINTS).iterdir() if d.name != "last")
-        eargs = argparse.Namespace(
-            task=args.task, eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size
-        )
-        before = evaluate(ckpts[0] / PRETRAINED, out / "eval_start", eargs, seed)
-        after = evaluate(ckpts[-1] / PRETRAINED, out / "eval_final", eargs, seed)
-        runs = [r for r in runs if r["seed"] != seed]
-        runs.append({"seed": seed, "variant": args.variant, "policy": VARIANTS[args.variant][0],
-                     "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
-                     "bc_checkpoint": str(model), "bc_success_rate": bc.get("success_rate"),
-                     "start": before, "final": after, "curve": curve,
-                     "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
-        runs.sort(key=lambda r: r["seed"])
-        write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
-        plot(args.task, runs, RESULTS / f"{name}.png")
+    for settings in args.settings:
+        for seed in args.seeds:
+            done = any(
+                (r["seed"], r["settings"], r["env_steps"]) == (seed, settings, args.env_steps) for r in runs
+            )
+            if done and not args.force:
+                continue
+            model, bc = bc_checkpoint(args, seed)
+            out = args.output_dir / f"{args.variant}_{settings}_seed{seed}"
+            curve = finetune(args, model, seed, out, settings)
+            ckpts = sorted(d for d in (out / CHECKPOINTS).iterdir() if d.name != "last")
+            eargs = argparse.Namespace(
+                task=args.task, eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size
+            )
+            before = evaluate(ckpts[0] / PRETRAINED, out / "eval_start", eargs, seed)
+            after = evaluate(ckpts[-1] / PRETRAINED, out / "eval_final", eargs, seed)
+            runs = [r for r in runs if (r["seed"], r["settings"]) != (seed, settings)]
+            runs.append({"seed": seed, "settings": settings, "settings_flags": list(SETTINGS[settings]),
+                         "variant": args.variant, "policy": VARIANTS[args.variant][0],
+                         "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
+                         "bc_checkpoint": str(model), "bc_success_rate": bc.get("success_rate"),
+                         "start": before, "final": after, "curve": curve,
+                         "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
+            runs.sort(key=lambda r: (r["settings"], r["seed"]))
+            write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
+            plot(args.task, runs, RESULTS / f"{name}.png")
 
 
 if __name__ == "__main__":

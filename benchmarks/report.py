@@ -158,12 +158,13 @@ def _finetune_table(name: str) -> list[str]:
     rows = []
     for r in ft["runs"]:
         speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
-        rows.append([str(r["seed"]), f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
+        rows.append([f"{r['settings']} ({' '.join(r['settings_flags']) or 'defaults'}), {r['seed']}",
+                     f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
                      f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
                      f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
                      f"{statistics.median(speeds):.0f}" if speeds else "-"])  # fmt: skip
     policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
-    header = [f"PPO fine-tuning, {ft['task']}, {policy} (seed)", "BC as trained", "start (one action per step)",
+    header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC as trained", "start (one action per step)",
               "after fine-tuning", "env steps", "time", "collection env steps/s (median)"]  # fmt: skip
     return (
         _table(header, rows)

@@ -14,7 +14,7 @@ def test_rl_tables_render(tmp_path, monkeypatch):
                "best_at_env_steps": 450000, "ppo_wall_s": 1800.0, "bc_wall_s": 60.0}}}}  # fmt: skip
     (tmp_path / "experts.json").write_text(json.dumps(experts))
     point = {"env_steps": 1000, "update": {"collect_steps_per_s": 80.0}}
-    run = {"seed": 1000, "policy": "frameminer_ma", "frames": ["base", "ee"], "bc_success_rate": 0.82,
+    run = {"seed": 1000, "settings": "gentle", "settings_flags": ["--ppo.lr=3e-5"], "policy": "frameminer_ma", "frames": ["base", "ee"], "bc_success_rate": 0.82,
            "start": {"success_rate": 0.8}, "final": {"success_rate": 0.86}, "env_steps": 100000,
            "finetune_wall_s": 1500.0, "curve": [{"env_steps": 0, "update": None}, point]}  # fmt: skip
     (tmp_path / "finetune_PickObject-v0.json").write_text(
@@ -22,5 +22,5 @@ def test_rl_tables_render(tmp_path, monkeypatch):
     )
     lines = "\n".join(report._experts_table() + report._finetune_table("finetune_PickObject-v0"))
     assert "| PickObject-v0 | 90 % | 90 % | 94 % | 90 % | 500,000 (best at 450,000) | 31 min | no |" in lines
-    assert "| 1000 | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |" in lines
+    assert "| gentle (--ppo.lr=3e-5), 1000 | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |" in lines
     assert "finetune_PickObject-v0.png" in lines

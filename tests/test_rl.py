@@ -17,8 +17,8 @@ from lerobot.policies.factory import get_policy_class, make_policy_config, make_
 from fm_il.cli import _lerobot_script
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.rl.actor_critic import INITIAL_LOG_STD, PointCloudActorCritic
-from fm_il.rl.finetune import CHECKPOINTS, CURVE, PRETRAINED, load_policy_for_rl, main, observation_batcher
-from fm_il.rl.ppo import finished_episodes, flatten_observations, terminal_observations
+from fm_il.rl.finetune import CURVE, PRETRAINED, load_policy_for_rl, main, observation_batcher
+from fm_il.rl.ppo import CHECKPOINTS, finished_episodes, flatten_observations, terminal_observations
 from fm_il.tasks import task_spec
 
 TASK = "PickObject-v0"

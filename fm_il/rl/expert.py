@@ -33,11 +33,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from fm_il.rl.ppo import PPOConfig, Rollouts, build_agent, make_vector_env, recent_episodes
+from fm_il.rl.ppo import (
+    PPOConfig,
+    Rollouts,
+    build_agent,
+    checkpoint_dir,
+    link_last,
+    make_vector_env,
+    open_run_dir,
+    recent_episodes,
+)
 from fm_il.rl.state_policy import StateActor, StateCritic, StatePolicy
 from fm_il.tasks import TASKS, task_spec
 
-CHECKPOINTS, BEST, POLICY, TRAINING_STATE = "checkpoints", "best", "policy", "training_state.pt"
+BEST, POLICY, TRAINING_STATE = "best", "policy", "training_state.pt"
 PROGRESS = "progress.json"
 SCRIPTED_SEED = 10_000  # first seed of the scripted demos (the datasets use 0...)
 EVAL_SEED = 20_000  # first seed of every periodic evaluation (the same episodes each time)
@@ -115,7 +124,7 @@ def evaluate_policy(task: str, policy: StatePolicy, episodes: int) -> dict:
 def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, progress: dict) -> Path:
     """``checkpoints/<steps>/`` (policy folder, RL training state, progress), ``last`` -> it, and ``best/``
     replaced when this evaluation's training-object success is the highest so far."""
-    ckpt = out / CHECKPOINTS / f"{steps:09d}"
+    ckpt = checkpoint_dir(out, steps)
     actor.policy.save_pretrained(ckpt / POLICY)
     torch.save({"log_std": actor.log_std.detach().cpu(), "critic": critic.state_dict(),
                 "optimizer": agent.optimizer.state_dict(), "value_preprocessor": agent._value_preprocessor.state_dict(),
@@ -128,24 +137,14 @@ def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, p
         shutil.copytree(ckpt / POLICY, out / BEST)
         (out / BEST / "evaluation.json").write_text(json.dumps(point, indent=1))
     (ckpt / PROGRESS).write_text(json.dumps(progress, indent=1))
-    last = out / CHECKPOINTS / "last"
-    if last.is_symlink() or last.exists():
-        last.unlink()
-    last.symlink_to(ckpt.name)
+    link_last(ckpt)
     return ckpt
 
 
 def train(args: argparse.Namespace) -> dict:
     spec = task_spec(args.task)
     out = Path(args.output_dir or f"outputs/experts/{args.task}")
-    last = out / CHECKPOINTS / "last"
-    if out.exists() and any(out.iterdir()) and not args.resume:
-        raise FileExistsError(
-            f"{out} exists and is not empty: pass --resume to continue it, or another --output-dir"
-        )
-    if args.resume and not last.exists():
-        raise FileNotFoundError(f"--resume but {last} does not exist: nothing to resume")
-    out.mkdir(parents=True, exist_ok=True)
+    last = open_run_dir(out, args.resume, "--resume")
     torch.manual_seed(args.seed)
     ppo = PPOConfig(total_env_steps=args.env_steps, num_envs=args.num_envs, rollout_steps=args.rollout_steps,
                     initial_log_std=args.initial_log_std)  # fmt: skip

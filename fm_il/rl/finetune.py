@@ -37,9 +37,17 @@ from tqdm import tqdm
 
 import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy configs with LeRobot)
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
-from fm_il.rl.ppo import PPOConfig, Rollouts, build_agent, make_vector_env, recent_episodes
+from fm_il.rl.ppo import (
+    PPOConfig,
+    Rollouts,
+    build_agent,
+    checkpoint_dir,
+    link_last,
+    make_vector_env,
+    open_run_dir,
+    recent_episodes,
+)
 
-CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained_model"
 TRAINING_STATE = "training_state.pt"
 CURVE = "curve.json"
@@ -140,7 +148,7 @@ def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
 # ---- checkpoints -------------------------------------------------------------------------------------------
 def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
     """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it."""
-    ckpt = out / CHECKPOINTS / f"{env_steps:09d}"
+    ckpt = checkpoint_dir(out, env_steps)
     model_dir = ckpt / PRETRAINED
     policy.save_pretrained(model_dir)
     pre.save_pretrained(model_dir)
@@ -159,10 +167,7 @@ def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, 
         },
         ckpt / TRAINING_STATE,
     )
-    last = out / CHECKPOINTS / "last"
-    if last.is_symlink() or last.exists():
-        last.unlink()
-    last.symlink_to(ckpt.name)
+    link_last(ckpt)
     return ckpt
 
 
@@ -203,14 +208,7 @@ def finetune(cfg: FinetuneConfig) -> dict:
 
     cfg.validate()
     out = Path(cfg.output_dir)
-    last = out / CHECKPOINTS / "last"
-    if out.exists() and any(out.iterdir()) and not cfg.resume:
-        raise FileExistsError(
-            f"{out} exists and is not empty: pass --resume=true to continue it, or another --output_dir"
-        )
-    if cfg.resume and not last.exists():
-        raise FileNotFoundError(f"--resume=true but {last} does not exist: nothing to resume")
-    out.mkdir(parents=True, exist_ok=True)
+    last = open_run_dir(out, cfg.resume, "--resume=true")
     device = torch.device(cfg.policy.device or "cpu")
     set_seed(cfg.seed)
 

@@ -14,6 +14,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -65,6 +66,35 @@ class PPOConfig:
                 raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
         if self.critic_warmup_updates < 0:
             raise ValueError(f"ppo.critic_warmup_updates must be >= 0, got {self.critic_warmup_updates}")
+
+
+CHECKPOINTS = "checkpoints"
+
+
+def open_run_dir(out: Path, resume: bool, resume_flag: str) -> Path:
+    """Create ``out`` for a new run (refusing a non-empty one) or check that a run to resume is there;
+    returns ``checkpoints/last``. ``resume_flag`` is how the caller's CLI spells resuming."""
+    last = out / CHECKPOINTS / "last"
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise FileExistsError(
+            f"{out} exists and is not empty: pass {resume_flag} to continue it, or another output dir"
+        )
+    if resume and not last.exists():
+        raise FileNotFoundError(f"{resume_flag} but {last} does not exist: nothing to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    return last
+
+
+def checkpoint_dir(out: Path, env_steps: int) -> Path:
+    return out / CHECKPOINTS / f"{env_steps:09d}"
+
+
+def link_last(ckpt: Path) -> None:
+    """Point ``checkpoints/last`` at ``ckpt`` (a relative link, so the run directory can be moved)."""
+    last = ckpt.parent / "last"
+    if last.is_symlink() or last.exists():
+        last.unlink()
+    last.symlink_to(ckpt.name)
 
 
 def make_vector_env(gym_id: str, kwargs: dict, num_envs: int) -> gym.vector.VectorEnv:
