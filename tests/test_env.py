@@ -1,3 +1,4 @@
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -56,6 +57,25 @@ def test_expert_succeeds_and_env_reports_it(env):
         if terminated or truncated:
             break
     assert terminated and info["is_success"] and reward == 1.0
+
+
+def test_without_end_on_success_the_episode_runs_on_and_keeps_paying():
+    """RL training's envs (end_on_success=False): success does not end the episode; it goes on to the
+    time limit, with the full reward while the object is held at the goal."""
+    env = gym.make("fm_il/PickObject-v0", render_mode=None, observation="state", end_on_success=False)
+    expert = PickObjectExpert(env.unwrapped)
+    env.reset(seed=0)
+    expert.reset()
+    rewards, successes = [], []
+    for _ in range(200):
+        _, reward, terminated, truncated, info = env.step(expert.act())
+        assert not terminated
+        rewards.append(reward), successes.append(info["is_success"])
+        if truncated:
+            break
+    first = successes.index(True)
+    assert truncated and len(successes) == 200 and first < 190
+    assert rewards[first] == rewards[first + 1] == 1.0 and successes[first + 1]
 
 
 def test_expert_episode_passes_every_stage_in_order(env):

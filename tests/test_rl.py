@@ -18,7 +18,7 @@ from fm_il.cli import _lerobot_script
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.rl.actor_critic import INITIAL_LOG_STD, PointCloudActorCritic
 from fm_il.rl.finetune import CURVE, PRETRAINED, load_policy_for_rl, main, observation_batcher
-from fm_il.rl.ppo import CHECKPOINTS, finished_episodes, flatten_observations, terminal_observations
+from fm_il.rl.ppo import CHECKPOINTS, flatten_observations, success_flags, terminal_observations
 from fm_il.tasks import task_spec
 
 TASK = "PickObject-v0"
@@ -167,10 +167,11 @@ def test_terminal_observations_replace_only_the_rows_that_reset():
     assert terminal_observations(space, flat, info, "cpu").tolist() == [[1, 2, 7], [-1, -2, -3], [5, 6, 9]]
     assert terminal_observations(space, flat, {}, "cpu") is flat
     done = np.array([False, True, True])
-    assert finished_episodes({"final_info": {"is_success": np.array([True, False, True])}}, done) == [
-        False,
-        True,
-    ]
+    info = {
+        "is_success": np.array([True, True, False]),
+        "final_info": {"is_success": np.array([False, False, True])},
+    }
+    assert success_flags(info, done).tolist() == [True, False, True]
 
 
 def run_finetune(out: Path, ckpt: Path, *extra: str) -> None:

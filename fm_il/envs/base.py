@@ -89,6 +89,7 @@ class PointCloudTaskEnv(gym.Env):
         render_height: int = 240,
         render_width: int = 320,
         observation: str = "point_cloud",
+        end_on_success: bool = True,
     ):
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {observation!r}; use one of {OBSERVATIONS}")
@@ -98,6 +99,11 @@ class PointCloudTaskEnv(gym.Env):
             raise ValueError(f"n_points must be positive, got {n_points}")
         self.n_points = n_points
         self.observation = observation
+        # False: an episode runs to its time limit even after success, which keeps paying the full reward
+        # while it holds. RL training wants that (ManiSkill's "ignore terminations"): ended at success, an
+        # episode forfeits the dense reward it would still have earned, so the return would favour never
+        # quite succeeding. Evaluation and demos end at success (the default).
+        self.end_on_success = end_on_success
         self.camera_backend = camera_backend
         self.camera_size = (
             camera_height or self.camera_resolution[0],
@@ -155,7 +161,8 @@ class PointCloudTaskEnv(gym.Env):
         self._record_stages({**evaluation["stages"], self.task_spec.stages[-1]: success})
         reward = self.compute_reward(evaluation, success)
         obs = self.get_obs()
-        return obs, reward, success, False, self._info(success_now, self.task_info(evaluation))
+        terminated = success and self.end_on_success
+        return obs, reward, terminated, False, self._info(success_now, self.task_info(evaluation))
 
     def check_action(self, action: np.ndarray) -> np.ndarray:
         """The action as float64 of the task's shape, finite, clipped to [-1, 1]; else a clear error."""

@@ -147,7 +147,7 @@ def train(args: argparse.Namespace) -> dict:
     last = open_run_dir(out, args.resume, "--resume")
     torch.manual_seed(args.seed)
     ppo = PPOConfig(total_env_steps=args.env_steps, num_envs=args.num_envs, rollout_steps=args.rollout_steps,
-                    initial_log_std=args.initial_log_std)  # fmt: skip
+                    initial_log_std=args.initial_log_std, lr=args.lr)  # fmt: skip
     ppo.validate()
     envs = make_vector_env(
         spec.gym_id, {"split": "train", "observation": "state", "render_mode": None}, ppo.num_envs
@@ -246,6 +246,7 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--num-envs", type=int, default=2)
     t.add_argument("--rollout-steps", type=int, default=500, help="steps per env between PPO updates")
     t.add_argument("--initial-log-std", type=float, default=PPOConfig.initial_log_std)
+    t.add_argument("--lr", type=float, default=None, help="PPO's learning rate (default: the paper's 3e-4)")
     t.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     t.add_argument("--eval-freq", type=int, default=50_000)
     t.add_argument("--eval-episodes", type=int, default=20)

@@ -98,7 +98,8 @@ def link_last(ckpt: Path) -> None:
 
 
 def make_vector_env(gym_id: str, kwargs: dict, num_envs: int) -> gym.vector.VectorEnv:
-    """Auto-resetting vector env, one process per env (one: in this process). ``SAME_STEP``: the
+    """Auto-resetting vector env for training, one process per env (one: in this process). Episodes run
+    to their time limit even after success (``end_on_success=False``, see the env). ``SAME_STEP``: the
     observation returned with a finished episode is the next episode's first, the finished one's is in
     ``info["final_obs"]`` (no step of the vector env is a reset step that ignores the action)."""
     from gymnasium.vector import AutoresetMode
@@ -106,7 +107,7 @@ def make_vector_env(gym_id: str, kwargs: dict, num_envs: int) -> gym.vector.Vect
     def make_one() -> gym.Env:
         import fm_il.envs  # noqa: F401  (registers the tasks in a fresh env process)
 
-        return gym.make(gym_id, disable_env_checker=True, **kwargs)
+        return gym.make(gym_id, disable_env_checker=True, end_on_success=False, **kwargs)
 
     fns = [make_one] * num_envs
     if num_envs == 1:
@@ -141,11 +142,13 @@ def terminal_observations(
     return out
 
 
-def finished_episodes(info: dict[str, Any], done: np.ndarray) -> list[bool]:
-    """Success flags of the episodes that ended this step (from ``final_info``)."""
-    final = info.get("final_info", {})
-    flags = final.get("is_success", np.zeros(len(done), dtype=bool))
-    return [bool(flags[i]) for i in np.flatnonzero(done)]
+def success_flags(info: dict[str, Any], done: np.ndarray) -> np.ndarray:
+    """Each sub-env's ``is_success`` this step: an ended episode's from ``final_info``, the others' from
+    ``info`` (the vector env's batched infos)."""
+    n = len(done)
+    now = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
+    final = np.asarray(info.get("final_info", {}).get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
+    return np.where(done, final, now)
 
 
 def build_agent(policy, value, obs_space, action_space, ppo: PPOConfig, lr: float, directory: str, device):
@@ -187,7 +190,7 @@ def build_agent(policy, value, obs_space, action_space, ppo: PPOConfig, lr: floa
 class Rollouts:
     """Steps the vector env with the agent's sampled actions and feeds the transitions to PPO.
     ``to_env_action`` maps the sampled actions to what the env takes (e.g. a LeRobot postprocessor).
-    Finished training episodes are appended to ``episodes`` as (return, success)."""
+    Finished training episodes are appended to ``episodes`` as (return, succeeded at some step)."""
 
     def __init__(self, envs: gym.vector.VectorEnv, agent, ppo: PPOConfig, device,
                  to_env_action: Callable[[torch.Tensor], np.ndarray], episodes: list, seed: int):  # fmt: skip
@@ -198,6 +201,7 @@ class Rollouts:
         obs, _ = envs.reset(seed=seed)
         self.flat = flatten_observations(self.space, obs, device)
         self.returns = np.zeros(envs.num_envs)
+        self.succeeded = np.zeros(envs.num_envs, dtype=bool)  # at any step of the running episode
 
     def _column(self, x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
         return torch.as_tensor(x, device=self.device, dtype=dtype).view(-1, 1)
@@ -215,9 +219,10 @@ class Rollouts:
             next_flat = flatten_observations(self.space, next_obs, self.device)
             self.returns += rewards
             done = np.logical_or(terminated, truncated)
-            for i, success in zip(np.flatnonzero(done), finished_episodes(info, done), strict=True):
-                self.episodes.append((float(self.returns[i]), success))
-                self.returns[i] = 0.0
+            self.succeeded |= success_flags(info, done)
+            for i in np.flatnonzero(done):
+                self.episodes.append((float(self.returns[i]), bool(self.succeeded[i])))
+                self.returns[i], self.succeeded[i] = 0.0, False
             agent.record_transition(
                 observations=self.flat, states=None, actions=actions, rewards=self._column(rewards, torch.float32),
                 next_observations=terminal_observations(self.space, next_flat, info, self.device), next_states=None,
