@@ -34,7 +34,7 @@ def train(task: str, out: Path, env_steps: int) -> dict:
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
     cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
-           "--env-steps", str(env_steps)] + (["--resume"] if last.exists() else [])  # fmt: skip
+           "--ppo.total_env_steps", str(env_steps)] + (["--resume"] if last.exists() else [])  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.parent / f"{out.name}.log", "a") as log:
         subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)

@@ -56,10 +56,10 @@ def train_args(out, **kw):
     parser = __import__("argparse").ArgumentParser()
     rl_expert.add_arguments(parser.add_subparsers(dest="cmd"))
     argv = ["expert", "train", "--task", "PickObject-v0", "--output-dir", str(out), "--demos", "3", "--bc-epochs",
-            "2", "--env-steps", "80", "--num-envs", "1", "--rollout-steps", "40", "--eval-freq", "40",
+            "2", "--ppo.total_env_steps", "80", "--ppo.num_envs", "1", "--ppo.rollout_steps", "40", "--eval-freq", "40",
             "--eval-episodes", "1"]  # fmt: skip
     for k, v in kw.items():
-        argv += [f"--{k.replace('_', '-')}", str(v)] if v is not True else [f"--{k.replace('_', '-')}"]
+        argv += [f"--{k}", str(v)] if v is not True else [f"--{k}"]
     return parser.parse_args(argv)
 
 
@@ -74,7 +74,7 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     ).resolve().name == "000000080"
     with pytest.raises(FileExistsError, match="--resume"):
         rl_expert.train(train_args(out))
-    progress = rl_expert.train(train_args(out, env_steps=120, resume=True))
+    progress = rl_expert.train(train_args(out, **{"ppo.total_env_steps": 120, "resume": True}))
     assert [p["env_steps"] for p in progress["curve"]] == [0, 40, 80, 120]
 
     from fm_il_data_gen.experts import default_expert, make_expert, rl

@@ -1,6 +1,7 @@
 """``fm-il expert``: state-based RL experts trained on the simulator's privileged state.
 
-    fm-il expert train --task OpenCabinetDrawer-v0 --output-dir outputs/experts/OpenCabinetDrawer-v0
+    fm-il expert train --task OpenCabinetDrawer-v0 --output-dir outputs/experts/OpenCabinetDrawer-v0 \
+        [--ppo.total_env_steps 500000 --ppo.lr 3e-5 ...: every PPOConfig field, as in fm-il finetune]
     fm-il expert eval --task OpenCabinetDrawer-v0 --expert rl --split test --episodes 50
     fm-il expert install --task OpenCabinetDrawer-v0 --run outputs/experts/OpenCabinetDrawer-v0
 
@@ -22,6 +23,7 @@ RL expert wherever that success is at least the scripted one's.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import time
@@ -146,8 +148,7 @@ def train(args: argparse.Namespace) -> dict:
     out = Path(args.output_dir or f"outputs/experts/{args.task}")
     last = open_run_dir(out, args.resume, "--resume")
     torch.manual_seed(args.seed)
-    ppo = PPOConfig(total_env_steps=args.env_steps, num_envs=args.num_envs, rollout_steps=args.rollout_steps,
-                    initial_log_std=args.initial_log_std, lr=args.lr)  # fmt: skip
+    ppo = PPOConfig(**{f.name: getattr(args, f"ppo.{f.name}") for f in dataclasses.fields(PPOConfig)})
     ppo.validate()
     envs = make_vector_env(
         spec.gym_id, {"split": "train", "observation": "state", "render_mode": None}, ppo.num_envs
@@ -234,6 +235,15 @@ def install(task: str, run: Path, episodes: int) -> Path:
     return dest
 
 
+def add_ppo_arguments(parser: argparse.ArgumentParser, **defaults) -> None:
+    """``--ppo.<field>`` for every ``PPOConfig`` field (the same flags as ``fm-il finetune``)."""
+    for f in dataclasses.fields(PPOConfig):
+        default = defaults.get(f.name, f.default)
+        kind = float if f.name == "lr" else type(f.default)
+        parser.add_argument(f"--ppo.{f.name}", dest=f"ppo.{f.name}", type=kind, default=default,
+                            help=f"(default {default})")  # fmt: skip
+
+
 def add_arguments(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("expert", help="state-based RL experts: train, evaluate, install into the package")
     esub = e.add_subparsers(dest="expert_command", required=True)
@@ -242,11 +252,7 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--output-dir", default=None, help="default outputs/experts/<task>")
     t.add_argument("--demos", type=int, default=200, help="scripted episodes to clone (successful ones kept)")
     t.add_argument("--bc-epochs", type=int, default=30)
-    t.add_argument("--env-steps", type=int, default=500_000, help="the PPO budget")
-    t.add_argument("--num-envs", type=int, default=2)
-    t.add_argument("--rollout-steps", type=int, default=500, help="steps per env between PPO updates")
-    t.add_argument("--initial-log-std", type=float, default=PPOConfig.initial_log_std)
-    t.add_argument("--lr", type=float, default=None, help="PPO's learning rate (default: the paper's 3e-4)")
+    add_ppo_arguments(t, total_env_steps=500_000)
     t.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     t.add_argument("--eval-freq", type=int, default=50_000)
     t.add_argument("--eval-episodes", type=int, default=20)
