@@ -114,3 +114,62 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     assert json.loads((root / "meta" / PROGRESS_FILE).read_text())["expert"] == "rl"
     with pytest.raises(ValueError, match="expert='rl'"):
         generate_dataset("PickObject-v0", root, n_episodes=2, expert="scripted", resume=True, progress=False)
+
+
+class PointToGoal(gym.Env):
+    """A 1-D point that moves by its action toward a goal it observes: a task PPO must learn in seconds."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.goal, self.t = self.np_random.uniform(-1, 1, 2).tolist() + [0]
+        return np.array([self.x, self.goal], dtype=np.float32), {}
+
+    def step(self, action):
+        self.x = float(np.clip(self.x + 0.1 * float(np.clip(action[0], -1, 1)), -2, 2))
+        self.t += 1
+        reward = -abs(self.x - self.goal)
+        obs = np.array([self.x, self.goal], dtype=np.float32)
+        return obs, reward, False, self.t >= 30, {"is_success": abs(self.x - self.goal) < 0.05}
+
+
+def test_the_ppo_loop_learns_a_toy_task(tmp_path):
+    """fm_il.rl.ppo's loop around skrl's PPO (the pieces written here: vector-env stepping, terminal
+    observations for the time-limit bootstrap, episode bookkeeping) improves a random policy's return."""
+    from gymnasium.vector import AutoresetMode
+
+    from fm_il.rl.ppo import PPOConfig, Rollouts, build_agent
+    from fm_il.rl.state_policy import StateActor, StateCritic
+
+    torch.manual_seed(0)
+    envs = gym.vector.SyncVectorEnv([PointToGoal] * 2, autoreset_mode=AutoresetMode.SAME_STEP)
+    ppo = PPOConfig(total_env_steps=12_000, rollout_steps=300, minibatch_size=150, epochs=4, critic_warmup_updates=1,
+                    reward_scale=1.0, gamma=0.9, initial_log_std=-0.5)  # fmt: skip
+    policy = StatePolicy(2, 1, hidden=[32])
+    actor = StateActor(
+        policy, envs.single_observation_space, envs.single_action_space, "cpu", ppo.initial_log_std
+    )
+    critic = StateCritic(policy, envs.single_observation_space, envs.single_action_space, "cpu", [32])
+    agent = build_agent(
+        actor,
+        critic,
+        envs.single_observation_space,
+        envs.single_action_space,
+        ppo,
+        3e-3,
+        str(tmp_path),
+        "cpu",
+    )
+    episodes: list = []
+    rollouts = Rollouts(envs, agent, ppo, "cpu", lambda a: a.numpy(), episodes, seed=0)
+    first = None
+    for update in range(ppo.n_updates):
+        actor.frozen = update < ppo.critic_warmup_updates
+        stats = rollouts.collect_and_update()
+        first = first if first is not None else np.mean([r for r, _ in episodes])
+        assert all(np.isfinite(v) for v in stats.values())
+    last = np.mean([r for r, _ in episodes[-20:]])
+    assert len(episodes) == ppo.n_updates * ppo.samples_per_update // 30
+    assert last > first + 0.5 * abs(first), (first, last)  # the mean distance to the goal at least halves
