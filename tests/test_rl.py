@@ -221,3 +221,8 @@ def test_finetuned_checkpoint_loads_in_lerobot_eval_and_acts_deterministically(t
         info = json.loads((tmp_path / run / "eval_info.json").read_text())
         rewards.append(info["per_task"][0]["metrics"]["sum_rewards"])
     assert rewards[0] == rewards[1]
+
+
+def test_finetune_without_a_policy_says_what_is_missing(tmp_path):
+    with pytest.raises(ValueError, match="needs a trained policy: --policy.path"):
+        main([f"--env.task={TASK}", f"--output_dir={tmp_path / 'ft'}"])

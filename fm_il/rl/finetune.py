@@ -35,7 +35,6 @@ from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
-import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy configs with LeRobot)
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.rl.ppo import (
     PPOConfig,
@@ -47,6 +46,7 @@ from fm_il.rl.ppo import (
     open_run_dir,
     recent_episodes,
 )
+from lerobot_policy_fm_il import POLICIES  # importing it registers the fm-il policy configs with LeRobot
 
 PRETRAINED = "pretrained_model"
 TRAINING_STATE = "training_state.pt"
@@ -66,9 +66,8 @@ class FinetuneConfig:
     output_dir: Path | None = None
     resume: bool = False
     seed: int = 1000
-    eval_freq: int = (
-        20_000  # env steps between evaluations and checkpoints (and one at the start and the end)
-    )
+    # Env steps between evaluations and checkpoints (there is also one at the start and one at the end).
+    eval_freq: int = 20_000
     eval_episodes: int = 10
     eval_batch_size: int = 5
     eval_seed: int = 2000  # the held-out episodes' first seed, the same at every evaluation
@@ -83,9 +82,9 @@ class FinetuneConfig:
     def validate(self) -> None:
         if self.policy is None or self.policy.pretrained_path is None:
             raise ValueError("fm-il finetune needs a trained policy: --policy.path=<pretrained_model dir>")
-        if not self.policy.type or self.policy.type not in FM_IL_POLICY_TYPES:
+        if self.policy.type not in POLICIES:
             raise ValueError(
-                f"fm-il finetune fine-tunes fm-il policies ({sorted(FM_IL_POLICY_TYPES)}), got {self.policy.type!r}"
+                f"fm-il finetune fine-tunes fm-il policies ({sorted(POLICIES)}), got {self.policy.type!r}"
             )
         if self.output_dir is None:
             raise ValueError("--output_dir is required (checkpoints and the learning curve go there)")
@@ -97,9 +96,6 @@ class FinetuneConfig:
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
         return ["policy"]
-
-
-FM_IL_POLICY_TYPES = {"fm_pointnet", "frameminer_ma", "frameminer_fc", "frameminer_tg"}
 
 
 # ---- the policy ---------------------------------------------------------------------------------------
@@ -144,7 +140,6 @@ def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
     return to_batch
 
 
-# ---- the envs -------------------------------------------------------------------------------------------
 # ---- checkpoints -------------------------------------------------------------------------------------------
 def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
     """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it."""
