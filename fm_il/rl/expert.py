@@ -161,6 +161,10 @@ def train(args: argparse.Namespace) -> dict:
         policy = StatePolicy(spec.privileged_dim, spec.action_dim, args.hidden, task=args.task)
         t0 = time.perf_counter()
         demos = run_episodes(args.task, None, "train", args.demos, SCRIPTED_SEED, record=True)
+        if not demos["states"]:
+            raise RuntimeError(
+                f"the scripted expert succeeded in none of {args.demos} episodes: nothing to clone"
+            )
         states, actions = (
             torch.as_tensor(np.concatenate(demos["states"])),
             torch.as_tensor(np.concatenate(demos["actions"])),
