@@ -198,7 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--action-noise", type=float, default=0.0,
                    help="std of Gaussian noise added to the executed expert action (DART); the label stays "
                         "the expert's action")  # fmt: skip
-    g.add_argument("--expert", default=None, choices=["scripted", "rl"],
+    from fm_il_data_gen.experts import EXPERT_KINDS
+
+    g.add_argument("--expert", default=None, choices=EXPERT_KINDS,
                    help="who demonstrates: the scripted expert or the shipped RL expert (fm-il expert); "
                         "default: rl where its success is at least the scripted one's, else scripted")  # fmt: skip
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")

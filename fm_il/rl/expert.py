@@ -249,6 +249,8 @@ def add_ppo_arguments(parser: argparse.ArgumentParser, **defaults) -> None:
 
 
 def add_arguments(sub: argparse._SubParsersAction) -> None:
+    from fm_il_data_gen.experts import EXPERT_KINDS
+
     e = sub.add_parser("expert", help="state-based RL experts: train, evaluate, install into the package")
     esub = e.add_subparsers(dest="expert_command", required=True)
     t = esub.add_parser("train", help="clone the scripted expert, then PPO on the privileged state")
@@ -265,7 +267,7 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     t.set_defaults(fn=lambda a: print(json.dumps(train(a)["best"])))
     v = esub.add_parser("eval", help="success of an expert on training or held-out objects")
     v.add_argument("--task", required=True, choices=sorted(TASKS))
-    v.add_argument("--expert", choices=["rl", "scripted"], default="rl")
+    v.add_argument("--expert", choices=EXPERT_KINDS, default="rl")
     v.add_argument("--weights", default=None, help="a StatePolicy folder (default: the one shipped)")
     v.add_argument("--split", choices=["train", "test"], default="test")
     v.add_argument("--episodes", type=int, default=50)
