@@ -182,6 +182,7 @@ PASSTHROUGH = {
 
 def build_parser() -> argparse.ArgumentParser:
     from fm_il.envs import TASKS
+    from fm_il.tasks import SPLITS
 
     p = argparse.ArgumentParser(prog="fm-il", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -192,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--root", required=True, help="dataset directory (must not exist unless --resume)")
     g.add_argument("--repo-id", default=None, help="dataset repo id (default fm_il/<task>)")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--split", default="train", choices=["train", "test"])
+    g.add_argument("--split", default="train", choices=SPLITS)
     g.add_argument("--n-points", type=int, default=1200)
     g.add_argument("--chunk-size", type=int, default=10, help="episodes between on-disk commits")
     g.add_argument("--action-noise", type=float, default=0.0,
@@ -210,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("show-frames", help="PNG of one observation's cloud in every candidate frame")
     s.add_argument("--task", default="PickObject-v0", choices=sorted(TASKS))
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--split", default="train", choices=["train", "test"])
+    s.add_argument("--split", default="train", choices=SPLITS)
     s.add_argument("--steps", type=int, default=40, help="expert steps before the snapshot")
     s.add_argument("--out", default="outputs/frames.png")
     s.set_defaults(fn=cmd_show_frames)

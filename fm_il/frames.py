@@ -7,6 +7,8 @@ Every fm-il observation carries the pose of each candidate frame in the capture 
 
 from __future__ import annotations
 
+from fm_il.errors import ConfigError
+
 CANDIDATE_FRAMES: tuple[str, ...] = ("world", "base", "ee", "ee_left", "ee_right", "target")
 FRAME_DESCRIPTIONS = {
     "world": "fixed frame of the scene (the capture frame of the stored cloud)",
@@ -38,11 +40,11 @@ def frame_goal_key(frame: str) -> str:
 def check_frames(
     frames: list[str] | tuple[str, ...], available: list[str] | tuple[str, ...] | None = None
 ) -> None:
-    """Raise a ``ValueError`` naming any frame that is unknown or absent from ``available``."""
+    """Raise a ``ConfigError`` naming any frame that is unknown or absent from ``available``."""
     if not frames:
-        raise ValueError("at least one frame is needed")
+        raise ConfigError("at least one frame is needed")
     for f in frames:
         if f not in CANDIDATE_FRAMES:
-            raise ValueError(f"unknown frame {f!r}; candidate frames are {list(CANDIDATE_FRAMES)}")
+            raise ConfigError(f"unknown frame {f!r}; candidate frames are {list(CANDIDATE_FRAMES)}")
         if available is not None and f not in available:
-            raise ValueError(f"frame {f!r} is not provided by this task/dataset; it has {list(available)}")
+            raise ConfigError(f"frame {f!r} is not provided by this task/dataset; it has {list(available)}")

@@ -16,8 +16,10 @@ from types import MappingProxyType
 from typing import Any
 
 from fm_il.actions import action_names, check_action_groups
+from fm_il.errors import ConfigError
 from fm_il.frames import check_frames
 
+SPLITS = ("train", "test")  # every task's object split: training objects, held-out objects
 GOAL_DIM = 3  # every task's goal is a 3-D position (PickObject: the object's target; cabinets: the handle's)
 
 
@@ -212,7 +214,7 @@ TASKS: dict[str, TaskSpec] = {
 
 def check_task(task: str) -> None:
     if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; fm-il tasks are {sorted(TASKS)}")
+        raise ConfigError(f"unknown task {task!r}; fm-il tasks are {sorted(TASKS)}")
 
 
 def task_spec(task: str) -> TaskSpec:

@@ -7,6 +7,7 @@ import sys
 import pytest
 import torch
 
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, PointNet, SparseResNet10, pointnet
 from lerobot_policy_fm_il.backbones.fused import bf16_supported, fused_pointnet_max_forward, load_fused_kernel
 from lerobot_policy_fm_il.backbones.pointnet import backbone_path, pointnet_max_forward
@@ -85,7 +86,7 @@ def test_backbone_path_follows_the_device():
     assert backbone_path("fast", cpu, torch.float64) == "torch_ops"  # the kernel is float32 only
     expected_bf16 = "fused_bf16" if bf16_supported() else "fused"
     assert backbone_path("fast_bf16", cpu) == expected_bf16
-    with pytest.raises(ValueError, match="unknown pointnet_impl 'fused'.*reference"):
+    with pytest.raises(ConfigError, match="unknown pointnet_impl 'fused'.*reference"):
         backbone_path("fused", cpu)
 
 

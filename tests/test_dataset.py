@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from fm_il.errors import ConfigError
 from fm_il_data_gen.generate import PROGRESS_FILE, generate_dataset
 
 
@@ -44,7 +45,7 @@ def test_resume_appends_and_checks_settings(tmp_path):
     res = generate_dataset("PickObject-v0", root, n_episodes=2, seed=3, resume=True, progress=False)
     assert res.episodes == 2
     assert LeRobotDataset("x/y", root=root).num_episodes == 2
-    with pytest.raises(ValueError, match="unknown task"):
+    with pytest.raises(ConfigError, match="unknown task"):
         generate_dataset("OpenFridge-v0", tmp_path / "other", n_episodes=1, progress=False)
 
 

@@ -7,6 +7,7 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from policy_data import ACTION, FEATURES, STATS, make_batch
 
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il import POLICIES, FrameMinerMAConfig, FrameMinerMAPolicy
 from lerobot_policy_fm_il.backbones import pointnet
 
@@ -81,5 +82,5 @@ def test_new_checkpoints_store_only_pointnet_impl(tmp_path):
 
 
 def test_unknown_pointnet_impl_names_the_choices():
-    with pytest.raises(ValueError, match="unknown pointnet_impl 'gpu'.*fast_bf16"):
+    with pytest.raises(ConfigError, match="unknown pointnet_impl 'gpu'.*fast_bf16"):
         FrameMinerMAConfig(pointnet_impl="gpu")

@@ -14,13 +14,14 @@ from fm_il.tasks import TASKS
 def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     train_dir = tmp_path / "train"
-    subprocess.run(
+    trained = subprocess.run(
         [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", "--policy.frame=ee",
          "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
          "--policy.push_to_hub=false", "--steps=4", "--batch_size=4", "--num_workers=0", "--save_freq=4",
          "--log_freq=2", f"--output_dir={train_dir}", "--wandb.enable=false"],
         check=True, env=env, capture_output=True,
     )  # fmt: skip
+    assert b"libtorchcodec" not in trained.stderr  # a quiet start (fm_il.video_backend)
     model = train_dir / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((model / "config.json").read_text())
     assert config["type"] == "fm_pointnet" and config["frame"] == "ee"
@@ -31,8 +32,9 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
                  "--env.episode_length=30", "--eval.n_episodes=3", "--eval.batch_size=2", "--policy.device=cpu",
                  "--seed=7"]  # fmt: skip
     eval_dir = tmp_path / "eval"
-    subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={eval_dir}"],
-                   check=True, env=env, capture_output=True)  # fmt: skip
+    evaluated = subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={eval_dir}"],
+                               check=True, env=env, capture_output=True)  # fmt: skip
+    assert b"Traceback" not in evaluated.stderr
     info = json.loads(Path(eval_dir / "eval_info.json").read_text())
     overall = info.get("overall", info)
     assert overall["n_episodes"] == 3

@@ -4,6 +4,7 @@ import pytest
 
 from fm_il.envs import make_env
 from fm_il.envs.objects import FAMILIES, object_split
+from fm_il.errors import ConfigError
 from fm_il_data_gen.experts import PickObjectExpert
 
 
@@ -124,7 +125,7 @@ def test_bad_action_and_unknown_task():
         e.step(np.zeros(3))
     with pytest.raises(ValueError, match="NaN"):
         e.step(np.array([0, np.nan, 0, 0]))
-    with pytest.raises(ValueError, match="unknown task"):
+    with pytest.raises(ConfigError, match="unknown task"):
         make_env("PickCube-v9")
 
 

@@ -6,6 +6,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from policy_data import ACTION, FEATURES, STATS, make_batch
 
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il import (
     POLICIES,
     FMPointNetConfig,
@@ -181,13 +182,13 @@ def test_fm_tg_each_group_is_predicted_by_its_own_head():
 
 
 def test_bad_configs_give_clear_errors():
-    with pytest.raises(ValueError, match="unknown frame 'elbow'"):
+    with pytest.raises(ConfigError, match="unknown frame 'elbow'"):
         FrameMinerMAConfig(frames=["base", "elbow"], device="cpu")
-    with pytest.raises(ValueError, match="distinct"):
+    with pytest.raises(ConfigError, match="distinct"):
         FrameMinerMAConfig(frames=["ee", "ee"], device="cpu")
-    with pytest.raises(ValueError, match="unknown backbone"):
+    with pytest.raises(ConfigError, match="unknown backbone"):
         FMPointNetConfig(backbone="resnet", device="cpu")
-    with pytest.raises(ValueError, match="unknown mixing"):
+    with pytest.raises(ConfigError, match="unknown mixing"):
         FrameMinerMAConfig(mixing="max", device="cpu")
     no_target = {k: v for k, v in FEATURES.items() if k != "observation.pose.target"}
     with pytest.raises(ValueError, match=r"observation\.pose\.target.*frames with poses"):

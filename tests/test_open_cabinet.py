@@ -7,6 +7,7 @@ import pytest
 from rollouts import expert_episode
 
 from fm_il.envs.open_cabinet import ROBOT_DISTANCE, OpenCabinetDoorEnv, OpenCabinetDrawerEnv
+from fm_il.errors import ConfigError
 
 
 @pytest.fixture(scope="module", params=[OpenCabinetDoorEnv, OpenCabinetDrawerEnv], ids=["door", "drawer"])
@@ -160,5 +161,5 @@ def test_camera_mount_option_reaches_the_env_through_the_lerobot_config():
         np.testing.assert_allclose(heights, CAMERA_MOUNTS["base"], atol=1e-6)
     finally:
         env.close()
-    with pytest.raises(ValueError, match="camera_mount"):
+    with pytest.raises(ConfigError, match="camera_mount"):
         FrameMiningEnvConfig(task="PickObject-v0", camera_mount="base")

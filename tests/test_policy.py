@@ -2,6 +2,7 @@ import pytest
 import torch
 from policy_data import ACTION, FEATURES, STATS, make_batch
 
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il import FMPointNetConfig, FMPointNetPolicy, make_fm_pointnet_pre_post_processors
 
 
@@ -52,7 +53,7 @@ def test_missing_feature_and_unknown_frame_errors():
     cfg = FMPointNetConfig(frame="ee", device="cpu", input_features=feats, output_features=dict(ACTION))
     with pytest.raises(ValueError, match=r"observation\.pose\.ee"):
         FMPointNetPolicy(cfg)
-    with pytest.raises(ValueError, match="unknown frame 'elbow'"):
+    with pytest.raises(ConfigError, match="unknown frame 'elbow'"):
         FMPointNetConfig(frame="elbow", device="cpu")
     cfg, policy = make_policy()
     with pytest.raises(KeyError, match="preprocessor"):

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from fm_il import se3
+from fm_il.errors import ConfigError
 from fm_il.processors import FrameTransformProcessorStep
 
 
@@ -88,7 +89,7 @@ def test_bad_inputs_get_clear_errors():
     del obs["observation.point_cloud"]
     with pytest.raises(KeyError, match="point_cloud"):
         step.observation(obs)
-    with pytest.raises(ValueError, match="unknown frame 'hand'"):
+    with pytest.raises(ConfigError, match="unknown frame 'hand'"):
         FrameTransformProcessorStep(frames=["hand"])
 
 

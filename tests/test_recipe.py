@@ -7,6 +7,7 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from policy_data import ACTION, FEATURES, STATS, make_batch
 
+from fm_il.errors import ConfigError
 from fm_il.frames import frame_cloud_key, frame_goal_key
 from fm_il.se3 import axis_angle_to_matrix, quat_to_matrix
 from lerobot_policy_fm_il import POLICIES
@@ -69,7 +70,7 @@ def test_warmup_cosine_schedule_is_lerobots_and_spans_the_run():
     assert lrs[0] == 0.0 and lrs[10] == pytest.approx(cfg.optimizer_lr)
     assert lrs[60] == pytest.approx(cfg.optimizer_lr / 2) and lrs[-1] < 1e-3 * cfg.optimizer_lr
     assert make()[0].get_scheduler_preset() is None  # the paper's constant lr
-    with pytest.raises(ValueError, match="unknown lr_schedule 'linear'"):
+    with pytest.raises(ConfigError, match="unknown lr_schedule 'linear'"):
         make(lr_schedule="linear")
 
 
@@ -107,7 +108,7 @@ def test_ema_tracks_the_weights_and_is_what_evaluation_runs(tmp_path):
 def test_no_ema_by_default_and_bad_decay_is_refused():
     _, policy, _, _ = make()
     assert policy.ema is None and not [n for n, _ in policy.named_buffers() if "ema" in n]
-    with pytest.raises(ValueError, match="ema_decay"):
+    with pytest.raises(ConfigError, match="ema_decay"):
         make(ema_decay=1.5)
 
 
@@ -183,7 +184,7 @@ def test_geometry_scale_is_a_change_of_length_unit(backbone):
     torch.testing.assert_close(plain.select_action(in_decimetres), a, rtol=1e-5, atol=1e-6)
     plain.reset()
     assert not torch.allclose(plain.select_action(batch), a)  # the unit matters to the same weights
-    with pytest.raises(ValueError, match="geometry_scale"):
+    with pytest.raises(ConfigError, match="geometry_scale"):
         make(geometry_scale=0.0)
 
 
@@ -245,9 +246,9 @@ def test_temporal_ensemble_averages_overlapping_chunks():
 
 
 def test_chunk_settings_are_checked_and_a_missing_window_is_named():
-    with pytest.raises(ValueError, match="n_action_steps"):
+    with pytest.raises(ConfigError, match="n_action_steps"):
         make(chunk_size=2, n_action_steps=3)
-    with pytest.raises(ValueError, match="temporal ensembling"):
+    with pytest.raises(ConfigError, match="temporal ensembling"):
         make(chunk_size=4, n_action_steps=2, temporal_ensemble_coeff=0.01)
     _, policy, pre, _ = make(chunk_size=4)
     with pytest.raises(ValueError, match="action_delta_indices"):

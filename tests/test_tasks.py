@@ -7,6 +7,7 @@ import pytest
 
 from fm_il.envs import make_env
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.errors import ConfigError
 from fm_il.tasks import TASKS, TaskSpec, task_spec
 from fm_il_data_gen.experts import EXPERTS
 from fm_il_data_gen.generate import dataset_features
@@ -62,9 +63,9 @@ def test_specs_check_themselves():
     fields = {k: getattr(spec, k) for k in spec.__dataclass_fields__}
     with pytest.raises(ValueError, match="exactly once"):
         TaskSpec(**{**fields, "action_groups": {"arm": (0, 1, 2), "gripper": (2,)}})
-    with pytest.raises(ValueError, match="frame"):
+    with pytest.raises(ConfigError, match="frame"):
         TaskSpec(**{**fields, "frames": ("world", "hand")})
     with pytest.raises(TypeError):
         spec.action_groups["base"] = (4,)  # read-only
-    with pytest.raises(ValueError, match="unknown task .*PickObject-v0"):
+    with pytest.raises(ConfigError, match="unknown task .*PickObject-v0"):
         task_spec("PickCube-v9")

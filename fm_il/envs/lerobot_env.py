@@ -10,8 +10,9 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, pose_key
-from fm_il.tasks import GOAL_DIM, task_spec
+from fm_il.tasks import GOAL_DIM, SPLITS, task_spec
 
 
 @EnvConfig.register_subclass("frame_mining")
@@ -33,8 +34,10 @@ class FrameMiningEnvConfig(EnvConfig):
 
     def __post_init__(self):
         spec = task_spec(self.task)
+        if self.split not in SPLITS:
+            raise ConfigError(f"unknown split {self.split!r}; choose one of {list(SPLITS)}")
         if self.camera_mount is not None and not spec.mobile:
-            raise ValueError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
+            raise ConfigError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
         self.fps = spec.fps if self.fps is None else self.fps
         self.episode_length = spec.episode_steps if self.episode_length is None else self.episode_length
         frames = spec.frames

@@ -46,7 +46,7 @@ from fm_il.rl.ppo import (
     recent_episodes,
 )
 from fm_il.rl.state_policy import StateActor, StateCritic, StatePolicy
-from fm_il.tasks import TASKS, task_spec
+from fm_il.tasks import SPLITS, TASKS, task_spec
 
 BEST, POLICY, TRAINING_STATE = "best", "policy", "training_state.pt"
 PROGRESS = "progress.json"
@@ -269,7 +269,7 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--task", required=True, choices=sorted(TASKS))
     v.add_argument("--expert", choices=EXPERT_KINDS, default="rl")
     v.add_argument("--weights", default=None, help="a StatePolicy folder (default: the one shipped)")
-    v.add_argument("--split", choices=["train", "test"], default="test")
+    v.add_argument("--split", choices=SPLITS, default="test")
     v.add_argument("--episodes", type=int, default=50)
     v.add_argument("--seed", type=int, default=EVAL_SEED)
     v.set_defaults(fn=cmd_eval)

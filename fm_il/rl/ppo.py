@@ -21,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from fm_il.errors import ConfigError
+
 
 @dataclass
 class PPOConfig:
@@ -63,9 +65,9 @@ class PPOConfig:
     def validate(self) -> None:
         for name in ("total_env_steps", "num_envs", "rollout_steps", "epochs", "minibatch_size"):
             if getattr(self, name) < 1:
-                raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
         if self.critic_warmup_updates < 0:
-            raise ValueError(f"ppo.critic_warmup_updates must be >= 0, got {self.critic_warmup_updates}")
+            raise ConfigError(f"ppo.critic_warmup_updates must be >= 0, got {self.critic_warmup_updates}")
 
 
 CHECKPOINTS = "checkpoints"

@@ -35,6 +35,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
+from fm_il.errors import ConfigError
+
 from .fused import bf16_supported, fused_pointnet_max_forward, load_fused_kernel
 
 LN_EPS = 1e-5
@@ -43,7 +45,7 @@ IMPLS = ("fast", "fast_bf16", "torch_ops", "reference")
 
 def check_impl(impl: str) -> None:
     if impl not in IMPLS:
-        raise ValueError(f"unknown pointnet_impl {impl!r}; choose one of {list(IMPLS)}")
+        raise ConfigError(f"unknown pointnet_impl {impl!r}; choose one of {list(IMPLS)}")
 
 
 def backbone_path(impl: str, device: torch.device, dtype: torch.dtype = torch.float32) -> str:

@@ -10,6 +10,7 @@ from lerobot.optim import AdamConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key
 from lerobot_policy_fm_il.backbones import BACKBONES
 from lerobot_policy_fm_il.backbones.pointnet import check_impl
@@ -107,29 +108,29 @@ class PointCloudPolicyConfig(PreTrainedConfig):
         super().__post_init__()
         check_frames(self.policy_frames())
         if len(set(self.policy_frames())) != len(self.policy_frames()):
-            raise ValueError(f"frames must be distinct, got {self.policy_frames()}")
+            raise ConfigError(f"frames must be distinct, got {self.policy_frames()}")
         if self.backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {list(BACKBONES)}")
+            raise ConfigError(f"unknown backbone {self.backbone!r}; choose one of {list(BACKBONES)}")
         self._adopt_legacy_impl_fields()
         check_impl(self.pointnet_impl)
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"unknown lr_schedule {self.lr_schedule!r}; choose one of {list(LR_SCHEDULES)}")
+            raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose one of {list(LR_SCHEDULES)}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+            raise ConfigError(f"ema_decay must be in (0, 1) or None, got {self.ema_decay}")
         if not 0.0 <= self.aug_point_dropout < 1.0:
-            raise ValueError(f"aug_point_dropout must be in [0, 1), got {self.aug_point_dropout}")
+            raise ConfigError(f"aug_point_dropout must be in [0, 1), got {self.aug_point_dropout}")
         if not self.geometry_scale > 0:
-            raise ValueError(f"geometry_scale must be > 0, got {self.geometry_scale}")
+            raise ConfigError(f"geometry_scale must be > 0, got {self.geometry_scale}")
         for name in ("aug_jitter_std", "aug_frame_rotation_deg", "aug_frame_translation", "lr_warmup_steps"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.chunk_size < 1 or not 1 <= self.n_action_steps <= self.chunk_size:
-            raise ValueError(
+            raise ConfigError(
                 f"need chunk_size >= 1 and 1 <= n_action_steps <= chunk_size, got chunk_size="
                 f"{self.chunk_size}, n_action_steps={self.n_action_steps}"
             )
         if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
-            raise ValueError(
+            raise ConfigError(
                 f"temporal ensembling predicts at every step: n_action_steps must be 1, got {self.n_action_steps}"
             )
 

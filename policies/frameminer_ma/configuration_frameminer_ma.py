@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import PreTrainedConfig
 
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il.common.frameminer_config import FrameMinerConfig
 
 MIXINGS = ("wlc", "mw")
@@ -30,4 +31,4 @@ class FrameMinerMAConfig(FrameMinerConfig):
         super().__post_init__()
         for name, value in (("mixing", self.mixing), ("eval_mixing", self.eval_mixing)):
             if value is not None and value not in MIXINGS:
-                raise ValueError(f"unknown {name} {value!r}; choose one of {list(MIXINGS)}")
+                raise ConfigError(f"unknown {name} {value!r}; choose one of {list(MIXINGS)}")

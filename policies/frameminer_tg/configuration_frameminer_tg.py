@@ -9,6 +9,7 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.utils.constants import ACTION
 
 from fm_il.actions import check_action_groups, groups_from_action_names
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il.common.frameminer_config import FrameMinerConfig
 
 
@@ -35,7 +36,7 @@ class FrameMinerTGConfig(FrameMinerConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.d_model % self.n_heads:
-            raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
+            raise ConfigError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
 
     def set_dataset_feature_metadata(self, features: dict[str, Any]) -> None:
         """Called by LeRobot's ``make_policy`` with the dataset's features: take the groups from the
