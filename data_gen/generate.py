@@ -1,7 +1,9 @@
 """Generate expert demonstrations as a LeRobotDataset v3 (only successful episodes are kept).
 
-Episode attempt ``i`` uses env seed ``seed + i``, so a run is reproducible and a resumed run continues
-exactly where the interrupted one stopped. Progress is committed in chunks: every ``chunk_size``
+Episode ``k`` is recorded from env seed ``seed + k`` (retries after an expert failure from seeds of
+their own, ``attempt_seed``), so a run is reproducible, a resumed run continues exactly where the
+interrupted one stopped, and shards (``--shard i/n``, a block of episodes each, on as many machines as
+you like) merge into the very dataset one process would have written (``merge_shards``). Progress is committed in chunks: every ``chunk_size``
 episodes the dataset is finalised (parquet footers written) and the attempt counter is saved next to
 it, so Ctrl-C or SIGTERM loses at most the episode being recorded and the dataset on disk always loads.
 """
@@ -12,19 +14,29 @@ import json
 import shutil
 import signal
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from unittest.mock import patch
 
+import lerobot.datasets.aggregate as lerobot_aggregate
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from datasets.features.features import PandasArrayExtensionDtype, numpy_to_pyarrow_listarray
+from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
 from fm_il.envs import make_env
+from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, pose_key
 from fm_il.tasks import GOAL_DIM, task_spec
 from fm_il_data_gen.experts import default_expert, make_expert
 
 PROGRESS_FILE = "fm_il_generation.json"
+SEEDING = "per_episode"  # how attempt seeds are chosen (``attempt_seed``); older datasets have none
+RETRY_SEED_STRIDE = 1_000_000
 POSE_NAMES = ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
@@ -110,6 +122,60 @@ def _record_episode(env, expert, seed: int, task_text: str, action_noise: float 
             return frames if info["is_success"] else None
 
 
+@dataclass(frozen=True)
+class Shard:
+    """Shard ``index`` of ``count`` (``--shard 1/4``): a contiguous block of the episode indices, so the
+    shards' datasets, concatenated in shard order, are the single-process dataset episode for episode."""
+
+    index: int
+    count: int
+
+    @classmethod
+    def parse(cls, text: str) -> Shard:
+        try:
+            index, count = (int(x) for x in text.split("/"))
+        except ValueError:
+            raise ConfigError(f"--shard takes i/n (e.g. 0/4), got {text!r}") from None
+        if not 0 <= index < count:
+            raise ConfigError(f"--shard {text}: need 0 <= i < n")
+        return cls(index, count)
+
+    def episodes(self, n_episodes: int) -> range:
+        return range(n_episodes * self.index // self.count, n_episodes * (self.index + 1) // self.count)
+
+    def root(self, root: Path) -> Path:
+        return root.with_name(f"{root.name}-shard-{self.index}-of-{self.count}")
+
+
+def attempt_seed(seed: int, episode: int, retry: int) -> int:
+    """The env seed of try ``retry`` at episode ``episode``. Episode ``k`` first tries ``seed + k``; its
+    retries (after an expert failure) come from a range of their own, so every episode's seeds are fixed
+    whichever process records it, and no two tries share a seed for ``k < RETRY_SEED_STRIDE``."""
+    return seed + retry * RETRY_SEED_STRIDE + episode
+
+
+def _check_resumable(root: Path, saved: dict, state: dict, n_episodes: int) -> dict:
+    """The saved progress to continue from, or a clear error where the settings differ."""
+    # Datasets written before these options existed had no noise, the scripted expert and no shards.
+    saved = {"action_noise": 0.0, "expert": "scripted", "shard": None, **saved}
+    for k in ("task", "seed", "split", "n_points", "action_noise", "expert", "shard"):
+        if saved[k] != state[k]:
+            raise ValueError(
+                f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
+            )
+    if state["shard"] is not None and saved["n_episodes"] != n_episodes:
+        raise ValueError(f"cannot resume shard {root}: it is a shard of {saved['n_episodes']} episodes, "
+                         f"not {n_episodes}")  # fmt: skip
+    if saved.get("seeding") != SEEDING and saved["episodes"] < n_episodes:
+        raise ValueError(
+            f"cannot resume {root}: an older fm-il wrote it (attempt i used seed + i); it loads as it is, "
+            "but to add episodes regenerate it with --overwrite"
+        )
+    if state["shard"] is None:
+        saved["n_episodes"] = n_episodes  # an unsharded dataset may be extended
+    return saved
+
+
 def generate_dataset(
     task: str,
     root: str | Path,
@@ -125,11 +191,14 @@ def generate_dataset(
     progress: bool = True,
     action_noise: float = 0.0,
     expert: str | None = None,
+    shard: Shard | None = None,
 ) -> GenerationResult:
-    """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``)."""
+    """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``). ``shard``: record
+    only that shard's block of the ``n_episodes`` episodes, into ``shard.root(root)`` (``merge_shards``
+    joins the shards into ``root``)."""
     spec = task_spec(task)
     expert = expert or default_expert(task)
-    root = Path(root)
+    root = Path(root) if shard is None else shard.root(Path(root))
     repo_id = repo_id or f"fm_il/{task}"
     progress_path = root / "meta" / PROGRESS_FILE
     if root.exists() and overwrite:
@@ -145,27 +214,24 @@ def generate_dataset(
 
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    block = range(n_episodes) if shard is None else shard.episodes(n_episodes)
     state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "action_noise": action_noise,
-             "expert": expert, "attempts": 0, "episodes": 0}  # fmt: skip
+             "expert": expert, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
+             "n_episodes": n_episodes, "first_episode": block.start, "attempts": 0, "episodes": 0, "retry": 0,
+             "episode_seeds": [], "repo_id": repo_id}  # fmt: skip
     if resume and progress_path.exists():
-        # Datasets written before these options existed had no noise and the scripted expert.
-        saved = {"action_noise": 0.0, "expert": "scripted", **json.loads(progress_path.read_text())}
-        for k in ("task", "seed", "split", "n_points", "action_noise", "expert"):
-            if saved[k] != state[k]:
-                raise ValueError(
-                    f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
-                )
-        state = saved
+        state = _check_resumable(root, json.loads(progress_path.read_text()), state, n_episodes)
+    target = len(block) if shard is not None else n_episodes
 
     env = make_env(task, split=split, n_points=n_points, render_mode=None)
     actor = make_expert(task, expert, env.unwrapped)
     task_text = spec.description
-    max_attempts = max_attempts or 5 * n_episodes
+    max_attempts = max_attempts or 5 * target
     start, frames_written = time.perf_counter(), 0
-    bar = tqdm(total=n_episodes, initial=state["episodes"], desc=f"{task} demos", disable=not progress)
+    bar = tqdm(total=target, initial=state["episodes"], desc=f"{task} demos", disable=not progress)
     interrupted = False
     with _Interrupt() as stop:
-        while state["episodes"] < n_episodes and state["attempts"] < max_attempts and not stop.requested:
+        while state["episodes"] < target and state["attempts"] < max_attempts and not stop.requested:
             if root.exists():
                 ds = LeRobotDataset.resume(repo_id, root=root)
             else:
@@ -174,23 +240,26 @@ def generate_dataset(
             try:
                 in_chunk = 0
                 while (
-                    in_chunk < chunk_size
-                    and state["episodes"] < n_episodes
-                    and state["attempts"] < max_attempts
+                    in_chunk < chunk_size and state["episodes"] < target and state["attempts"] < max_attempts
                 ):
                     if stop.requested:
                         break
-                    frames = _record_episode(env, actor, seed + state["attempts"], task_text, action_noise)
+                    episode = state["first_episode"] + state["episodes"]
+                    env_seed = attempt_seed(seed, episode, state["retry"])
+                    frames = _record_episode(env, actor, env_seed, task_text, action_noise)
                     if stop.requested:  # interrupted mid-episode: drop it, it is re-recorded on resume
                         break
                     state["attempts"] += 1
                     if frames is None:
+                        state["retry"] += 1
                         continue
                     for f in frames:
                         ds.add_frame(f)
                     ds.save_episode()
                     frames_written += len(frames)
                     state["episodes"] += 1
+                    state["retry"] = 0
+                    state["episode_seeds"].append(env_seed)
                     in_chunk += 1
                     bar.update(1)
                     bar.set_postfix(success=f"{state['episodes'] / state['attempts']:.0%}")
@@ -203,9 +272,90 @@ def generate_dataset(
         interrupted = stop.requested
     bar.close()
     env.close()
-    if state["episodes"] < n_episodes and not interrupted:
+    if state["episodes"] < target and not interrupted:
         raise RuntimeError(
             f"the expert produced only {state['episodes']} successful episodes in {state['attempts']} attempts"
         )
     return GenerationResult(root, state["episodes"], frames_written, state["attempts"],
                             time.perf_counter() - start, interrupted)  # fmt: skip
+
+
+def shard_roots(root: str | Path) -> list[Path]:
+    """The shard folders of ``root`` (``<root>-shard-<i>-of-<n>``), in shard order; every shard of one
+    count must be there."""
+    root = Path(root)
+    found = sorted(root.parent.glob(f"{root.name}-shard-*-of-*"))
+    if not found:
+        raise FileNotFoundError(
+            f"no shards of {root} (looked for {root.name}-shard-<i>-of-<n> in {root.parent})"
+        )
+    counts = {int(p.name.rsplit("-of-", 1)[1]) for p in found}
+    if len(counts) != 1:
+        raise ValueError(f"shards of {root} with different counts: {[p.name for p in found]}")
+    count = counts.pop()
+    roots = [Shard(i, count).root(root) for i in range(count)]
+    missing = [p.name for p in roots if not p.exists()]
+    if missing:
+        raise FileNotFoundError(f"missing shards of {root}: {missing}")
+    return roots
+
+
+@contextmanager
+def _multidim_features_survive_aggregation():
+    """Works around huggingface/lerobot#2445 (open for LeRobot 0.4-0.6): ``aggregate_datasets`` reads each
+    data file with pandas and writes it back with ``pa.Table.from_pandas``, which fails on a column of
+    Hugging Face ``Array2D`` values (our ``(n_points, channels)`` point clouds: "Did not pass numpy.dtype
+    object"). For the duration of the merge, LeRobot's writer converts such a column with ``datasets``' own
+    ``numpy_to_pyarrow_listarray`` (the nested-list layout the dataset was written with), every other
+    column as pyarrow does, and still writes LeRobot's one-row-group-per-episode layout."""
+
+    def column(series):
+        if isinstance(series.dtype, PandasArrayExtensionDtype):
+            return numpy_to_pyarrow_listarray(np.asarray(series.array))
+        return pa.array(series)
+
+    def to_parquet(df, path):
+        table = pa.Table.from_arrays([column(df[c]) for c in df.columns], names=[str(c) for c in df.columns])
+        if "episode_index" in table.column_names:
+            write_table_one_row_group_per_episode(table, path)
+        else:
+            pq.write_table(table, str(path))
+
+    with patch.object(lerobot_aggregate, "to_parquet_one_row_group_per_episode", to_parquet):
+        yield
+
+
+def merge_shards(root: str | Path, overwrite: bool = False) -> Path:
+    """Join the complete shards of ``root`` into one dataset at ``root`` with LeRobot's own
+    ``aggregate_datasets`` (episodes, parquet files, statistics); its progress file lists every
+    episode's seed, so the result is the single-process dataset and resumes like one."""
+    root = Path(root)
+    roots = shard_roots(root)
+    states = [json.loads((r / "meta" / PROGRESS_FILE).read_text()) for r in roots]
+    for r, s in zip(roots, states, strict=True):
+        expected = len(Shard(*s["shard"]).episodes(s["n_episodes"]))
+        if s["episodes"] < expected:
+            raise ValueError(f"shard {r.name} has {s['episodes']} of its {expected} episodes: finish it with "
+                             f"`fm-il generate ... --shard {s['shard'][0]}/{s['shard'][1]} --resume`")  # fmt: skip
+    settings = ("task", "seed", "split", "n_points", "action_noise", "expert", "seeding", "n_episodes")
+    for r, s in zip(roots[1:], states[1:], strict=True):
+        for k in settings:
+            if s[k] != states[0][k]:
+                raise ValueError(f"shard {r.name} has {k}={s[k]!r}, shard {roots[0].name} {states[0][k]!r}")
+    if root.exists():
+        if not overwrite:
+            raise FileExistsError(f"{root} already exists; pass --overwrite to replace it")
+        shutil.rmtree(root)
+    repo_id = states[0].get("repo_id") or f"fm_il/{states[0]['task']}"
+    with _multidim_features_survive_aggregation():
+        # concatenate_data=False: one data file per shard file (pandas cannot concatenate the
+        # Array2D columns either, the same upstream issue).
+        lerobot_aggregate.aggregate_datasets(
+            [repo_id] * len(roots), repo_id, roots=roots, aggr_root=root, concatenate_data=False
+        )
+    merged = {**{k: states[0][k] for k in settings}, "shard": None, "first_episode": 0,
+              "attempts": sum(s["attempts"] for s in states), "episodes": sum(s["episodes"] for s in states),
+              "retry": 0, "episode_seeds": [x for s in states for x in s["episode_seeds"]], "repo_id": repo_id,
+              "merged_from": [r.name for r in roots]}  # fmt: skip
+    (root / "meta" / PROGRESS_FILE).write_text(json.dumps(merged, indent=1))
+    return root

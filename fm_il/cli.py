@@ -69,12 +69,13 @@ def eval_summary(eval_dir: Path | str) -> dict:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from fm_il_data_gen.generate import generate_dataset
+    from fm_il_data_gen.generate import Shard, generate_dataset
 
+    shard = Shard.parse(args.shard) if args.shard else None
     res = generate_dataset(
         args.task, args.root, n_episodes=args.episodes, seed=args.seed, repo_id=args.repo_id, split=args.split,
         n_points=args.n_points, resume=args.resume, overwrite=args.overwrite, chunk_size=args.chunk_size,
-        action_noise=args.action_noise, expert=args.expert,
+        action_noise=args.action_noise, expert=args.expert, shard=shard,
     )  # fmt: skip
     state = "interrupted" if res.interrupted else "done"
     print(f"{state}: {res.episodes} episodes ({res.attempts} attempts, expert success "
@@ -82,6 +83,17 @@ def cmd_generate(args: argparse.Namespace) -> int:
     if res.interrupted:
         print("rerun the same command with --resume to continue")
         return 130
+    if shard is not None:
+        print(f"when every shard is done: fm-il merge-shards --root {args.root}")
+    return 0
+
+
+def cmd_merge_shards(args: argparse.Namespace) -> int:
+    from fm_il_data_gen.generate import merge_shards, shard_roots
+
+    roots = shard_roots(args.root)
+    merged = merge_shards(args.root, overwrite=args.overwrite)
+    print(f"merged {len(roots)} shards into {merged}")
     return 0
 
 
@@ -204,9 +216,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--expert", default=None, choices=EXPERT_KINDS,
                    help="who demonstrates: the scripted expert or the shipped RL expert (fm-il expert); "
                         "default: rl where its success is at least the scripted one's, else scripted")  # fmt: skip
+    g.add_argument("--shard", default=None, metavar="I/N",
+                   help="record only shard I of N (a block of the episodes) into <root>-shard-I-of-N; run "
+                        "each shard anywhere, then `fm-il merge-shards --root <root>`")  # fmt: skip
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")
     g.add_argument("--overwrite", action="store_true", help="delete an existing dataset first")
     g.set_defaults(fn=cmd_generate)
+
+    m = sub.add_parser("merge-shards", help="join the shards of `fm-il generate --shard` into one dataset")
+    m.add_argument("--root", required=True, help="the dataset to write (its shards are <root>-shard-I-of-N)")
+    m.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
+    m.set_defaults(fn=cmd_merge_shards)
 
     s = sub.add_parser("show-frames", help="PNG of one observation's cloud in every candidate frame")
     s.add_argument("--task", default="PickObject-v0", choices=sorted(TASKS))
@@ -245,7 +265,13 @@ def main(argv: list[str] | None = None) -> int:
         return PASSTHROUGH[argv[0]][0](argparse.Namespace(lerobot_args=argv[1:]))
     args = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
-    return int(args.fn(args) or 0)
+    from fm_il.errors import ConfigError
+
+    try:
+        return int(args.fn(args) or 0)
+    except ConfigError as exc:  # a bad value on the command line: say which, without a traceback
+        print(f"fm-il {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ def test_loading_a_dataset_prints_no_torchcodec_traceback(tiny_dataset):
     assert out.returncode == 0, out.stderr[-3000:]
     for marker in TRACEBACK_MARKERS:
         assert marker not in out.stderr, out.stderr[-3000:]
-    assert "torchcodec' is not available" not in out.stderr
+    assert "torchcodec" not in out.stderr
     expected = "torchcodec" if torchcodec_loads() else "pyav"
     assert out.stdout.split() == [expected, expected, "2"]
 
