@@ -247,9 +247,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(fn=cmd_demo)
 
+    from fm_il.publish import add_arguments as add_publish_arguments
     from fm_il.rl.expert import add_arguments as add_expert_arguments
 
     add_expert_arguments(sub)
+    add_publish_arguments(sub)
 
     for name, (fn, help_text, description) in PASSTHROUGH.items():
         s = sub.add_parser(name, help=help_text, description=description)

@@ -1,0 +1,107 @@
+"""fm-il publish: dry runs write exactly the upload folder with its card; real uploads go through the
+real huggingface_hub client to a local stand-in for the Hub, and come back as LeRobot users load them."""
+
+import filecmp
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from fm_il.cli import _lerobot_script
+from fm_il.cli import main as fm_il_main
+from fm_il.publish import POLICY_FILES, generation_command, publish_dataset, publish_policy
+from fm_il.tasks import task_spec
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory):
+    """A real two-step `fm-il train` checkpoint of FM-MA on the tiny dataset, and a one-episode
+    held-out evaluation of it (what the model card quotes)."""
+    out = tmp_path_factory.mktemp("train")
+    subprocess.run(
+        [_lerobot_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
+         "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
+         "--policy.push_to_hub=false", "--steps=2", "--batch_size=4", "--save_freq=2", "--log_freq=1",
+         f"--output_dir={out / 'run'}", "--wandb.enable=false"],
+        check=True, env=ENV, capture_output=True,
+    )  # fmt: skip
+    model = out / "run" / "checkpoints" / "last" / "pretrained_model"
+    eval_info = out / "eval_info.json"
+    eval_info.write_text(json.dumps({"overall": {"pc_success": 25.0, "n_episodes": 4}}))
+    return model, eval_info
+
+
+def test_dataset_dry_run_is_the_dataset_plus_its_card(tiny_dataset, tmp_path):
+    out = tmp_path / "upload"
+    assert (
+        fm_il_main(["publish", "dataset", str(tiny_dataset), "--repo-id", "me/pick", "--dry-run", str(out)])
+        == 0
+    )
+    cmp = filecmp.dircmp(tiny_dataset, out)
+    assert cmp.left_only == [] and cmp.right_only == ["README.md"]
+    for sub in ("data", "meta"):
+        assert not _differences(tiny_dataset / sub, out / sub)
+    card = (out / "README.md").read_text()
+    for expected in ("**PickObject-v0**", f"**Robot:** `{task_spec('PickObject-v0').robot_type}`", "`ee`: ",
+                     "the `train` split", "the scripted expert", "2 successes in", "fm-il 0.1.0",
+                     "fm-il generate --task PickObject-v0 --episodes 2 --seed 0 --split train --n-points 1200",
+                     'LeRobotDataset("me/pick")', "arxiv.org/abs/2210.07442", "- LeRobot"):  # fmt: skip
+        assert expected in card, expected
+
+
+def test_generation_command_regenerates_the_same_dataset(tiny_dataset):
+    progress = json.loads((tiny_dataset / "meta" / "fm_il_generation.json").read_text())
+    cmd = generation_command(progress).split()
+    assert cmd[:2] == ["fm-il", "generate"] and cmd[cmd.index("--episodes") + 1] == "2"
+    assert "--action-noise" not in cmd  # only when the dataset was made with noise
+
+
+def _differences(a: Path, b: Path) -> list[str]:
+    cmp = filecmp.dircmp(a, b)
+    diff = cmp.left_only + cmp.right_only + cmp.diff_files
+    return diff + [d for sub in cmp.common_dirs for d in _differences(a / sub, b / sub)]
+
+
+def test_policy_dry_run_is_a_loadable_pretrained_model_with_a_card(trained, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    model, eval_info = trained
+    out = tmp_path / "upload"
+    publish_policy(model, "me/pick-fm-ma", dry_run=out, eval_info=eval_info)
+    shipped = sorted(p.name for p in out.iterdir())
+    expected = sorted({p.name for pattern in POLICY_FILES for p in model.glob(pattern)} | {"README.md"})
+    assert shipped == expected and "train_config.json" in shipped and "policy_preprocessor.json" in shipped
+    policy = get_policy_class("frameminer_ma").from_pretrained(
+        out, config=PreTrainedConfig.from_pretrained(out)
+    )
+    assert policy.config.frames == ["base", "ee"]
+    card = (out / "README.md").read_text()
+    for expected_text in ("library_name: lerobot", "pipeline_tag: robotics", "- fm_il/PickObject-v0",
+                          "# frameminer_ma on PickObject-v0 (base, ee)", "backbone: `pointnet`",
+                          "**25.0 %** over 4 episodes on held-out", "fm-il train --policy.type=frameminer_ma",
+                          "--policy.frames=[base,ee]", "--steps=2", "lerobot-eval --policy.path=me/pick-fm-ma"):  # fmt: skip
+        assert expected_text in card, expected_text
+
+
+def test_policy_card_measures_held_out_success_when_not_given(trained, tmp_path):
+    model, _ = trained
+    out = tmp_path / "upload"
+    publish_policy(model, "me/pick", dry_run=out, eval_episodes=1)
+    assert "over 1 episodes on held-out objects" in (out / "README.md").read_text()
+
+
+def test_publish_errors_name_the_problem(tiny_dataset, trained, tmp_path):
+    model, eval_info = trained
+    with pytest.raises(FileNotFoundError, match="fm-il generate"):
+        publish_dataset(tiny_dataset / "meta", "me/x", dry_run=tmp_path / "a")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        publish_policy(tmp_path, "me/x", dry_run=tmp_path / "b", eval_info=eval_info)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(FileExistsError, match="not empty"):
+        publish_policy(model, "me/x", dry_run=tmp_path / "full", eval_info=eval_info)
