@@ -13,6 +13,7 @@ features are not supported (fm-il datasets have none); they raise.
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,9 @@ class InMemoryLeRobotDataset(LeRobotDataset):
         self._windows: dict[str, torch.Tensor] = {}
         if delta_timestamps:
             self._set_up_windows(delta_timestamps)
+        logging.info(
+            "fm-il: %s held in memory (%d frames, %d episodes)", repo_id, self._len, self.num_episodes
+        )
 
     def _set_up_windows(self, delta_timestamps: dict[str, list[float]]) -> None:
         unknown = sorted(set(delta_timestamps) - set(self._columns))
