@@ -150,7 +150,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
                                          repo_id=f"fm_il/{args.task}", split="train", n_points=1200,
                                          resume=False, overwrite=False, chunk_size=10, action_noise=0.0,
-                                         expert=None))  # fmt: skip
+                                         expert=None, shard=None))  # fmt: skip
     if rc:
         return rc
     train_dir = out / "train"
@@ -167,13 +167,44 @@ def cmd_demo(args: argparse.Namespace) -> int:
         env=env,
     )
     overall = eval_summary(eval_dir)
+    shipped = _demo_shipped_policy(args, out, env)
     print("\n=== fm-il demo finished ===")
     print(f"dataset:     {dataset}")
     print(f"checkpoint:  {model}")
     print(f"evaluation:  {eval_dir / 'eval_info.json'} (videos in {eval_dir / 'videos'})")
-    print(f"success on held-out objects: {overall.get('pc_success', float('nan')):.1f}% "
-          f"over {overall.get('n_episodes')} episodes (a brief run: the number is not meant to be high)")  # fmt: skip
+    print(f"brief run ({args.steps} steps on {args.episodes} demos): {overall.get('pc_success', float('nan')):.1f}% "
+          f"success over {overall.get('n_episodes')} held-out episodes (not meant to be high)")  # fmt: skip
+    if shipped:
+        print(f"shipped policy ({shipped['policy']}, frames {'+'.join(shipped['frames'])}, trained on 100 demos): "
+              f"{shipped['pc_success']:.1f}% success over {shipped['n_episodes']} held-out episodes here "
+              f"({shipped['benchmark_success']:.0%} over {shipped['benchmark_episodes']} in its benchmark, the best "
+              f"of {shipped['chosen_from']} runs)")  # fmt: skip
+        print(f"its rollout: {shipped['strip']}")
+    (out / "summary.json").write_text(
+        json.dumps({"brief_run": overall, "shipped": shipped}, indent=1, default=str)
+    )
     return 0
+
+
+def _demo_shipped_policy(args: argparse.Namespace, out: Path, env: dict) -> dict | None:
+    """Evaluate the policy shipped for the demo's task on held-out objects and draw one rollout."""
+    from fm_il.shipped import provenance, shipped_policy, shipped_tasks
+    from fm_il.viz import video_frame_strip
+
+    if args.task not in shipped_tasks() or not args.shipped_episodes:
+        return None
+    eval_dir = out / "eval_shipped"
+    subprocess.run(eval_command(shipped_policy(args.task), args.task, args.shipped_episodes, batch_size=2,
+                                output_dir=eval_dir), check=True, env=env)  # fmt: skip
+    overall = eval_summary(eval_dir)
+    record = provenance(args.task)
+    video = sorted((eval_dir / "videos").rglob("*.mp4"))[0]
+    strip = video_frame_strip(video, out / "shipped_rollout.png",
+                              title=f"{args.task}: shipped {record['policy']} on a held-out object ({video.stem})")  # fmt: skip
+    return {"policy": record["policy"], "frames": record["frames"], "pc_success": overall["pc_success"],
+            "n_episodes": overall["n_episodes"], "benchmark_success": record["held_out_success"],
+            "benchmark_episodes": record["n_episodes"], "chosen_from": len(record["chosen_from"]),
+            "strip": str(strip)}  # fmt: skip
 
 
 # Subcommands that hand every argument to a LeRobot script: name -> (function, help, description).
@@ -185,7 +216,9 @@ PASSTHROUGH = {
     "eval": (cmd_eval, "lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
              "Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: per "
              "episode the first step of each task stage (reach, grasp, lift, at_goal, hold) and the "
-             "episodes counted by the first stage they missed. Every argument is lerobot-eval's."),
+             "episodes counted by the first stage they missed. Every argument is lerobot-eval's, plus "
+             "--task T: --env.type=frame_mining --env.task=T and, without --policy.path, the policy "
+             "shipped for T (fm-il eval --task PickObject-v0 --eval.n_episodes=10)."),
     "finetune": (cmd_finetune, "PPO fine-tuning of a BC checkpoint (skrl's PPO; LeRobot checkpoints and evaluation)",
                  "fm-il finetune --policy.path=<pretrained_model> --env.task=PickObject-v0 --output_dir=DIR "
                  "[--ppo.total_env_steps=100000 --eval_freq=20000 --resume=true]: see fm_il/rl/finetune.py"),
@@ -243,6 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--policy", default="frameminer_ma", help="policy type (fm_pointnet, frameminer_ma, ...)")
     d.add_argument("--frames", default="base,ee", help="comma-separated frames (one for fm_pointnet)")
     d.add_argument("--eval-episodes", type=int, default=4)
+    d.add_argument("--shipped-episodes", type=int, default=10,
+                   help="held-out episodes of the policy shipped for the task (0: skip)")  # fmt: skip
     d.add_argument("--output-dir", default="outputs/demo")
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(fn=cmd_demo)

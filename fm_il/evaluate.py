@@ -72,8 +72,38 @@ def with_stage_records(eval_policy_all, rollout_module):
     return wrapped
 
 
+def with_task_defaults(argv: list[str]) -> list[str]:
+    """``--task T`` (fm-il's one flag here) stands for ``--env.type=frame_mining --env.task=T`` and, unless
+    a policy is given, ``--policy.path=<the policy shipped for T>`` (``fm_il.shipped``)."""
+    args, task, i = [], None, 0
+    while i < len(argv):
+        if argv[i] == "--task" and i + 1 < len(argv):
+            task, i = argv[i + 1], i + 2
+            continue
+        if argv[i].startswith("--task="):
+            task = argv[i].split("=", 1)[1]
+        else:
+            args.append(argv[i])
+        i += 1
+    if task is None:
+        return args
+
+    def given(prefix: str) -> bool:
+        return any(a.startswith(prefix) for a in args)
+
+    extra = [] if given("--env.type") else ["--env.type=frame_mining"]
+    extra += [] if given("--env.task") else [f"--env.task={task}"]
+    if not given("--policy.path") and not given("--policy.type"):
+        from fm_il.shipped import shipped_policy
+
+        extra.append(f"--policy.path={shipped_policy(task)}")
+    return [*extra, *args]
+
+
 def main(argv: list[str]) -> int:
     from lerobot.scripts import lerobot_eval
+
+    argv = with_task_defaults(argv)
 
     # The seam: eval_main calls these module-level names. Nothing else of lerobot-eval changes.
     lerobot_eval.eval_policy_all = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)

@@ -68,3 +68,30 @@ def plot_frames(
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def video_frame_strip(
+    video: str | Path, out: str | Path, n_frames: int = 6, title: str | None = None
+) -> Path:
+    """A PNG of ``n_frames`` evenly spaced frames of an episode video (what ``lerobot-eval`` records), so
+    a rollout can be looked at without a video player. Decoded with PyAV, LeRobot's video backend."""
+    import av
+
+    with av.open(str(video)) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    if not frames:
+        raise ValueError(f"{video} has no video frames")
+    picks = np.linspace(0, len(frames) - 1, min(n_frames, len(frames))).round().astype(int)
+    fig, axes = plt.subplots(1, len(picks), figsize=(2.4 * len(picks), 2.6))
+    for ax, i in zip(np.atleast_1d(axes), picks, strict=True):
+        ax.imshow(frames[i])
+        ax.set_title(f"step {i}", fontsize=9)
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

@@ -1,0 +1,73 @@
+"""Ship the best FM-MA checkpoint of each task with the package (fm_il/pretrained/<task>/).
+
+    .venv/bin/python -m benchmarks.ship_policies [--tasks PickObject-v0 ...]
+
+Candidates are the FM-MA runs (frames base + ee[s], with or without target) of the task's BC benchmark
+with the BC recipe (``bench_recipe``'s ``chunk_scale`` row for PickObject, ``bench_task_bc`` for the mobile
+tasks) whose checkpoint is still under outputs/. The one with the highest held-out success (ties: the
+lower seed) ships, with its provenance; benchmarks/results/shipped_policies.json lists what shipped.
+Choosing by held-out success makes the shipped number the best of its candidates, which the provenance
+says; the benchmark tables report the means.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from benchmarks.common import RESULTS, write_result
+from fm_il.shipped import ship_checkpoint, shipped_root
+from fm_il.tasks import TASKS
+
+FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
+CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
+
+
+def candidates(task: str) -> tuple[str, list[dict]]:
+    """(results file, FM-MA runs with the BC recipe whose checkpoint exists)."""
+    if task == "PickObject-v0":
+        name = f"bc_recipe_{task}.json"
+        keep = lambda r: r.get("row") == "chunk_scale"  # noqa: E731
+    else:
+        name = f"bc_{task}.json"
+        keep = lambda r: True  # noqa: E731  (bench_task_bc runs the recipe only)
+    path = RESULTS / name
+    if not path.exists():
+        return name, []
+    runs = json.loads(path.read_text())["runs"]
+    found = [r for r in runs if r["variant"] in FM_MA_VARIANTS and keep(r) and "success_rate" in r
+             and (Path(r["run_dir"]) / CHECKPOINT / "model.safetensors").exists()]  # fmt: skip
+    return name, found
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=sorted(TASKS))
+    args = p.parse_args()
+    previous = RESULTS / "shipped_policies.json"
+    shipped = json.loads(previous.read_text())["shipped"] if previous.exists() else {}
+    for task in args.tasks:
+        source, runs = candidates(task)
+        if not runs:
+            print(f"{task}: no FM-MA run with a checkpoint in {source}; nothing shipped")
+            continue
+        best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
+        record = {
+            "task": task, "source": f"benchmarks/results/{source}", "variant": best["variant"],
+            "policy": best["policy"], "frames": best["frames"], "seed": best["seed"],
+            "held_out_success": best["success_rate"], "n_episodes": best["n_episodes"],
+            "eval_seed": best["eval_seed"], "eval_split": best.get("eval_split", "test"),
+            "train_flags": best["train_flags"],
+            "chosen_from": [{"variant": r["variant"], "seed": r["seed"], "success": r["success_rate"]} for r in runs],
+        }  # fmt: skip
+        out = ship_checkpoint(Path(best["run_dir"]) / CHECKPOINT, task, record)
+        size = sum(f.stat().st_size for f in out.iterdir())
+        shipped[task] = {**record, "bytes": size, "path": str(out.relative_to(shipped_root().parent.parent))}
+        print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
+              f"of {len(runs)}) -> {out} ({size / 1e6:.1f} MB)")  # fmt: skip
+    write_result("shipped_policies", {"command": "python -m benchmarks.ship_policies", "shipped": shipped})
+
+
+if __name__ == "__main__":
+    main()

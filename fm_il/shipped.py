@@ -1,0 +1,81 @@
+"""Trained policies that ship with the package: the best FM-MA checkpoint of each landed task.
+
+``fm_il/pretrained/<task>/`` is a LeRobot ``pretrained_model`` folder (``--policy.path`` loads it as it is)
+plus ``provenance.json``: which benchmark run it is, its held-out success as that benchmark measured it,
+and how many runs it was chosen from (chosen by held-out success, so the number is the best of those runs,
+not an unbiased estimate: the benchmark tables have the means). ``benchmarks/ship_policies.py`` writes
+them; ``fm-il eval --task T`` and ``make demo`` use them.
+
+A shipped copy carries the weights its evaluation used: where the run kept a weight EMA, the average is
+written as the weights and the EMA is dropped (``ema_decay=None``), which halves the file and changes no
+action.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+from fm_il.errors import ConfigError
+from fm_il.tasks import task_spec
+
+PROVENANCE = "provenance.json"
+PROCESSOR_FILES = ("policy_preprocessor*", "policy_postprocessor*", "train_config.json")
+
+
+def shipped_root() -> Path:
+    return Path(str(files("fm_il") / "pretrained"))
+
+
+def shipped_tasks() -> list[str]:
+    root = shipped_root()
+    return sorted(p.name for p in root.iterdir() if (p / "config.json").exists()) if root.exists() else []
+
+
+def shipped_policy(task: str) -> Path:
+    """The shipped ``pretrained_model`` folder of ``task``, or a clear error naming those that exist."""
+    name = task_spec(task).name
+    path = shipped_root() / name
+    if not (path / "config.json").exists():
+        raise ConfigError(
+            f"no trained policy ships for {name}; shipped: {shipped_tasks()} (pass --policy.path)"
+        )
+    return path
+
+
+def provenance(task: str) -> dict[str, Any]:
+    return json.loads((shipped_policy(task) / PROVENANCE).read_text())
+
+
+def ship_checkpoint(
+    checkpoint: str | Path, task: str, record: dict[str, Any], root: Path | None = None
+) -> Path:
+    """Copy ``checkpoint`` (a ``pretrained_model`` folder) into the package as ``task``'s shipped policy,
+    the EMA average (if any) adopted as its weights, with ``record`` as its provenance."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy types)
+
+    checkpoint = Path(checkpoint)
+    out = (root or shipped_root()) / task_spec(task).name
+    cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    policy_cls = get_policy_class(cfg.type)
+    trained = policy_cls.from_pretrained(str(checkpoint), config=cfg)
+    trained.eval()  # swaps the EMA average (if any) into the parameters
+    state = {k: v for k, v in trained.state_dict().items() if not k.startswith("ema.")}
+    shipped = policy_cls(dataclasses.replace(cfg, ema_decay=None))
+    shipped.load_state_dict(state, strict=True)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    shipped.save_pretrained(out)
+    for pattern in PROCESSOR_FILES:
+        for f in checkpoint.glob(pattern):
+            shutil.copy2(f, out / f.name)
+    (out / PROVENANCE).write_text(json.dumps(record, indent=1) + "\n")
+    return out

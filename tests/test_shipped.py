@@ -1,0 +1,84 @@
+"""The trained policies shipped in the package: they load as LeRobot checkpoints, carry their provenance,
+act exactly as the checkpoints they came from, and `fm-il eval --task T` uses them."""
+
+import json
+import os
+import subprocess
+
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class
+from test_rl import TASK, write_checkpoint
+
+import fm_il.shipped as shipped
+from fm_il.cli import _lerobot_script
+from fm_il.errors import ConfigError
+from fm_il.evaluate import with_task_defaults
+from fm_il.tasks import TASKS
+
+
+def test_every_shipped_policy_loads_and_says_where_it_came_from():
+    tasks = shipped.shipped_tasks()
+    assert "PickObject-v0" in tasks and set(tasks) <= set(TASKS)
+    for task in tasks:
+        path = shipped.shipped_policy(task)
+        cfg = PreTrainedConfig.from_pretrained(path)
+        assert cfg.type == "frameminer_ma" and cfg.ema_decay is None  # the average was adopted
+        get_policy_class(cfg.type).from_pretrained(path, config=cfg)
+        record = shipped.provenance(task)
+        assert record["task"] == task and record["eval_split"] == "test" and record["n_episodes"] >= 50
+        assert record["held_out_success"] == max(c["success"] for c in record["chosen_from"])
+        assert sum(f.stat().st_size for f in path.iterdir()) < 5e6
+
+
+def test_a_shipped_copy_acts_as_its_checkpoint_evaluated(tmp_path):
+    """A checkpoint with a weight EMA that differs from its weights: the shipped copy (no EMA) acts as the
+    checkpoint does at evaluation (the average swapped in), not as its raw weights."""
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", ema_decay=0.9)
+    policy_cls = get_policy_class("frameminer_ma")
+    trained = policy_cls(PreTrainedConfig.from_pretrained(ckpt))  # training mode: its EMA is the start
+    with torch.no_grad():  # training moved the weights away from their average
+        for p in trained.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    live = {k: v.clone() for k, v in trained.named_parameters()}
+    trained.save_pretrained(ckpt)
+    (ckpt / "train_config.json").write_text("{}")
+    out = shipped.ship_checkpoint(ckpt, TASK, {"task": TASK}, root=tmp_path / "pretrained")
+    assert json.loads((out / "provenance.json").read_text()) == {"task": TASK}
+    assert (out / "policy_preprocessor.json").exists() and (out / "train_config.json").exists()
+
+    evaluated = policy_cls.from_pretrained(ckpt, config=PreTrainedConfig.from_pretrained(ckpt))  # average in
+    copy = policy_cls.from_pretrained(out, config=PreTrainedConfig.from_pretrained(out))
+    copy_params, eval_params = dict(copy.named_parameters()), dict(evaluated.named_parameters())
+    assert copy_params.keys() == live.keys()
+    assert any(not torch.equal(live[k], copy_params[k]) for k in live)  # not the raw weights ...
+    for k, v in copy_params.items():  # ... the weights its evaluation used
+        torch.testing.assert_close(v, eval_params[k], rtol=0, atol=0)
+
+
+def test_task_flag_fills_in_the_env_and_the_shipped_policy():
+    args = with_task_defaults(["--task", "PickObject-v0", "--eval.n_episodes=3"])
+    assert args[:2] == ["--env.type=frame_mining", "--env.task=PickObject-v0"]
+    assert args[2] == f"--policy.path={shipped.shipped_policy('PickObject-v0')}"
+    mine = with_task_defaults(["--task=PickObject-v0", "--policy.path=elsewhere"])
+    assert "--policy.path=elsewhere" in mine and not any(str(shipped.shipped_root()) in a for a in mine)
+    assert with_task_defaults(["--eval.n_episodes=3"]) == ["--eval.n_episodes=3"]
+
+
+def test_no_shipped_policy_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "shipped_root", lambda: tmp_path)
+    with pytest.raises(ConfigError, match=r"no trained policy ships for PushChair-v0; shipped: \[\]"):
+        shipped.shipped_policy("PushChair-v0")
+
+
+def test_fm_il_eval_with_only_a_task_evaluates_the_shipped_policy(tmp_path):
+    out = tmp_path / "eval"
+    run = subprocess.run(
+        [_lerobot_script("fm-il"), "eval", "--task", TASK, "--eval.n_episodes=1", "--eval.batch_size=1",
+         "--env.episode_length=20", "--policy.device=cpu", f"--output_dir={out}"],
+        env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and info["fm_il_stages"]["per_episode"]
