@@ -7,6 +7,7 @@ import os
 import subprocess
 from pathlib import Path
 
+import hub_server
 import pytest
 
 from fm_il.cli import _lerobot_script
@@ -105,3 +106,70 @@ def test_publish_errors_name_the_problem(tiny_dataset, trained, tmp_path):
     (tmp_path / "full" / "x").write_text("x")
     with pytest.raises(FileExistsError, match="not empty"):
         publish_policy(model, "me/x", dry_run=tmp_path / "full", eval_info=eval_info)
+
+
+# ---- through the Hub: a local stand-in (tests/hub_server.py) served on 127.0.0.1, the real client code
+
+fake_hub = hub_server.fake_hub  # bound by assignment: an import would make ruff flag each use (F811)
+
+
+def _hub_files(hub, repo_type: str, repo_id: str) -> dict[str, bytes]:
+    return {k: v for k, v in hub.files(repo_type, repo_id).items() if k != ".gitattributes"}  # the Hub's own
+
+
+def _local_files(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_dataset_goes_up_with_its_card_and_comes_back_as_lerobot_loads_it(tiny_dataset, fake_hub, tmp_path):
+    import numpy as np
+    from huggingface_hub import HfApi
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    repo = "test-user/pick-tiny"
+    assert fm_il_main(["publish", "dataset", str(tiny_dataset), "--repo-id", repo, "--private"]) == 0
+    uploaded = _hub_files(fake_hub, "dataset", repo)
+    dry = Path(publish_dataset(tiny_dataset, repo, dry_run=tmp_path / "dry"))
+    assert uploaded.keys() == _local_files(dry).keys()  # the dry run is the upload
+    assert all(uploaded[k] == v for k, v in _local_files(dry).items() if k != "README.md")
+    assert "**PickObject-v0**" in uploaded["README.md"].decode()
+    assert "v3.0" in fake_hub.refs("dataset", repo)["tags"]  # LeRobot's version tag, what loading asks for
+    assert HfApi().repo_info(repo, repo_type="dataset").private
+
+    back = LeRobotDataset(repo)  # downloaded into HF_LEROBOT_HOME, as any LeRobot user would
+    local = LeRobotDataset(repo, root=tiny_dataset)
+    assert back.num_episodes == local.num_episodes == 2
+    a, b = local.hf_dataset.with_format("numpy"), back.hf_dataset.with_format("numpy")
+    for k in a.column_names:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+
+
+def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained, fake_hub, tmp_path):
+    from fm_il.rl.finetune import main as finetune_main
+
+    model, eval_info = trained
+    repo = "test-user/pick-fm-ma"
+    publish_policy(model, repo, eval_info=eval_info)
+    dry = Path(publish_policy(model, repo, dry_run=tmp_path / "dry", eval_info=eval_info))
+    assert _hub_files(fake_hub, "model", repo) == _local_files(dry)  # one commit: exactly the dry run
+
+    env = {**os.environ}  # the fixture points HF_ENDPOINT / HF_HOME at the stand-in and its cache
+    eval_args = [f"--policy.path={repo}", "--env.type=frame_mining", "--env.task=PickObject-v0",
+                 "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu"]  # fmt: skip
+    online = subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={tmp_path / 'e1'}"],
+                            env=env, capture_output=True, text=True)  # fmt: skip
+    assert online.returncode == 0, online.stderr[-3000:]
+
+    finetune_main([f"--policy.path={repo}", "--env.task=PickObject-v0", "--env.episode_length=6",
+                   f"--output_dir={tmp_path / 'ft'}", "--ppo.num_envs=2", "--ppo.rollout_steps=6",
+                   "--ppo.minibatch_size=4", "--ppo.total_env_steps=12", "--eval_episodes=1",
+                   "--eval_batch_size=1", "--eval_freq=12"])  # fmt: skip
+    assert (tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model" / "config.json").exists()
+
+    fake_hub.stop()  # the Hub is gone: the same command runs from the Hub cache, offline
+    offline = subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={tmp_path / 'e2'}"],
+                             env={**env, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True)  # fmt: skip
+    assert offline.returncode == 0, offline.stderr[-3000:]
+    first, again = (json.loads((tmp_path / d / "eval_info.json").read_text()) for d in ("e1", "e2"))
+    for key in ("successes", "sum_rewards", "max_rewards"):
+        assert first["per_task"][0]["metrics"][key] == again["per_task"][0]["metrics"][key]
