@@ -7,6 +7,7 @@ Writes benchmarks/results/demo.json with the total and the success rate it print
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -26,9 +27,11 @@ def main() -> None:
     )  # fmt: skip
     total = time.perf_counter() - t0
     overall = eval_summary(out / "eval")
-    write_result("demo", {"command": "fm-il demo (defaults: 10 demos, FM-MA base+ee 300 steps via fm-il train, 4 eval episodes)",
+    shipped = json.loads((out / "summary.json").read_text()).get("shipped") or {}
+    write_result("demo", {"command": "fm-il demo (defaults: 10 demos, FM-MA base+ee 300 steps via fm-il train, 4 eval "
+                                     "episodes, then the shipped policy on 10 held-out episodes)",
                           "total_seconds": total, "eval_success_percent": overall["pc_success"],
-                          "eval_episodes": overall["n_episodes"]})  # fmt: skip
+                          "eval_episodes": overall["n_episodes"], "shipped": shipped})  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Render benchmarks/results/*.json into the README's results block (between the markers).
+"""Render benchmarks/results/*.json into the results blocks (between the markers) of README.md (what users
+compare first) and benchmarks/README.md (every other table).
 
     .venv/bin/python -m benchmarks.report
 
@@ -14,6 +15,7 @@ from pathlib import Path
 from benchmarks.common import RESULTS
 
 README = Path(__file__).resolve().parent.parent / "README.md"
+BENCH_README = Path(__file__).resolve().parent / "README.md"
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
 
@@ -32,32 +34,106 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def render() -> str:
-    lines = []
-    for name in sorted(p.stem for p in RESULTS.glob("generate_*.json")):
+    """The README's results: what a user compares first (shipped policies, BC per task beside the paper,
+    the frame weights, RL, data and env speed). The rest is in benchmarks/README.md (``render_details``)."""
+    lines = _shipped_table()
+    lines += _recipe_headline()
+    for task in BC_TASK_ORDER:
+        lines += _task_bc_table(task)
+    for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
+        lines += _weights_block(name)
+    lines += _experts_table()
+    for name in sorted(p.stem for p in RESULTS.glob("finetune_*.json")):
+        lines += _finetune_table(name)
+    lines += _generation_table() + _env_table() + _speed_summary() + _demo_line()
+    lines += ["Every other table (the BC recipe's levers, the earlier BC budgets, policy compute, the data "
+              "path) and how each run was made: [benchmarks/README.md](benchmarks/README.md)."]  # fmt: skip
+    return "\n".join(lines)
+
+
+def render_details() -> str:
+    """benchmarks/README.md's tables: the recipe's rows, the earlier BC budgets, compute and data path."""
+    lines = _recipe_tables()
+    for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
+        lines += _bc_table(name)
+    lines += _speed_tables()
+    return "\n".join(lines)
+
+
+BC_TASK_ORDER = ("OpenCabinetDoor-v0", "OpenCabinetDrawer-v0", "PushChair-v0", "MoveBucket-v0")
+
+
+def _shipped_table() -> list[str]:
+    shipped = _load("shipped_policies")
+    if not shipped or not shipped["shipped"]:
+        return []
+    rows = [[f"`{task}`", _policy_label(r["policy"], r["frames"]), f"{100 * r['held_out_success']:.0f} %",
+             f"{r['n_episodes']}", f"{len(r['chosen_from'])} ({', '.join(f'{100 * c['success']:.0f}' for c in r['chosen_from'])})",
+             f"{r['bytes'] / 1e6:.1f} MB"] for task, r in sorted(shipped["shipped"].items())]  # fmt: skip
+    return _table(["shipped policy (`fm-il eval --task T`)", "policy", "held-out success in its benchmark",
+                   "episodes", "chosen from runs (their success %)", "size"], rows) + [
+        "",
+        "Each is the best FM-MA run of its task's BC benchmark, so its number is the best of those runs, "
+        "not their mean (the tables below have the means).",
+    ] + _source("shipped_policies", "ship_policies")  # fmt: skip
+
+
+def _generation_table() -> list[str]:
+    rows, names = [], sorted(p.stem for p in RESULTS.glob("generate_*.json"))
+    for name in names:
         gen = _load(name)
         h = gen["expert_success_heldout"]
-        lines += _table([f"dataset generation ({gen['task']}, scripted expert)", "value"], [
-            ["demos written / attempts", f"{gen['episodes']} / {gen['attempts']}"],
-            [f"time to generate {gen['episodes']} demos", f"{gen['generate_seconds']:.0f} s "
-             f"({gen['frames']} frames, {gen['frames_per_second']:.0f} frames/s)"],
-            ["expert success, training objects", f"{100 * gen['expert_success_train']:.0f} %"],
-            ["expert success, held-out objects", f"{100 * h['success_rate']:.0f} % ({h['episodes']} episodes)"],
-        ]) + _source(name, "bench_generate")  # fmt: skip
-    demo = _load("demo")
-    if demo:
-        lines += [
-            f"Main job (`make demo` after setup, i.e. `{demo['command']}`): {demo['total_seconds'] / 60:.1f} min; "
-            f"its brief policy reached {demo['eval_success_percent']:.0f} % on {demo['eval_episodes']} held-out episodes "
-            "(a smoke test, not a result). Source: `benchmarks/results/demo.json` (`python -m benchmarks.bench_demo`).",
-            "",
-        ]
+        rows.append([f"`{gen['task']}`", f"{gen['episodes']} / {gen['attempts']}", f"{gen['generate_seconds']:.0f} s "
+                     f"({gen['frames_per_second']:.0f} frames/s)", f"{100 * gen['expert_success_train']:.0f} %",
+                     f"{100 * h['success_rate']:.0f} % ({h['episodes']})"])  # fmt: skip
+    if not rows:
+        return []
+    return _table(["100-demo dataset (scripted expert)", "demos / attempts", "generation time",
+                   "expert success, training objects", "expert success, held-out objects (episodes)"], rows) + [
+        "", "Sources: `benchmarks/results/generate_<task>.json` (`python -m benchmarks.bench_generate`).", ""]  # fmt: skip
+
+
+def _env_table() -> list[str]:
+    rows = []
     for name in sorted(p.stem for p in RESULTS.glob("env_*.json")):
         env = _load(name)
-        rows = [[f"camera backend `{b['backend']}`", f"{b['steps_per_second_median']:.0f}",
-                 f"{b['point_cloud_ms_median']:.2f}"] for b in env["backends"]]  # fmt: skip
-        header = [f"env speed ({env['task']}, {env['n_points']}-point cloud every step; cameras: {env['camera']})",
-                  "steps/s (median)", "cloud ms"]  # fmt: skip
-        lines += _table(header, rows) + _source(name, "bench_env")
+        by = {b["backend"]: b for b in env["backends"]}
+        rows.append([f"`{env['task']}`", env["camera"], *(f"{by[k]['steps_per_second_median']:.0f}" if k in by else "-"
+                     for k in ("ray", "gl"))])  # fmt: skip
+    if not rows:
+        return []
+    return _table(["env speed with the 1200-point cloud every step", "cameras", "steps/s, `ray` (median)",
+                   "steps/s, `gl`"], rows) + [
+        "", "Sources: `benchmarks/results/env_<task>.json` (`python -m benchmarks.bench_env`).", ""]  # fmt: skip
+
+
+def _speed_summary() -> list[str]:
+    speed = _load("speed")
+    if not speed:
+        return []
+    c, d = speed["configs"], speed["data"]
+    fm = c["fast_fm_ma_3frames"]
+    return [f"Policy compute on this CPU ({speed['machine'].get('cpu_model', '?')}, {speed['threads']} threads): "
+            f"FM-MA with 3 frames trains at {fm['train_samples_per_second']:.0f} samples/s (batch "
+            f"{speed['batch_size']}, {speed['n_points']} points) and acts in {fm['inference_ms_per_step_batch1']:.1f} ms "
+            f"at batch 1; `fm-il train` feeds {d['in_memory_samples_per_second']:.0f} samples/s from memory. "
+            "The full table: benchmarks/README.md. Source: `benchmarks/results/speed.json` "
+            "(`python -m benchmarks.bench_speed`).", ""]  # fmt: skip
+
+
+def _demo_line() -> list[str]:
+    demo = _load("demo")
+    if not demo:
+        return []
+    return [f"Main job (`make demo` after setup, i.e. `{demo['command']}`): {demo['total_seconds'] / 60:.1f} min; "
+            f"its brief policy reached {demo['eval_success_percent']:.0f} % on {demo['eval_episodes']} held-out episodes "
+            "(a smoke test, not a result)" + (f"; the shipped policy {demo['shipped']['pc_success']:.0f} % on "
+            f"{demo['shipped']['n_episodes']}" if demo.get("shipped") else "") +
+            ". Source: `benchmarks/results/demo.json` (`python -m benchmarks.bench_demo`).", ""]  # fmt: skip
+
+
+def _speed_tables() -> list[str]:
+    lines = []
     speed = _load("speed")
     if speed:
         labels = {
@@ -120,18 +196,7 @@ def render() -> str:
             lines += ["", f"Fused kernel: a fresh build (empty extension cache) took "
                           f"{speed['fused_kernel_build_seconds']:.0f} s, once per machine."]  # fmt: skip
         lines += _source("speed", "bench_speed")
-    lines += _recipe_headline()
-    lines += _recipe_tables()
-    for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
-        lines += _bc_table(name)
-    for task in sorted(PAPER_BC):
-        lines += _task_bc_table(task)
-    for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
-        lines += _weights_block(name)
-    lines += _experts_table()
-    for name in sorted(p.stem for p in RESULTS.glob("finetune_*.json")):
-        lines += _finetune_table(name)
-    return "\n".join(lines)
+    return lines
 
 
 def _experts_table() -> list[str]:
@@ -383,14 +448,19 @@ def _recipe_tables() -> list[str]:
     return lines + _source("bc_recipe_PickObject-v0", "bench_recipe")
 
 
-def main() -> None:
-    text = README.read_text()
+def _write_block(path: Path, body: str) -> None:
+    text = path.read_text()
     if START not in text or END not in text:
-        raise SystemExit(f"README.md lacks the {START} / {END} markers")
+        raise SystemExit(f"{path} lacks the {START} / {END} markers")
     head, rest = text.split(START, 1)
     _, tail = rest.split(END, 1)
-    README.write_text(f"{head}{START}\n{render()}\n{END}{tail}")
-    print("README results block updated")
+    path.write_text(f"{head}{START}\n{body}\n{END}{tail}")
+    print(f"{path.name}: results block updated")
+
+
+def main() -> None:
+    _write_block(README, render())
+    _write_block(BENCH_README, render_details())
 
 
 if __name__ == "__main__":
