@@ -125,6 +125,25 @@ def publish_dataset(
 # ---------------------------------------------------------------------------------------------- policies
 
 
+def _training_of(model: Path) -> tuple[str, dict[str, Any]]:
+    """("bc", LeRobot's train_config) or ("ppo", fm-il finetune's finetune_config) of a checkpoint."""
+    if (model / "train_config.json").exists():
+        return "bc", json.loads((model / "train_config.json").read_text())
+    if (model / "finetune_config.json").exists():
+        return "ppo", json.loads((model / "finetune_config.json").read_text())
+    raise FileNotFoundError(
+        f"{model} has neither train_config.json nor finetune_config.json: pass a pretrained_model folder written "
+        "by `fm-il train` / `lerobot-train` or `fm-il finetune`"
+    )
+
+
+def _bc_source_config(finetune_config: dict[str, Any]) -> dict[str, Any] | None:
+    """The train_config of the BC checkpoint a fine-tuned policy started from, where it is on this disk."""
+    source = finetune_config.get("policy", {}).get("pretrained_path")
+    path = Path(source) / "train_config.json" if source else None
+    return json.loads(path.read_text()) if path is not None and path.exists() else None
+
+
 def _train_command(train_config: dict[str, Any]) -> str:
     policy = train_config["policy"]
     frames = policy.get("frames") or [policy.get("frame")]
@@ -137,10 +156,12 @@ def _train_command(train_config: dict[str, Any]) -> str:
     )
 
 
-def _task_of(train_config: dict[str, Any], task: str | None) -> str:
+def _task_of(kind: str, config: dict[str, Any], task: str | None) -> str:
     if task is not None:
         return task_spec(task).name
-    repo = train_config["dataset"]["repo_id"]
+    if kind == "ppo":
+        return task_spec(config["env"]["task"]).name
+    repo = config["dataset"]["repo_id"]
     name = repo.split("/")[-1]
     if name not in TASKS:
         raise ConfigError(
@@ -169,8 +190,9 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
     from huggingface_hub import ModelCard, ModelCardData
 
     config = json.loads((model / "config.json").read_text())
-    train_config = json.loads((model / "train_config.json").read_text())
-    dataset = dataset_repo_id or train_config["dataset"]["repo_id"]
+    kind, training = _training_of(model)
+    train_config = training if kind == "bc" else _bc_source_config(training)
+    dataset = dataset_repo_id or (train_config["dataset"]["repo_id"] if train_config else f"fm_il/{task}")
     frames = config.get("frames") or [config.get("frame")]
     spec = task_spec(task)
     data = ModelCardData(license="apache-2.0", library_name="lerobot", pipeline_tag="robotics", datasets=[dataset],
@@ -183,16 +205,14 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
 # {config["type"]} on {task} ({", ".join(frames)})
 
 A point-cloud policy trained with fm-il {_version()} (Frame Mining, CoRL 2022, on MuJoCo ports of
-its tasks) by behaviour cloning through LeRobot.
+its tasks): {"behaviour cloning through LeRobot" if kind == "bc" else "behaviour cloning, then PPO fine-tuning"}.
 
 - **Policy type:** `{config["type"]}`; frames: {", ".join(f"`{f}`" for f in frames)}; backbone: \
 `{config.get("backbone", "pointnet")}`{f"; mixing: `{config['mixing']}`" if config.get("mixing") else ""}.
 - **Task:** {task}: {spec.description}
-- **Training data:** [`{dataset}`](https://huggingface.co/datasets/{dataset}), {train_config["steps"]} steps, \
-batch {train_config["batch_size"]}, seed {train_config["seed"]}.
+{_training_lines(kind, training, train_config, dataset)}
 - **Held-out success:** **{success["pc_success"]:.1f} %** over {success["n_episodes"]} episodes on held-out \
 objects (`lerobot-eval`, `--env.split=test`).
-- **Training command:** `{_train_command(train_config)}`
 
 ## Use
 
@@ -211,6 +231,28 @@ fm-il finetune --policy.path={repo_id} --env.task={task} --output_dir=outputs/fi
     return ModelCard(text)
 
 
+def _training_lines(
+    kind: str, training: dict[str, Any], train_config: dict[str, Any] | None, dataset: str
+) -> str:
+    link = f"[`{dataset}`](https://huggingface.co/datasets/{dataset})"
+    if kind == "bc":
+        return (f"- **Training data:** {link}, {training['steps']} steps, batch {training['batch_size']}, seed "
+                f"{training['seed']}.\n- **Training command:** `{_train_command(training)}`")  # fmt: skip
+    ppo, env = training.get("ppo", {}), training.get("env", {})
+    lines = [f"- **Fine-tuning:** PPO (`fm-il finetune`, skrl), {ppo.get('total_env_steps', '?')} env steps on the "
+             f"training objects of {env.get('task', '?')}, seed {training.get('seed', '?')}; every setting: "
+             "`finetune_config.json`.",
+             f"- **Fine-tuning command:** `fm-il finetune --policy.path=<the BC policy> --env.task={env.get('task', '?')} "
+             f"--ppo.total_env_steps={ppo.get('total_env_steps', '?')} --output_dir=<dir>`"]  # fmt: skip
+    if train_config is not None:
+        lines.append(
+            f"- **BC before it:** {link}, {train_config['steps']} steps; `{_train_command(train_config)}`"
+        )
+    else:
+        lines.append(f"- **BC before it:** on {link} (its train_config is not on this machine)")
+    return "\n".join(lines)
+
+
 def stage_policy(
     model: str | Path,
     repo_id: str,
@@ -226,14 +268,14 @@ def stage_policy(
     import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy types)
 
     model = Path(model)
-    for name in ("config.json", "model.safetensors", "train_config.json"):
+    for name in ("config.json", "model.safetensors"):
         if not (model / name).exists():
             raise FileNotFoundError(
                 f"{model} has no {name}: pass a pretrained_model folder written by training"
             )
     PreTrainedConfig.from_pretrained(model)  # an fm-il policy LeRobot can load, or a clear error
-    train_config = json.loads((model / "train_config.json").read_text())
-    task = _task_of(train_config, task)
+    kind, training = _training_of(model)
+    task = _task_of(kind, training, task)
     success = _held_out_success(model, task, eval_info, eval_episodes)
     out = _fresh_dir(out)
     for pattern in POLICY_FILES:

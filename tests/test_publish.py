@@ -173,3 +173,20 @@ def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained
     first, again = (json.loads((tmp_path / d / "eval_info.json").read_text()) for d in ("e1", "e2"))
     for key in ("successes", "sum_rewards", "max_rewards"):
         assert first["per_task"][0]["metrics"][key] == again["per_task"][0]["metrics"][key]
+
+
+def test_a_fine_tuned_policy_publishes_with_its_fine_tuning_on_the_card(trained, tmp_path):
+    from fm_il.rl.finetune import main as finetune_main
+
+    model, eval_info = trained
+    finetune_main([f"--policy.path={model}", "--env.task=PickObject-v0", "--env.episode_length=6",
+                   f"--output_dir={tmp_path / 'ft'}", "--ppo.num_envs=2", "--ppo.rollout_steps=6",
+                   "--ppo.minibatch_size=4", "--ppo.total_env_steps=12", "--eval_episodes=1",
+                   "--eval_batch_size=1", "--eval_freq=12"])  # fmt: skip
+    tuned = tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model"
+    out = Path(publish_policy(tuned, "me/pick-ppo", dry_run=tmp_path / "dry", eval_info=eval_info))
+    assert (out / "finetune_config.json").exists() and not (out / "train_config.json").exists()
+    card = (out / "README.md").read_text()
+    for expected in ("behaviour cloning, then PPO fine-tuning", "PPO (`fm-il finetune`, skrl), 12 env steps",
+                     "--env.task=PickObject-v0", "**BC before it:**", "2 steps", "- fm_il/PickObject-v0"):  # fmt: skip
+        assert expected in card, expected

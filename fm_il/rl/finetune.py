@@ -148,8 +148,8 @@ def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, 
     policy.save_pretrained(model_dir)
     pre.save_pretrained(model_dir)
     post.save_pretrained(model_dir)
-    with open(model_dir / "finetune_config.json", "w") as f:
-        draccus.dump(cfg, f, indent=2)
+    with open(model_dir / "finetune_config.json", "w") as f, draccus.config_type("json"):
+        draccus.dump(cfg, f, indent=2)  # JSON, as LeRobot writes train_config.json (draccus' default is YAML)
     torch.save(
         {
             "log_std": model.log_std.detach().cpu(),
