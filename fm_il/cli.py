@@ -1,4 +1,5 @@
-"""``fm-il`` command line: generate datasets, look at frames, train from memory, run the end-to-end demo."""
+"""``fm-il`` command line: generate datasets (sharded if you like), look at frames, train from memory, evaluate,
+fine-tune with PPO, train state-based experts, publish to the Hub, run the end-to-end demo."""
 
 from __future__ import annotations
 
