@@ -116,6 +116,47 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
         generate_dataset("PickObject-v0", root, n_episodes=2, expert="scripted", resume=True, progress=False)
 
 
+def test_a_residual_expert_starts_as_the_scripted_expert_and_learns_corrections(tmp_path):
+    """--start residual: with its correction at zero the expert acts exactly as the scripted one (same
+    episodes, same returns), in training rollouts and as RLExpert at generation; a non-zero correction
+    changes that (so the comparison can fail)."""
+    from fm_il_data_gen.experts import EXPERTS, rl
+
+    spec = task_spec("PickObject-v0")
+    policy = StatePolicy(
+        spec.privileged_dim + spec.action_dim, spec.action_dim, [32], task=spec.name, residual=True
+    )
+    scripted = rl_expert.run_episodes(spec.name, None, "train", 2, seed=5)
+    as_rl = rl_expert.run_episodes(
+        spec.name, rl_expert.policy_actor(policy), "train", 2, seed=5, residual=True
+    )
+    assert as_rl == scripted
+
+    policy.save_pretrained(tmp_path / "expert")
+    env = gym.make(spec.gym_id, render_mode=None, observation="state", disable_env_checker=True)
+    ours, theirs = rl.RLExpert(env.unwrapped, weights=tmp_path / "expert"), EXPERTS[spec.name](env.unwrapped)
+    env.reset(seed=9)
+    ours.reset(), theirs.reset()
+    for _ in range(30):
+        a, b = ours.act(), theirs.act()
+        np.testing.assert_allclose(a, np.clip(b, -1, 1), atol=1e-6)
+        env.step(b)
+    with torch.no_grad():
+        policy.net[-1].bias.fill_(0.3)
+    moved = rl_expert.run_episodes(
+        spec.name, rl_expert.policy_actor(policy), "train", 2, seed=5, residual=True
+    )
+    assert moved["mean_return"] != scripted["mean_return"]
+
+    progress = rl_expert.train(train_args(tmp_path / "run", start="residual"))
+    assert progress["start"] == "residual" and progress["bc_loss"] is None
+    start = progress["curve"][0]["eval"]["train"]
+    assert start == rl_expert.run_episodes(
+        spec.name, None, "train", 1, rl_expert.EVAL_SEED
+    )  # it starts as the script
+    assert StatePolicy.from_pretrained(tmp_path / "run" / "best").residual
+
+
 class PointToGoal(gym.Env):
     """A 1-D point that moves by its action toward a goal it observes: a task PPO must learn in seconds."""
 

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fm_il.rl.residual import scripted_expert, with_scripted_action
+
 WEIGHTS = Path(__file__).parent / "rl_weights"  # <task>/: config.json, model.safetensors, comparison.json
 
 
@@ -43,11 +45,16 @@ class RLExpert:
         self.policy = StatePolicy.from_pretrained(path).eval()
         if self.policy.task and self.policy.task != env.task:
             raise ValueError(f"the RL expert at {path} was trained on {self.policy.task}, not {env.task}")
+        # A residual expert corrects the scripted expert's action (fm_il.rl.residual).
+        self.scripted = scripted_expert(env) if self.policy.residual else None
 
     def reset(self) -> None:
-        pass
+        if self.scripted is not None:
+            self.scripted.reset()
 
     @torch.no_grad()
     def act(self) -> np.ndarray:
-        state = torch.as_tensor(self.env.privileged_state())[None]
-        return np.clip(self.policy(state)[0].numpy(), -1.0, 1.0)
+        state = self.env.privileged_state()
+        if self.scripted is not None:
+            state = with_scripted_action(state, self.scripted.act())
+        return np.clip(self.policy(torch.as_tensor(state)[None])[0].numpy(), -1.0, 1.0)

@@ -45,6 +45,7 @@ from fm_il.rl.ppo import (
     open_run_dir,
     recent_episodes,
 )
+from fm_il.rl.residual import ScriptedActionObservation
 from fm_il.rl.state_policy import StateActor, StateCritic, StatePolicy
 from fm_il.tasks import SPLITS, TASKS, task_spec
 
@@ -54,19 +55,21 @@ SCRIPTED_SEED = 10_000  # first seed of the scripted demos (the datasets use 0..
 EVAL_SEED = 20_000  # first seed of every periodic evaluation (the same episodes each time)
 
 
-def state_env(task: str, split: str = "train", **kwargs) -> gym.Env:
-    return gym.make(task_spec(task).gym_id, split=split, observation="state", render_mode=None,
-                    disable_env_checker=True, **kwargs)  # fmt: skip
+def state_env(task: str, split: str = "train", residual: bool = False, **kwargs) -> gym.Env:
+    """The task in ``observation="state"`` mode; ``residual``: with the scripted action appended."""
+    env = gym.make(task_spec(task).gym_id, split=split, observation="state", render_mode=None,
+                   disable_env_checker=True, **kwargs)  # fmt: skip
+    return ScriptedActionObservation(env) if residual else env
 
 
 def run_episodes(task: str, act: Callable[[gym.Env, np.ndarray], np.ndarray] | None, split: str, episodes: int,
-                 seed: int, record: bool = False) -> dict:  # fmt: skip
+                 seed: int, record: bool = False, residual: bool = False) -> dict:  # fmt: skip
     """``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...); ``act(env, state)`` gives the action, None:
     the scripted expert. Returns the success rate, mean return and, with ``record``, every successful
     episode's (states, actions)."""
     from fm_il_data_gen.experts import EXPERTS
 
-    env = state_env(task, split)
+    env = state_env(task, split, residual)
     scripted = EXPERTS[task](env.unwrapped) if act is None else None
     successes, returns, states, actions = [], [], [], []
     for k in range(episodes):
@@ -120,7 +123,8 @@ def behaviour_clone(policy: StatePolicy, states: torch.Tensor, actions: torch.Te
 def evaluate_policy(task: str, policy: StatePolicy, episodes: int) -> dict:
     policy.eval()
     act = policy_actor(policy)
-    return {split: run_episodes(task, act, split, episodes, EVAL_SEED) for split in ("train", "test")}
+    return {split: run_episodes(task, act, split, episodes, EVAL_SEED, residual=policy.residual)
+            for split in ("train", "test")}  # fmt: skip
 
 
 def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, progress: dict) -> Path:
@@ -150,17 +154,20 @@ def train(args: argparse.Namespace) -> dict:
     torch.manual_seed(args.seed)
     ppo = PPOConfig(**{f.name: getattr(args, f"ppo.{f.name}") for f in dataclasses.fields(PPOConfig)})
     ppo.validate()
-    envs = make_vector_env(
-        spec.gym_id, {"split": "train", "observation": "state", "render_mode": None}, ppo.num_envs
-    )
+    residual = args.start == "residual"
+    envs = make_vector_env(spec.gym_id, {"split": "train", "observation": "state", "render_mode": None},
+                           ppo.num_envs, ScriptedActionObservation if residual else None)  # fmt: skip
     obs_space, action_space = envs.single_observation_space, envs.single_action_space
     if args.resume:
         policy = StatePolicy.from_pretrained(last / POLICY)
         progress = json.loads((last / PROGRESS).read_text())
     else:
-        policy = StatePolicy(spec.privileged_dim, spec.action_dim, args.hidden, task=args.task)
+        state_dim = spec.privileged_dim + (spec.action_dim if residual else 0)
+        policy = StatePolicy(state_dim, spec.action_dim, args.hidden, task=args.task, residual=residual)
         t0 = time.perf_counter()
-        demos = run_episodes(args.task, None, "train", args.demos, SCRIPTED_SEED, record=True)
+        demos = run_episodes(
+            args.task, None, "train", args.demos, SCRIPTED_SEED, record=True, residual=residual
+        )
         if not demos["states"]:
             raise RuntimeError(
                 f"the scripted expert succeeded in none of {args.demos} episodes: nothing to clone"
@@ -169,9 +176,13 @@ def train(args: argparse.Namespace) -> dict:
             torch.as_tensor(np.concatenate(demos["states"])),
             torch.as_tensor(np.concatenate(demos["actions"])),
         )
-        bc_loss = behaviour_clone(policy, states, actions, args.bc_epochs, seed=args.seed)
+        if residual:  # the scripted expert is the start: its demos only set the input statistics
+            policy.set_normalisation(states)
+            bc_loss = None
+        else:
+            bc_loss = behaviour_clone(policy, states, actions, args.bc_epochs, seed=args.seed)
         progress = {"task": args.task, "env_steps": 0, "updates": 0, "wall_s": 0.0, "best": None, "curve": [],
-                    "train_episodes": [], "scripted_demos": {"attempts": args.demos, "kept": len(demos["states"]),
+                    "train_episodes": [], "start": args.start, "scripted_demos": {"attempts": args.demos, "kept": len(demos["states"]),
                     "samples": len(states), "success_rate": demos["success_rate"]}, "bc_loss": bc_loss,
                     "bc_seconds": time.perf_counter() - t0}  # fmt: skip
     actor = StateActor(policy, obs_space, action_space, "cpu", ppo.initial_log_std)
@@ -230,7 +241,7 @@ def install(task: str, run: Path, episodes: int) -> Path:
     """Copy ``run/best`` into the package with both experts' success on the same training-object episodes."""
     policy = StatePolicy.from_pretrained(run / BEST)
     comparison = {"episodes": episodes, "split": "train", "seed": EVAL_SEED,
-                  "rl": run_episodes(task, policy_actor(policy), "train", episodes, EVAL_SEED),
+                  "rl": run_episodes(task, policy_actor(policy), "train", episodes, EVAL_SEED, residual=policy.residual),
                   "scripted": run_episodes(task, None, "train", episodes, EVAL_SEED)}  # fmt: skip
     dest = shipped_dir(task)
     shutil.rmtree(dest, ignore_errors=True)
@@ -256,6 +267,9 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     t = esub.add_parser("train", help="clone the scripted expert, then PPO on the privileged state")
     t.add_argument("--task", required=True, choices=sorted(TASKS))
     t.add_argument("--output-dir", default=None, help="default outputs/experts/<task>")
+    t.add_argument("--start", choices=["clone", "residual"], default="clone",
+                   help="clone: an MLP cloned from the scripted expert; residual: the scripted expert's action plus "
+                        "a learned correction that starts at zero (fm_il.rl.residual)")  # fmt: skip
     t.add_argument("--demos", type=int, default=200, help="scripted episodes to clone (successful ones kept)")
     t.add_argument("--bc-epochs", type=int, default=30)
     add_ppo_arguments(t, total_env_steps=500_000)
@@ -288,5 +302,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
             raise FileNotFoundError(
                 f"no RL expert at {path}: train one (fm-il expert train --task {args.task})"
             )
-        act = policy_actor(StatePolicy.from_pretrained(path))
-    print(json.dumps(run_episodes(args.task, act, args.split, args.episodes, args.seed)))
+        policy = StatePolicy.from_pretrained(path)
+        act, residual = policy_actor(policy), policy.residual
+    else:
+        residual = False
+    print(json.dumps(run_episodes(args.task, act, args.split, args.episodes, args.seed, residual=residual)))

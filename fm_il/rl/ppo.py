@@ -99,17 +99,21 @@ def link_last(ckpt: Path) -> None:
     last.symlink_to(ckpt.name)
 
 
-def make_vector_env(gym_id: str, kwargs: dict, num_envs: int) -> gym.vector.VectorEnv:
+def make_vector_env(
+    gym_id: str, kwargs: dict, num_envs: int, wrapper: type[gym.Wrapper] | None = None
+) -> gym.vector.VectorEnv:
     """Auto-resetting vector env for training, one process per env (one: in this process). Episodes run
     to their time limit even after success (``end_on_success=False``, see the env). ``SAME_STEP``: the
     observation returned with a finished episode is the next episode's first, the finished one's is in
-    ``info["final_obs"]`` (no step of the vector env is a reset step that ignores the action)."""
+    ``info["final_obs"]`` (no step of the vector env is a reset step that ignores the action).
+    ``wrapper`` (a class, so it reaches the env processes) wraps each env."""
     from gymnasium.vector import AutoresetMode
 
     def make_one() -> gym.Env:
         import fm_il.envs  # noqa: F401  (registers the tasks in a fresh env process)
 
-        return gym.make(gym_id, disable_env_checker=True, end_on_success=False, **kwargs)
+        env = gym.make(gym_id, disable_env_checker=True, end_on_success=False, **kwargs)
+        return wrapper(env) if wrapper is not None else env
 
     fns = [make_one] * num_envs
     if num_envs == 1:

@@ -19,14 +19,20 @@ def _mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
 class StatePolicy(nn.Module, PyTorchModelHubMixin):
     """Privileged state -> action (the env's [-1, 1] space; the env clips). The state is standardised
     with fixed statistics, those of the scripted demos the policy is first cloned from, kept as buffers so
-    the saved folder (``save_pretrained``: config.json + model.safetensors) is all an expert needs."""
+    the saved folder (``save_pretrained``: config.json + model.safetensors) is all an expert needs.
+    ``residual``: the input ends with the scripted expert's action and the output is that action plus the
+    MLP's correction (``fm_il.rl.residual``)."""
 
-    def __init__(self, state_dim: int, action_dim: int, hidden: list[int] | None = None, task: str = ""):
+    def __init__(self, state_dim: int, action_dim: int, hidden: list[int] | None = None, task: str = "",
+                 residual: bool = False):  # fmt: skip
         super().__init__()
-        self.task = task
+        self.task, self.residual, self.action_dim = task, residual, action_dim
         self.register_buffer("state_mean", torch.zeros(state_dim))
         self.register_buffer("state_std", torch.ones(state_dim))
         self.net = _mlp(state_dim, list(hidden or [256, 256]), action_dim)
+        if residual:  # the input ends with the scripted action; the correction starts at zero
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
 
     def set_normalisation(self, states: Tensor) -> None:
         self.state_mean.copy_(states.mean(0))
@@ -36,7 +42,8 @@ class StatePolicy(nn.Module, PyTorchModelHubMixin):
         return ((state - self.state_mean) / self.state_std).clamp(-10.0, 10.0)
 
     def forward(self, state: Tensor) -> Tensor:
-        return self.net(self.normalise(state))
+        out = self.net(self.normalise(state))
+        return state[..., -self.action_dim :] + out if self.residual else out
 
 
 class StateActor(GaussianMixin, Model):
