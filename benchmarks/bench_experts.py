@@ -3,8 +3,9 @@
     .venv/bin/python -m benchmarks.bench_experts --tasks PickObject-v0 OpenCabinetDrawer-v0
     .venv/bin/python -m benchmarks.bench_experts --tasks PickObject-v0 --install
 
-For every task: ``fm-il expert train`` (clone the scripted expert, then PPO for ``--env-steps`` on the
-privileged state; resumed if an earlier run stopped) into outputs/bench_experts/<task>, then both experts
+For every task: ``fm-il expert train`` (``--start residual``: PPO corrects the scripted expert's action;
+``clone``: an MLP cloned from it; then PPO for ``--env-steps`` on the privileged state; resumed if an
+earlier run stopped) into outputs/bench_experts/<task>, then both experts
 on ``--episodes`` episodes of the training objects and as many of the held-out ones (the same seeds for
 both). ``--install`` ships the run's best policy in the package (``fm-il expert install``), after which
 ``fm-il generate`` uses it by default wherever it is at least as good as the scripted expert. Results
@@ -29,12 +30,12 @@ from fm_il.tasks import TASKS
 SEED = 30_000  # the comparison's first episode seed (not the training's periodic-evaluation seeds)
 
 
-def train(task: str, out: Path, env_steps: int) -> dict:
+def train(task: str, out: Path, env_steps: int, start: str, extra: list[str]) -> dict:
     last = out / CHECKPOINTS / "last"
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
     cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
-           "--ppo.total_env_steps", str(env_steps)] + (["--resume"] if last.exists() else [])  # fmt: skip
+           "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if last.exists() else [])  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.parent / f"{out.name}.log", "a") as log:
         subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)
@@ -46,6 +47,18 @@ def main() -> None:
     p.add_argument("--tasks", nargs="+", default=sorted(TASKS), choices=sorted(TASKS))
     p.add_argument("--env-steps", type=int, default=500_000)
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument(
+        "--start",
+        choices=["clone", "residual"],
+        default="residual",
+        help="fm-il expert train --start (residual: PPO corrects the scripted expert's action)",
+    )
+    p.add_argument(
+        "--expert-args",
+        nargs=argparse.REMAINDER,
+        default=[],
+        help="more `fm-il expert train` flags, e.g. --ppo.lr 3e-5 --ppo.initial_log_std -2.5 (last)",
+    )
     p.add_argument("--install", action="store_true", help="ship each run's best policy in the package")
     p.add_argument("--force", action="store_true")
     args = p.parse_args()
@@ -55,15 +68,17 @@ def main() -> None:
         if task in rows and rows[task]["rl"]["env_steps"] >= args.env_steps and not args.force:
             continue
         out = Path("outputs/bench_experts") / task
-        progress = train(task, out, args.env_steps)
-        rl = policy_actor(StatePolicy.from_pretrained(out / BEST))
+        progress = train(task, out, args.env_steps, args.start, args.expert_args)
+        best = StatePolicy.from_pretrained(out / BEST)
         results = {
-            kind: {split: run_episodes(task, act, split, args.episodes, SEED) for split in ("train", "test")}
-            for kind, act in (("scripted", None), ("rl", rl))
-        }
+            kind: {split: run_episodes(task, act, split, args.episodes, SEED, residual=residual)
+                   for split in ("train", "test")}
+            for kind, act, residual in (("scripted", None, False), ("rl", policy_actor(best), best.residual))
+        }  # fmt: skip
         results["rl"] |= {"env_steps": progress["env_steps"], "best_at_env_steps": progress["best"]["env_steps"],
                           "ppo_wall_s": progress["wall_s"], "bc_wall_s": progress["bc_seconds"],
-                          "scripted_demos": progress["scripted_demos"], "run_dir": str(out)}  # fmt: skip
+                          "scripted_demos": progress["scripted_demos"], "run_dir": str(out),
+                          "start": progress.get("start", "clone"), "expert_args": args.expert_args}  # fmt: skip
         if args.install:
             results["rl"]["installed"] = str(install(task, out, args.episodes))
         rows[task] = results | {"cpu": cpu_model()}
