@@ -1,4 +1,5 @@
-"""A learned state-based expert (``fm-il expert train``): acts from the env's privileged state alone."""
+"""A learned state-based expert (``fm-il expert train``): acts from the env's privileged state (a residual
+expert also asks the scripted expert for its action, then corrects it)."""
 
 from __future__ import annotations
 

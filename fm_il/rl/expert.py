@@ -5,10 +5,12 @@
     fm-il expert eval --task OpenCabinetDrawer-v0 --expert rl --split test --episodes 50
     fm-il expert install --task OpenCabinetDrawer-v0 --run outputs/experts/OpenCabinetDrawer-v0
 
-What fits a 2-core CPU (the paper trained its experts with 10^7 samples per task): the actor is first
-cloned from the scripted expert (MSE on the successful episodes of ``--demos`` attempts on the training
-objects, the env in ``observation="state"`` mode so that no camera is rendered), then improved with skrl's
-PPO (``fm_il.rl.ppo``: the paper's settings) on the task's dense reward, also on the training objects.
+What fits a 2-core CPU (the paper trained its experts with 10^7 samples per task): the actor starts from
+the scripted expert, either cloned from it (``--start clone``: MSE on the successful episodes of
+``--demos`` attempts on the training objects, the env in ``observation="state"`` mode so that no camera is
+rendered) or as the scripted expert's action plus a correction that starts at zero (``--start residual``,
+``fm_il.rl.residual``), then improved with skrl's PPO (``fm_il.rl.ppo``: the paper's settings unless
+``--ppo.*`` says otherwise) on the task's dense reward, also on the training objects.
 Every ``--eval-freq`` env steps the deterministic policy (the Gaussian's mean) is evaluated on
 ``--eval-episodes`` episodes of the training objects and as many of the held-out ones, and a checkpoint
 is written; ``best/`` keeps the one with the highest training-object success (the held-out objects are
