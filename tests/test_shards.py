@@ -58,10 +58,12 @@ def test_merged_shards_equal_the_single_process_dataset(tmp_path, expert_fails_f
     assert single.attempts == 4
     root = tmp_path / "sharded"
     for i in range(2):  # shard 0: episode 0; shard 1: episodes 1 and 2 (with the retry)
+        # chunk-size 1: shard 1 is written as two data files, which the merge must map episode by episode
         assert fm_il_main(["generate", "--task", TASK, "--episodes", "3", "--root", str(root),
-                           "--shard", f"{i}/2"]) == 0  # fmt: skip
+                           "--shard", f"{i}/2", "--chunk-size", "1"]) == 0  # fmt: skip
     assert fm_il_main(["merge-shards", "--root", str(root)]) == 0
 
+    assert len(list((root.with_name("sharded-shard-1-of-2") / "data").rglob("*.parquet"))) == 2
     ds_a, a = _columns(tmp_path / "single")
     ds_b, b = _columns(root)
     assert ds_a.num_episodes == ds_b.num_episodes == 3
