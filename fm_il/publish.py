@@ -287,7 +287,11 @@ def stage_policy(
 
 def publish_policy(model: str | Path, repo_id: str, private: bool = False, dry_run: str | Path | None = None,
                    **card_options: Any) -> str:  # fmt: skip
-    """Upload the checkpoint (one commit, like LeRobot's ``push_to_hub``: stage, then ``upload_folder``)."""
+    """Upload the checkpoint in one commit. Why not ``policy.push_to_hub``: LeRobot's ``HubMixin.push_to_hub``
+    re-saves only what the object itself saves (a policy: config and weights; the processors and the train
+    config are separate pushes, and its card needs a live TrainPipelineConfig). It works by saving into a
+    folder and calling ``upload_folder``; this does the same with the whole ``pretrained_model`` folder and
+    the fm-il card, so the upload is exactly the ``--dry-run`` folder."""
     from huggingface_hub import HfApi
 
     if dry_run is not None:
