@@ -206,16 +206,29 @@ def _experts_table() -> list[str]:
     rows = []
     for task, r in sorted(experts["tasks"].items()):
         rl = r["rl"]
+        start = rl.get("start", "clone")
+        flags = " ".join(rl.get("expert_args") or []) or "the paper's PPO settings"
         rows.append([task, *(f"{100 * r[k][s]['success_rate']:.0f} %" for k in ("scripted", "rl") for s in ("train", "test")),
-                     f"{rl['env_steps']:,} (best at {rl['best_at_env_steps']:,})",
+                     f"{START_LABELS[start]}; {flags}", f"{rl['env_steps']:,} (best at {rl['best_at_env_steps']:,})",
                      f"{(rl['bc_wall_s'] + rl['ppo_wall_s']) / 60:.0f} min", "yes" if rl.get("installed") else "no"])  # fmt: skip
     header = ["task", "scripted, training objects", "scripted, held-out", "RL, training objects", "RL, held-out",
-              "RL training env steps", "RL training time (clone + PPO)", "shipped"]  # fmt: skip
+              "RL start; PPO settings", "RL training env steps", "RL training time (start + PPO)", "shipped"]  # fmt: skip
     return (
-        [f"Experts on {experts['episodes']} episodes per split (the same seeds for both experts):", ""]
+        [
+            f"Experts on {experts['episodes']} episodes per split (the same seeds for both experts; the RL expert "
+            'is its run\'s best checkpoint by training-object success, "best at 0" meaning PPO never beat its '
+            "start):",
+            "",
+        ]
         + _table(header, rows)
         + _source("experts", "bench_experts")
     )
+
+
+START_LABELS = {
+    "clone": "cloned from the scripted expert",
+    "residual": "scripted expert + learned correction",
+}
 
 
 def _finetune_table(name: str) -> list[str]:

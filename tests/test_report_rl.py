@@ -21,6 +21,9 @@ def test_rl_tables_render(tmp_path, monkeypatch):
         json.dumps({"task": "PickObject-v0", "runs": [run]})
     )
     lines = "\n".join(report._experts_table() + report._finetune_table("finetune_PickObject-v0"))
-    assert "| PickObject-v0 | 90 % | 90 % | 94 % | 90 % | 500,000 (best at 450,000) | 31 min | no |" in lines
+    assert (
+        "| PickObject-v0 | 90 % | 90 % | 94 % | 90 % | cloned from the scripted expert; the paper's PPO settings | "
+        "500,000 (best at 450,000) | 31 min | no |"
+    ) in lines
     assert "| gentle (--ppo.lr=3e-5), 1000 | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |" in lines
     assert "finetune_PickObject-v0.png" in lines
