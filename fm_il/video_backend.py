@@ -30,7 +30,9 @@ import logging
 import sys
 
 _LEROBOT_PROBE_LOGGER = "lerobot.utils.import_utils"
-UNLOADABLE = "torchcodec cannot load in this process (FFmpeg's shared libraries are missing); fm-il uses PyAV"
+UNLOADABLE = (
+    "torchcodec cannot load in this process (FFmpeg's shared libraries are missing); video decodes with PyAV"
+)
 
 logger = logging.getLogger(__name__)
 
