@@ -51,25 +51,32 @@ def provenance(task: str) -> dict[str, Any]:
     return json.loads((shipped_policy(task) / PROVENANCE).read_text())
 
 
+def policy_with_ema_adopted(cfg, checkpoint: str | Path, **overrides: Any):
+    """The checkpoint's policy as its evaluation runs it: a weight EMA (if any) swapped in and written as
+    the weights, the EMA dropped (``ema_decay=None``); ``overrides`` change other config fields."""
+    from lerobot.policies.factory import get_policy_class
+
+    policy_cls = get_policy_class(cfg.type)
+    trained = policy_cls.from_pretrained(str(checkpoint), config=cfg)
+    trained.eval()  # swaps the EMA average (if any) into the parameters
+    state = {k: v for k, v in trained.state_dict().items() if not k.startswith("ema.")}
+    policy = policy_cls(dataclasses.replace(cfg, ema_decay=None, **overrides))
+    policy.load_state_dict(state, strict=True)
+    return policy
+
+
 def ship_checkpoint(
     checkpoint: str | Path, task: str, record: dict[str, Any], root: Path | None = None
 ) -> Path:
     """Copy ``checkpoint`` (a ``pretrained_model`` folder) into the package as ``task``'s shipped policy,
     the EMA average (if any) adopted as its weights, with ``record`` as its provenance."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class
 
     import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy types)
 
     checkpoint = Path(checkpoint)
     out = (root or shipped_root()) / task_spec(task).name
-    cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    policy_cls = get_policy_class(cfg.type)
-    trained = policy_cls.from_pretrained(str(checkpoint), config=cfg)
-    trained.eval()  # swaps the EMA average (if any) into the parameters
-    state = {k: v for k, v in trained.state_dict().items() if not k.startswith("ema.")}
-    shipped = policy_cls(dataclasses.replace(cfg, ema_decay=None))
-    shipped.load_state_dict(state, strict=True)
+    shipped = policy_with_ema_adopted(PreTrainedConfig.from_pretrained(checkpoint), checkpoint)
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)

@@ -107,17 +107,13 @@ def load_policy_for_rl(policy_cfg: PreTrainedConfig, weights: Path | str, device
     PPO's Gaussian is over the chunk's first action at every step, so the fine-tuned policy executes
     exactly that: ``n_action_steps=1``, no ensembling. The chunk head itself is kept (its weights).
     """
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.policies.factory import make_pre_post_processors
 
-    policy_cls = get_policy_class(policy_cfg.type)
-    trained = policy_cls.from_pretrained(str(weights), config=policy_cfg)
-    trained.eval()  # swaps the EMA average (if any) into the parameters
-    state = {k: v for k, v in trained.state_dict().items() if not k.startswith("ema.")}
-    rl_cfg = dataclasses.replace(
-        policy_cfg, ema_decay=None, n_action_steps=1, temporal_ensemble_coeff=None, device=str(device)
-    )
-    policy = policy_cls(rl_cfg)
-    policy.load_state_dict(state, strict=True)
+    from fm_il.shipped import policy_with_ema_adopted
+
+    policy = policy_with_ema_adopted(policy_cfg, weights, n_action_steps=1, temporal_ensemble_coeff=None,
+                                     device=str(device))  # fmt: skip
+    rl_cfg = policy.config
     policy.to(device).eval()
     pre, post = make_pre_post_processors(
         rl_cfg,
