@@ -145,12 +145,13 @@ def _bc_source_config(finetune_config: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _train_command(train_config: dict[str, Any]) -> str:
+    from fm_il.cli import policy_flags
+
     policy = train_config["policy"]
     frames = policy.get("frames") or [policy.get("frame")]
-    args = [f"--policy.type={policy['type']}",
-            f"--policy.frame={frames[0]}" if policy["type"] == "fm_pointnet" else f"--policy.frames=[{','.join(frames)}]",
-            f"--dataset.repo_id={train_config['dataset']['repo_id']}", f"--steps={train_config['steps']}",
-            f"--batch_size={train_config['batch_size']}", f"--seed={train_config['seed']}"]  # fmt: skip
+    args = [*policy_flags(policy["type"], frames), f"--dataset.repo_id={train_config['dataset']['repo_id']}",
+            f"--steps={train_config['steps']}", f"--batch_size={train_config['batch_size']}",
+            f"--seed={train_config['seed']}"]  # fmt: skip
     return (
         "fm-il train " + " ".join(args) + "   (every setting: lerobot-train --config_path=train_config.json)"
     )
