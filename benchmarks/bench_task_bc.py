@@ -7,12 +7,15 @@ Generates the task's 100 expert demos on first use (seed 0, ``outputs/datasets/<
 every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[RECIPE]`` and one
 ``fm-il eval`` on 50 held-out episodes (episode seeds from training seed + 1000; success and the stage
 breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there is
-skipped unless ``--force``), so a long table can be built over several sessions.
+skipped unless ``--force``), so a long table can be built over several sessions. ``--deadline`` (UTC) skips
+every run that would not finish by then, judged from the longest recorded run of its kind on this task, so a
+queue can be started at a session's beginning and never leaves a half-trained run behind.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 from pathlib import Path
 
@@ -31,6 +34,41 @@ def task_variants(task: str) -> list[str]:
     return ["base", *hands, "target", *fusions]
 
 
+def expected_seconds(runs: list[dict], variant: str, task: str) -> float | None:
+    """How long a run of ``variant`` takes (train + eval), from the longest recorded run of the same variant,
+    else of the same policy type and number of frames, else of any run; None without any record."""
+    policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
+
+    def longest(rs: list[dict]) -> float | None:
+        times = [
+            r["train_seconds"] + r["eval_seconds"] for r in rs if "train_seconds" in r and "eval_seconds" in r
+        ]
+        return max(times) if times else None
+
+    same_kind = [r for r in runs if r["policy"] == policy and len(r["frames"]) == n_frames]
+    for rs in ([r for r in runs if r["variant"] == variant], same_kind, runs):
+        if (t := longest(rs)) is not None:
+            return t
+    return None
+
+
+def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
+    """``HH:MM`` (the next such time, UTC) or an ISO date-time (UTC unless it names a zone)."""
+    try:
+        if len(text) <= 5:
+            h, m = (int(x) for x in text.split(":"))
+            at = now.replace(hour=h, minute=m, second=0, microsecond=0)
+            return at if at > now else at + dt.timedelta(days=1)
+        at = dt.datetime.fromisoformat(text)
+    except ValueError as e:
+        raise SystemExit(f"--deadline {text!r}: expected HH:MM or an ISO date-time ({e})") from None
+    return at if at.tzinfo else at.replace(tzinfo=dt.UTC)
+
+
+def fits(deadline: dt.datetime | None, expected: float | None, now: dt.datetime) -> bool:
+    return deadline is None or expected is None or now + dt.timedelta(seconds=expected) <= deadline
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=sorted(TASKS))
@@ -44,7 +82,11 @@ def main() -> None:
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", default=None, help="default outputs/bench_task_bc/<task>")
     p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
+    p.add_argument(
+        "--deadline", default=None, help="UTC HH:MM or ISO time: start no run that would end later"
+    )
     args = p.parse_args()
+    deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.variants = args.variants or task_variants(args.task)
     recipe = ROWS[RECIPE]
     name = f"bc_{args.task}" + ("" if args.steps is None else f"_steps{args.steps}")
@@ -71,6 +113,12 @@ def main() -> None:
     for seed in args.seeds:
         for variant in args.variants:
             if any((r["variant"], r["seed"]) == (variant, seed) for r in runs) and not args.force:
+                continue
+            expected = expected_seconds(runs, variant, args.task)
+            if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
+                print(
+                    f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"
+                )
                 continue
             run = out / f"{variant}_seed{seed}"
             info = train(variant, rargs, seed, extra=recipe.flags, run=run)

@@ -1,0 +1,51 @@
+"""The BC benchmark's deadline: which runs it still starts."""
+
+import datetime as dt
+
+import pytest
+
+from benchmarks.bench_task_bc import expected_seconds, fits, parse_deadline
+
+TASK = "MoveBucket-v0"
+
+
+def record(variant: str, policy: str, frames: list[str], train: float, evaluate: float) -> dict:
+    return {
+        "variant": variant,
+        "policy": policy,
+        "frames": frames,
+        "train_seconds": train,
+        "eval_seconds": evaluate,
+    }
+
+
+RUNS = [
+    record("base", "fm_pointnet", ["base"], 1000.0, 100.0),
+    record("base", "fm_pointnet", ["base"], 1200.0, 100.0),
+    record("fm_ma", "frameminer_ma", ["base", "ee_left", "ee_right"], 4000.0, 300.0),
+]
+
+
+def test_expected_seconds_takes_the_longest_run_of_the_variant_then_of_its_kind_then_any():
+    assert expected_seconds(RUNS, "base", TASK) == 1300.0
+    assert expected_seconds(RUNS, "ee_left", TASK) == 1300.0  # same policy type and frame count as base
+    assert expected_seconds(RUNS, "fm_fc", TASK) == 4300.0  # no 3-frame FM-FC yet: the longest of any run
+    assert expected_seconds(RUNS, "fm_ma_target", TASK) == 4300.0
+    assert expected_seconds([], "base", TASK) is None
+
+
+def test_parse_deadline_reads_clock_times_as_the_next_such_utc_time_and_iso_times():
+    now = dt.datetime(2026, 12, 15, 3, 0, tzinfo=dt.UTC)
+    assert parse_deadline("03:50", now) == dt.datetime(2026, 12, 15, 3, 50, tzinfo=dt.UTC)
+    assert parse_deadline("02:00", now) == dt.datetime(2026, 12, 16, 2, 0, tzinfo=dt.UTC)
+    assert parse_deadline("2026-12-15T04:10", now) == dt.datetime(2026, 12, 15, 4, 10, tzinfo=dt.UTC)
+    with pytest.raises(SystemExit, match="deadline"):
+        parse_deadline("soon", now)
+
+
+def test_fits_starts_a_run_only_when_it_ends_by_the_deadline():
+    now = dt.datetime(2026, 12, 15, 3, 0, tzinfo=dt.UTC)
+    deadline = dt.datetime(2026, 12, 15, 4, 0, tzinfo=dt.UTC)
+    assert fits(deadline, 3600.0, now)
+    assert not fits(deadline, 3601.0, now)
+    assert fits(None, 1e9, now) and fits(deadline, None, now)
