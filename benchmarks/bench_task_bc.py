@@ -34,22 +34,43 @@ def task_variants(task: str) -> list[str]:
     return ["base", *hands, "target", *fusions]
 
 
-def expected_seconds(runs: list[dict], variant: str, task: str) -> float | None:
-    """How long a run of ``variant`` takes (train + eval), from the longest recorded run of the same variant,
-    else of the same policy type and number of frames, else of any run; None without any record."""
+FRAMEMINERS = {"frameminer_ma", "frameminer_fc", "frameminer_tg"}
+
+
+def expected_seconds(runs: list[dict], variant: str, task: str, other_tasks: list[dict] = ()) -> float | None:
+    """How long a run of ``variant`` takes (train + eval), conservatively: the longest recorded run of the same
+    variant on this task, else the longest of the same policy type and number of frames on any task, else of
+    any FrameMiner (one backbone per frame, like any other) with as many frames, else of the same policy type,
+    else of any kind, scaled by the number of frames (one backbone pass per frame);
+    None without any record. ``other_tasks``' runs carry their ``steps_ratio`` (this run's training steps over
+    theirs)."""
     policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
+    everywhere = [*runs, *other_tasks]
 
     def longest(rs: list[dict]) -> float | None:
-        times = [
-            r["train_seconds"] + r["eval_seconds"] for r in rs if "train_seconds" in r and "eval_seconds" in r
-        ]
+        times = [(r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]) * n_frames / len(r["frames"])
+                 for r in rs if "train_seconds" in r and "eval_seconds" in r]  # fmt: skip
         return max(times) if times else None
 
-    same_kind = [r for r in runs if r["policy"] == policy and len(r["frames"]) == n_frames]
-    for rs in ([r for r in runs if r["variant"] == variant], same_kind, runs):
+    for rs in ([r for r in runs if r["variant"] == variant],
+               [r for r in everywhere if r["policy"] == policy and len(r["frames"]) == n_frames],
+               [r for r in everywhere if {r["policy"], policy} <= FRAMEMINERS and len(r["frames"]) == n_frames],
+               [r for r in everywhere if r["policy"] == policy], everywhere):  # fmt: skip
         if (t := longest(rs)) is not None:
             return t
     return None
+
+
+def other_task_runs(task: str, steps: int) -> list[dict]:
+    """Every other task's runs recorded by this benchmark (their durations estimate a kind of run not yet seen
+    here), each with its ``steps_ratio``: ``steps`` over the training steps it ran."""
+    out = []
+    for t in sorted(TASKS):
+        path = RESULTS / f"bc_{t}.json"
+        record = json.loads(path.read_text()) if t != task and path.exists() else {}
+        if "recipe" in record:  # bc_PickObject-v0.json is bench_bc's (another layout)
+            out += [r | {"steps_ratio": steps / record["steps"]} for r in record.get("runs", [])]
+    return out
 
 
 def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
@@ -114,7 +135,7 @@ def main() -> None:
         for variant in args.variants:
             if any((r["variant"], r["seed"]) == (variant, seed) for r in runs) and not args.force:
                 continue
-            expected = expected_seconds(runs, variant, args.task)
+            expected = expected_seconds(runs, variant, args.task, other_task_runs(args.task, steps))
             if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
                 print(
                     f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"
