@@ -323,6 +323,12 @@ def _policy_label(policy: str, frames: list[str]) -> str:
     return f"{POLICY_NAMES[policy]} ({' + '.join(frames)})"
 
 
+def _row_order(run: dict) -> tuple:
+    """Single frames first (base, the hands, target), then the FrameMiners by frame count: FM-MA, FM-FC, FM-TG."""
+    fusion = list(POLICY_NAMES).index(run["policy"]) if run["policy"] in POLICY_NAMES else -1
+    return (fusion >= 0, len(run["frames"]), fusion, run["frames"])
+
+
 def _task_bc_table(task: str) -> list[str]:
     """``bench_task_bc``'s frame comparison on one task, the paper's numbers beside it."""
     bc = _load(f"bc_{task}")
@@ -332,11 +338,12 @@ def _task_bc_table(task: str) -> list[str]:
     for r in bc["runs"]:
         by_variant.setdefault(r["variant"], []).append(r)
     rows = []
-    for variant, runs in by_variant.items():
+    for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
         rates = [100 * r["success_rate"] for r in runs]
         label = _policy_label(runs[0]["policy"], runs[0]["frames"])
-        paper = PAPER_BC[task].get(variant, "-")
+        # The paper has one end-effector row on the dual-arm tasks too: it stands beside each hand's row.
+        paper = PAPER_BC[task].get("ee" if variant.startswith("ee_") else variant, "-")
         rows.append([label, _with_seeds(rates), ", ".join(str(r["seed"]) for r in runs), f"{paper} %" if paper != "-"
                      else "-", _stage_cell(runs), f"{max(r['train_seconds'] for r in runs) / 60:.0f}"])  # fmt: skip
     stages = " / ".join(next(iter(bc["runs"]))["stage_breakdown"]["first_missed_stage"])
@@ -346,7 +353,8 @@ def _task_bc_table(task: str) -> list[str]:
               f"failed episodes by first missed stage, all seeds: {stages}", "longest training run, minutes"]  # fmt: skip
     lines = [f"BC on {task} with the recommended recipe (`{bc['recipe']}`, {bc['steps']} x {bc['batch_size']}) from "
              f"{ds['episodes']} expert demos (expert success {100 * ds['expert_success']:.0f} % while generating); "
-             "held-out objects, 50 episodes per training seed:", ""]  # fmt: skip
+             "held-out objects, 50 episodes per training seed" + (" (the paper has one end-effector row on the dual-arm "
+             "tasks: it stands beside each hand's)" if any(v.startswith("ee_") for v in by_variant) else "") + ":", ""]  # fmt: skip
     return lines + _table(header, rows) + _source(f"bc_{task}", "bench_task_bc")
 
 

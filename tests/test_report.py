@@ -20,3 +20,27 @@ def test_both_blocks_render_from_the_results(tmp_path, monkeypatch):
     assert "BC on OpenCabinetDrawer-v0 with the recommended recipe" in top  # the headline tables stay on top
     assert "policy compute (" in rest and "policy compute (" not in top  # the long tables moved
     assert "BC recipe on PickObject-v0" in rest and "BC recipe on PickObject-v0" not in top
+
+
+def test_task_bc_rows_put_single_frames_first_and_quote_the_papers_ee_beside_each_hand(monkeypatch):
+    def run(variant, policy, frames, success):
+        return {"variant": variant, "seed": 1000, "policy": policy, "frames": frames, "success_rate": success,
+                "train_seconds": 60.0, "stage_breakdown": {"first_missed_stage": {"reach": 1, "succeeded": 1}}}  # fmt: skip
+
+    hands = ["base", "ee_left", "ee_right"]
+    runs = [run("fm_tg", "frameminer_tg", hands, 0.5), run("fm_ma_target", "frameminer_ma", [*hands, "target"], 0.6),
+            run("ee_right", "fm_pointnet", ["ee_right"], 0.2), run("fm_ma", "frameminer_ma", hands, 0.7),
+            run("base", "fm_pointnet", ["base"], 0.4)]  # fmt: skip
+    bc = {
+        "runs": runs,
+        "recipe": "r",
+        "steps": 1,
+        "batch_size": 1,
+        "dataset": {"episodes": 1, "expert_success": 1.0},
+    }
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    rows = [line for line in report._task_bc_table("MoveBucket-v0") if line.startswith("| ") and "%" in line]
+    labels = [row.split(" | ")[0].removeprefix("| ") for row in rows]
+    assert labels == ["single frame: base", "single frame: ee_right", "FM-MA (base + ee_left + ee_right)",
+                      "FM-TG (base + ee_left + ee_right)", "FM-MA (base + ee_left + ee_right + target)"]  # fmt: skip
+    assert "80 ± 2 %" in rows[1]  # the paper's end-effector row, beside the hand
