@@ -8,8 +8,8 @@ every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[
 ``fm-il eval`` on 50 held-out episodes (episode seeds from training seed + 1000; success and the stage
 breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there is
 skipped unless ``--force``), so a long table can be built over several sessions. ``--deadline`` (UTC) skips
-every run that would not finish by then, judged from the longest recorded run of its kind on this task, so a
-queue can be started at a session's beginning and never leaves a half-trained run behind.
+every run that would not finish by then, judged from the longest recorded run of its kind (``expected_seconds``),
+so a queue can be started at a session's beginning and never leaves a half-trained run behind.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def task_variants(task: str) -> list[str]:
     return ["base", *hands, "target", *fusions]
 
 
-FRAMEMINERS = {"frameminer_ma", "frameminer_fc", "frameminer_tg"}
+FRAMEMINERS = {policy for policy, _ in VARIANTS.values()} - {"fm_pointnet"}  # one backbone pass per frame
 
 
 def expected_seconds(runs: list[dict], variant: str, task: str, other_tasks: list[dict] = ()) -> float | None:

@@ -29,9 +29,7 @@ RUNS = [
 def test_expected_seconds_takes_the_longest_run_of_the_variant_then_of_its_kind_then_scaled_by_frames():
     assert expected_seconds(RUNS, "base", TASK) == 1300.0
     assert expected_seconds(RUNS, "ee_left", TASK) == 1300.0  # same policy type and frame count as base
-    assert (
-        expected_seconds(RUNS, "fm_fc", TASK) == 4300.0
-    )  # no FM-FC yet: the 3-frame FM-MA run, 3 frames too
+    assert expected_seconds(RUNS, "fm_fc", TASK) == 4300.0  # no FM-FC yet: the 3-frame FM-MA run
     assert expected_seconds(RUNS, "fm_ma_target", TASK) == 4300.0 * 4 / 3  # FM-MA with one frame more
     assert expected_seconds(RUNS[:2], "fm_tg", TASK) == 1300.0 * 3  # only single frames: 3 backbone passes
     assert expected_seconds([], "base", TASK) is None
