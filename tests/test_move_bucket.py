@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 from rollouts import expert_episode
+from scene_checks import assert_clean_reset
 
 from fm_il.envs import make_env
 from fm_il.envs.buckets import BALL_RADIUS, SPLIT_SIZES, WALL, bucket_split
@@ -73,14 +74,8 @@ def test_a_tipped_bucket_loses_its_ball(env):
 
 def test_hundred_random_resets_are_finite_and_free_of_interpenetration(env):
     for seed in range(100):
-        obs, _ = env.reset(seed=seed)
-        assert all(np.isfinite(v).all() for v in obs.values()), seed
-        d = env.data
-        depth = [-float(c.dist) for c in d.contact[: d.ncon]]
-        assert max(depth, default=0.0) < 0.002, (seed, env.bucket.name, max(depth))
-        robot = env._geom_class == env.seg_classes.index("robot")
-        assert not [c for c in d.contact[: d.ncon] if robot[c.geom1] and robot[c.geom2]], seed
-        assert np.linalg.norm(d.qpos[env.robot.base.qpos[:2]]) > 0.6  # clear of the platform
+        assert_clean_reset(env, seed, max_depth=0.002, object_attr="bucket")
+        assert np.linalg.norm(env.data.qpos[env.robot.base.qpos[:2]]) > 0.6  # clear of the platform
 
 
 def test_success_only_after_the_hold(env):

@@ -5,6 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 from rollouts import expert_episode
+from scene_checks import assert_clean_reset
 
 from fm_il.envs.open_cabinet import ROBOT_DISTANCE, OpenCabinetDoorEnv, OpenCabinetDrawerEnv
 from fm_il.errors import ConfigError
@@ -83,11 +84,7 @@ def test_expert_opens_the_target_on_registered_envs(name):
 
 def test_hundred_random_resets_are_finite_and_free_of_interpenetration(env):
     for seed in range(100):
-        obs, _ = env.reset(seed=seed)
-        assert all(np.isfinite(v).all() for v in obs.values()), seed
-        d = env.data
-        depth = [-float(c.dist) for c in d.contact[: d.ncon]]
-        assert max(depth, default=0.0) < 0.005, (seed, env.cabinet.name, max(depth))
+        assert_clean_reset(env, seed, max_depth=0.005, object_attr="cabinet")
 
 
 def test_every_camera_back_projects_onto_the_floor_plane(env):

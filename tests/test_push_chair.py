@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 from rollouts import expert_episode
+from scene_checks import assert_clean_reset
 
 from fm_il.envs import make_env
 from fm_il.envs.chairs import SPLIT_SIZES, chair_split
@@ -115,14 +116,7 @@ def test_the_seat_swivels_on_its_column(env):
 
 def test_hundred_random_resets_are_finite_and_free_of_interpenetration(env):
     for seed in range(100):
-        obs, _ = env.reset(seed=seed)
-        assert all(np.isfinite(v).all() for v in obs.values()), seed
-        d = env.data
-        depth = [-float(c.dist) for c in d.contact[: d.ncon]]
-        assert max(depth, default=0.0) < 0.002, (seed, env.chair.name, max(depth))
-        robot_geoms = env._geom_class == env.seg_classes.index("robot")
-        touching = [c for c in d.contact[: d.ncon] if robot_geoms[c.geom1] and robot_geoms[c.geom2]]
-        assert not touching, seed  # no self-contact at the start: resets are stable
+        assert_clean_reset(env, seed, max_depth=0.002, object_attr="chair")
 
 
 def test_every_class_keeps_50_distinct_points_at_the_start(env):
