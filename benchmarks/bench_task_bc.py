@@ -8,8 +8,9 @@ every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[
 ``fm-il eval`` on 50 held-out episodes (episode seeds from training seed + 1000; success and the stage
 breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there is
 skipped unless ``--force``), so a long table can be built over several sessions. ``--deadline`` (UTC) skips
-every run that would not finish by then, judged from the longest recorded run of its kind (``expected_seconds``),
-so a queue can be started at a session's beginning and never leaves a half-trained run behind.
+every run that would not finish by then, judged from the longest recorded run of its kind, scaled to this
+queue's threads (``expected_seconds``), so a queue can be started at a session's beginning and never leaves a
+half-trained run behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
-from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result
+from benchmarks.common import RESULTS, cpu_model, task_dataset_root, torch_threads, write_result
 from fm_il.tasks import TASKS, task_spec
 from fm_il_data_gen.generate import generate_dataset
 
@@ -37,18 +38,23 @@ def task_variants(task: str) -> list[str]:
 FRAMEMINERS = {policy for policy, _ in VARIANTS.values()} - {"fm_pointnet"}  # one backbone pass per frame
 
 
-def expected_seconds(runs: list[dict], variant: str, task: str, other_tasks: list[dict] = ()) -> float | None:
+def expected_seconds(
+    runs: list[dict], variant: str, task: str, other_tasks: list[dict] = (), threads: int | None = None
+) -> float | None:
     """How long a run of ``variant`` takes (train + eval), conservatively: the longest recorded run of the same
     variant on this task, else the longest of the same policy type and number of frames on any task, else of
     any FrameMiner (one backbone per frame, like any other) with as many frames, else of the same policy type,
     else of any kind, scaled by the number of frames (one backbone pass per frame);
     None without any record. ``other_tasks``' runs carry their ``steps_ratio`` (this run's training steps over
-    theirs)."""
+    theirs). A record that says its ``threads`` is scaled by them over ``threads`` (the run about to start):
+    a two-thread run alone on the machine took about half as long as the same run at one thread beside
+    another, so without the scaling a one-thread queue would start runs that end past its deadline."""
     policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
     everywhere = [*runs, *other_tasks]
 
     def longest(rs: list[dict]) -> float | None:
         times = [(r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]) * n_frames / len(r["frames"])
+                 * (r["threads"] / threads if threads and "threads" in r else 1.0)
                  for r in rs if "train_seconds" in r and "eval_seconds" in r]  # fmt: skip
         return max(times) if times else None
 
@@ -135,7 +141,9 @@ def main() -> None:
         for variant in args.variants:
             if any((r["variant"], r["seed"]) == (variant, seed) for r in runs) and not args.force:
                 continue
-            expected = expected_seconds(runs, variant, args.task, other_task_runs(args.task, steps))
+            expected = expected_seconds(
+                runs, variant, args.task, other_task_runs(args.task, steps), torch_threads()
+            )
             if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
                 print(
                     f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"
@@ -146,7 +154,8 @@ def main() -> None:
             info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
             runs = [r for r in runs if (r["variant"], r["seed"]) != (variant, seed)]
             runs.append({"variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
-                         "frames": variant_frames(variant, args.task), "cpu": cpu_model(), **info})  # fmt: skip
+                         "frames": variant_frames(variant, args.task), "cpu": cpu_model(), "threads": torch_threads(),
+                         **info})  # fmt: skip
             save()
             print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
                               "success_rate": info["success_rate"]}), flush=True)  # fmt: skip

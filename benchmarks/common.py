@@ -16,6 +16,12 @@ def task_dataset_root(task: str, demos: int = 100) -> Path:
     return Path("outputs/datasets") / f"{task}_{demos}"
 
 
+def torch_threads() -> int:
+    """The intra-op threads a benchmark's subprocesses run with: ``OMP_NUM_THREADS`` if set, else every core
+    (torch's default on these machines). Recorded with each timed run so estimates can compare like with like."""
+    return int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+
+
 def cpu_model() -> str:
     """The CPU's model name as ``lscpu`` shows it (from /proc/cpuinfo), else what platform knows."""
     try:

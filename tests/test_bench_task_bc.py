@@ -40,6 +40,16 @@ def test_expected_seconds_takes_the_longest_run_of_the_variant_then_of_its_kind_
     assert expected_seconds(RUNS, "target", TASK, shorter) == 3050.0
 
 
+def test_expected_seconds_scales_a_record_by_its_threads_over_the_queues():
+    alone = [
+        record("fm_ma", "frameminer_ma", ["base", "ee_left", "ee_right"], 1500.0, 100.0) | {"threads": 2}
+    ]
+    assert expected_seconds(alone, "fm_ma", TASK, threads=1) == 3200.0  # two threads' time, twice over
+    assert expected_seconds(alone, "fm_ma", TASK, threads=2) == 1600.0
+    assert expected_seconds(alone, "fm_ma", TASK) == 1600.0  # the queue's threads unknown: as recorded
+    assert expected_seconds(RUNS, "fm_ma", TASK, threads=1) == 4300.0  # a record without threads: as recorded
+
+
 def test_parse_deadline_reads_clock_times_as_the_next_such_utc_time_and_iso_times():
     now = dt.datetime(2026, 12, 15, 3, 0, tzinfo=dt.UTC)
     assert parse_deadline("03:50", now) == dt.datetime(2026, 12, 15, 3, 50, tzinfo=dt.UTC)
