@@ -4,8 +4,11 @@
 
 Candidates are the FM-MA runs (frames base + ee[s], with or without target) of the task's BC benchmark
 with the BC recipe (``bench_recipe``'s ``chunk_scale`` row for PickObject, ``bench_task_bc`` for the mobile
-tasks) whose checkpoint is still under outputs/. The one with the highest held-out success (ties: the
-lower seed) ships, with its provenance; benchmarks/results/shipped_policies.json lists what shipped.
+tasks). The one with the highest held-out success (ties: the lower seed) ships, with its provenance;
+benchmarks/results/shipped_policies.json lists what shipped. Checkpoints live under outputs/, which a fresh
+clone lacks: when the best run is the one already shipped it stays (its record is refreshed), and when the
+best run's checkpoint is gone nothing changes for that task and the script says so, so a fresh clone never
+replaces a shipped policy by a worse run merely because that run's checkpoint is the only one at hand.
 Choosing by held-out success makes the shipped number the best of its candidates, which the provenance
 says; the benchmark tables report the means.
 """
@@ -17,7 +20,7 @@ import json
 from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
-from fm_il.shipped import ship_checkpoint, shipped_root
+from fm_il.shipped import PROVENANCE, ship_checkpoint, shipped_policy, shipped_root
 from fm_il.tasks import TASKS
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
@@ -25,7 +28,7 @@ CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 
 
 def candidates(task: str) -> tuple[str, list[dict]]:
-    """(results file, FM-MA runs with the BC recipe whose checkpoint exists)."""
+    """(results file, its FM-MA runs with the BC recipe and a held-out success)."""
     if task == "PickObject-v0":
         name = f"bc_recipe_{task}.json"
         keep = lambda r: r.get("row") == "chunk_scale"  # noqa: E731
@@ -36,9 +39,18 @@ def candidates(task: str) -> tuple[str, list[dict]]:
     if not path.exists():
         return name, []
     runs = json.loads(path.read_text())["runs"]
-    found = [r for r in runs if r["variant"] in FM_MA_VARIANTS and keep(r) and "success_rate" in r
-             and (Path(r["run_dir"]) / CHECKPOINT / "model.safetensors").exists()]  # fmt: skip
-    return name, found
+    return name, [r for r in runs if r["variant"] in FM_MA_VARIANTS and keep(r) and "success_rate" in r]
+
+
+def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
+    """What to do for a task: (``"keep"``, ``"ship"`` or ``"missing"``, its best run). The best run (highest
+    held-out success, ties: the lower seed) is kept when it is the one ``shipped`` (the task's
+    shipped_policies.json record) came from, shipped when its checkpoint is at hand, else ``"missing"``."""
+    best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
+    if shipped is not None and (shipped["variant"], shipped["seed"]) == (best["variant"], best["seed"]):
+        return "keep", best
+    ready = (Path(best["run_dir"]) / CHECKPOINT / "model.safetensors").exists()
+    return ("ship" if ready else "missing"), best
 
 
 def main() -> None:
@@ -50,18 +62,31 @@ def main() -> None:
     for task in args.tasks:
         source, runs = candidates(task)
         if not runs:
-            print(f"{task}: no FM-MA run with a checkpoint in {source}; nothing shipped")
+            print(f"{task}: no FM-MA run in {source}; nothing shipped")
             continue
-        best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
+        action, best = decide(runs, shipped.get(task))
+        chosen_from = [
+            {"variant": r["variant"], "seed": r["seed"], "success": r["success_rate"]} for r in runs
+        ]
+        checkpoint = Path(best["run_dir"]) / CHECKPOINT
+        if action == "keep":
+            shipped[task]["chosen_from"] = chosen_from
+            record = {k: v for k, v in shipped[task].items() if k not in ("bytes", "path")}
+            (shipped_policy(task) / PROVENANCE).write_text(json.dumps(record, indent=1) + "\n")
+            print(f"{task}: {best['variant']} seed {best['seed']} is still the best of {len(runs)}; kept")
+            continue
+        if action == "missing":
+            print(f"{task}: the best run, {best['variant']} seed {best['seed']}, has no checkpoint at {checkpoint} "
+                  f"(outputs/ of another clone?); rerun it to ship it; nothing changed")  # fmt: skip
+            continue
         record = {
             "task": task, "source": f"benchmarks/results/{source}", "variant": best["variant"],
             "policy": best["policy"], "frames": best["frames"], "seed": best["seed"],
             "held_out_success": best["success_rate"], "n_episodes": best["n_episodes"],
             "eval_seed": best["eval_seed"], "eval_split": best.get("eval_split", "test"),
-            "train_flags": best["train_flags"],
-            "chosen_from": [{"variant": r["variant"], "seed": r["seed"], "success": r["success_rate"]} for r in runs],
+            "train_flags": best["train_flags"], "chosen_from": chosen_from,
         }  # fmt: skip
-        out = ship_checkpoint(Path(best["run_dir"]) / CHECKPOINT, task, record)
+        out = ship_checkpoint(checkpoint, task, record)
         size = sum(f.stat().st_size for f in out.iterdir())
         shipped[task] = {**record, "bytes": size, "path": str(out.relative_to(shipped_root().parent.parent))}
         print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
