@@ -5,11 +5,12 @@
 
 For every task: ``fm-il expert train`` (``--start residual``: PPO corrects the scripted expert's action;
 ``clone``: an MLP cloned from it; then PPO for ``--env-steps`` on the privileged state; resumed if an
-earlier run stopped) into outputs/bench_experts/<task>, then both experts
+earlier run stopped) into outputs/bench_experts/<task>/<start>[_<flags>] (``run_dir``), then both experts
 on ``--episodes`` episodes of the training objects and as many of the held-out ones (the same seeds for
 both). ``--install`` ships the run's best policy in the package (``fm-il expert install``), after which
 ``fm-il generate`` uses it by default wherever it is at least as good as the scripted expert. Results
-accumulate in benchmarks/results/experts.json (a finished task is skipped unless ``--force``).
+accumulate in benchmarks/results/experts.json, one row per task: the latest settings run (a task
+already finished with the same ``--start`` and flags is skipped; ``--force`` evaluates it again).
 """
 
 from __future__ import annotations
@@ -28,6 +29,18 @@ from fm_il.rl.state_policy import StatePolicy
 from fm_il.tasks import TASKS
 
 SEED = 30_000  # the comparison's first episode seed (not the training's periodic-evaluation seeds)
+
+
+def run_dir(task: str, start: str, expert_args: list[str]) -> Path:
+    """One folder per (task, start, flags), so a run with other settings starts afresh instead of resuming
+    (or being taken for) an earlier one: outputs/bench_experts/<task>/residual[_ppo.lr=3e-5_...]."""
+    parts: list[str] = []
+    for token in expert_args:  # "--flag value" and "--flag=value" alike; values may be negative numbers
+        if token.startswith("--"):
+            parts.append(token[2:])
+        elif parts:
+            parts[-1] += f"={token}"
+    return Path("outputs/bench_experts") / task / "_".join([start, *parts])
 
 
 def train(task: str, out: Path, env_steps: int, start: str, extra: list[str]) -> dict:
@@ -65,9 +78,11 @@ def main() -> None:
     path = RESULTS / "experts.json"
     rows = json.loads(path.read_text())["tasks"] if path.exists() else {}
     for task in args.tasks:
-        if task in rows and rows[task]["rl"]["env_steps"] >= args.env_steps and not args.force:
+        done = rows.get(task, {}).get("rl", {})
+        same = (done.get("start"), done.get("expert_args")) == (args.start, args.expert_args)
+        if same and done["env_steps"] >= args.env_steps and not args.force:
             continue
-        out = Path("outputs/bench_experts") / task
+        out = run_dir(task, args.start, args.expert_args)
         progress = train(task, out, args.env_steps, args.start, args.expert_args)
         best = StatePolicy.from_pretrained(out / BEST)
         results = {
