@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from benchmarks.ship_policies import CHECKPOINT, decide
 
 
@@ -12,17 +14,14 @@ def run(variant: str, seed: int, success: float, run_dir: Path, with_checkpoint:
     return {"variant": variant, "seed": seed, "success_rate": success, "run_dir": str(run_dir)}
 
 
-def test_decide_keeps_the_shipped_best_run_even_without_its_checkpoint(tmp_path: Path):
+@pytest.mark.parametrize(("new_success", "expected"), [(0.60, "keep"), (0.70, "ship")])
+def test_a_new_run_replaces_the_shipped_one_only_when_it_is_better(tmp_path: Path, new_success, expected):
+    """The shipped run's checkpoint is gone (a fresh clone); the new run's is at hand."""
     shipped_run = run("fm_ma", 1001, 0.68, tmp_path / "gone", with_checkpoint=False)
-    newer = run("fm_ma_target", 1001, 0.60, tmp_path / "new", with_checkpoint=True)
-    assert decide([shipped_run, newer], {"variant": "fm_ma", "seed": 1001}) == ("keep", shipped_run)
-
-
-def test_decide_ships_a_better_run_whose_checkpoint_exists(tmp_path: Path):
-    shipped_run = run("fm_ma", 1001, 0.68, tmp_path / "gone", with_checkpoint=False)
-    better = run("fm_ma_target", 1001, 0.70, tmp_path / "new", with_checkpoint=True)
-    assert decide([shipped_run, better], {"variant": "fm_ma", "seed": 1001}) == ("ship", better)
-    assert decide([better], None) == ("ship", better)  # nothing shipped yet
+    new = run("fm_ma_target", 1001, new_success, tmp_path / "new", with_checkpoint=True)
+    action, best = decide([shipped_run, new], {"variant": "fm_ma", "seed": 1001})
+    assert (action, best) == (expected, shipped_run if expected == "keep" else new)
+    assert decide([new], None) == ("ship", new)  # nothing shipped yet
 
 
 def test_decide_reports_a_best_run_whose_checkpoint_is_gone(tmp_path: Path):
