@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
-from fm_il.shipped import PROVENANCE, ship_checkpoint, shipped_policy, shipped_root
+from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
@@ -42,6 +42,10 @@ def candidates(task: str) -> tuple[str, list[dict]]:
     return name, [r for r in runs if r["variant"] in FM_MA_VARIANTS and keep(r) and "success_rate" in r]
 
 
+def checkpoint_of(run: dict) -> Path:
+    return Path(run["run_dir"]) / CHECKPOINT
+
+
 def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     """What to do for a task: (``"keep"``, ``"ship"`` or ``"missing"``, its best run). The best run (highest
     held-out success, ties: the lower seed) is kept when it is the one ``shipped`` (the task's
@@ -49,7 +53,7 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
     if shipped is not None and (shipped["variant"], shipped["seed"]) == (best["variant"], best["seed"]):
         return "keep", best
-    ready = (Path(best["run_dir"]) / CHECKPOINT / "model.safetensors").exists()
+    ready = (checkpoint_of(best) / "model.safetensors").exists()
     return ("ship" if ready else "missing"), best
 
 
@@ -68,11 +72,11 @@ def main() -> None:
         chosen_from = [
             {"variant": r["variant"], "seed": r["seed"], "success": r["success_rate"]} for r in runs
         ]
-        checkpoint = Path(best["run_dir"]) / CHECKPOINT
+        checkpoint = checkpoint_of(best)
         if action == "keep":
             shipped[task]["chosen_from"] = chosen_from
             record = {k: v for k, v in shipped[task].items() if k not in ("bytes", "path")}
-            (shipped_policy(task) / PROVENANCE).write_text(json.dumps(record, indent=1) + "\n")
+            write_provenance(shipped_policy(task), record)
             print(f"{task}: {best['variant']} seed {best['seed']} is still the best of {len(runs)}; kept")
             continue
         if action == "missing":

@@ -84,5 +84,10 @@ def ship_checkpoint(
     for pattern in PROCESSOR_FILES:
         for f in checkpoint.glob(pattern):
             shutil.copy2(f, out / f.name)
-    (out / PROVENANCE).write_text(json.dumps(record, indent=1) + "\n")
+    write_provenance(out, record)
     return out
+
+
+def write_provenance(policy_dir: Path, record: dict[str, Any]) -> None:
+    """A shipped policy's provenance file (also rewritten alone when only its list of candidates changes)."""
+    (policy_dir / PROVENANCE).write_text(json.dumps(record, indent=1) + "\n")
