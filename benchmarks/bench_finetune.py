@@ -29,11 +29,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
 from benchmarks.bench_recipe import RECIPE, ROWS  # noqa: E402
-from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result  # noqa: E402
+from benchmarks.common import RESULTS, cpu_model, run_expert, task_dataset_root, write_result  # noqa: E402
 from fm_il.cli import _lerobot_script  # noqa: E402
 from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
 from fm_il.tasks import TASKS  # noqa: E402
+from fm_il_data_gen.experts import default_expert  # noqa: E402
 
 MODEL = "train/checkpoints/last/pretrained_model"
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
@@ -44,16 +45,24 @@ MODEL = "train/checkpoints/last/pretrained_model"
 SETTINGS = {"paper": (), "gentle": ("--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5")}
 
 
+def bc_dataset(task: str) -> Path:
+    """The demos the BC tables train on: bench_recipe's for PickObject, else bench_task_bc's (the task's
+    default expert's)."""
+    if task == "PickObject-v0":
+        return Path(ROWS[RECIPE].dataset)
+    return task_dataset_root(task, ROWS[RECIPE].demos, default_expert(task))
+
+
 def bc_run(task: str, variant: str, seed: int) -> dict | None:
-    """The recipe's BC run of (variant, seed) from its results JSON, if there is one."""
-    name, key = (f"bc_recipe_{task}", "row") if task == "PickObject-v0" else (f"bc_{task}", None)
-    path = RESULTS / f"{name}.json"
+    """The recipe's BC run of (variant, seed) from its results JSON, if there is one (on the other tasks: one
+    trained on the default expert's demos)."""
+    pick = task == "PickObject-v0"
+    path = RESULTS / (f"bc_recipe_{task}.json" if pick else f"bc_{task}.json")
     if not path.exists():
         return None
     runs = json.loads(path.read_text())["runs"]
-    match = (
-        r for r in runs if (r["variant"], r["seed"]) == (variant, seed) and (key is None or r[key] == RECIPE)
-    )
+    match = (r for r in runs if (r["variant"], r["seed"]) == (variant, seed)
+             and (r["row"] == RECIPE if pick else run_expert(r) == default_expert(task)))  # fmt: skip
     return next(match, None)
 
 
@@ -63,7 +72,7 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     if run is not None and (Path(run["run_dir"]) / MODEL).exists():
         return Path(run["run_dir"]) / MODEL, run
     recipe = ROWS[RECIPE]
-    dataset = task_dataset_root(args.task, recipe.demos)
+    dataset = bc_dataset(args.task)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(args.output_dir / "bc"))  # fmt: skip

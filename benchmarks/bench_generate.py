@@ -1,10 +1,12 @@
-"""Time to generate a task's dataset with its scripted expert, and the expert's success rate.
+"""Time to generate a task's dataset with its expert (the task's default unless ``--expert``), and the
+expert's success rate.
 
     .venv/bin/python -m benchmarks.bench_generate --task OpenCabinetDoor-v0 --episodes 100
 
 Writes benchmarks/results/generate_<task>.json. The default root is PickObject's
-``outputs/datasets/pick_object_100`` (bench_recipe's) and ``outputs/datasets/<task>_<episodes>`` (bench_task_bc's)
-for the other tasks, so the benchmarks train on the very demos timed here. The expert's success rate on the training
+``outputs/datasets/pick_object_100`` (bench_recipe's, the scripted expert's) and
+``benchmarks.common.task_dataset_root`` (bench_task_bc's) for the other tasks, so the benchmarks train on the
+very demos timed here. The expert's success rate on the training
 objects is the fraction of attempts kept; on held-out objects it is measured by separate rollouts.
 """
 
@@ -18,13 +20,13 @@ import numpy as np
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import task_dataset_root, write_result
 from fm_il.envs import make_env
-from fm_il_data_gen.experts import EXPERTS
+from fm_il_data_gen.experts import EXPERT_KINDS, default_expert, make_expert
 from fm_il_data_gen.generate import generate_dataset
 
 
-def expert_success(task: str, split: str, episodes: int, seed: int) -> dict:
+def expert_success(task: str, split: str, episodes: int, seed: int, kind: str = "scripted") -> dict:
     env = make_env(task, split=split, render_mode=None)
-    expert = EXPERTS[task](env.unwrapped)
+    expert = make_expert(task, kind, env.unwrapped)
     successes, lengths = [], []
     for ep in range(episodes):
         env.reset(seed=seed + ep)
@@ -49,19 +51,24 @@ def main() -> None:
     )
     p.add_argument("--heldout-episodes", type=int, default=50)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--expert", default=None, choices=EXPERT_KINDS, help="default: the task's default expert")
     args = p.parse_args()
 
+    expert = args.expert or default_expert(args.task)
     if args.root is None:
-        pick = args.task == "PickObject-v0"
-        args.root = ROWS[RECIPE].dataset if pick else str(task_dataset_root(args.task, args.episodes))
+        pick = args.task == "PickObject-v0" and expert == "scripted"
+        args.root = ROWS[RECIPE].dataset if pick else str(task_dataset_root(args.task, args.episodes, expert))
     t0 = time.perf_counter()
-    res = generate_dataset(args.task, args.root, n_episodes=args.episodes, overwrite=args.overwrite)
+    res = generate_dataset(
+        args.task, args.root, n_episodes=args.episodes, overwrite=args.overwrite, expert=expert
+    )
     gen_s = time.perf_counter() - t0
-    heldout = expert_success(args.task, "test", args.heldout_episodes, seed=10_000)
+    heldout = expert_success(args.task, "test", args.heldout_episodes, seed=10_000, kind=expert)
     write_result(
         f"generate_{args.task}",
         {
             "task": args.task,
+            "expert": expert,
             "root": str(args.root),
             "episodes": res.episodes,
             "frames": res.frames,

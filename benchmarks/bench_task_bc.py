@@ -3,11 +3,12 @@
     .venv/bin/python -m benchmarks.bench_task_bc --task OpenCabinetDrawer-v0 \
         --variants base ee target fm_ma fm_ma_target --seeds 1000 1001 1002
 
-Generates the task's 100 expert demos on first use (seed 0, ``outputs/datasets/<task>_100``), then for
-every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[RECIPE]`` and one
+Generates the task's 100 expert demos on first use (seed 0, ``benchmarks.common.task_dataset_root``: the
+task's default expert's unless ``--expert`` names one), then for every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[RECIPE]`` and one
 ``fm-il eval`` on 50 held-out episodes (episode seeds from training seed + 1000; success and the stage
-breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there is
-skipped unless ``--force``), so a long table can be built over several sessions. ``--deadline`` (UTC) skips
+breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there on
+the same expert's demos is skipped unless ``--force``; when a task's default expert changes, every row is
+rerun on the new expert's demos beside the old rows), so a long table can be built over several sessions. ``--deadline`` (UTC) skips
 every run that would not finish by then, judged from the longest recorded run of its kind, scaled to this
 queue's threads (``expected_seconds``), so a queue can be started at a session's beginning and never leaves a
 half-trained run behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core).
@@ -22,8 +23,9 @@ from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
-from benchmarks.common import RESULTS, cpu_model, task_dataset_root, torch_threads, write_result
+from benchmarks.common import RESULTS, cpu_model, run_expert, task_dataset_root, torch_threads, write_result
 from fm_il.tasks import TASKS, task_spec
+from fm_il_data_gen.experts import EXPERT_KINDS, default_expert
 from fm_il_data_gen.generate import generate_dataset
 
 
@@ -79,6 +81,17 @@ def other_task_runs(task: str, steps: int) -> list[dict]:
     return out
 
 
+def same_run(record: dict, variant: str, seed: int, expert: str) -> bool:
+    """Whether ``record`` is the run of ``variant`` and ``seed`` trained on ``expert``'s demos."""
+    return (record["variant"], record["seed"], run_expert(record)) == (variant, seed, expert)
+
+
+def run_name(variant: str, seed: int, expert: str) -> str:
+    """A run's folder: another expert's run must not replace the scripted run's checkpoint (``train`` starts
+    a run folder afresh), so it names its expert."""
+    return f"{variant}_seed{seed}" + ("" if expert == "scripted" else f"_{expert}")
+
+
 def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
     """``HH:MM`` (the next such time, UTC) or an ISO date-time (UTC unless it names a zone)."""
     try:
@@ -104,6 +117,7 @@ def main() -> None:
     )
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002])
     p.add_argument("--demos", type=int, default=100)
+    p.add_argument("--expert", default=None, choices=EXPERT_KINDS, help="whose demos (default: the task's)")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-batch-size", type=int, default=5)
@@ -117,14 +131,14 @@ def main() -> None:
     args.variants = args.variants or task_variants(args.task)
     recipe = ROWS[RECIPE]
     name = f"bc_{args.task}" + ("" if args.steps is None else f"_steps{args.steps}")
-    dataset = task_dataset_root(args.task, args.demos)
+    expert = args.expert or default_expert(args.task)
+    dataset = task_dataset_root(args.task, args.demos, expert)
     out = Path(args.output_dir or f"outputs/bench_task_bc/{args.task}")
     path = RESULTS / f"{name}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
     runs = previous.get("runs", [])
-    gen = generate_dataset(
-        args.task, dataset, n_episodes=args.demos, seed=0, resume=dataset.exists(), progress=False
-    )
+    gen = generate_dataset(args.task, dataset, n_episodes=args.demos, seed=0, resume=dataset.exists(),
+                           progress=False, expert=expert)  # fmt: skip
     steps = args.steps or recipe.steps
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
@@ -133,13 +147,13 @@ def main() -> None:
     def save() -> None:
         write_result(name, {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags),
                             "steps": steps, "batch_size": recipe.batch_size, "eval_split": "test",
-                            "dataset": {"root": str(dataset), "episodes": gen.episodes, "attempts": gen.attempts,
-                                        "expert_success": gen.success_rate},
+                            "dataset": {"root": str(dataset), "expert": expert, "episodes": gen.episodes,
+                                        "attempts": gen.attempts, "expert_success": gen.success_rate},
                             "runs": runs})  # fmt: skip
 
     for seed in args.seeds:
         for variant in args.variants:
-            if any((r["variant"], r["seed"]) == (variant, seed) for r in runs) and not args.force:
+            if any(same_run(r, variant, seed, expert) for r in runs) and not args.force:
                 continue
             expected = expected_seconds(
                 runs, variant, args.task, other_task_runs(args.task, steps), torch_threads()
@@ -149,11 +163,11 @@ def main() -> None:
                     f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"
                 )
                 continue
-            run = out / f"{variant}_seed{seed}"
+            run = out / run_name(variant, seed, expert)
             info = train(variant, rargs, seed, extra=recipe.flags, run=run)
             info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
-            runs = [r for r in runs if (r["variant"], r["seed"]) != (variant, seed)]
-            runs.append({"variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
+            runs = [r for r in runs if not same_run(r, variant, seed, expert)]
+            runs.append({"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
                          "frames": variant_frames(variant, args.task), "cpu": cpu_model(), "threads": torch_threads(),
                          **info})  # fmt: skip
             save()

@@ -11,9 +11,18 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def task_dataset_root(task: str, demos: int = 100) -> Path:
-    """Where a task benchmark keeps its expert demos (seed 0): shared by bench_generate and bench_task_bc."""
-    return Path("outputs/datasets") / f"{task}_{demos}"
+def task_dataset_root(task: str, demos: int = 100, expert: str = "scripted") -> Path:
+    """Where a task benchmark keeps its ``expert``'s demos (seed 0): shared by bench_generate, bench_task_bc and
+    bench_finetune. Another expert's demos get another folder (``<task>_<demos>_<expert>``; the scripted ones
+    keep the plain name they always had), so when a task's default expert changes the benchmarks generate its
+    demos afresh instead of resuming the other expert's (which ``generate_dataset`` refuses)."""
+    return Path("outputs/datasets") / (f"{task}_{demos}" + ("" if expert == "scripted" else f"_{expert}"))
+
+
+def run_expert(record: dict) -> str:
+    """The expert whose demos a BC run (or a dataset record) was trained on: records made before the RL experts
+    existed do not say, and were all the scripted expert's."""
+    return record.get("expert", "scripted")
 
 
 def torch_threads() -> int:

@@ -12,7 +12,7 @@ import json
 import statistics
 from pathlib import Path
 
-from benchmarks.common import RESULTS
+from benchmarks.common import RESULTS, run_expert
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BENCH_README = Path(__file__).resolve().parent / "README.md"
@@ -83,12 +83,12 @@ def _generation_table() -> list[str]:
     for name in names:
         gen = _load(name)
         h = gen["expert_success_heldout"]
-        rows.append([f"`{gen['task']}`", f"{gen['episodes']} / {gen['attempts']}", f"{gen['generate_seconds']:.0f} s "
+        rows.append([f"`{gen['task']}`", run_expert(gen), f"{gen['episodes']} / {gen['attempts']}", f"{gen['generate_seconds']:.0f} s "
                      f"({gen['frames_per_second']:.0f} frames/s)", f"{100 * gen['expert_success_train']:.0f} %",
                      f"{100 * h['success_rate']:.0f} % ({h['episodes']})"])  # fmt: skip
     if not rows:
         return []
-    return _table(["100-demo dataset (scripted expert)", "demos / attempts", "generation time",
+    return _table(["100-demo dataset", "expert", "demos / attempts", "generation time",
                    "expert success, training objects", "expert success, held-out objects (episodes)"], rows) + [
         "", "Sources: `benchmarks/results/generate_<task>.json` (`python -m benchmarks.bench_generate`).", ""]  # fmt: skip
 
@@ -334,9 +334,13 @@ def _task_bc_table(task: str) -> list[str]:
     bc = _load(f"bc_{task}")
     if not bc or not bc.get("runs"):
         return []
+    ds = bc["dataset"]
+    expert = run_expert(ds)  # the table is of the runs on the demos its header describes
     by_variant: dict[str, list[dict]] = {}
     for r in bc["runs"]:
-        by_variant.setdefault(r["variant"], []).append(r)
+        if run_expert(r) == expert:
+            by_variant.setdefault(r["variant"], []).append(r)
+    others = sorted({run_expert(r) for r in bc["runs"]} - {expert})
     rows = []
     for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
@@ -348,12 +352,12 @@ def _task_bc_table(task: str) -> list[str]:
                      else "-", _stage_cell(runs), f"{max(r['train_seconds'] for r in runs) / 60:.0f}"])  # fmt: skip
     stages = " / ".join(next(iter(bc["runs"]))["stage_breakdown"]["first_missed_stage"])
     stages = stages.removesuffix(" / succeeded")
-    ds = bc["dataset"]
     header = ["policy", "success (per seed)", "training seeds", "paper (BC, 5 seeds)",
               f"failed episodes by first missed stage, all seeds: {stages}", "longest training run, minutes"]  # fmt: skip
     lines = [f"BC on {task} with the recommended recipe (`{bc['recipe']}`, {bc['steps']} x {bc['batch_size']}) from "
-             f"{ds['episodes']} expert demos (expert success {100 * ds['expert_success']:.0f} % while generating); "
-             "held-out objects, 50 episodes per training seed" + (" (the paper has one end-effector row on the dual-arm "
+             f"{ds['episodes']} {expert} expert demos (expert success {100 * ds['expert_success']:.0f} % while "
+             "generating); held-out objects, 50 episodes per training seed" + (f" (runs on the {', '.join(others)} "
+             "expert's demos are in the JSON, not here)" if others else "") + (" (the paper has one end-effector row on the dual-arm "
              "tasks: it stands beside each hand's)" if any(v.startswith("ee_") for v in by_variant) else "") + ":", ""]  # fmt: skip
     return lines + _table(header, rows) + _source(f"bc_{task}", "bench_task_bc")
 

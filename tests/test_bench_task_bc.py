@@ -1,10 +1,12 @@
 """The BC benchmark's deadline: which runs it still starts."""
 
 import datetime as dt
+from pathlib import Path
 
 import pytest
 
-from benchmarks.bench_task_bc import expected_seconds, fits, parse_deadline
+from benchmarks.bench_task_bc import expected_seconds, fits, parse_deadline, run_name, same_run
+from benchmarks.common import task_dataset_root
 
 TASK = "MoveBucket-v0"
 
@@ -65,3 +67,21 @@ def test_fits_starts_a_run_only_when_it_ends_by_the_deadline():
     assert fits(deadline, 3600.0, now)
     assert not fits(deadline, 3601.0, now)
     assert fits(None, 1e9, now) and fits(deadline, None, now)
+
+
+def test_a_run_is_done_only_on_the_same_experts_demos_and_another_experts_run_gets_its_own_folder():
+    old = {"variant": "base", "seed": 1000}  # recorded before the RL experts: the scripted expert's demos
+    assert same_run(old, "base", 1000, "scripted")
+    assert not same_run(old, "base", 1000, "rl") and not same_run(old, "base", 1001, "scripted")
+    assert same_run(old | {"expert": "rl"}, "base", 1000, "rl")
+    assert run_name("fm_ma", 1001, "scripted") == "fm_ma_seed1001"  # the folders of every earlier run
+    assert run_name("fm_ma", 1001, "rl") == "fm_ma_seed1001_rl"
+
+
+def test_each_expert_has_its_own_dataset_folder_and_the_scripted_one_keeps_its_name():
+    assert (
+        task_dataset_root(TASK)
+        == task_dataset_root(TASK, 100, "scripted")
+        == Path("outputs/datasets/MoveBucket-v0_100")
+    )
+    assert task_dataset_root(TASK, 100, "rl") == Path("outputs/datasets/MoveBucket-v0_100_rl")

@@ -44,3 +44,32 @@ def test_task_bc_rows_put_single_frames_first_and_quote_the_papers_ee_beside_eac
     assert labels == ["single frame: base", "single frame: ee_right", "FM-MA (base + ee_left + ee_right)",
                       "FM-TG (base + ee_left + ee_right)", "FM-MA (base + ee_left + ee_right + target)"]  # fmt: skip
     assert "80 ± 2 %" in rows[1]  # the paper's end-effector row, beside the hand
+
+
+def test_task_bc_table_shows_the_runs_on_its_datasets_expert_only(monkeypatch):
+    def run(seed, success, **expert):
+        return {"variant": "base", "seed": seed, "policy": "fm_pointnet", "frames": ["base"], "success_rate": success,
+                "train_seconds": 60.0, "stage_breakdown": {"first_missed_stage": {"reach": 1, "succeeded": 1}},
+                **expert}  # fmt: skip
+
+    # A run without "expert" was made before the RL experts: on the scripted expert's demos.
+    runs = [run(1000, 0.4), run(1001, 0.2, expert="scripted"), run(1000, 0.9, expert="rl")]
+    bc = {
+        "runs": runs,
+        "recipe": "r",
+        "steps": 1,
+        "batch_size": 1,
+        "dataset": {"episodes": 1, "expert_success": 1.0},
+    }
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    lines = report._task_bc_table("PushChair-v0")
+    assert (
+        "1 scripted expert demos" in lines[0] and "runs on the rl expert's demos are in the JSON" in lines[0]
+    )
+    assert any(line.startswith("| single frame: base | 30 ± 14 % (40, 20) | 1000, 1001 |") for line in lines)
+
+    bc["dataset"]["expert"] = "rl"
+    lines = report._task_bc_table("PushChair-v0")
+    assert "1 rl expert demos" in lines[0] and "scripted expert's demos are in the JSON" in lines[0]
+    (row,) = [line for line in lines if line.startswith("| single frame: base |")]
+    assert "| 90 " in row and "| 1000 |" in row
