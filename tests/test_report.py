@@ -22,22 +22,30 @@ def test_both_blocks_render_from_the_results(tmp_path, monkeypatch):
     assert "BC recipe on PickObject-v0" in rest and "BC recipe on PickObject-v0" not in top
 
 
-def test_task_bc_rows_put_single_frames_first_and_quote_the_papers_ee_beside_each_hand(monkeypatch):
-    def run(variant, policy, frames, success):
-        return {"variant": variant, "seed": 1000, "policy": policy, "frames": frames, "success_rate": success,
-                "train_seconds": 60.0, "stage_breakdown": {"first_missed_stage": {"reach": 1, "succeeded": 1}}}  # fmt: skip
+def bc_run(variant: str, policy: str, frames: list[str], success: float, seed: int = 1000, **more) -> dict:
+    """A ``bench_task_bc`` run record with what the table reads."""
+    return {"variant": variant, "seed": seed, "policy": policy, "frames": frames, "success_rate": success,
+            "train_seconds": 60.0, "stage_breakdown": {"first_missed_stage": {"reach": 1, "succeeded": 1}},
+            **more}  # fmt: skip
 
-    hands = ["base", "ee_left", "ee_right"]
-    runs = [run("fm_tg", "frameminer_tg", hands, 0.5), run("fm_ma_target", "frameminer_ma", [*hands, "target"], 0.6),
-            run("ee_right", "fm_pointnet", ["ee_right"], 0.2), run("fm_ma", "frameminer_ma", hands, 0.7),
-            run("base", "fm_pointnet", ["base"], 0.4)]  # fmt: skip
-    bc = {
+
+def bc_record(runs: list[dict]) -> dict:
+    return {
         "runs": runs,
         "recipe": "r",
         "steps": 1,
         "batch_size": 1,
         "dataset": {"episodes": 1, "expert_success": 1.0},
     }
+
+
+def test_task_bc_rows_put_single_frames_first_and_quote_the_papers_ee_beside_each_hand(monkeypatch):
+    run = bc_run
+    hands = ["base", "ee_left", "ee_right"]
+    runs = [run("fm_tg", "frameminer_tg", hands, 0.5), run("fm_ma_target", "frameminer_ma", [*hands, "target"], 0.6),
+            run("ee_right", "fm_pointnet", ["ee_right"], 0.2), run("fm_ma", "frameminer_ma", hands, 0.7),
+            run("base", "fm_pointnet", ["base"], 0.4)]  # fmt: skip
+    bc = bc_record(runs)
     monkeypatch.setattr(report, "_load", lambda name: bc)
     rows = [line for line in report._task_bc_table("MoveBucket-v0") if line.startswith("| ") and "%" in line]
     labels = [row.split(" | ")[0].removeprefix("| ") for row in rows]
@@ -48,19 +56,10 @@ def test_task_bc_rows_put_single_frames_first_and_quote_the_papers_ee_beside_eac
 
 def test_task_bc_table_shows_the_runs_on_its_datasets_expert_only(monkeypatch):
     def run(seed, success, **expert):
-        return {"variant": "base", "seed": seed, "policy": "fm_pointnet", "frames": ["base"], "success_rate": success,
-                "train_seconds": 60.0, "stage_breakdown": {"first_missed_stage": {"reach": 1, "succeeded": 1}},
-                **expert}  # fmt: skip
+        return bc_run("base", "fm_pointnet", ["base"], success, seed, **expert)
 
     # A run without "expert" was made before the RL experts: on the scripted expert's demos.
-    runs = [run(1000, 0.4), run(1001, 0.2, expert="scripted"), run(1000, 0.9, expert="rl")]
-    bc = {
-        "runs": runs,
-        "recipe": "r",
-        "steps": 1,
-        "batch_size": 1,
-        "dataset": {"episodes": 1, "expert_success": 1.0},
-    }
+    bc = bc_record([run(1000, 0.4), run(1001, 0.2, expert="scripted"), run(1000, 0.9, expert="rl")])
     monkeypatch.setattr(report, "_load", lambda name: bc)
     lines = report._task_bc_table("PushChair-v0")
     assert (
