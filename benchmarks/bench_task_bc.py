@@ -4,14 +4,15 @@
         --variants base ee target fm_ma fm_ma_target --seeds 1000 1001 1002
 
 Generates the task's 100 expert demos on first use (seed 0, ``benchmarks.common.task_dataset_root``: the
-task's default expert's unless ``--expert`` names one), then for every (variant, seed) one ``fm-il train`` with the flags of ``bench_recipe.ROWS[RECIPE]`` and one
-``fm-il eval`` on 50 held-out episodes (episode seeds from training seed + 1000; success and the stage
-breakdown). Results accumulate in benchmarks/results/bc_<task>.json after every run (a run already there on
-the same expert's demos is skipped unless ``--force``; when a task's default expert changes, every row is
-rerun on the new expert's demos beside the old rows), so a long table can be built over several sessions. ``--deadline`` (UTC) skips
-every run that would not finish by then, judged from the longest recorded run of its kind, scaled to this
-queue's threads (``expected_seconds``), so a queue can be started at a session's beginning and never leaves a
-half-trained run behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core).
+task's default expert's unless ``--expert`` names one), then for every (variant, seed) one ``fm-il train``
+with the flags of ``bench_recipe.ROWS[RECIPE]`` and one ``fm-il eval`` on 50 held-out episodes (episode seeds
+from training seed + 1000; success and the stage breakdown). Results accumulate in
+benchmarks/results/bc_<task>.json after every run (a run already there on the same expert's demos is skipped
+unless ``--force``; when a task's default expert changes, every row is rerun on the new expert's demos beside
+the old rows), so a long table can be built over several sessions. ``--deadline`` (UTC) skips every run that
+would not finish by then, judged from the longest recorded run of its kind, scaled to this queue's threads
+(``expected_seconds``), so a queue can be started at a session's beginning and never leaves a half-trained run
+behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core).
 """
 
 from __future__ import annotations
