@@ -28,8 +28,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
-from benchmarks.bench_recipe import RECIPE, ROWS  # noqa: E402
-from benchmarks.common import RESULTS, cpu_model, run_expert, task_dataset_root, write_result  # noqa: E402
+from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset  # noqa: E402
+from benchmarks.common import RESULTS, cpu_model, run_expert, write_result  # noqa: E402
 from fm_il.cli import _lerobot_script  # noqa: E402
 from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
@@ -45,14 +45,6 @@ MODEL = "train/checkpoints/last/pretrained_model"
 SETTINGS = {"paper": (), "gentle": ("--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5")}
 
 
-def bc_dataset(task: str) -> Path:
-    """The demos the BC tables train on: bench_recipe's for PickObject, else bench_task_bc's (the task's
-    default expert's)."""
-    if task == "PickObject-v0":
-        return Path(ROWS[RECIPE].dataset)
-    return task_dataset_root(task, ROWS[RECIPE].demos, default_expert(task))
-
-
 def bc_run(task: str, variant: str, seed: int) -> dict | None:
     """The recipe's BC run of (variant, seed) from its results JSON, if there is one (on the other tasks: one
     trained on the default expert's demos)."""
@@ -60,9 +52,9 @@ def bc_run(task: str, variant: str, seed: int) -> dict | None:
     path = RESULTS / (f"bc_recipe_{task}.json" if pick else f"bc_{task}.json")
     if not path.exists():
         return None
-    runs = json.loads(path.read_text())["runs"]
+    runs, expert = json.loads(path.read_text())["runs"], default_expert(task)
     match = (r for r in runs if (r["variant"], r["seed"]) == (variant, seed)
-             and (r["row"] == RECIPE if pick else run_expert(r) == default_expert(task)))  # fmt: skip
+             and (r["row"] == RECIPE if pick else run_expert(r) == expert))  # fmt: skip
     return next(match, None)
 
 
@@ -72,7 +64,7 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     if run is not None and (Path(run["run_dir"]) / MODEL).exists():
         return Path(run["run_dir"]) / MODEL, run
     recipe = ROWS[RECIPE]
-    dataset = bc_dataset(args.task)
+    dataset = bc_dataset(args.task, default_expert(args.task), recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(args.output_dir / "bc"))  # fmt: skip

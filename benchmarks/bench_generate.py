@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from benchmarks.bench_recipe import RECIPE, ROWS
-from benchmarks.common import task_dataset_root, write_result
+from benchmarks.bench_recipe import bc_dataset
+from benchmarks.common import write_result
 from fm_il.envs import make_env
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert, make_expert
 from fm_il_data_gen.generate import generate_dataset
@@ -56,8 +56,7 @@ def main() -> None:
 
     expert = args.expert or default_expert(args.task)
     if args.root is None:
-        pick = args.task == "PickObject-v0" and expert == "scripted"
-        args.root = ROWS[RECIPE].dataset if pick else str(task_dataset_root(args.task, args.episodes, expert))
+        args.root = str(bc_dataset(args.task, expert, args.episodes))
     t0 = time.perf_counter()
     res = generate_dataset(
         args.task, args.root, n_episodes=args.episodes, overwrite=args.overwrite, expert=expert

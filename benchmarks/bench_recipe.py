@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
-from benchmarks.common import RESULTS, cpu_model, write_result
+from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result
 from fm_il_data_gen.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
@@ -49,6 +49,14 @@ class Row:
         """The demos (generated with seed 0 if missing: the 200-demo set starts with the 100-demo one)."""
         noise = f"_noise{self.action_noise:g}" if self.action_noise else ""
         return f"outputs/datasets/pick_object_{self.demos}{noise}"
+
+
+def bc_dataset(task: str, expert: str, demos: int = 100) -> Path:
+    """The demos the BC tables train on: PickObject's scripted ones are the recipe's (``ROWS[RECIPE]``), every
+    other task's (or expert's) ``task_dataset_root``."""
+    if task == "PickObject-v0" and expert == "scripted":
+        return Path(ROWS[RECIPE].dataset)
+    return task_dataset_root(task, demos, expert)
 
 
 LEVER_STEPS = 15_000

@@ -24,7 +24,15 @@ from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
-from benchmarks.common import RESULTS, cpu_model, run_expert, task_dataset_root, torch_threads, write_result
+from benchmarks.common import (
+    RESULTS,
+    cpu_model,
+    expert_suffix,
+    run_expert,
+    task_dataset_root,
+    torch_threads,
+    write_result,
+)
 from fm_il.tasks import TASKS, task_spec
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert
 from fm_il_data_gen.generate import generate_dataset
@@ -90,7 +98,7 @@ def same_run(record: dict, variant: str, seed: int, expert: str) -> bool:
 def run_name(variant: str, seed: int, expert: str) -> str:
     """A run's folder: another expert's run must not replace the scripted run's checkpoint (``train`` starts
     a run folder afresh), so it names its expert."""
-    return f"{variant}_seed{seed}" + ("" if expert == "scripted" else f"_{expert}")
+    return f"{variant}_seed{seed}{expert_suffix(expert)}"
 
 
 def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:

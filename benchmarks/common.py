@@ -16,7 +16,13 @@ def task_dataset_root(task: str, demos: int = 100, expert: str = "scripted") -> 
     bench_finetune. Another expert's demos get another folder (``<task>_<demos>_<expert>``; the scripted ones
     keep the plain name they always had), so when a task's default expert changes the benchmarks generate its
     demos afresh instead of resuming the other expert's (which ``generate_dataset`` refuses)."""
-    return Path("outputs/datasets") / (f"{task}_{demos}" + ("" if expert == "scripted" else f"_{expert}"))
+    return Path("outputs/datasets") / f"{task}_{demos}{expert_suffix(expert)}"
+
+
+def expert_suffix(expert: str) -> str:
+    """What a dataset or run folder adds for its expert: nothing for the scripted one (every folder made before
+    the RL experts keeps its name), ``_<expert>`` for another."""
+    return "" if expert == "scripted" else f"_{expert}"
 
 
 def run_expert(record: dict) -> str:
