@@ -5,23 +5,25 @@
 
 For every task: ``fm-il expert train`` (``--start residual``: PPO corrects the scripted expert's action;
 ``clone``: an MLP cloned from it; then PPO for ``--env-steps`` on the privileged state; resumed if an
-earlier run stopped) into outputs/bench_experts/<task>/<start>[_<flags>] (``run_dir``), then both experts
-on ``--episodes`` episodes of the training objects and as many of the held-out ones (the same seeds for
-both). ``--install`` ships the run's best policy in the package (``fm-il expert install``), after which
-``fm-il generate`` uses it by default wherever it is at least as good as the scripted expert. Results
-accumulate in benchmarks/results/experts.json, one row per task: the latest settings run (a task
-already finished with the same ``--start`` and flags is skipped; ``--force`` evaluates it again).
+earlier run stopped, e.g. at ``--deadline``) into outputs/bench_experts/<task>/<start>[_<flags>]
+(``run_dir``), then both experts on ``--episodes`` episodes of the training objects and as many of the
+held-out ones (the same seeds for both). ``--install`` ships the run's best policy in the package
+(``fm-il expert install``), after which ``fm-il generate`` uses it by default wherever it is at least as
+good as the scripted expert. Results accumulate in benchmarks/results/experts.json, one row per task: the
+latest settings run (a task already finished with the same ``--start`` and flags is skipped; ``--force``
+evaluates it again).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
-import subprocess
+import shutil
 from pathlib import Path
 
 from benchmarks.bench_bc import ENV
-from benchmarks.common import RESULTS, cpu_model, write_result
+from benchmarks.common import RESULTS, cpu_model, parse_deadline, run_until, write_result
 from fm_il.cli import _lerobot_script
 from fm_il.rl.expert import BEST, PROGRESS, install, policy_actor, run_episodes
 from fm_il.rl.ppo import CHECKPOINTS
@@ -43,15 +45,20 @@ def run_dir(task: str, start: str, expert_args: list[str]) -> Path:
     return Path("outputs/bench_experts") / task / "_".join([start, *parts])
 
 
-def train(task: str, out: Path, env_steps: int, start: str, extra: list[str]) -> dict:
+def train(
+    task: str, out: Path, env_steps: int, start: str, extra: list[str], deadline: dt.datetime | None
+) -> dict | None:
+    """``fm-il expert train`` to ``env_steps`` (resuming ``out``); None when ``deadline`` stopped it first."""
     last = out / CHECKPOINTS / "last"
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
+    if out.exists() and not last.exists():
+        shutil.rmtree(out)  # stopped before its first checkpoint: nothing to resume
     cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
            "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if last.exists() else [])  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.parent / f"{out.name}.log", "a") as log:
-        subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)
+    if not run_until(cmd, out.parent / f"{out.name}.log", ENV, deadline):
+        return None
     return json.loads((last / PROGRESS).read_text())
 
 
@@ -74,7 +81,13 @@ def main() -> None:
     )
     p.add_argument("--install", action="store_true", help="ship each run's best policy in the package")
     p.add_argument("--force", action="store_true")
+    p.add_argument(
+        "--deadline",
+        default=None,
+        help="UTC HH:MM or ISO time: stop training then (the same command resumes)",
+    )
     args = p.parse_args()
+    deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     path = RESULTS / "experts.json"
     rows = json.loads(path.read_text())["tasks"] if path.exists() else {}
     for task in args.tasks:
@@ -83,7 +96,10 @@ def main() -> None:
         if same and done["env_steps"] >= args.env_steps and not args.force:
             continue
         out = run_dir(task, args.start, args.expert_args)
-        progress = train(task, out, args.env_steps, args.start, args.expert_args)
+        progress = train(task, out, args.env_steps, args.start, args.expert_args, deadline)
+        if progress is None:
+            print(f"{task}: stopped at the deadline; rerun the same command to resume {out}")
+            break
         best = StatePolicy.from_pretrained(out / BEST)
         results = {
             kind: {split: run_episodes(task, act, split, args.episodes, SEED, residual=residual)

@@ -3,23 +3,25 @@
     .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --seeds 1000 1001
     .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001
 
-For every PPO setting (``--settings``, see ``SETTINGS``) and seed: the BC checkpoint of ``--variant`` (default FM-MA) trained with the recommended recipe and
-that seed (taken from ``bench_recipe`` (PickObject) or ``bench_task_bc`` (other tasks) when it exists,
-trained the same way otherwise), then ``fm-il finetune`` for ``--env-steps`` on the training objects
-(resumed if an earlier run stopped), then ``fm-il eval`` on 50 held-out episodes (seeds from training
-seed + 1000, as the BC tables) of (a) the fine-tuning's starting point (the BC weights executing one
-action per step, as PPO acts) and (b) the fine-tuned checkpoint. The BC checkpoint's own success (chunks
-executed ``n_action_steps`` at a time) is copied from its BC results for reference. Results accumulate in
-benchmarks/results/finetune_<task>.json (a finished seed is skipped unless ``--force``); the learning
-curves (periodic 10-episode held-out evaluations and the training episodes' returns against env steps)
-go to benchmarks/results/finetune_<task>.png.
+For every PPO setting (``--settings``, see ``SETTINGS``) and seed: the BC checkpoint of ``--variant``
+(default FM-MA) trained with the recommended recipe and that seed (taken from ``bench_recipe``
+(PickObject) or ``bench_task_bc`` (other tasks) when it exists, trained the same way otherwise), then
+``fm-il finetune`` for ``--env-steps`` on the training objects (resumed if an earlier run stopped, e.g. at
+``--deadline``, which stops the fine-tuning, not a BC training), then ``fm-il eval`` on 50 held-out
+episodes (seeds from training seed + 1000, as the BC tables) of (a) the fine-tuning's starting point (the
+BC weights executing one action per step, as PPO acts) and (b) the fine-tuned checkpoint. The BC
+checkpoint's own success (chunks executed ``n_action_steps`` at a time) is copied from its BC results for
+reference. Results accumulate in benchmarks/results/finetune_<task>.json (a finished seed is skipped
+unless ``--force``); the learning curves (periodic 10-episode held-out evaluations and the training
+episodes' returns against env steps) go to benchmarks/results/finetune_<task>.png.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
-import subprocess
+import shutil
 from pathlib import Path
 
 import matplotlib
@@ -29,7 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset  # noqa: E402
-from benchmarks.common import RESULTS, cpu_model, run_expert, write_result  # noqa: E402
+from benchmarks.common import RESULTS, cpu_model, parse_deadline, run_expert, run_until, write_result  # noqa: E402
 from fm_il.cli import _lerobot_script  # noqa: E402
 from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
@@ -79,19 +81,22 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     return run_dir / MODEL, info
 
 
-def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settings: str) -> list[dict]:
-    """``fm-il finetune`` to ``--env-steps`` (continuing an interrupted run); returns its learning curve."""
+def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settings: str) -> list[dict] | None:
+    """``fm-il finetune`` to ``--env-steps`` (continuing an interrupted run); returns its learning curve, or
+    None when ``--deadline`` stopped it first."""
     done = out / CURVE
     if done.exists() and json.loads(done.read_text())[-1]["env_steps"] >= args.env_steps:
         return json.loads(done.read_text())
     resume = (out / CHECKPOINTS / "last").exists()
+    if out.exists() and not resume:
+        shutil.rmtree(out)  # stopped before its first checkpoint: nothing to resume
     cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
            f"--output_dir={out}", f"--seed={seed}", f"--ppo.total_env_steps={args.env_steps}",
            f"--eval_freq={args.eval_freq}", f"--eval_seed={seed + 1000}", "--policy.device=cpu",
            f"--resume={str(resume).lower()}", *SETTINGS[settings]]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
-    with open(out.parent / f"{out.name}.log", "a") as log:
-        subprocess.run(cmd, check=True, env=ENV, stdout=log, stderr=subprocess.STDOUT)
+    if not run_until(cmd, out.parent / f"{out.name}.log", ENV, args.deadline):
+        return None
     return json.loads(done.read_text())
 
 
@@ -126,7 +131,13 @@ def main() -> None:
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", type=Path, default=None, help="default outputs/bench_finetune/<task>")
     p.add_argument("--force", action="store_true")
+    p.add_argument(
+        "--deadline",
+        default=None,
+        help="UTC HH:MM or ISO time: stop fine-tuning then (the same command resumes)",
+    )
     args = p.parse_args()
+    args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
     name = f"finetune_{args.task}"
     path = RESULTS / f"{name}.json"
@@ -141,6 +152,9 @@ def main() -> None:
             model, bc = bc_checkpoint(args, seed)
             out = args.output_dir / f"{args.variant}_{settings}_seed{seed}"
             curve = finetune(args, model, seed, out, settings)
+            if curve is None:
+                print(f"stopped at the deadline; rerun the same command to resume {out}")
+                return
             ckpts = sorted(d for d in (out / CHECKPOINTS).iterdir() if d.name != "last")
             eargs = argparse.Namespace(
                 task=args.task, eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size

@@ -28,6 +28,7 @@ from benchmarks.common import (
     RESULTS,
     cpu_model,
     expert_suffix,
+    parse_deadline,
     run_expert,
     task_dataset_root,
     torch_threads,
@@ -99,19 +100,6 @@ def run_name(variant: str, seed: int, expert: str) -> str:
     """A run's folder: another expert's run must not replace the scripted run's checkpoint (``train`` starts
     a run folder afresh), so it names its expert."""
     return f"{variant}_seed{seed}{expert_suffix(expert)}"
-
-
-def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
-    """``HH:MM`` (the next such time, UTC) or an ISO date-time (UTC unless it names a zone)."""
-    try:
-        if len(text) <= 5:
-            h, m = (int(x) for x in text.split(":"))
-            at = now.replace(hour=h, minute=m, second=0, microsecond=0)
-            return at if at > now else at + dt.timedelta(days=1)
-        at = dt.datetime.fromisoformat(text)
-    except ValueError as e:
-        raise SystemExit(f"--deadline {text!r}: expected HH:MM or an ISO date-time ({e})") from None
-    return at if at.tzinfo else at.replace(tzinfo=dt.UTC)
 
 
 def fits(deadline: dt.datetime | None, expected: float | None, now: dt.datetime) -> bool:

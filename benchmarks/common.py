@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import os
 import platform
+import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -29,6 +32,38 @@ def run_expert(record: dict) -> str:
     """The expert whose demos a BC run (or a dataset record) was trained on: records made before the RL experts
     existed do not say, and were all the scripted expert's."""
     return record.get("expert", "scripted")
+
+
+def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
+    """``HH:MM`` (the next such time, UTC) or an ISO date-time (UTC unless it names a zone)."""
+    try:
+        if len(text) <= 5:
+            h, m = (int(x) for x in text.split(":"))
+            at = now.replace(hour=h, minute=m, second=0, microsecond=0)
+            return at if at > now else at + dt.timedelta(days=1)
+        at = dt.datetime.fromisoformat(text)
+    except ValueError as e:
+        raise SystemExit(f"--deadline {text!r}: expected HH:MM or an ISO date-time ({e})") from None
+    return at if at.tzinfo else at.replace(tzinfo=dt.UTC)
+
+
+def run_until(cmd: list[str], log: Path, env: dict, deadline: dt.datetime | None) -> bool:
+    """Run ``cmd`` (output appended to ``log``) to its end, or stop it at ``deadline``: for the resumable RL
+    runs, which checkpoint as they go and are continued by the next call. Returns whether it finished.
+    The command runs in its own process group, so stopping it also stops its vector-env worker processes."""
+    with open(log, "a") as out:
+        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        timeout = None if deadline is None else max(0.0, (deadline - dt.datetime.now(dt.UTC)).total_seconds())
+        try:
+            code = proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait()
+            out.write(f"\n[stopped at the deadline {deadline:%H:%M} UTC: the same command resumes]\n")
+            return False
+    if code:
+        raise subprocess.CalledProcessError(code, cmd)
+    return True
 
 
 def torch_threads() -> int:

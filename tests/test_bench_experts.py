@@ -16,3 +16,38 @@ def test_run_dir_names_the_start_and_every_flag_in_either_spelling():
         "PickObject-v0", "residual", spaced
     )
     assert run_dir("PickObject-v0", "residual", spaced) != run_dir("PickObject-v0", "residual", spaced[:2])
+
+
+def test_run_until_stops_a_command_and_its_children_at_the_deadline(tmp_path):
+    """The RL benchmarks' --deadline: a run still going then is stopped with its worker processes (they
+    would otherwise keep the CPU busy), and the log says how to resume; a run that ends is not touched."""
+    import datetime as dt
+    import os
+    import subprocess
+    import sys
+
+    import pytest
+
+    from benchmarks.common import run_until
+
+    log, pid_file = tmp_path / "run.log", tmp_path / "child.pid"
+    spawn = (
+        "import subprocess, sys, time; "
+        "c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); "
+        f"open({str(pid_file)!r}, 'w').write(str(c.pid)); print('started', flush=True); time.sleep(60)"
+    )
+    soon = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=2)
+    assert not run_until([sys.executable, "-c", spawn], log, dict(os.environ), soon)
+    child = int(pid_file.read_text())
+    stat = Path(f"/proc/{child}/stat")
+    for _ in range(50):  # the child is gone, or a zombie waiting to be reaped, once the group got the signal
+        if not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] == "Z":
+            break
+        __import__("time").sleep(0.1)
+    else:
+        pytest.fail("the command's child process survived the deadline")
+    assert "started" in log.read_text() and "the same command resumes" in log.read_text()
+
+    assert run_until([sys.executable, "-c", "print('done')"], log, dict(os.environ), None)
+    with pytest.raises(subprocess.CalledProcessError):
+        run_until([sys.executable, "-c", "raise SystemExit(3)"], log, dict(os.environ), None)

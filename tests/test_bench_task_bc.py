@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.bench_task_bc import expected_seconds, fits, parse_deadline, run_name, same_run
-from benchmarks.common import task_dataset_root
+from benchmarks.bench_task_bc import expected_seconds, fits, run_name, same_run
+from benchmarks.common import parse_deadline, task_dataset_root
 
 TASK = "MoveBucket-v0"
 

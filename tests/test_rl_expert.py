@@ -154,6 +154,8 @@ def test_a_residual_expert_starts_as_the_scripted_expert_and_learns_corrections(
     assert start == rl_expert.run_episodes(
         spec.name, None, "train", 1, rl_expert.EVAL_SEED
     )  # it starts as the script
+    # best/ is a learned checkpoint, never the start (which is the scripted expert itself).
+    assert progress["best"]["env_steps"] > 0
     assert StatePolicy.from_pretrained(tmp_path / "run" / "best").residual
 
 

@@ -14,7 +14,7 @@ rendered) or as the scripted expert's action plus a correction that starts at ze
 Every ``--eval-freq`` env steps the deterministic policy (the Gaussian's mean) is evaluated on
 ``--eval-episodes`` episodes of the training objects and as many of the held-out ones, and a checkpoint
 is written; ``best/`` keeps the one with the highest training-object success (the held-out objects are
-for reporting, never for choosing). ``--resume`` continues from ``checkpoints/last``. The result acts on
+for reporting, never for choosing; a residual expert's start, the scripted expert itself, is not a candidate). ``--resume`` continues from ``checkpoints/last``. The result acts on
 its own: ``fm_il_data_gen.experts.rl.RLExpert`` reads only ``env.privileged_state()``.
 
 ``install`` copies a run's ``best/`` into the package (``fm_il_data_gen/experts/rl_weights/<task>``) with
@@ -139,7 +139,10 @@ def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, p
                 "torch_rng": torch.get_rng_state()}, ckpt / TRAINING_STATE)  # fmt: skip
     point = progress["curve"][-1]
     success = point["eval"]["train"]["success_rate"]
-    if progress["best"] is None or success > progress["best"]["train_success"]:
+    # A residual expert's start is the scripted expert itself (its correction is zero), not a learned
+    # policy: it is evaluated as the baseline but never kept as best. A cloned start is kept (it was learned).
+    learned = steps > 0 or progress.get("start", "clone") != "residual"
+    if learned and (progress["best"] is None or success > progress["best"]["train_success"]):
         progress["best"] = {"env_steps": steps, "train_success": success}
         shutil.rmtree(out / BEST, ignore_errors=True)
         shutil.copytree(ckpt / POLICY, out / BEST)
