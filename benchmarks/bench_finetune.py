@@ -33,8 +33,10 @@ from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset  # noqa: E402
 from benchmarks.common import RESULTS, cpu_model, parse_deadline, run_expert, run_until, write_result  # noqa: E402
 from fm_il.cli import _lerobot_script  # noqa: E402
+from fm_il.errors import ConfigError  # noqa: E402
 from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
+from fm_il.shipped import provenance, shipped_policy  # noqa: E402
 from fm_il.tasks import TASKS  # noqa: E402
 from fm_il_data_gen.experts import default_expert  # noqa: E402
 
@@ -60,11 +62,31 @@ def bc_run(task: str, variant: str, seed: int) -> dict | None:
     return next(match, None)
 
 
+def shipped_copy(task: str, run: dict) -> Path | None:
+    """The package's policy of ``task`` when it was shipped from ``run`` (same results file, variant, seed
+    and training flags): the weights that run's evaluation used, its EMA adopted as ``fm-il finetune`` adopts
+    it, so a fresh checkout (no ``outputs/``) fine-tunes that run without training it again."""
+    try:
+        prov = provenance(task)
+    except ConfigError:
+        return None
+    source = f"bc_recipe_{task}.json" if task == "PickObject-v0" else f"bc_{task}.json"
+    same = (Path(prov["source"]).name, prov["variant"], prov["seed"], prov["train_flags"])
+    return (
+        shipped_policy(task)
+        if same == (source, run["variant"], run["seed"], run.get("train_flags"))
+        else None
+    )
+
+
 def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
-    """(pretrained_model dir, BC result) of the recipe's BC run; trains it when it does not exist."""
+    """(pretrained_model dir, BC result) of the recipe's BC run (its run folder, else the shipped copy of it);
+    trains it when neither exists."""
     run = bc_run(args.task, args.variant, seed)
     if run is not None and (Path(run["run_dir"]) / MODEL).exists():
         return Path(run["run_dir"]) / MODEL, run
+    if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
+        return shipped, run
     recipe = ROWS[RECIPE]
     dataset = bc_dataset(args.task, default_expert(args.task), recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,

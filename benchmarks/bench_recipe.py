@@ -59,6 +59,12 @@ def bc_dataset(task: str, expert: str, demos: int = 100) -> Path:
     return task_dataset_root(task, demos, expert)
 
 
+def bc_results(task: str) -> Path:
+    """The results file of the task's BC table: PickObject's recipe runs are this benchmark's (row
+    ``RECIPE``), every other task's ``bench_task_bc``'s (which runs the recipe only)."""
+    return RESULTS / (f"{NAME}.json" if task == "PickObject-v0" else f"bc_{task}.json")
+
+
 LEVER_STEPS = 15_000
 ROWS: dict[str, Row] = {
     "paper_6k": Row("paper recipe (single-step MSE, constant lr), 6k steps: the starting point", 6000),

@@ -216,8 +216,8 @@ def _experts_table() -> list[str]:
     return (
         [
             f"Experts on {experts['episodes']} episodes per split (the same seeds for both experts; the RL expert "
-            'is its run\'s best checkpoint by training-object success, "best at 0" meaning PPO never beat its '
-            "start):",
+            "is its run's best checkpoint by training-object success after at least one PPO update: a residual "
+            'expert\'s start is the scripted expert itself; "best at 0" rows were recorded before that rule):',
             "",
         ]
         + _table(header, rows)

@@ -19,6 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
+from benchmarks.bench_recipe import RECIPE, bc_results
 from benchmarks.common import RESULTS, write_result
 from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
@@ -29,13 +30,9 @@ CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 
 def candidates(task: str) -> tuple[str, list[dict]]:
     """(results file, its FM-MA runs with the BC recipe and a held-out success)."""
-    if task == "PickObject-v0":
-        name = f"bc_recipe_{task}.json"
-        keep = lambda r: r.get("row") == "chunk_scale"  # noqa: E731
-    else:
-        name = f"bc_{task}.json"
-        keep = lambda r: True  # noqa: E731  (bench_task_bc runs the recipe only)
-    path = RESULTS / name
+    path = bc_results(task)
+    name = path.name
+    keep = (lambda r: r.get("row") == RECIPE) if task == "PickObject-v0" else (lambda r: True)
     if not path.exists():
         return name, []
     runs = json.loads(path.read_text())["runs"]
