@@ -10,7 +10,8 @@ success and the stage breakdown). Rows build on each other in the order listed (
 evaluation's sampling spread from the training seed's; ``--train-objects`` evaluates them on the
 training objects too (a policy that fits its demos but fails on new objects overfits).
 
-Each row's demos are generated on first use (seed 0; ``outputs/datasets/pick_object_<demos>[_noise<std>]``).
+Each row's demos are generated on first use (seed 0; ``outputs/datasets/pick_object_<demos>[_noise<std>]``),
+always by the scripted expert: the study compares recipes on fixed demos, whatever the task's default expert.
 Results accumulate in benchmarks/results/bc_recipe_PickObject-v0.json (written after every run; a run
 already there is skipped unless ``--force``), so the benchmark can be stopped and continued.
 """
@@ -181,7 +182,7 @@ def main() -> None:
         rargs = row_args(row, args)
         # Generate (or finish) the row's demos; a complete dataset made with the same settings is kept.
         gen = generate_dataset(args.task, row.dataset, n_episodes=row.demos, seed=0, action_noise=row.action_noise,
-                               resume=Path(row.dataset).exists(), progress=False)  # fmt: skip
+                               expert="scripted", resume=Path(row.dataset).exists(), progress=False)  # fmt: skip
         datasets[row.dataset] = {"episodes": gen.episodes, "attempts": gen.attempts,
                                  "expert_success": gen.success_rate, "action_noise": row.action_noise}  # fmt: skip
         for seed in args.seeds:
