@@ -19,11 +19,10 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import shutil
 from pathlib import Path
 
 from benchmarks.bench_bc import ENV
-from benchmarks.common import RESULTS, cpu_model, parse_deadline, run_until, write_result
+from benchmarks.common import RESULTS, can_resume, cpu_model, parse_deadline, run_until, write_result
 from fm_il.cli import _lerobot_script
 from fm_il.rl.expert import BEST, PROGRESS, install, policy_actor, run_episodes
 from fm_il.rl.ppo import CHECKPOINTS
@@ -52,10 +51,8 @@ def train(
     last = out / CHECKPOINTS / "last"
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
-    if out.exists() and not last.exists():
-        shutil.rmtree(out)  # stopped before its first checkpoint: nothing to resume
     cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
-           "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if last.exists() else [])  # fmt: skip
+           "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if can_resume(out) else [])  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, deadline):
         return None

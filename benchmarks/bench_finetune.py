@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import shutil
 from pathlib import Path
 
 import matplotlib
@@ -31,7 +30,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset  # noqa: E402
-from benchmarks.common import RESULTS, cpu_model, parse_deadline, run_expert, run_until, write_result  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    RESULTS,
+    can_resume,
+    cpu_model,
+    parse_deadline,
+    run_expert,
+    run_until,
+    write_result,
+)
 from fm_il.cli import _lerobot_script  # noqa: E402
 from fm_il.errors import ConfigError  # noqa: E402
 from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
@@ -109,9 +116,7 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
     done = out / CURVE
     if done.exists() and json.loads(done.read_text())[-1]["env_steps"] >= args.env_steps:
         return json.loads(done.read_text())
-    resume = (out / CHECKPOINTS / "last").exists()
-    if out.exists() and not resume:
-        shutil.rmtree(out)  # stopped before its first checkpoint: nothing to resume
+    resume = can_resume(out)
     cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
            f"--output_dir={out}", f"--seed={seed}", f"--ppo.total_env_steps={args.env_steps}",
            f"--eval_freq={args.eval_freq}", f"--eval_seed={seed + 1000}", "--policy.device=cpu",

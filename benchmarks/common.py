@@ -6,10 +6,13 @@ import datetime as dt
 import json
 import os
 import platform
+import shutil
 import signal
 import subprocess
 import time
 from pathlib import Path
+
+from fm_il.rl.ppo import CHECKPOINTS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -64,6 +67,17 @@ def run_until(cmd: list[str], log: Path, env: dict, deadline: dt.datetime | None
     if code:
         raise subprocess.CalledProcessError(code, cmd)
     return True
+
+
+def can_resume(out: Path) -> bool:
+    """Whether the RL run folder ``out`` has a checkpoint to resume from (``checkpoints/last``). A folder
+    without one is from a run stopped before its first checkpoint: it is removed, so the run starts afresh
+    (the training commands refuse a fresh start into a folder that exists)."""
+    if (out / CHECKPOINTS / "last").exists():
+        return True
+    if out.exists():
+        shutil.rmtree(out)
+    return False
 
 
 def torch_threads() -> int:

@@ -51,3 +51,18 @@ def test_run_until_stops_a_command_and_its_children_at_the_deadline(tmp_path):
     assert run_until([sys.executable, "-c", "print('done')"], log, dict(os.environ), None)
     with pytest.raises(subprocess.CalledProcessError):
         run_until([sys.executable, "-c", "raise SystemExit(3)"], log, dict(os.environ), None)
+
+
+def test_can_resume_keeps_a_checkpointed_run_and_clears_one_stopped_before_its_first_checkpoint(tmp_path):
+    """Both RL benchmarks resume a run folder with ``checkpoints/last``; a folder without one (stopped at the
+    deadline before the first checkpoint) must go, or the fresh start would refuse the non-empty folder."""
+    from benchmarks.common import can_resume
+    from fm_il.rl.ppo import CHECKPOINTS
+
+    kept, cleared = tmp_path / "kept", tmp_path / "cleared"
+    (kept / CHECKPOINTS / "last").mkdir(parents=True)
+    (cleared / "train.log").parent.mkdir(parents=True)
+    (cleared / "train.log").write_text("stopped")
+    assert can_resume(kept) and (kept / CHECKPOINTS / "last").exists()
+    assert not can_resume(cleared) and not cleared.exists()
+    assert not can_resume(tmp_path / "never_started")
