@@ -51,8 +51,9 @@ def train(
     last = out / CHECKPOINTS / "last"
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
+    resume = can_resume(out)
     cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
-           "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if can_resume(out) else [])  # fmt: skip
+           "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if resume else [])  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, deadline):
         return None
