@@ -26,6 +26,7 @@ from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import (
     RESULTS,
+    bc_datasets,
     cpu_model,
     expert_suffix,
     parse_deadline,
@@ -141,12 +142,13 @@ def main() -> None:
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(out))  # fmt: skip
 
+    datasets = bc_datasets(previous) | {expert: {"root": str(dataset), "expert": expert, "episodes": gen.episodes,
+                                                 "attempts": gen.attempts, "expert_success": gen.success_rate}}  # fmt: skip
+
     def save() -> None:
         write_result(name, {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags),
                             "steps": steps, "batch_size": recipe.batch_size, "eval_split": "test",
-                            "dataset": {"root": str(dataset), "expert": expert, "episodes": gen.episodes,
-                                        "attempts": gen.attempts, "expert_success": gen.success_rate},
-                            "runs": runs})  # fmt: skip
+                            "expert": expert, "datasets": datasets, "runs": runs})  # fmt: skip
 
     for seed in args.seeds:
         for variant in args.variants:

@@ -35,6 +35,16 @@ def run_expert(record: dict) -> str:
     return record.get("expert", "scripted")
 
 
+def bc_datasets(results: dict) -> dict[str, dict]:
+    """A ``bench_task_bc`` results file's demo records by expert, the expert it last ran on first: a task's
+    runs on an earlier default expert's demos keep their table while the new default's runs accumulate.
+    Files written before the RL experts hold one ``dataset`` record, the scripted expert's."""
+    if "datasets" not in results:
+        return {run_expert(results["dataset"]): results["dataset"]} if "dataset" in results else {}
+    current = results["expert"]
+    return {current: results["datasets"][current]} | results["datasets"]
+
+
 def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
     """``HH:MM`` (the next such time, UTC) or an ISO date-time (UTC unless it names a zone)."""
     try:

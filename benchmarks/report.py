@@ -12,7 +12,7 @@ import json
 import statistics
 from pathlib import Path
 
-from benchmarks.common import RESULTS, run_expert
+from benchmarks.common import RESULTS, bc_datasets, run_expert
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BENCH_README = Path(__file__).resolve().parent / "README.md"
@@ -210,9 +210,10 @@ def _experts_table() -> list[str]:
         flags = " ".join(rl.get("expert_args") or []) or "the paper's PPO settings"
         rows.append([task, *(f"{100 * r[k][s]['success_rate']:.0f} %" for k in ("scripted", "rl") for s in ("train", "test")),
                      f"{START_LABELS[start]}; {flags}", f"{rl['env_steps']:,} (best at {rl['best_at_env_steps']:,})",
-                     f"{(rl['bc_wall_s'] + rl['ppo_wall_s']) / 60:.0f} min", "yes" if rl.get("installed") else "no"])  # fmt: skip
+                     f"{(rl['bc_wall_s'] + rl['ppo_wall_s']) / 60:.0f} min", _shipped_expert_cell(task, rl)])  # fmt: skip
     header = ["task", "scripted, training objects", "scripted, held-out", "RL, training objects", "RL, held-out",
-              "RL start; PPO settings", "RL training env steps", "RL training time (start + PPO)", "shipped"]  # fmt: skip
+              "RL start; PPO settings", "RL training env steps", "RL training time (start + PPO)",
+              "RL expert shipped (install's own comparison)"]  # fmt: skip
     return (
         [
             f"Experts on {experts['episodes']} episodes per split (the same seeds for both experts; the RL expert "
@@ -223,6 +224,25 @@ def _experts_table() -> list[str]:
         + _table(header, rows)
         + _source("experts", "bench_experts")
     )
+
+
+def _shipped_expert_cell(task: str, rl: dict) -> str:
+    """Whether the package ships this row's RL expert, and whether that makes it the task's default, with the
+    comparison ``fm-il expert install`` measured (and the default is decided by)."""
+    # Imported here: the experts package loads MuJoCo and the scripted experts, which no other table needs.
+    from fm_il_data_gen.experts.rl import rl_is_default, shipped_expert
+
+    shipped = shipped_expert(task)
+    if shipped is None:
+        return "no"
+    comparison = json.loads((shipped / "comparison.json").read_text())
+    if comparison.get("run") is None:  # installed before install() recorded its run
+        return "one, from an unrecorded run"
+    if Path(comparison["run"]) != Path(rl["run_dir"]):
+        return f"another run's (`{comparison['run']}`)"
+    measured = (f"{100 * comparison['rl']['success_rate']:.1f} % vs scripted "
+                f"{100 * comparison['scripted']['success_rate']:.1f} % on {comparison['episodes']} training episodes")  # fmt: skip
+    return f"yes, {'the default' if rl_is_default(task) else 'not the default'} ({measured})"
 
 
 START_LABELS = {
@@ -330,17 +350,29 @@ def _row_order(run: dict) -> tuple:
 
 
 def _task_bc_table(task: str) -> list[str]:
-    """``bench_task_bc``'s frame comparison on one task, the paper's numbers beside it."""
+    """``bench_task_bc``'s frame comparison on one task, the paper's numbers beside it: one table per expert
+    whose demos the runs were trained on, the expert the benchmark last ran on first."""
     bc = _load(f"bc_{task}")
     if not bc or not bc.get("runs"):
         return []
-    ds = bc["dataset"]
-    expert = run_expert(ds)  # the table is of the runs on the demos its header describes
+    datasets = bc_datasets(bc)
+    lines = []
+    for expert, ds in datasets.items():
+        lines += _expert_bc_table(task, bc, expert, ds, later=expert != next(iter(datasets)))
+    others = sorted({run_expert(r) for r in bc["runs"]} - set(datasets))
+    if others:
+        lines[0] = (
+            lines[0].removesuffix(":") + f" (runs on the {', '.join(others)} expert's demos are in the JSON):"
+        )
+    return lines
+
+
+def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) -> list[str]:
+    """The table of the runs on ``expert``'s demos (``later``: the task's default expert has changed since)."""
     by_variant: dict[str, list[dict]] = {}
     for r in bc["runs"]:
         if run_expert(r) == expert:
             by_variant.setdefault(r["variant"], []).append(r)
-    others = sorted({run_expert(r) for r in bc["runs"]} - {expert})
     rows = []
     for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
@@ -356,9 +388,12 @@ def _task_bc_table(task: str) -> list[str]:
               f"failed episodes by first missed stage, all seeds: {stages}", "longest training run, minutes"]  # fmt: skip
     lines = [f"BC on {task} with the recommended recipe (`{bc['recipe']}`, {bc['steps']} x {bc['batch_size']}) from "
              f"{ds['episodes']} {expert} expert demos (expert success {100 * ds['expert_success']:.0f} % while "
-             "generating); held-out objects, 50 episodes per training seed" + (f" (runs on the {', '.join(others)} "
-             "expert's demos are in the JSON, not here)" if others else "") + (" (the paper has one end-effector row on the dual-arm "
-             "tasks: it stands beside each hand's)" if any(v.startswith("ee_") for v in by_variant) else "") + ":", ""]  # fmt: skip
+             "generating" + ("; the runs from before the task's default expert changed" if later else "")
+             + "); held-out objects, 50 episodes per training seed" + (" (the paper has one end-effector row on the "
+             "dual-arm tasks: it stands beside each hand's)" if any(v.startswith("ee_") for v in by_variant) else "")
+             + ":", ""]  # fmt: skip
+    if not rows:
+        return lines[:1] + ["", "No run has finished on these demos yet.", ""]
     return lines + _table(header, rows) + _source(f"bc_{task}", "bench_task_bc")
 
 

@@ -72,3 +72,54 @@ def test_task_bc_table_shows_the_runs_on_its_datasets_expert_only(monkeypatch):
     assert "1 rl expert demos" in lines[0] and "scripted expert's demos are in the JSON" in lines[0]
     (row,) = [line for line in lines if line.startswith("| single frame: base |")]
     assert "| 90 " in row and "| 1000 |" in row
+
+
+def test_task_bc_keeps_a_table_per_expert_the_latest_first(monkeypatch):
+    def run(seed, success, expert):
+        return bc_run("base", "fm_pointnet", ["base"], success, seed, expert=expert)
+
+    demos = {
+        e: {"episodes": 1, "expert": e, "expert_success": s} for e, s in (("scripted", 0.9), ("rl", 0.95))
+    }
+    bc = bc_record([run(1000, 0.4, "scripted"), run(1001, 0.2, "scripted")])
+    bc |= {"expert": "rl", "datasets": demos}
+    del bc["dataset"]
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    lines = report._task_bc_table("PushChair-v0")
+    # The new default's demos have no finished run yet: said, and the earlier expert's table stays below it.
+    assert (
+        "1 rl expert demos (expert success 95 %" in lines[0]
+        and lines[2] == "No run has finished on these demos yet."
+    )
+    (later,) = [line for line in lines if "1 scripted expert demos" in line]
+    assert "before the task's default expert changed" in later and "before" not in lines[0]
+    assert any(line.startswith("| single frame: base | 30 ± 14 % (40, 20) | 1000, 1001 |") for line in lines)
+
+    bc["runs"].append(run(1000, 0.9, "rl"))
+    lines = report._task_bc_table("PushChair-v0")
+    first = lines.index(next(line for line in lines if line.startswith("| single frame: base")))
+    assert lines[first].startswith("| single frame: base | 90 % (one seed) | 1000 |")
+
+
+def test_experts_table_says_whether_the_package_ships_the_rows_expert_and_if_it_is_the_default(
+    tmp_path, monkeypatch
+):
+    from fm_il_data_gen.experts import rl
+
+    monkeypatch.setattr(rl, "WEIGHTS", tmp_path)
+    row = {"run_dir": "outputs/bench_experts/PushChair-v0/residual"}
+    assert report._shipped_expert_cell("PushChair-v0", row) == "no"
+    shipped = tmp_path / "PushChair-v0"
+    shipped.mkdir()
+    (shipped / "config.json").write_text("{}")
+
+    def install(run: str, rl_success: float) -> str:
+        comparison = {"episodes": 200, "run": run, "rl": {"success_rate": rl_success},
+                      "scripted": {"success_rate": 0.905}}  # fmt: skip
+        (shipped / "comparison.json").write_text(json.dumps(comparison))
+        return report._shipped_expert_cell("PushChair-v0", row)
+
+    measured = "92.5 % vs scripted 90.5 % on 200 training episodes"
+    assert install(row["run_dir"], 0.925) == f"yes, the default ({measured})"
+    assert install(row["run_dir"] + "/", 0.9).startswith("yes, not the default (90.0 % vs")
+    assert install("outputs/elsewhere", 0.925) == "another run's (`outputs/elsewhere`)"

@@ -84,6 +84,7 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     assert default_expert("PickObject-v0") == "scripted"  # nothing shipped
     dest = rl_expert.install("PickObject-v0", out, episodes=1)
     comparison = json.loads((dest / "comparison.json").read_text())
+    assert comparison["run"] == str(out)
     assert default_expert("PickObject-v0") == (
         "rl" if comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"] else "scripted"
     )

@@ -243,9 +243,10 @@ def shipped_dir(task: str) -> Path:
 
 
 def install(task: str, run: Path, episodes: int) -> Path:
-    """Copy ``run/best`` into the package with both experts' success on the same training-object episodes."""
+    """Copy ``run/best`` into the package with both experts' success on the same training-object episodes and
+    the run it came from (so a results table can tell whether the shipped expert is its run's)."""
     policy = StatePolicy.from_pretrained(run / BEST)
-    comparison = {"episodes": episodes, "split": "train", "seed": EVAL_SEED,
+    comparison = {"episodes": episodes, "split": "train", "seed": EVAL_SEED, "run": str(run),
                   "rl": run_episodes(task, policy_actor(policy), "train", episodes, EVAL_SEED, residual=policy.residual),
                   "scripted": run_episodes(task, None, "train", episodes, EVAL_SEED)}  # fmt: skip
     dest = shipped_dir(task)
