@@ -12,7 +12,9 @@ unless ``--force``; when a task's default expert changes, every row is rerun on 
 the old rows), so a long table can be built over several sessions. ``--deadline`` (UTC) skips every run that
 would not finish by then, judged from the longest recorded run of its kind, scaled to this queue's threads
 (``expected_seconds``), so a queue can be started at a session's beginning and never leaves a half-trained run
-behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core).
+behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core). Two queues may share a task
+(disjoint ``--seeds`` or ``--variants``, e.g. one thread each): the second waits while the first generates
+the demos, and each adds its runs to the results file as it is on disk (``save_run``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from benchmarks.common import (
     bc_datasets,
     cpu_model,
     expert_suffix,
+    locked,
     parse_deadline,
     run_expert,
     task_dataset_root,
@@ -103,6 +106,22 @@ def run_name(variant: str, seed: int, expert: str) -> str:
     return f"{variant}_seed{seed}{expert_suffix(expert)}"
 
 
+def load_results(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def save_run(path: Path, header: dict, demos: dict, run: dict) -> None:
+    """Add ``run`` (trained on ``demos``, its dataset record) to the results file as it is on disk now: another
+    queue on the same task (other seeds or variants) writes the same file, and neither may drop the other's
+    runs. A run of the same variant, seed and expert is replaced."""
+    with locked(path):
+        now = load_results(path)
+        expert = demos["expert"]
+        runs = [r for r in now.get("runs", []) if not same_run(r, run["variant"], run["seed"], expert)]
+        write_result(path.stem, {**header, "expert": expert, "datasets": bc_datasets(now) | {expert: demos},
+                                 "runs": [*runs, run]})  # fmt: skip
+
+
 def fits(deadline: dt.datetime | None, expected: float | None, now: dt.datetime) -> bool:
     return deadline is None or expected is None or now + dt.timedelta(seconds=expected) <= deadline
 
@@ -133,25 +152,22 @@ def main() -> None:
     dataset = task_dataset_root(args.task, args.demos, expert)
     out = Path(args.output_dir or f"outputs/bench_task_bc/{args.task}")
     path = RESULTS / f"{name}.json"
-    previous = json.loads(path.read_text()) if path.exists() else {}
-    runs = previous.get("runs", [])
-    gen = generate_dataset(args.task, dataset, n_episodes=args.demos, seed=0, resume=dataset.exists(),
-                           progress=False, expert=expert)  # fmt: skip
+    with locked(dataset):  # a second queue on this task waits here, then resumes the finished dataset
+        gen = generate_dataset(args.task, dataset, n_episodes=args.demos, seed=0, resume=dataset.exists(),
+                               progress=False, expert=expert)  # fmt: skip
     steps = args.steps or recipe.steps
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(out))  # fmt: skip
 
-    datasets = bc_datasets(previous) | {expert: {"root": str(dataset), "expert": expert, "episodes": gen.episodes,
-                                                 "attempts": gen.attempts, "expert_success": gen.success_rate}}  # fmt: skip
-
-    def save() -> None:
-        write_result(name, {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags),
-                            "steps": steps, "batch_size": recipe.batch_size, "eval_split": "test",
-                            "expert": expert, "datasets": datasets, "runs": runs})  # fmt: skip
+    demos = {"root": str(dataset), "expert": expert, "episodes": gen.episodes, "attempts": gen.attempts,
+             "expert_success": gen.success_rate}  # fmt: skip
+    header = {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags), "steps": steps,
+              "batch_size": recipe.batch_size, "eval_split": "test"}  # fmt: skip
 
     for seed in args.seeds:
         for variant in args.variants:
+            runs = load_results(path).get("runs", [])  # with another queue's runs finished meanwhile
             if any(same_run(r, variant, seed, expert) for r in runs) and not args.force:
                 continue
             expected = expected_seconds(
@@ -165,11 +181,9 @@ def main() -> None:
             run = out / run_name(variant, seed, expert)
             info = train(variant, rargs, seed, extra=recipe.flags, run=run)
             info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
-            runs = [r for r in runs if not same_run(r, variant, seed, expert)]
-            runs.append({"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
-                         "frames": variant_frames(variant, args.task), "cpu": cpu_model(), "threads": torch_threads(),
-                         **info})  # fmt: skip
-            save()
+            save_run(path, header, demos, {"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
+                "frames": variant_frames(variant, args.task), "cpu": cpu_model(), "threads": torch_threads(),
+                **info})  # fmt: skip
             print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
                               "success_rate": info["success_rate"]}), flush=True)  # fmt: skip
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import fcntl
 import json
 import os
 import platform
@@ -128,6 +130,16 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
     }
+
+
+@contextlib.contextmanager
+def locked(path: Path):
+    """Hold an exclusive lock named after ``path`` (``.<name>.lock`` beside it) for the block: two benchmark
+    queues on one task share its dataset and results file, and each must see the other's finished work."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f".{path.name}.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
 
 
 def write_result(name: str, payload: dict) -> Path:

@@ -1,12 +1,14 @@
-"""The BC benchmark's deadline: which runs it still starts."""
+"""The BC benchmark's deadline (which runs it still starts) and its results file (shared by two queues)."""
 
 import datetime as dt
+import json
 from pathlib import Path
 
 import pytest
 
-from benchmarks.bench_task_bc import expected_seconds, fits, run_name, same_run
-from benchmarks.common import parse_deadline, task_dataset_root
+from benchmarks import common
+from benchmarks.bench_task_bc import expected_seconds, fits, run_name, same_run, save_run
+from benchmarks.common import bc_datasets, parse_deadline, task_dataset_root
 
 TASK = "MoveBucket-v0"
 
@@ -85,3 +87,24 @@ def test_each_expert_has_its_own_dataset_folder_and_the_scripted_one_keeps_its_n
         == Path("outputs/datasets/MoveBucket-v0_100")
     )
     assert task_dataset_root(TASK, 100, "rl") == Path("outputs/datasets/MoveBucket-v0_100_rl")
+
+
+def test_save_run_adds_to_the_file_on_disk_so_two_queues_keep_each_others_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    path = tmp_path / "bc_MoveBucket-v0.json"
+    # A file from before the RL experts: one scripted dataset record, runs that name no expert.
+    old = {"variant": "base", "seed": 1000, "success_rate": 0.4}
+    path.write_text(json.dumps({"dataset": {"episodes": 100, "expert_success": 0.9}, "runs": [old]}))
+    demos = {"expert": "rl", "episodes": 100, "expert_success": 0.92}
+
+    def run(variant: str, seed: int, success: float) -> dict:
+        return {"variant": variant, "seed": seed, "expert": "rl", "success_rate": success}
+
+    save_run(path, {"task": TASK}, demos, run("base", 1000, 0.5))  # queue A
+    save_run(path, {"task": TASK}, demos, run("base", 1001, 0.6))  # queue B, started before A's run ended
+    save_run(path, {"task": TASK}, demos, run("base", 1000, 0.7))  # A's run again (--force): replaced
+    saved = json.loads(path.read_text())
+    rates = sorted((r["seed"], common.run_expert(r), r["success_rate"]) for r in saved["runs"])
+    assert rates == [(1000, "rl", 0.7), (1000, "scripted", 0.4), (1001, "rl", 0.6)]
+    datasets = bc_datasets(saved)
+    assert list(datasets) == ["rl", "scripted"] and datasets["scripted"]["expert_success"] == 0.9
