@@ -217,3 +217,29 @@ def test_the_ppo_loop_learns_a_toy_task(tmp_path):
     last = np.mean([r for r, _ in episodes[-20:]])
     assert len(episodes) == ppo.n_updates * ppo.samples_per_update // 30
     assert last > first + 0.5 * abs(first), (first, last)  # the mean distance to the goal at least halves
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_a_shipped_expert_acts_and_its_comparison_decides_the_default(task):
+    """The experts in the package (fm-il expert install): they load with the package, act within the action
+    bounds, and the default expert is the RL one exactly where its recorded comparison allows it."""
+    from fm_il_data_gen.experts import default_expert, make_expert
+    from fm_il_data_gen.experts.rl import shipped_expert
+
+    shipped = shipped_expert(task)
+    if shipped is None:
+        assert default_expert(task) == "scripted"
+        return
+    comparison = json.loads((shipped / "comparison.json").read_text())
+    assert comparison["split"] == "train" and comparison["rl"]["episodes"] == comparison["episodes"]
+    better = comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"]
+    assert default_expert(task) == ("rl" if better else "scripted")
+    env = gym.make(task_spec(task).gym_id, observation="state", render_mode=None)
+    env.reset(seed=0)
+    expert = make_expert(task, "rl", env.unwrapped)
+    expert.reset()
+    for _ in range(3):
+        action = expert.act()
+        assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1.0)
+        env.step(action)
+    env.close()
