@@ -8,8 +8,8 @@ For every task: ``fm-il expert train`` (``--start residual``: PPO corrects the s
 earlier run stopped, e.g. at ``--deadline``) into outputs/bench_experts/<task>/<start>[_<flags>]
 (``run_dir``), then both experts on ``--episodes`` episodes of the training objects and as many of the
 held-out ones (the same seeds for both). ``--install`` ships the run's best policy in the package
-(``fm-il expert install``), after which ``fm-il generate`` uses it by default wherever it is at least as
-good as the scripted expert. Results accumulate in benchmarks/results/experts.json, one row per task: the
+(``fm-il expert install``, which compares both experts on its own 200 training-object episodes), after which
+``fm-il generate`` uses it by default wherever it succeeded at least as often there as the scripted expert. Results accumulate in benchmarks/results/experts.json, one row per task: the
 latest settings run (a task already finished with the same ``--start`` and flags is skipped; ``--force``
 evaluates it again).
 """
@@ -108,8 +108,8 @@ def main() -> None:
                           "ppo_wall_s": progress["wall_s"], "bc_wall_s": progress["bc_seconds"],
                           "scripted_demos": progress["scripted_demos"], "run_dir": str(out),
                           "start": progress.get("start", "clone"), "expert_args": args.expert_args}  # fmt: skip
-        if args.install:
-            results["rl"]["installed"] = str(install(task, out, args.episodes))
+        if args.install:  # install measures its own comparison (the default's rule); the report shows it
+            install(task, out)
         rows[task] = results | {"cpu": cpu_model()}
         write_result("experts", {"episodes": args.episodes, "seed": SEED, "tasks": rows})
 

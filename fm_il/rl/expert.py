@@ -242,7 +242,10 @@ def shipped_dir(task: str) -> Path:
     return WEIGHTS / task
 
 
-def install(task: str, run: Path, episodes: int) -> Path:
+INSTALL_EPISODES = 200  # the comparison that decides the default: 50 episodes cannot tell 90 % from 94 %
+
+
+def install(task: str, run: Path, episodes: int = INSTALL_EPISODES) -> Path:
     """Copy ``run/best`` into the package with both experts' success on the same training-object episodes and
     the run it came from (so a results table can tell whether the shipped expert is its run's)."""
     policy = StatePolicy.from_pretrained(run / BEST)
@@ -296,7 +299,8 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     i = esub.add_parser("install", help="ship a run's best policy with the package")
     i.add_argument("--task", required=True, choices=sorted(TASKS))
     i.add_argument("--run", type=Path, required=True)
-    i.add_argument("--episodes", type=int, default=50)
+    i.add_argument("--episodes", type=int, default=INSTALL_EPISODES,
+                   help="training-object episodes of both experts (the comparison that decides the default)")  # fmt: skip
     i.set_defaults(fn=lambda a: print(f"installed {install(a.task, a.run, a.episodes)}"))
 
 
