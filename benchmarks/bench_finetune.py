@@ -56,34 +56,31 @@ MODEL = "train/checkpoints/last/pretrained_model"
 SETTINGS = {"paper": (), "gentle": ("--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5")}
 
 
-def bc_run(task: str, variant: str, seed: int) -> dict | None:
+def bc_run(task: str, variant: str, seed: int, expert: str | None = None) -> dict | None:
     """The recipe's BC run of (variant, seed) from its results JSON, if there is one (on the other tasks: one
-    trained on the default expert's demos)."""
+    trained on ``expert``'s demos, by default the task's default expert's)."""
     pick = task == "PickObject-v0"
     path = RESULTS / (f"bc_recipe_{task}.json" if pick else f"bc_{task}.json")
     if not path.exists():
         return None
-    runs, expert = json.loads(path.read_text())["runs"], default_expert(task)
+    runs, expert = json.loads(path.read_text())["runs"], expert or default_expert(task)
     match = (r for r in runs if (r["variant"], r["seed"]) == (variant, seed)
              and (r["row"] == RECIPE if pick else run_expert(r) == expert))  # fmt: skip
     return next(match, None)
 
 
 def shipped_copy(task: str, run: dict) -> Path | None:
-    """The package's policy of ``task`` when it was shipped from ``run`` (same results file, variant, seed
-    and training flags): the weights that run's evaluation used, its EMA adopted as ``fm-il finetune`` adopts
+    """The package's policy of ``task`` when it was shipped from ``run`` (same results file, variant, seed,
+    training flags and expert's demos): the weights that run's evaluation used, its EMA adopted as ``fm-il finetune`` adopts
     it, so a fresh checkout (no ``outputs/``) fine-tunes that run without training it again."""
     try:
         prov = provenance(task)
     except ConfigError:
         return None
     source = f"bc_recipe_{task}.json" if task == "PickObject-v0" else f"bc_{task}.json"
-    same = (Path(prov["source"]).name, prov["variant"], prov["seed"], prov["train_flags"])
-    return (
-        shipped_policy(task)
-        if same == (source, run["variant"], run["seed"], run.get("train_flags"))
-        else None
-    )
+    same = (Path(prov["source"]).name, prov["variant"], prov["seed"], prov["train_flags"], run_expert(prov))
+    ours = (source, run["variant"], run["seed"], run.get("train_flags"), run_expert(run))
+    return shipped_policy(task) if same == ours else None
 
 
 def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
@@ -95,7 +92,9 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
     recipe = ROWS[RECIPE]
-    expert = default_expert(args.task)
+    # The recorded run's demos (its success is the table's "BC as trained"), even when the task's default
+    # expert has changed since; without a record, the default expert's.
+    expert = default_expert(args.task) if run is None else run_expert(run)
     dataset = bc_dataset(args.task, expert, recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,

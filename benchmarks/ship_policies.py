@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from benchmarks.bench_recipe import RECIPE, bc_results
-from benchmarks.common import RESULTS, write_result
+from benchmarks.common import RESULTS, run_expert, write_result
 from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
 
@@ -48,7 +48,8 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     held-out success, ties: the lower seed) is kept when it is the one ``shipped`` (the task's
     shipped_policies.json record) came from, shipped when its checkpoint is at hand, else ``"missing"``."""
     best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
-    if shipped is not None and (shipped["variant"], shipped["seed"]) == (best["variant"], best["seed"]):
+    same = (best["variant"], best["seed"], run_expert(best))
+    if shipped is not None and (shipped["variant"], shipped["seed"], run_expert(shipped)) == same:
         return "keep", best
     ready = (checkpoint_of(best) / "model.safetensors").exists()
     return ("ship" if ready else "missing"), best
@@ -67,7 +68,13 @@ def main() -> None:
             continue
         action, best = decide(runs, shipped.get(task))
         chosen_from = [
-            {"variant": r["variant"], "seed": r["seed"], "success": r["success_rate"]} for r in runs
+            {
+                "variant": r["variant"],
+                "seed": r["seed"],
+                "expert": run_expert(r),
+                "success": r["success_rate"],
+            }
+            for r in runs
         ]
         checkpoint = checkpoint_of(best)
         if action == "keep":
@@ -82,7 +89,7 @@ def main() -> None:
             continue
         record = {
             "task": task, "source": f"benchmarks/results/{source}", "variant": best["variant"],
-            "policy": best["policy"], "frames": best["frames"], "seed": best["seed"],
+            "policy": best["policy"], "frames": best["frames"], "seed": best["seed"], "expert": run_expert(best),
             "held_out_success": best["success_rate"], "n_episodes": best["n_episodes"],
             "eval_seed": best["eval_seed"], "eval_split": best.get("eval_split", "test"),
             "train_flags": best["train_flags"], "chosen_from": chosen_from,

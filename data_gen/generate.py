@@ -193,11 +193,11 @@ def generate_dataset(
     expert: str | None = None,
     shard: Shard | None = None,
 ) -> GenerationResult:
-    """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``). ``shard``: record
+    """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``, or when resuming the
+    expert that began the dataset). ``shard``: record
     only that shard's block of the ``n_episodes`` episodes, into ``shard.root(root)`` (``merge_shards``
     joins the shards into ``root``)."""
     spec = task_spec(task)
-    expert = expert or default_expert(task)
     root = Path(root) if shard is None else shard.root(Path(root))
     repo_id = repo_id or f"fm_il/{task}"
     progress_path = root / "meta" / PROGRESS_FILE
@@ -212,6 +212,10 @@ def generate_dataset(
             f"{root} exists but has no {PROGRESS_FILE}: it was not made by `fm-il generate`"
         )
 
+    if expert is None and resume and progress_path.exists():
+        # Resuming continues with the expert that began the dataset, even if the task's default has changed.
+        expert = json.loads(progress_path.read_text()).get("expert", "scripted")
+    expert = expert or default_expert(task)
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     block = range(n_episodes) if shard is None else shard.episodes(n_episodes)

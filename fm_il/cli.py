@@ -249,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     g.add_argument("--expert", default=None, choices=EXPERT_KINDS,
                    help="who demonstrates: the scripted expert or the shipped RL expert (fm-il expert); "
-                        "default: rl where its success is at least the scripted one's, else scripted")  # fmt: skip
+                        "default: rl where its success is at least the scripted one's, else scripted "
+                        "(with --resume: the expert that began the dataset)")  # fmt: skip
     g.add_argument("--shard", default=None, metavar="I/N",
                    help="record only shard I of N (a block of the episodes) into <root>-shard-I-of-N; run "
                         "each shard anywhere, then `fm-il merge-shards --root <root>`")  # fmt: skip

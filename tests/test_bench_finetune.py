@@ -3,16 +3,19 @@
 import pytest
 
 from benchmarks.bench_finetune import bc_run, shipped_copy
+from benchmarks.common import run_expert
 from fm_il.shipped import provenance, shipped_policy, shipped_tasks
 
 
 @pytest.mark.parametrize("task", shipped_tasks())
 def test_the_shipped_policy_stands_in_only_for_the_run_it_was_shipped_from(task):
     prov = provenance(task)
-    run = bc_run(task, prov["variant"], prov["seed"])
+    run = bc_run(task, prov["variant"], prov["seed"], run_expert(prov))  # on the shipped run's expert's demos
     assert run is not None, f"{task}: the shipped run is not in its BC results"
     assert shipped_copy(task, run) == shipped_policy(task)
     assert shipped_copy(task, run | {"seed": run["seed"] + 1}) is None
+    other_demos = "rl" if run_expert(run) == "scripted" else "scripted"
+    assert shipped_copy(task, run | {"expert": other_demos}) is None
     assert shipped_copy(task, run | {"train_flags": run["train_flags"][:-1]}) is None
     other = next(v for v in ("fm_ma", "fm_ma_target") if v != run["variant"])
     assert shipped_copy(task, run | {"variant": other}) is None

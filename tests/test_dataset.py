@@ -49,6 +49,22 @@ def test_resume_appends_and_checks_settings(tmp_path):
         generate_dataset("OpenFridge-v0", tmp_path / "other", n_episodes=1, progress=False)
 
 
+def test_resume_keeps_the_expert_that_began_the_dataset_when_the_default_changes(tmp_path, monkeypatch):
+    from fm_il_data_gen import generate as gen
+
+    root = tmp_path / "ds"
+    generate_dataset("PickObject-v0", root, n_episodes=1, seed=3, progress=False, expert="scripted")
+    monkeypatch.setattr(gen, "default_expert", lambda task: "rl")  # e.g. an RL expert shipped since
+    res = generate_dataset("PickObject-v0", root, n_episodes=2, seed=3, resume=True, progress=False)
+    assert (
+        res.episodes == 2 and json.loads((root / "meta" / PROGRESS_FILE).read_text())["expert"] == "scripted"
+    )
+    with pytest.raises(ValueError, match="expert='scripted', not 'rl'"):  # naming another expert is refused
+        generate_dataset(
+            "PickObject-v0", root, n_episodes=3, seed=3, resume=True, progress=False, expert="rl"
+        )
+
+
 def test_interrupt_then_resume_gives_a_valid_dataset(tmp_path):
     root = tmp_path / "ds"
     cmd = [
