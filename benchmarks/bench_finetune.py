@@ -27,6 +27,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 
 from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset  # noqa: E402
@@ -131,16 +132,19 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
     for run in runs:
         curve = run["curve"]
         steps = [p["env_steps"] for p in curve]
-        ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=f"seed {run['seed']}")
+        label = f"{run['settings']}, seed {run['seed']}"
+        ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)
         train = [
             (p["env_steps"], p["train_return_mean"]) for p in curve if p["train_return_mean"] is not None
         ]
-        ax_r.plot(*zip(*train, strict=True), marker=".", label=f"seed {run['seed']}")
+        ax_r.plot(*zip(*train, strict=True), marker=".", label=label)
     ax_s.set(
         xlabel="env steps", ylabel="held-out success (%)", title=f"{task}: periodic evaluation (10 episodes)"
     )
     ax_r.set(xlabel="env steps", ylabel="episode return", title="training episodes (last 20)")
     ax_s.legend()
+    for ax in (ax_s, ax_r):
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

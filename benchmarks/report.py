@@ -264,8 +264,13 @@ def _finetune_table(name: str) -> list[str]:
     policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
     header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC as trained", "start (one action per step)",
               "after fine-tuning", "env steps", "time", "collection env steps/s (median)"]  # fmt: skip
+    lead = (f"PPO fine-tuning of BC policies on {ft['task']} (the BC recipe's {policy}, one run per seed): success on "
+            "held-out objects (50 episodes per run) of the BC policy as trained (action chunks), of the fine-tuning's "
+            "start (the same weights executing one action per step, as PPO acts) and of its last checkpoint; "
+            "fine-tuning on the training objects:")  # fmt: skip
     return (
-        _table(header, rows)
+        [lead, ""]
+        + _table(header, rows)
         + ["", f"![fine-tuning curves, {ft['task']}](benchmarks/results/{name}.png)"]
         + _source(name, "bench_finetune")
     )
