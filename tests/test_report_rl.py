@@ -6,12 +6,15 @@ from benchmarks import report
 
 
 def test_rl_tables_render(tmp_path, monkeypatch):
+    from fm_il_data_gen.experts import rl
+
     monkeypatch.setattr(report, "RESULTS", tmp_path)
+    monkeypatch.setattr(rl, "WEIGHTS", tmp_path / "shipped")  # the package ships no expert here
     split = {"success_rate": 0.9, "mean_return": 10.0, "episodes": 50}
     experts = {"episodes": 50, "seed": 30000, "tasks": {"PickObject-v0": {
         "scripted": {"train": split, "test": split},
         "rl": {"train": {**split, "success_rate": 0.94}, "test": split, "env_steps": 500000,
-               "best_at_env_steps": 450000, "ppo_wall_s": 1800.0, "bc_wall_s": 60.0}}}}  # fmt: skip
+               "best_at_env_steps": 450000, "ppo_wall_s": 1800.0, "bc_wall_s": 60.0, "run_dir": "outputs/r"}}}}  # fmt: skip
     (tmp_path / "experts.json").write_text(json.dumps(experts))
     point = {"env_steps": 1000, "update": {"collect_steps_per_s": 80.0}}
     run = {"seed": 1000, "settings": "gentle", "settings_flags": ["--ppo.lr=3e-5"], "policy": "frameminer_ma", "frames": ["base", "ee"], "bc_success_rate": 0.82,
