@@ -194,9 +194,8 @@ def generate_dataset(
     shard: Shard | None = None,
 ) -> GenerationResult:
     """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``, or when resuming the
-    expert that began the dataset). ``shard``: record
-    only that shard's block of the ``n_episodes`` episodes, into ``shard.root(root)`` (``merge_shards``
-    joins the shards into ``root``)."""
+    expert that began the dataset). ``shard``: record only that shard's block of the ``n_episodes`` episodes,
+    into ``shard.root(root)`` (``merge_shards`` joins the shards into ``root``)."""
     spec = task_spec(task)
     root = Path(root) if shard is None else shard.root(Path(root))
     repo_id = repo_id or f"fm_il/{task}"

@@ -47,9 +47,13 @@ def test_dataset_dry_run_is_the_dataset_plus_its_card(tiny_dataset, tmp_path):
     for sub in ("data", "meta"):
         assert not _differences(tiny_dataset / sub, out / sub)
     card = (out / "README.md").read_text()
+    expert = json.loads((tiny_dataset / "meta" / "fm_il_generation.json").read_text())[
+        "expert"
+    ]  # the default's
     for expected in ("**PickObject-v0**", f"**Robot:** `{task_spec('PickObject-v0').robot_type}`", "`ee`: ",
-                     "the `train` split", "the scripted expert", "2 successes in", "fm-il 0.1.0",
+                     "the `train` split", f"the {expert} expert", "2 successes in", "fm-il 0.1.0",
                      "fm-il generate --task PickObject-v0 --episodes 2 --seed 0 --split train --n-points 1200",
+                     f"--expert {expert}",
                      'LeRobotDataset("me/pick")', "arxiv.org/abs/2210.07442", "- LeRobot"):  # fmt: skip
         assert expected in card, expected
 
