@@ -8,8 +8,9 @@ For every task: ``fm-il expert train`` (``--start residual``: PPO corrects the s
 earlier run stopped, e.g. at ``--deadline``) into outputs/bench_experts/<task>/<start>[_<flags>]
 (``run_dir``), then both experts on ``--episodes`` episodes of the training objects and as many of the
 held-out ones (the same seeds for both). ``--install`` ships the run's best policy in the package
-(``fm-il expert install``, which compares both experts on its own 200 training-object episodes), after which
-``fm-il generate`` uses it by default wherever it succeeded at least as often there as the scripted expert. Results accumulate in benchmarks/results/experts.json, one row per task: the
+(``fm-il expert install``, which compares both experts on its own training-object episodes,
+``INSTALL_EPISODES``), after which ``fm-il generate`` uses it by default wherever it succeeded at least as
+often there as the scripted expert. Results accumulate in benchmarks/results/experts.json, one row per task: the
 latest settings run (a task already finished with the same ``--start`` and flags is skipped; ``--force``
 evaluates it again).
 """

@@ -33,7 +33,7 @@ from benchmarks.common import (
     expert_suffix,
     locked,
     parse_deadline,
-    run_expert,
+    same_run,
     task_dataset_root,
     torch_threads,
     write_result,
@@ -93,11 +93,6 @@ def other_task_runs(task: str, steps: int) -> list[dict]:
         if "recipe" in record:  # bc_PickObject-v0.json is bench_bc's (another layout)
             out += [r | {"steps_ratio": steps / record["steps"]} for r in record.get("runs", [])]
     return out
-
-
-def same_run(record: dict, variant: str, seed: int, expert: str) -> bool:
-    """Whether ``record`` is the run of ``variant`` and ``seed`` trained on ``expert``'s demos."""
-    return (record["variant"], record["seed"], run_expert(record)) == (variant, seed, expert)
 
 
 def run_name(variant: str, seed: int, expert: str) -> str:

@@ -37,6 +37,11 @@ def run_expert(record: dict) -> str:
     return record.get("expert", "scripted")
 
 
+def same_run(record: dict, variant: str, seed: int, expert: str) -> bool:
+    """Whether ``record`` is the run of ``variant`` and ``seed`` trained on ``expert``'s demos."""
+    return (record["variant"], record["seed"], run_expert(record)) == (variant, seed, expert)
+
+
 def bc_datasets(results: dict) -> dict[str, dict]:
     """A ``bench_task_bc`` results file's demo records by expert, the expert it last ran on first: a task's
     runs on an earlier default expert's demos keep their table while the new default's runs accumulate.

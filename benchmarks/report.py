@@ -236,8 +236,6 @@ def _shipped_expert_cell(task: str, rl: dict) -> str:
     if shipped is None:
         return "no"
     comparison = json.loads((shipped / "comparison.json").read_text())
-    if comparison.get("run") is None:  # installed before install() recorded its run
-        return "one, from an unrecorded run"
     if Path(comparison["run"]) != Path(rl["run_dir"]):
         return f"another run's (`{comparison['run']}`)"
     measured = (f"{100 * comparison['rl']['success_rate']:.1f} % vs scripted "

@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from benchmarks.bench_recipe import RECIPE, bc_results
-from benchmarks.common import RESULTS, run_expert, write_result
+from benchmarks.common import RESULTS, run_expert, same_run, write_result
 from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
 
@@ -48,8 +48,7 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     held-out success, ties: the lower seed) is kept when it is the one ``shipped`` (the task's
     shipped_policies.json record) came from, shipped when its checkpoint is at hand, else ``"missing"``."""
     best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
-    same = (best["variant"], best["seed"], run_expert(best))
-    if shipped is not None and (shipped["variant"], shipped["seed"], run_expert(shipped)) == same:
+    if shipped is not None and same_run(shipped, best["variant"], best["seed"], run_expert(best)):
         return "keep", best
     ready = (checkpoint_of(best) / "model.safetensors").exists()
     return ("ship" if ready else "missing"), best

@@ -154,10 +154,13 @@ def attempt_seed(seed: int, episode: int, retry: int) -> int:
     return seed + retry * RETRY_SEED_STRIDE + episode
 
 
+# What datasets written before these options existed had: no noise, the scripted expert and no shards.
+LEGACY_PROGRESS = {"action_noise": 0.0, "expert": "scripted", "shard": None}
+
+
 def _check_resumable(root: Path, saved: dict, state: dict, n_episodes: int) -> dict:
-    """The saved progress to continue from, or a clear error where the settings differ."""
-    # Datasets written before these options existed had no noise, the scripted expert and no shards.
-    saved = {"action_noise": 0.0, "expert": "scripted", "shard": None, **saved}
+    """The saved progress (``LEGACY_PROGRESS`` filled in) to continue from, or a clear error where the
+    settings differ."""
     for k in ("task", "seed", "split", "n_points", "action_noise", "expert", "shard"):
         if saved[k] != state[k]:
             raise ValueError(
@@ -211,9 +214,14 @@ def generate_dataset(
             f"{root} exists but has no {PROGRESS_FILE}: it was not made by `fm-il generate`"
         )
 
-    if expert is None and resume and progress_path.exists():
+    saved = (
+        {**LEGACY_PROGRESS, **json.loads(progress_path.read_text())}
+        if resume and progress_path.exists()
+        else None
+    )
+    if expert is None and saved is not None:
         # Resuming continues with the expert that began the dataset, even if the task's default has changed.
-        expert = json.loads(progress_path.read_text()).get("expert", "scripted")
+        expert = saved["expert"]
     expert = expert or default_expert(task)
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
@@ -222,8 +230,8 @@ def generate_dataset(
              "expert": expert, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
              "n_episodes": n_episodes, "first_episode": block.start, "attempts": 0, "episodes": 0, "retry": 0,
              "episode_seeds": [], "repo_id": repo_id}  # fmt: skip
-    if resume and progress_path.exists():
-        state = _check_resumable(root, json.loads(progress_path.read_text()), state, n_episodes)
+    if saved is not None:
+        state = _check_resumable(root, saved, state, n_episodes)
     target = len(block) if shard is not None else n_episodes
 
     env = make_env(task, split=split, n_points=n_points, render_mode=None)
