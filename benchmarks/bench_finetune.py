@@ -4,8 +4,10 @@
     .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001
 
 For every PPO setting (``--settings``, see ``SETTINGS``) and seed: the BC checkpoint of ``--variant``
-(default FM-MA) trained with the recommended recipe and that seed (taken from ``bench_recipe``
-(PickObject) or ``bench_task_bc`` (other tasks) when it exists, trained the same way otherwise), then
+(default FM-MA) trained with the recommended recipe and that seed on ``--expert``'s demos (default: those
+the package's shipped policy of the task was trained on, so one seed's starting point is that policy; taken
+from ``bench_recipe`` (PickObject) or ``bench_task_bc`` (other tasks) when it exists, trained the same way
+otherwise), then
 ``fm-il finetune`` for ``--env-steps`` on the training objects (resumed if an earlier run stopped, e.g. at
 ``--deadline``, which stops the fine-tuning, not a BC training), then ``fm-il eval`` on 50 held-out
 episodes (seeds from training seed + 1000, as the BC tables) of (a) the fine-tuning's starting point (the
@@ -30,11 +32,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 
 from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
-from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset  # noqa: E402
+from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, recipe_row  # noqa: E402
 from benchmarks.common import (  # noqa: E402
     RESULTS,
     can_resume,
     cpu_model,
+    expert_suffix,
     parse_deadline,
     run_expert,
     run_until,
@@ -46,7 +49,7 @@ from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
 from fm_il.shipped import provenance, shipped_policy  # noqa: E402
 from fm_il.tasks import TASKS  # noqa: E402
-from fm_il_data_gen.experts import default_expert  # noqa: E402
+from fm_il_data_gen.experts import EXPERT_KINDS, default_expert  # noqa: E402
 
 MODEL = "train/checkpoints/last/pretrained_model"
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
@@ -58,15 +61,15 @@ SETTINGS = {"paper": (), "gentle": ("--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5
 
 
 def bc_run(task: str, variant: str, seed: int, expert: str | None = None) -> dict | None:
-    """The recipe's BC run of (variant, seed) from its results JSON, if there is one (on the other tasks: one
-    trained on ``expert``'s demos, by default the task's default expert's)."""
+    """The recipe's BC run of (variant, seed) on ``expert``'s demos (by default the task's default expert's)
+    from its results JSON, if there is one."""
     pick = task == "PickObject-v0"
     path = RESULTS / (f"bc_recipe_{task}.json" if pick else f"bc_{task}.json")
     if not path.exists():
         return None
     runs, expert = json.loads(path.read_text())["runs"], expert or default_expert(task)
     match = (r for r in runs if (r["variant"], r["seed"]) == (variant, seed)
-             and (r["row"] == RECIPE if pick else run_expert(r) == expert))  # fmt: skip
+             and (r["row"] == recipe_row(expert) if pick else run_expert(r) == expert))  # fmt: skip
     return next(match, None)
 
 
@@ -87,15 +90,13 @@ def shipped_copy(task: str, run: dict) -> Path | None:
 def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     """(pretrained_model dir, BC result) of the recipe's BC run (its run folder, else the shipped copy of it);
     trains it when neither exists."""
-    run = bc_run(args.task, args.variant, seed)
+    run = bc_run(args.task, args.variant, seed, args.expert)
     if run is not None and (Path(run["run_dir"]) / MODEL).exists():
         return Path(run["run_dir"]) / MODEL, run
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
     recipe = ROWS[RECIPE]
-    # The recorded run's demos (its success is the table's "BC as trained"), even when the task's default
-    # expert has changed since; without a record, the default expert's.
-    expert = default_expert(args.task) if run is None else run_expert(run)
+    expert = args.expert
     dataset = bc_dataset(args.task, expert, recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
@@ -108,6 +109,16 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     info = train(args.variant, rargs, seed, extra=recipe.flags, run=run_dir)
     info |= evaluate(run_dir / MODEL, run_dir / "eval", rargs, seed)
     return run_dir / MODEL, info
+
+
+def study_expert(task: str) -> str:
+    """``--expert``'s default: the expert whose demos the package's shipped policy of ``task`` was trained on
+    (the task's default expert where none ships), so the table's starting points are that policy and its
+    sibling seeds, and stay so when the task's default expert changes."""
+    try:
+        return run_expert(provenance(task))
+    except ConfigError:
+        return default_expert(task)
 
 
 def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settings: str) -> list[dict] | None:
@@ -127,12 +138,20 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
     return json.loads(done.read_text())
 
 
+def run_key(run: dict) -> tuple[int, str, str]:
+    """A fine-tuning run's identity: (seed, PPO settings, expert of its BC starting point's demos)."""
+    return run["seed"], run["settings"], run_expert(run)
+
+
 def plot(task: str, runs: list[dict], path: Path) -> None:
     fig, (ax_s, ax_r) = plt.subplots(1, 2, figsize=(10, 3.4))
     for run in runs:
         curve = run["curve"]
         steps = [p["env_steps"] for p in curve]
-        label = f"{run['settings']}, seed {run['seed']}"
+        demos = run_expert(run)
+        label = f"{run['settings']}, seed {run['seed']}" + (
+            "" if demos == "scripted" else f", {demos} expert's demos"
+        )
         ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)
         train = [
             (p["env_steps"], p["train_return_mean"]) for p in curve if p["train_return_mean"] is not None
@@ -155,6 +174,8 @@ def main() -> None:
     p.add_argument("--variant", default="fm_ma", choices=sorted(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001])
     p.add_argument("--settings", nargs="+", default=["gentle"], choices=sorted(SETTINGS))
+    p.add_argument("--expert", default=None, choices=EXPERT_KINDS,
+                   help="whose demos the BC starting points were trained on (default: the shipped policy's)")  # fmt: skip
     p.add_argument("--env-steps", type=int, default=100_000, help="the fine-tuning budget per seed")
     p.add_argument("--eval-freq", type=int, default=20_000)
     p.add_argument("--eval-episodes", type=int, default=50)
@@ -169,18 +190,18 @@ def main() -> None:
     args = p.parse_args()
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
+    args.expert = args.expert or study_expert(args.task)
     name = f"finetune_{args.task}"
     path = RESULTS / f"{name}.json"
     runs = json.loads(path.read_text())["runs"] if path.exists() else []
     for settings in args.settings:
         for seed in args.seeds:
-            done = any(
-                (r["seed"], r["settings"], r["env_steps"]) == (seed, settings, args.env_steps) for r in runs
-            )
+            key = (seed, settings, args.expert)
+            done = any(run_key(r) == key and r["env_steps"] == args.env_steps for r in runs)
             if done and not args.force:
                 continue
             model, bc = bc_checkpoint(args, seed)
-            out = args.output_dir / f"{args.variant}_{settings}_seed{seed}"
+            out = args.output_dir / f"{args.variant}_{settings}_seed{seed}{expert_suffix(args.expert)}"
             curve = finetune(args, model, seed, out, settings)
             if curve is None:
                 print(f"stopped at the deadline; rerun the same command to resume {out}")
@@ -191,14 +212,15 @@ def main() -> None:
             )
             before = evaluate(ckpts[0] / PRETRAINED, out / "eval_start", eargs, seed)
             after = evaluate(ckpts[-1] / PRETRAINED, out / "eval_final", eargs, seed)
-            runs = [r for r in runs if (r["seed"], r["settings"]) != (seed, settings)]
+            runs = [r for r in runs if run_key(r) != key]
             runs.append({"seed": seed, "settings": settings, "settings_flags": list(SETTINGS[settings]),
+                         "expert": args.expert,
                          "variant": args.variant, "policy": VARIANTS[args.variant][0],
                          "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
                          "bc_checkpoint": str(model), "bc_success_rate": bc.get("success_rate"),
                          "start": before, "final": after, "curve": curve,
                          "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
-            runs.sort(key=lambda r: (r["settings"], r["seed"]))
+            runs.sort(key=lambda r: (run_expert(r), r["settings"], r["seed"]))
             write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
             plot(args.task, runs, RESULTS / f"{name}.png")
 

@@ -10,8 +10,11 @@ success and the stage breakdown). Rows build on each other in the order listed (
 evaluation's sampling spread from the training seed's; ``--train-objects`` evaluates them on the
 training objects too (a policy that fits its demos but fails on new objects overfits).
 
-Each row's demos are generated on first use (seed 0; ``outputs/datasets/pick_object_<demos>[_noise<std>]``),
-always by the scripted expert: the study compares recipes on fixed demos, whatever the task's default expert.
+Each row's demos are generated on first use (seed 0;
+``outputs/datasets/pick_object_<demos>[_noise<std>][_<expert>]``), by the scripted expert except where a row
+names another: the study compares recipes on fixed demos, whatever the task's default expert, and the
+recipe's row on another expert's demos (``recipe_row``: ``chunk_scale_rl``) is PickObject's BC table for
+that expert, as ``bench_task_bc``'s are the other tasks'.
 Results accumulate in benchmarks/results/bc_recipe_PickObject-v0.json (written after every run; a run
 already there is skipped unless ``--force``), so the benchmark can be stopped and continued.
 """
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
-from benchmarks.common import RESULTS, cpu_model, task_dataset_root, write_result
+from benchmarks.common import RESULTS, cpu_model, expert_suffix, task_dataset_root, write_result
 from fm_il_data_gen.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
@@ -44,19 +47,29 @@ class Row:
     demos: int = 100
     action_noise: float = 0.0  # DART noise of the expert's executed actions while generating the demos
     builds_on: str | None = None
+    expert: str = "scripted"  # whose demos
 
     @property
     def dataset(self) -> str:
         """The demos (generated with seed 0 if missing: the 200-demo set starts with the 100-demo one)."""
         noise = f"_noise{self.action_noise:g}" if self.action_noise else ""
-        return f"outputs/datasets/pick_object_{self.demos}{noise}"
+        return f"outputs/datasets/pick_object_{self.demos}{noise}{expert_suffix(self.expert)}"
+
+
+def recipe_row(expert: str) -> str:
+    """The row that trains the recommended recipe (``RECIPE``, on the scripted expert's demos) on ``expert``'s
+    demos: ``RECIPE`` plus the expert's folder suffix."""
+    name = RECIPE + expert_suffix(expert)
+    if name not in ROWS:
+        raise ValueError(f"no bench_recipe row trains the recipe on the {expert!r} expert's demos")
+    return name
 
 
 def bc_dataset(task: str, expert: str, demos: int = 100) -> Path:
-    """The demos the BC tables train on: PickObject's scripted ones are the recipe's (``ROWS[RECIPE]``), every
-    other task's (or expert's) ``task_dataset_root``."""
-    if task == "PickObject-v0" and expert == "scripted":
-        return Path(ROWS[RECIPE].dataset)
+    """The demos the BC tables train on: PickObject's are its recipe row's for that expert (``recipe_row``),
+    every other task's ``task_dataset_root``."""
+    if task == "PickObject-v0" and demos == ROWS[RECIPE].demos:
+        return Path(ROWS[recipe_row(expert)].dataset)
     return task_dataset_root(task, demos, expert)
 
 
@@ -118,6 +131,14 @@ ROWS: dict[str, Row] = {
         demos=200,
         builds_on="chunk_scale",
     ),
+    # PickObject's default expert became the RL one (session 14): its BC table on that expert's demos.
+    "chunk_scale_rl": Row(
+        "chosen recipe on the RL expert's demos (PickObject's default expert) instead of the scripted one's",
+        LEVER_STEPS,
+        flags=COSINE + EMA + CHUNK + SCALE,
+        expert="rl",
+        builds_on="chunk_scale",
+    ),
 }
 NAME = "bc_recipe_PickObject-v0"
 RECIPE = (
@@ -172,7 +193,7 @@ def main() -> None:
             "task": args.task, "eval_split": "test (held-out objects)", "training": "fm-il train (LeRobot loop)",
             "recipe": RECIPE,
             "rows": {k: {"description": r.description, "steps": r.steps, "batch_size": r.batch_size,
-                         "flags": list(r.flags), "demos": r.demos, "builds_on": r.builds_on}
+                         "flags": list(r.flags), "demos": r.demos, "builds_on": r.builds_on, "expert": r.expert}
                      for k, r in ROWS.items()},
             "datasets": datasets, "runs": runs,
         })  # fmt: skip
@@ -182,8 +203,8 @@ def main() -> None:
         rargs = row_args(row, args)
         # Generate (or finish) the row's demos; a complete dataset made with the same settings is kept.
         gen = generate_dataset(args.task, row.dataset, n_episodes=row.demos, seed=0, action_noise=row.action_noise,
-                               expert="scripted", resume=Path(row.dataset).exists(), progress=False)  # fmt: skip
-        datasets[row.dataset] = {"episodes": gen.episodes, "attempts": gen.attempts,
+                               expert=row.expert, resume=Path(row.dataset).exists(), progress=False)  # fmt: skip
+        datasets[row.dataset] = {"episodes": gen.episodes, "attempts": gen.attempts, "expert": row.expert,
                                  "expert_success": gen.success_rate, "action_noise": row.action_noise}  # fmt: skip
         for seed in args.seeds:
             for variant in args.variants:
@@ -197,7 +218,8 @@ def main() -> None:
                     )
                     done = {"row": row_name, "variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
                             "frames": variant_frames(variant, args.task), "steps": row.steps, "batch_size": row.batch_size,
-                            "demos": row.demos, "cpu": cpu_model(), **info, "reevaluations": []}  # fmt: skip
+                            "demos": row.demos, "expert": row.expert, "cpu": cpu_model(), **info,
+                            "reevaluations": []}  # fmt: skip
                     runs = [r for r in runs if (r["row"], r["variant"], r["seed"]) != key] + [done]
                     save()
                     print(

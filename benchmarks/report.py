@@ -255,12 +255,12 @@ def _finetune_table(name: str) -> list[str]:
     for r in ft["runs"]:
         speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
         rows.append([f"{r['settings']} ({' '.join(r['settings_flags']) or 'defaults'}), {r['seed']}",
-                     f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
+                     f"{run_expert(r)} expert's", f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
                      f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
                      f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
                      f"{statistics.median(speeds):.0f}" if speeds else "-"])  # fmt: skip
     policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
-    header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC as trained", "start (one action per step)",
+    header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC trained on demos", "BC as trained", "start (one action per step)",
               "after fine-tuning", "env steps", "time", "collection env steps/s (median)"]  # fmt: skip
     lead = (f"PPO fine-tuning of BC policies on {ft['task']} (the BC recipe's {policy}, one run per seed): success on "
             "held-out objects (50 episodes per run) of the BC policy as trained (action chunks), of the fine-tuning's "
@@ -420,32 +420,58 @@ def _with_seeds(rates: list[float]) -> str:
     return _mean_std(rates) + per_seed
 
 
+def _recipe_rows_by_expert(rec: dict) -> dict[str, str]:
+    """The rows of ``bench_recipe`` that train the chosen recipe, by the expert whose demos they train on
+    (the chosen row first: the scripted expert's): rows whose budget, flags and demo count are the recipe's."""
+    chosen, meta = rec["recipe"], rec["rows"][rec["recipe"]]
+    same = ("steps", "batch_size", "flags", "demos")
+    rows = {run_expert(meta): chosen}
+    for name, m in rec["rows"].items():
+        if all(m[k] == meta[k] for k in same) and m.get("action_noise", 0) == meta.get("action_noise", 0):
+            rows.setdefault(run_expert(m), name)
+    return rows
+
+
 def _recipe_headline() -> list[str]:
-    """The chosen recipe on every single-frame / FM-MA variant beside the paper's recipe (6000-step table)."""
+    """The chosen recipe on every single-frame / FM-MA variant beside the paper's recipe (6000-step table), one
+    column per expert whose demos it was trained on."""
     rec, paper = _load("bc_recipe_PickObject-v0"), _load("bc_PickObject-v0_steps6000")
     if not rec or "recipe" not in rec:
         return []
     chosen = rec["recipe"]
+    by_expert = _recipe_rows_by_expert(rec)
+
+    def runs_of(row: str, variant: str) -> list[dict]:
+        return sorted(
+            (r for r in rec["runs"] if (r["row"], r["variant"]) == (row, variant)), key=lambda r: r["seed"]
+        )
+
     rows = []
     for variant in ("fm_ma", "ee", "base"):
-        runs = sorted(
-            (r for r in rec["runs"] if (r["row"], r["variant"]) == (chosen, variant)), key=lambda r: r["seed"]
-        )
+        runs = runs_of(chosen, variant)
         if not runs:
             continue
         before = [100 * r["success_rate"] for r in (paper or {}).get("runs", []) if r["variant"] == variant]
         rates = [100 * r["success_rate"] for r in runs]
+        others = []
+        for row in list(by_expert.values())[1:]:
+            theirs = runs_of(row, variant)
+            others.append(_with_seeds([100 * r["success_rate"] for r in theirs]) if theirs else "not run yet")
         rows.append([BC_LABELS.get(variant, variant), _with_seeds(before) if before else "-", _with_seeds(rates),
-                     ", ".join(str(r["seed"]) for r in runs), _stage_cell(runs),
+                     *others, ", ".join(str(r["seed"]) for r in runs), _stage_cell(runs),
                      f"{max(r['train_seconds'] for r in runs) / 60:.0f}"])  # fmt: skip
     meta = rec["rows"][chosen]
     header = ["policy", "paper recipe, 6000 x 32: success (per seed)", f"recipe `{chosen}`, {meta['steps']} x "
-              f"{meta['batch_size']}: success (per seed)", "training seeds", "recipe: failed episodes by first missed "
+              f"{meta['batch_size']}: success (per seed)",
+              *(f"the same recipe on the {expert} expert's demos (`{row}`): success (per seed)"
+                for expert, row in list(by_expert.items())[1:]),
+              "training seeds", "recipe: failed episodes by first missed "
               "stage, all seeds: reach / grasp / lift / at goal / hold", "recipe: longest training run, minutes"]  # fmt: skip
     flags = " ".join(f"`{f.removeprefix('--policy.')}`" for f in meta["flags"])
     lines = [f"BC on PickObject-v0 with the recommended recipe (row `{chosen}`: {flags}) beside the paper's recipe "
              "(single-step MSE, constant lr); held-out objects, 50 episodes per training seed, episode seeds from "
-             "training seed + 1000:", ""]  # fmt: skip
+             f"training seed + 1000; {meta['demos']} demos of the {run_expert(meta)} expert unless a column names "
+             "another:", ""]  # fmt: skip
     return (
         lines
         + _table(header, rows)

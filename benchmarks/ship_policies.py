@@ -3,8 +3,8 @@
     .venv/bin/python -m benchmarks.ship_policies [--tasks PickObject-v0 ...]
 
 Candidates are the FM-MA runs (frames base + ee[s], with or without target) of the task's BC benchmark
-with the BC recipe (``bench_recipe``'s ``chunk_scale`` row for PickObject, ``bench_task_bc`` for the mobile
-tasks). The one with the highest held-out success (ties: the lower seed) ships, with its provenance;
+with the BC recipe (``bench_recipe``'s recipe rows for PickObject, ``chunk_scale`` and the same on other
+experts' demos, ``bench_task_bc`` for the mobile tasks), on any expert's demos. The one with the highest held-out success (ties: the lower seed) ships, with its provenance;
 benchmarks/results/shipped_policies.json lists what shipped. Checkpoints live under outputs/, which a fresh
 clone lacks: when the best run is the one already shipped it stays (its record is refreshed), and when the
 best run's checkpoint is gone nothing changes for that task and the script says so, so a fresh clone never
@@ -19,10 +19,11 @@ import argparse
 import json
 from pathlib import Path
 
-from benchmarks.bench_recipe import RECIPE, bc_results
+from benchmarks.bench_recipe import bc_results, recipe_row
 from benchmarks.common import RESULTS, run_expert, same_run, write_result
 from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
+from fm_il_data_gen.experts import EXPERT_KINDS
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
 CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
@@ -32,7 +33,8 @@ def candidates(task: str) -> tuple[str, list[dict]]:
     """(results file, its FM-MA runs with the BC recipe and a held-out success)."""
     path = bc_results(task)
     name = path.name
-    keep = (lambda r: r.get("row") == RECIPE) if task == "PickObject-v0" else (lambda r: True)
+    recipe_rows = {recipe_row(expert) for expert in EXPERT_KINDS}
+    keep = (lambda r: r.get("row") in recipe_rows) if task == "PickObject-v0" else (lambda r: True)
     if not path.exists():
         return name, []
     runs = json.loads(path.read_text())["runs"]

@@ -19,3 +19,14 @@ def test_the_shipped_policy_stands_in_only_for_the_run_it_was_shipped_from(task)
     assert shipped_copy(task, run | {"train_flags": run["train_flags"][:-1]}) is None
     other = next(v for v in ("fm_ma", "fm_ma_target") if v != run["variant"])
     assert shipped_copy(task, run | {"variant": other}) is None
+
+
+def test_the_studys_default_demos_are_the_shipped_policys_and_a_run_is_told_apart_by_them():
+    from benchmarks.bench_finetune import run_key, study_expert
+
+    assert study_expert("PickObject-v0") == run_expert(provenance("PickObject-v0"))
+    old = {
+        "seed": 1001,
+        "settings": "gentle",
+    }  # recorded before the runs named their demos: the scripted expert's
+    assert run_key(old) == (1001, "gentle", "scripted") != run_key(old | {"expert": "rl"})

@@ -123,3 +123,35 @@ def test_experts_table_says_whether_the_package_ships_the_rows_expert_and_if_it_
     assert install(row["run_dir"], 0.925) == f"yes, the default ({measured})"
     assert install(row["run_dir"] + "/", 0.9).startswith("yes, not the default (90.0 % vs")
     assert install("outputs/elsewhere", 0.925) == "another run's (`outputs/elsewhere`)"
+
+
+def test_pickobject_headline_gives_the_recipe_on_each_experts_demos_its_own_column(monkeypatch):
+    """The recipe row on the RL expert's demos (same budget and flags, another expert) is a column beside the
+    scripted demos' column; a lever row with other flags is not; a variant it has not run says so."""
+
+    def row(expert="scripted", flags=("--a",)):
+        return {
+            "description": "d",
+            "steps": 10,
+            "batch_size": 2,
+            "flags": list(flags),
+            "demos": 100,
+            "expert": expert,
+        }
+
+    def run(row_name, variant, success, seed=1000):
+        return {"row": row_name, "variant": variant, "seed": seed, "success_rate": success, "train_seconds": 60.0,
+                "stage_breakdown": {"first_missed_stage": {"reach": 1, "succeeded": 1}}}  # fmt: skip
+
+    rec = {"recipe": "chosen", "rows": {"chosen": row(), "lever": row(flags=("--b",)), "chosen_rl": row("rl")},
+           "runs": [run("chosen", "fm_ma", 0.8), run("chosen", "ee", 0.7), run("chosen_rl", "fm_ma", 0.9),
+                    run("lever", "fm_ma", 0.1)]}  # fmt: skip
+    monkeypatch.setattr(report, "_load", lambda name: rec if name.startswith("bc_recipe") else None)
+    assert report._recipe_rows_by_expert(rec) == {"scripted": "chosen", "rl": "chosen_rl"}
+    lines = report._recipe_headline()
+    header = next(line for line in lines if line.startswith("| policy"))
+    assert "the same recipe on the rl expert's demos (`chosen_rl`)" in header
+    fm_ma = next(line for line in lines if line.startswith("| FM-MA"))
+    assert "| 80 % (one seed) | 90 % (one seed) |" in fm_ma and "10 %" not in fm_ma
+    ee = next(line for line in lines if line.startswith("| single frame: end effector"))
+    assert "| 70 % (one seed) | not run yet |" in ee
