@@ -55,6 +55,38 @@ def variant_frames(variant: str, task: str) -> list[str]:
     return frames
 
 
+FRAMEMINERS = {policy for policy, _ in VARIANTS.values()} - {"fm_pointnet"}  # one backbone pass per frame
+
+
+def expected_seconds(
+    runs: list[dict], variant: str, task: str, other_tasks: list[dict] = (), threads: int | None = None
+) -> float | None:
+    """How long a run of ``variant`` takes (train + eval), conservatively: the longest recorded run of the same
+    variant on this task, else the longest of the same policy type and number of frames on any task, else of
+    any FrameMiner (one backbone per frame, like any other) with as many frames, else of the same policy type,
+    else of any kind, scaled by the number of frames (one backbone pass per frame);
+    None without any record. ``other_tasks``' runs carry their ``steps_ratio`` (this run's training steps over
+    theirs). A record that says its ``threads`` is scaled by them over ``threads`` (the run about to start):
+    a two-thread run alone on the machine took about half as long as the same run at one thread beside
+    another, so without the scaling a one-thread queue would start runs that end past its deadline."""
+    policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
+    everywhere = [*runs, *other_tasks]
+
+    def longest(rs: list[dict]) -> float | None:
+        times = [(r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]) * n_frames / len(r["frames"])
+                 * (r["threads"] / threads if threads and "threads" in r else 1.0)
+                 for r in rs if "train_seconds" in r and "eval_seconds" in r]  # fmt: skip
+        return max(times) if times else None
+
+    for rs in ([r for r in runs if r["variant"] == variant],
+               [r for r in everywhere if r["policy"] == policy and len(r["frames"]) == n_frames],
+               [r for r in everywhere if {r["policy"], policy} <= FRAMEMINERS and len(r["frames"]) == n_frames],
+               [r for r in everywhere if r["policy"] == policy], everywhere):  # fmt: skip
+        if (t := longest(rs)) is not None:
+            return t
+    return None
+
+
 # Variants that only evaluate another variant's checkpoints: (source variant, extra lerobot-eval flags).
 EVAL_ONLY: dict[str, tuple[str, tuple[str, ...]]] = {
     "fm_ma_mw": ("fm_ma", ("--policy.eval_mixing=mw",)),

@@ -8,7 +8,9 @@ success and the stage breakdown). Rows build on each other in the order listed (
 ``paper`` rows are the paper's recipe (single-step MSE, constant lr) at growing budgets.
 ``--eval-seeds`` re-evaluates finished checkpoints with other episode seeds, which separates the
 evaluation's sampling spread from the training seed's; ``--train-objects`` evaluates them on the
-training objects too (a policy that fits its demos but fails on new objects overfits).
+training objects too (a policy that fits its demos but fails on new objects overfits). ``--deadline`` (UTC)
+starts no training that would end later (``bench_bc.expected_seconds`` over the recorded runs with the
+row's budget), so a queue never leaves a half-trained run behind; each run records its ``threads``.
 
 Each row's demos are generated on first use (seed 0;
 ``outputs/datasets/pick_object_<demos>[_noise<std>][_<expert>]``), by the scripted expert except where a row
@@ -22,12 +24,23 @@ already there is skipped unless ``--force``), so the benchmark can be stopped an
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
-from benchmarks.common import RESULTS, cpu_model, expert_suffix, task_dataset_root, write_result
+from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, train, variant_frames
+from benchmarks.common import (
+    RESULTS,
+    cpu_model,
+    expert_suffix,
+    fits,
+    parse_deadline,
+    task_dataset_root,
+    torch_threads,
+    write_result,
+)
 from fm_il_data_gen.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
@@ -162,6 +175,14 @@ def row_args(row: Row, args: argparse.Namespace) -> argparse.Namespace:
                               output_dir=args.output_dir)  # fmt: skip
 
 
+def same_budget(runs: list[dict], row: Row) -> list[dict]:
+    """The recorded runs with ``row``'s training budget, which estimate its runs' durations. A run recorded
+    before runs said their ``threads`` is taken to have used every core (torch's default): the conservative
+    reading, which makes a one-thread queue expect it to take longer."""
+    return [r | {"threads": r.get("threads", os.cpu_count())} for r in runs
+            if (r["steps"], r["batch_size"]) == (row.steps, row.batch_size)]  # fmt: skip
+
+
 def run_dir(args: argparse.Namespace, row: str, variant: str, seed: int) -> Path:
     return Path(args.output_dir) / row / f"{variant}_seed{seed}"
 
@@ -183,7 +204,11 @@ def main() -> None:
     p.add_argument("--export-configs", action="store_true",
                    help=f"write the {RECIPE} row's train config (first seed's run) to "
                         "configs/pick_object_bc_recipe_<variant>.json")  # fmt: skip
+    p.add_argument(
+        "--deadline", default=None, help="UTC HH:MM or ISO time: start no training that would end later"
+    )
     args = p.parse_args()
+    deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     path = RESULTS / f"{NAME}.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
     runs, datasets = previous.get("runs", []), previous.get("datasets", {})
@@ -212,13 +237,20 @@ def main() -> None:
                 done = next((r for r in runs if (r["row"], r["variant"], r["seed"]) == key), None)
                 run = run_dir(args, row_name, variant, seed)
                 if done is None or args.force:
+                    expected = expected_seconds(
+                        same_budget(runs, row), variant, args.task, threads=torch_threads()
+                    )
+                    if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
+                        print(f"skipping {row_name} {variant} seed {seed}: about {expected / 60:.0f} min would end "
+                              "after the deadline")  # fmt: skip
+                        continue
                     info = train(variant, rargs, seed, extra=row.flags, run=run)
                     info |= evaluate(
                         run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed
                     )
                     done = {"row": row_name, "variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
                             "frames": variant_frames(variant, args.task), "steps": row.steps, "batch_size": row.batch_size,
-                            "demos": row.demos, "expert": row.expert, "cpu": cpu_model(), **info,
+                            "demos": row.demos, "expert": row.expert, "cpu": cpu_model(), "threads": torch_threads(), **info,
                             "reevaluations": []}  # fmt: skip
                     runs = [r for r in runs if (r["row"], r["variant"], r["seed"]) != key] + [done]
                     save()

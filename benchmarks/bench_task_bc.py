@@ -24,13 +24,14 @@ import datetime as dt
 import json
 from pathlib import Path
 
-from benchmarks.bench_bc import VARIANTS, evaluate, train, variant_frames
+from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import (
     RESULTS,
     bc_datasets,
     cpu_model,
     expert_suffix,
+    fits,
     locked,
     parse_deadline,
     same_run,
@@ -49,38 +50,6 @@ def task_variants(task: str) -> list[str]:
     hands = [f for f in task_spec(task).frames if f.startswith("ee")]
     fusions = ["fm_ma", "fm_ma_target"] + (["fm_fc", "fm_tg"] if len(hands) > 1 else [])
     return ["base", *hands, "target", *fusions]
-
-
-FRAMEMINERS = {policy for policy, _ in VARIANTS.values()} - {"fm_pointnet"}  # one backbone pass per frame
-
-
-def expected_seconds(
-    runs: list[dict], variant: str, task: str, other_tasks: list[dict] = (), threads: int | None = None
-) -> float | None:
-    """How long a run of ``variant`` takes (train + eval), conservatively: the longest recorded run of the same
-    variant on this task, else the longest of the same policy type and number of frames on any task, else of
-    any FrameMiner (one backbone per frame, like any other) with as many frames, else of the same policy type,
-    else of any kind, scaled by the number of frames (one backbone pass per frame);
-    None without any record. ``other_tasks``' runs carry their ``steps_ratio`` (this run's training steps over
-    theirs). A record that says its ``threads`` is scaled by them over ``threads`` (the run about to start):
-    a two-thread run alone on the machine took about half as long as the same run at one thread beside
-    another, so without the scaling a one-thread queue would start runs that end past its deadline."""
-    policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
-    everywhere = [*runs, *other_tasks]
-
-    def longest(rs: list[dict]) -> float | None:
-        times = [(r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]) * n_frames / len(r["frames"])
-                 * (r["threads"] / threads if threads and "threads" in r else 1.0)
-                 for r in rs if "train_seconds" in r and "eval_seconds" in r]  # fmt: skip
-        return max(times) if times else None
-
-    for rs in ([r for r in runs if r["variant"] == variant],
-               [r for r in everywhere if r["policy"] == policy and len(r["frames"]) == n_frames],
-               [r for r in everywhere if {r["policy"], policy} <= FRAMEMINERS and len(r["frames"]) == n_frames],
-               [r for r in everywhere if r["policy"] == policy], everywhere):  # fmt: skip
-        if (t := longest(rs)) is not None:
-            return t
-    return None
 
 
 def other_task_runs(task: str, steps: int) -> list[dict]:
@@ -115,10 +84,6 @@ def save_run(path: Path, header: dict, demos: dict, run: dict) -> None:
         runs = [r for r in now.get("runs", []) if not same_run(r, run["variant"], run["seed"], expert)]
         write_result(path.stem, {**header, "expert": expert, "datasets": bc_datasets(now) | {expert: demos},
                                  "runs": [*runs, run]})  # fmt: skip
-
-
-def fits(deadline: dt.datetime | None, expected: float | None, now: dt.datetime) -> bool:
-    return deadline is None or expected is None or now + dt.timedelta(seconds=expected) <= deadline
 
 
 def main() -> None:

@@ -65,6 +65,12 @@ def parse_deadline(text: str, now: dt.datetime) -> dt.datetime:
     return at if at.tzinfo else at.replace(tzinfo=dt.UTC)
 
 
+def fits(deadline: dt.datetime | None, expected: float | None, now: dt.datetime) -> bool:
+    """Whether a run expected to take ``expected`` seconds, started ``now``, ends by ``deadline`` (without a
+    deadline or an estimate it is started)."""
+    return deadline is None or expected is None or now + dt.timedelta(seconds=expected) <= deadline
+
+
 def run_until(cmd: list[str], log: Path, env: dict, deadline: dt.datetime | None) -> bool:
     """Run ``cmd`` (output appended to ``log``) to its end, or stop it at ``deadline``: for the resumable RL
     runs, which checkpoint as they go and are continued by the next call. Returns whether it finished.

@@ -27,3 +27,14 @@ def test_each_experts_demos_have_their_own_folder_and_other_tasks_keep_theirs():
     assert bc_dataset("OpenCabinetDoor-v0", "rl") == task_dataset_root("OpenCabinetDoor-v0", 100, "rl")
     with pytest.raises(ValueError, match="'dagger' expert"):
         recipe_row("dagger")
+
+
+def test_durations_are_estimated_from_the_runs_with_the_rows_budget_older_ones_at_every_core():
+    import os
+
+    from benchmarks.bench_recipe import same_budget
+
+    row = ROWS[recipe_row("rl")]
+    runs = [{"steps": row.steps, "batch_size": row.batch_size, "threads": 1},
+            {"steps": row.steps, "batch_size": row.batch_size}, {"steps": 6000, "batch_size": row.batch_size}]  # fmt: skip
+    assert [r["threads"] for r in same_budget(runs, row)] == [1, os.cpu_count()]

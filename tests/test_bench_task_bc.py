@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from benchmarks import common
-from benchmarks.bench_task_bc import expected_seconds, fits, run_name, same_run, save_run
-from benchmarks.common import bc_datasets, parse_deadline, task_dataset_root
+from benchmarks.bench_bc import expected_seconds
+from benchmarks.bench_task_bc import run_name, same_run, save_run
+from benchmarks.common import bc_datasets, fits, parse_deadline, task_dataset_root
 
 TASK = "MoveBucket-v0"
 

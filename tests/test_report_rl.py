@@ -28,5 +28,8 @@ def test_rl_tables_render(tmp_path, monkeypatch):
         "| PickObject-v0 | 90 % | 90 % | 94 % | 90 % | cloned from the scripted expert; the paper's PPO settings | "
         "500,000 (best at 450,000) | 31 min | no |"
     ) in lines
-    assert "| gentle (--ppo.lr=3e-5), 1000 | scripted expert's | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |" in lines
+    assert (
+        "| gentle (--ppo.lr=3e-5), 1000 | scripted expert's | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |"
+        in lines
+    )
     assert "finetune_PickObject-v0.png" in lines
