@@ -85,6 +85,9 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     dest = rl_expert.install("PickObject-v0", out, episodes=1)
     comparison = json.loads((dest / "comparison.json").read_text())
     assert comparison["run"] == str(out)
+    assert (
+        "# fm-il RL expert for PickObject-v0" in (dest / "README.md").read_text()
+    )  # install's card, not the mixin's
     assert default_expert("PickObject-v0") == (
         "rl" if comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"] else "scripted"
     )
@@ -234,6 +237,12 @@ def test_a_shipped_expert_acts_and_its_comparison_decides_the_default(task):
     assert comparison["split"] == "train" and comparison["rl"]["episodes"] == comparison["episodes"]
     better = comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"]
     assert default_expert(task) == ("rl" if better else "scripted")
+    # its card is install's, from the same files, and says whether it is the default
+    from fm_il.rl.expert import expert_card
+
+    card = (shipped / "README.md").read_text()
+    assert card == expert_card(json.loads((shipped / "config.json").read_text()), comparison)
+    assert ("is the task's default expert" in card) == better and "More Information Needed" not in card
     env = gym.make(task_spec(task).gym_id, observation="state", render_mode=None)
     env.reset(seed=0)
     expert = make_expert(task, "rl", env.unwrapped)

@@ -26,7 +26,11 @@ def rl_is_default(task: str) -> bool:
     path = shipped_expert(task)
     if path is None:
         return False
-    comparison = json.loads((path / "comparison.json").read_text())
+    return rl_wins(json.loads((path / "comparison.json").read_text()))
+
+
+def rl_wins(comparison: dict) -> bool:
+    """The rule that makes an RL expert the default: at least the scripted expert's success on install's episodes."""
     return comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"]
 
 

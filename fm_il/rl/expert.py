@@ -256,7 +256,41 @@ def install(task: str, run: Path, episodes: int = INSTALL_EPISODES) -> Path:
     shutil.rmtree(dest, ignore_errors=True)
     shutil.copytree(run / BEST, dest)
     (dest / "comparison.json").write_text(json.dumps(comparison, indent=1))
+    write_card(dest)
     return dest
+
+
+def expert_card(config: dict, comparison: dict) -> str:
+    """The shipped expert's README.md, from its ``config.json`` and install's ``comparison.json`` (in place of
+    the empty card ``PyTorchModelHubMixin.save_pretrained`` writes)."""
+    from fm_il_data_gen.experts.rl import rl_wins
+
+    task, rl, scripted = config["task"], comparison["rl"], comparison["scripted"]
+    kind = ("the scripted expert's action plus a learned correction (`fm_il.rl.residual`)" if config["residual"]
+            else "an MLP cloned from the scripted expert's demos, then trained further")  # fmt: skip
+    default = "the task's default expert" if rl_wins(comparison) else "not the task's default expert"
+    return f"""---
+library_name: fm-il
+tags: [robotics, reinforcement-learning, ppo, fm-il, {task}]
+---
+
+# fm-il RL expert for {task}
+
+A state-based expert trained with PPO by `fm-il expert train` on the simulator's privileged state: {kind}.
+{config["state_dim"]} state numbers in, {config["action_dim"]} actions out, hidden layers {config["hidden"]}. It records
+demonstrations for the point-cloud policies (`fm-il generate --task {task} --expert rl`) and is {default}.
+
+`fm-il expert install` ran both experts on the same {comparison["episodes"]} {comparison["split"]}-object episodes
+(episode seeds from {comparison["seed"]}): RL {100 * rl["success_rate"]:.1f} %, scripted {100 * scripted["success_rate"]:.1f} %
+(`comparison.json`; the default is the RL expert where it succeeds at least as often). Trained in
+`{comparison["run"]}`; the periodic evaluation of the checkpoint chosen there is `evaluation.json`.
+"""
+
+
+def write_card(dest: Path) -> None:
+    config = json.loads((dest / "config.json").read_text())
+    comparison = json.loads((dest / "comparison.json").read_text())
+    (dest / "README.md").write_text(expert_card(config, comparison))
 
 
 def add_ppo_arguments(parser: argparse.ArgumentParser, **defaults) -> None:
