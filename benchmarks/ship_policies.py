@@ -3,9 +3,10 @@
     .venv/bin/python -m benchmarks.ship_policies [--tasks PickObject-v0 ...]
 
 Candidates are the FM-MA runs (frames base + ee[s], with or without target) of the task's BC benchmark
-with the BC recipe (``bench_recipe``'s recipe rows for PickObject, ``chunk_scale`` and the same on other
-experts' demos, ``bench_task_bc`` for the mobile tasks), on any expert's demos. The one with the highest held-out success (ties: the lower seed) ships, with its provenance;
-benchmarks/results/shipped_policies.json lists what shipped. Checkpoints live under outputs/, which a fresh
+with the BC recipe on any expert's demos (``bench_recipe``'s recipe rows for PickObject: ``chunk_scale`` and
+``recipe_row(expert)`` for the others; ``bench_task_bc`` for the mobile tasks). The one with the highest
+held-out success (ties: the lower seed) ships, with its provenance; benchmarks/results/shipped_policies.json
+lists what shipped. Checkpoints live under outputs/, which a fresh
 clone lacks: when the best run is the one already shipped it stays (its record is refreshed), and when the
 best run's checkpoint is gone nothing changes for that task and the script says so, so a fresh clone never
 replaces a shipped policy by a worse run merely because that run's checkpoint is the only one at hand.
