@@ -96,14 +96,13 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
     recipe = ROWS[RECIPE]
-    expert = args.expert
-    dataset = bc_dataset(args.task, expert, recipe.demos)
+    dataset = bc_dataset(args.task, args.expert, recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(args.output_dir / "bc"))  # fmt: skip
     from fm_il_data_gen.generate import generate_dataset
 
-    generate_dataset(args.task, dataset, n_episodes=recipe.demos, seed=0, expert=expert, resume=dataset.exists(),
+    generate_dataset(args.task, dataset, n_episodes=recipe.demos, seed=0, expert=args.expert, resume=dataset.exists(),
                      progress=False)  # fmt: skip
     run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}"
     info = train(args.variant, rargs, seed, extra=recipe.flags, run=run_dir)

@@ -24,6 +24,7 @@ already there is skipped unless ``--force``), so the benchmark can be stopped an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import os
@@ -144,20 +145,20 @@ ROWS: dict[str, Row] = {
         demos=200,
         builds_on="chunk_scale",
     ),
-    # PickObject's default expert became the RL one (session 14): its BC table on that expert's demos.
-    "chunk_scale_rl": Row(
-        "chosen recipe on the RL expert's demos (PickObject's default expert) instead of the scripted one's",
-        LEVER_STEPS,
-        flags=COSINE + EMA + CHUNK + SCALE,
-        expert="rl",
-        builds_on="chunk_scale",
-    ),
 }
 NAME = "bc_recipe_PickObject-v0"
 RECIPE = (
     "chunk_scale"  # the row whose flags are the recommended recipe (configs/pick_object_bc_recipe_*.json)
 )
 CONFIGS = RESULTS.parent.parent / "configs"
+# PickObject's default expert became the RL one (session 14): its BC table on that expert's demos is the
+# recipe's row with only the demos changed.
+ROWS[RECIPE + expert_suffix("rl")] = dataclasses.replace(
+    ROWS[RECIPE],
+    description="chosen recipe on the RL expert's demos (PickObject's default expert) instead of the scripted one's",
+    expert="rl",
+    builds_on=RECIPE,
+)
 
 
 def export_train_config(run: Path, dest: Path) -> None:

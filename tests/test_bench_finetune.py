@@ -25,8 +25,6 @@ def test_the_studys_default_demos_are_the_shipped_policys_and_a_run_is_told_apar
     from benchmarks.bench_finetune import run_key, study_expert
 
     assert study_expert("PickObject-v0") == run_expert(provenance("PickObject-v0"))
-    old = {
-        "seed": 1001,
-        "settings": "gentle",
-    }  # recorded before the runs named their demos: the scripted expert's
+    # a run recorded before the runs named their demos: the scripted expert's
+    old = {"seed": 1001, "settings": "gentle"}
     assert run_key(old) == (1001, "gentle", "scripted") != run_key(old | {"expert": "rl"})
