@@ -110,6 +110,17 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
     return run_dir / MODEL, info
 
 
+def starting_point(model: Path, bc: dict) -> dict:
+    """The run record's fields naming the BC starting point: the weights loaded (a run folder, or the
+    package's shipped copy, whose contents change when another policy ships) and the BC run they come from
+    (its own folder, which stays that run's), with that run's success."""
+    return {
+        "bc_checkpoint": str(model),
+        "bc_run_dir": bc.get("run_dir"),
+        "bc_success_rate": bc.get("success_rate"),
+    }
+
+
 def study_expert(task: str) -> str:
     """``--expert``'s default: the expert whose demos the package's shipped policy of ``task`` was trained on
     (the task's default expert where none ships), so the table's starting points are that policy and its
@@ -216,7 +227,7 @@ def main() -> None:
                          "expert": args.expert,
                          "variant": args.variant, "policy": VARIANTS[args.variant][0],
                          "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
-                         "bc_checkpoint": str(model), "bc_success_rate": bc.get("success_rate"),
+                         **starting_point(model, bc),
                          "start": before, "final": after, "curve": curve,
                          "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
             runs.sort(key=lambda r: (run_expert(r), r["settings"], r["seed"]))

@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.bench_finetune import bc_run, shipped_copy
+from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
 from benchmarks.common import run_expert
 from fm_il.shipped import provenance, shipped_policy, shipped_tasks
 
@@ -28,3 +28,14 @@ def test_the_studys_default_demos_are_the_shipped_policys_and_a_run_is_told_apar
     # a run recorded before the runs named their demos: the scripted expert's
     old = {"seed": 1001, "settings": "gentle"}
     assert run_key(old) == (1001, "gentle", "scripted") != run_key(old | {"expert": "rl"})
+
+
+@pytest.mark.parametrize("task", shipped_tasks())
+def test_a_run_started_from_the_shipped_copy_names_the_bc_run_it_came_from(task):
+    prov = provenance(task)
+    run = bc_run(task, prov["variant"], prov["seed"], run_expert(prov))
+    start = starting_point(shipped_copy(task, run), run)
+    # the package folder's contents change when another policy ships; the run folder stays this run's
+    assert start["bc_checkpoint"] == str(shipped_policy(task))
+    assert start["bc_run_dir"] == run["run_dir"] != start["bc_checkpoint"]
+    assert start["bc_success_rate"] == run["success_rate"]
