@@ -20,6 +20,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import time
 from pathlib import Path
@@ -58,24 +59,60 @@ def variant_frames(variant: str, task: str) -> list[str]:
 FRAMEMINERS = {policy for policy, _ in VARIANTS.values()} - {"fm_pointnet"}  # one backbone pass per frame
 
 
+def run_seconds(r: dict, threads: int | None = None) -> float:
+    """A record's train + eval time at its training steps over this run's (``steps_ratio``), scaled by its
+    ``threads`` over ``threads`` (the run about to start) when both are known: a two-thread run alone on the
+    machine took about half as long as the same run at one thread beside another."""
+    seconds = r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]
+    return seconds * (r["threads"] / threads if threads and "threads" in r else 1.0)
+
+
+def cpu_slowdown(records: list[dict], cpu: str | None, other: str | None) -> float:
+    """How many times longer a run takes on ``cpu`` than on ``other``: the median, over the kinds of run
+    (variant, frames, steps ratio) recorded on both CPU models, of their median times' ratio (each time at
+    one thread). 1.0 when either model is unknown or no kind was run on both."""
+    if cpu is None or other is None or cpu == other:
+        return 1.0
+
+    def times(model: str) -> dict[tuple, float]:
+        by_kind: dict[tuple, list[float]] = {}
+        for r in records:
+            if r.get("cpu") == model and "train_seconds" in r and "eval_seconds" in r:
+                kind = (r["variant"], tuple(r["frames"]), r.get("steps_ratio", 1.0))
+                by_kind.setdefault(kind, []).append(run_seconds(r, threads=1))
+        return {kind: statistics.median(ts) for kind, ts in by_kind.items()}
+
+    here, there = times(cpu), times(other)
+    ratios = [here[kind] / there[kind] for kind in here.keys() & there.keys()]
+    return statistics.median(ratios) if ratios else 1.0
+
+
 def expected_seconds(
-    runs: list[dict], variant: str, task: str, other_tasks: list[dict] = (), threads: int | None = None
+    runs: list[dict],
+    variant: str,
+    task: str,
+    other_tasks: list[dict] = (),
+    threads: int | None = None,
+    cpu: str | None = None,
 ) -> float | None:
     """How long a run of ``variant`` takes (train + eval), conservatively: the longest recorded run of the same
     variant on this task, else the longest of the same policy type and number of frames on any task, else of
     any FrameMiner (one backbone per frame, like any other) with as many frames, else of the same policy type,
     else of any kind, scaled by the number of frames (one backbone pass per frame);
     None without any record. ``other_tasks``' runs carry their ``steps_ratio`` (this run's training steps over
-    theirs). A record that says its ``threads`` is scaled by them over ``threads`` (the run about to start):
-    a two-thread run alone on the machine took about half as long as the same run at one thread beside
-    another, so without the scaling a one-thread queue would start runs that end past its deadline."""
+    theirs). Each record is scaled by its threads over ``threads`` (``run_seconds``); among the records of a
+    kind, those made on ``cpu`` (the CPU model about to run) are used where there are any, else the others are
+    scaled by ``cpu_slowdown``: the machines differ (MoveBucket's single-frame runs took more than twice as
+    long on a 2.0 GHz Xeon without AMX as on the AMX Xeon), so without it a queue on the slower one starts
+    runs that end past its deadline."""
     policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
     everywhere = [*runs, *other_tasks]
+    slowdown = {m: cpu_slowdown(everywhere, cpu, m) for m in {r.get("cpu") for r in everywhere}}
 
     def longest(rs: list[dict]) -> float | None:
-        times = [(r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]) * n_frames / len(r["frames"])
-                 * (r["threads"] / threads if threads and "threads" in r else 1.0)
-                 for r in rs if "train_seconds" in r and "eval_seconds" in r]  # fmt: skip
+        rs = [r for r in rs if "train_seconds" in r and "eval_seconds" in r]
+        rs = [r for r in rs if r.get("cpu") == cpu] or rs  # this CPU model's own records, where it has some
+        times = [run_seconds(r, threads) * n_frames / len(r["frames"]) * slowdown[r.get("cpu")] for r in rs]
         return max(times) if times else None
 
     for rs in ([r for r in runs if r["variant"] == variant],

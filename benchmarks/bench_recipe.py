@@ -239,7 +239,7 @@ def main() -> None:
                 run = run_dir(args, row_name, variant, seed)
                 if done is None or args.force:
                     expected = expected_seconds(
-                        same_budget(runs, row), variant, args.task, threads=torch_threads()
+                        same_budget(runs, row), variant, args.task, threads=torch_threads(), cpu=cpu_model()
                     )
                     if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
                         print(f"skipping {row_name} {variant} seed {seed}: about {expected / 60:.0f} min would end "

@@ -11,10 +11,11 @@ benchmarks/results/bc_<task>.json after every run (a run already there on the sa
 unless ``--force``; when a task's default expert changes, every row is rerun on the new expert's demos beside
 the old rows), so a long table can be built over several sessions. ``--deadline`` (UTC) skips every run that
 would not finish by then, judged from the longest recorded run of its kind, scaled to this queue's threads
-(``expected_seconds``), so a queue can be started at a session's beginning and never leaves a half-trained run
-behind. Each run records its ``threads`` (``OMP_NUM_THREADS``, else every core). Two queues may share a task
-(disjoint ``--seeds`` or ``--variants``, e.g. one thread each): the second waits while the first generates
-the demos, and each adds its runs to the results file as it is on disk (``save_run``).
+and to this CPU model (``expected_seconds``), so a queue can be started at a session's beginning and never
+leaves a half-trained run behind. Each run records its ``cpu`` and ``threads`` (``OMP_NUM_THREADS``, else
+every core). Two queues may share a task (disjoint ``--seeds`` or ``--variants``, e.g. one thread each):
+the second waits while the first generates the demos, and each adds its runs to the results file as it is on
+disk (``save_run``).
 """
 
 from __future__ import annotations
@@ -130,9 +131,11 @@ def main() -> None:
             runs = load_results(path).get("runs", [])  # with another queue's runs finished meanwhile
             if any(same_run(r, variant, seed, expert) for r in runs) and not args.force:
                 continue
-            expected = expected_seconds(
-                runs, variant, args.task, other_task_runs(args.task, steps), torch_threads()
-            )
+            others = other_task_runs(args.task, steps)
+            expected = expected_seconds(runs, variant, args.task, others, torch_threads(), cpu_model())
+            if deadline is not None and not any(r.get("cpu") == cpu_model() for r in [*runs, *others]):
+                print(f"no run recorded on this CPU ({cpu_model()}) yet: the deadline judges from other CPUs' "
+                      "runs, as they took there")  # fmt: skip
             if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
                 print(
                     f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"

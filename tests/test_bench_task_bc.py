@@ -55,6 +55,27 @@ def test_expected_seconds_scales_a_record_by_its_threads_over_the_queues():
     assert expected_seconds(RUNS, "fm_ma", TASK, threads=1) == 4300.0  # a record without threads: as recorded
 
 
+def test_expected_seconds_scales_another_cpu_models_records_by_the_runs_both_models_made():
+    fast, slow = "AMX Xeon", "2.0 GHz Xeon"
+    runs = [
+        record("base", "fm_pointnet", ["base"], 1000.0, 100.0) | {"cpu": fast, "threads": 1},
+        record("base", "fm_pointnet", ["base"], 2100.0, 100.0) | {"cpu": slow, "threads": 1},  # 2x base
+        record("target", "fm_pointnet", ["target"], 950.0, 50.0) | {"cpu": fast, "threads": 1},
+        record("target", "fm_pointnet", ["target"], 2950.0, 50.0) | {"cpu": slow, "threads": 1},  # 3x target
+        record("fm_ma", "frameminer_ma", ["base", "ee_left", "ee_right"], 4000.0, 300.0) | {"cpu": fast},
+    ]
+    # The slow model takes the median of 2x and 3x as long: the fast model's FM-MA run, 2.5 times over.
+    assert expected_seconds(runs, "fm_ma", TASK, cpu=slow) == 4300.0 * 2.5
+    assert expected_seconds(runs, "fm_ma", TASK, cpu=fast) == 4300.0
+    # A model's own record of the kind comes first: the other model's (scaled) is a guess.
+    assert expected_seconds(runs, "base", TASK, cpu=slow) == 2200.0
+    assert expected_seconds(runs, "base", TASK, cpu=fast) == 1100.0
+    assert expected_seconds(runs, "base", TASK) == 2200.0  # the queue's model unknown: the longest as it is
+    # A model never seen (and the queue's model unknown): records as they are.
+    assert expected_seconds(runs, "fm_ma", TASK, cpu="EPYC") == 4300.0
+    assert expected_seconds(runs, "fm_ma", TASK) == 4300.0
+
+
 def test_parse_deadline_reads_clock_times_as_the_next_such_utc_time_and_iso_times():
     now = dt.datetime(2026, 12, 15, 3, 0, tzinfo=dt.UTC)
     assert parse_deadline("03:50", now) == dt.datetime(2026, 12, 15, 3, 50, tzinfo=dt.UTC)
