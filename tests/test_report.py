@@ -155,3 +155,19 @@ def test_pickobject_headline_gives_the_recipe_on_each_experts_demos_its_own_colu
     assert "| 80 % (one seed) | 90 % (one seed) |" in fm_ma and "10 %" not in fm_ma
     ee = next(line for line in lines if line.startswith("| single frame: end effector"))
     assert "| 70 % (one seed) | not run yet |" in ee
+
+
+def test_task_bc_gives_the_longest_training_time_per_cpu_model(monkeypatch):
+    def run(seed, minutes, **cpu):
+        return bc_run("base", "fm_pointnet", ["base"], 0.5, seed, **cpu) | {"train_seconds": 60.0 * minutes}
+
+    bc = bc_record([run(1000, 20, cpu="Xeon A"), run(1001, 22, cpu="Xeon A")])
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    header, row = [line for line in report._task_bc_table("PushChair-v0") if line.startswith("| ")][:2]
+    assert header.endswith("| longest training run, minutes |") and row.endswith("| 22 |")
+
+    bc["runs"] += [run(1002, 47, cpu="Xeon B"), run(1003, 9)]  # the last from before runs recorded a CPU
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    header, row = [line for line in report._task_bc_table("PushChair-v0") if line.startswith("| ")][:2]
+    assert header.endswith("| longest training run, minutes (CPU not recorded / Xeon A / Xeon B) |")
+    assert row.endswith("| 9 / 22 / 47 |")
