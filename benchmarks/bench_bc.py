@@ -67,22 +67,24 @@ def run_seconds(r: dict, threads: int | None = None) -> float:
     return seconds * (r["threads"] / threads if threads and "threads" in r else 1.0)
 
 
-def cpu_slowdown(records: list[dict], cpu: str | None, other: str | None) -> float:
-    """How many times longer a run takes on ``cpu`` than on ``other``: the median, over the kinds of run
-    (variant, frames, steps ratio) recorded on both CPU models, of their median times' ratio (each time at
-    one thread). 1.0 when either model is unknown or no kind was run on both."""
+def median_times(records: list[dict]) -> dict[str | None, dict[tuple, float]]:
+    """Per CPU model (``None``: not recorded), the median one-thread time of each kind of run (variant,
+    frames, steps ratio) it made."""
+    by_model: dict[str | None, dict[tuple, list[float]]] = {}
+    for r in records:
+        if "train_seconds" in r and "eval_seconds" in r:
+            kind = (r["variant"], tuple(r["frames"]), r.get("steps_ratio", 1.0))
+            by_model.setdefault(r.get("cpu"), {}).setdefault(kind, []).append(run_seconds(r, threads=1))
+    return {m: {kind: statistics.median(ts) for kind, ts in kinds.items()} for m, kinds in by_model.items()}
+
+
+def cpu_slowdown(times: dict[str | None, dict[tuple, float]], cpu: str | None, other: str | None) -> float:
+    """How many times longer a run takes on ``cpu`` than on ``other``: the median, over the kinds of run both
+    CPU models made, of their ``median_times``' ratio. 1.0 when either model is unknown or no kind was run on
+    both."""
     if cpu is None or other is None or cpu == other:
         return 1.0
-
-    def times(model: str) -> dict[tuple, float]:
-        by_kind: dict[tuple, list[float]] = {}
-        for r in records:
-            if r.get("cpu") == model and "train_seconds" in r and "eval_seconds" in r:
-                kind = (r["variant"], tuple(r["frames"]), r.get("steps_ratio", 1.0))
-                by_kind.setdefault(kind, []).append(run_seconds(r, threads=1))
-        return {kind: statistics.median(ts) for kind, ts in by_kind.items()}
-
-    here, there = times(cpu), times(other)
+    here, there = times.get(cpu, {}), times.get(other, {})
     ratios = [here[kind] / there[kind] for kind in here.keys() & there.keys()]
     return statistics.median(ratios) if ratios else 1.0
 
@@ -107,7 +109,8 @@ def expected_seconds(
     runs that end past its deadline."""
     policy, n_frames = VARIANTS[variant][0], len(variant_frames(variant, task))
     everywhere = [*runs, *other_tasks]
-    slowdown = {m: cpu_slowdown(everywhere, cpu, m) for m in {r.get("cpu") for r in everywhere}}
+    times = median_times(everywhere)
+    slowdown = {m: cpu_slowdown(times, cpu, m) for m in times}
 
     def longest(rs: list[dict]) -> float | None:
         rs = [r for r in rs if "train_seconds" in r and "eval_seconds" in r]

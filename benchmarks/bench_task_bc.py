@@ -126,16 +126,17 @@ def main() -> None:
     header = {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags), "steps": steps,
               "batch_size": recipe.batch_size, "eval_split": "test"}  # fmt: skip
 
+    cpu = cpu_model()
     for seed in args.seeds:
         for variant in args.variants:
             runs = load_results(path).get("runs", [])  # with another queue's runs finished meanwhile
             if any(same_run(r, variant, seed, expert) for r in runs) and not args.force:
                 continue
             others = other_task_runs(args.task, steps)
-            expected = expected_seconds(runs, variant, args.task, others, torch_threads(), cpu_model())
-            if deadline is not None and not any(r.get("cpu") == cpu_model() for r in [*runs, *others]):
-                print(f"no run recorded on this CPU ({cpu_model()}) yet: the deadline judges from other CPUs' "
-                      "runs, as they took there")  # fmt: skip
+            expected = expected_seconds(runs, variant, args.task, others, torch_threads(), cpu)
+            if deadline is not None and not any(r.get("cpu") == cpu for r in [*runs, *others]):
+                print(f"no run recorded on this CPU ({cpu}) yet: the deadline judges from other CPUs' runs, as "
+                      "they took there")  # fmt: skip
             if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
                 print(
                     f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"
@@ -145,7 +146,7 @@ def main() -> None:
             info = train(variant, rargs, seed, extra=recipe.flags, run=run)
             info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
             save_run(path, header, demos, {"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
-                "frames": variant_frames(variant, args.task), "cpu": cpu_model(), "threads": torch_threads(),
+                "frames": variant_frames(variant, args.task), "cpu": cpu, "threads": torch_threads(),
                 **info})  # fmt: skip
             print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
                               "success_rate": info["success_rate"]}), flush=True)  # fmt: skip

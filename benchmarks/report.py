@@ -376,9 +376,13 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
     for r in bc["runs"]:
         if run_expert(r) == expert:
             by_variant.setdefault(r["variant"], []).append(r)
+
     # Training times differ between CPU models (this project has run on two Xeons, one twice as fast): one
     # longest time per model, in the header's order.
-    cpus = sorted({r.get("cpu", "CPU not recorded") for rs in by_variant.values() for r in rs})
+    def cpu(r: dict) -> str:
+        return r.get("cpu", "CPU not recorded")
+
+    cpus = sorted({cpu(r) for rs in by_variant.values() for r in rs})
     rows = []
     for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
@@ -386,9 +390,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
         label = _policy_label(runs[0]["policy"], runs[0]["frames"])
         # The paper has one end-effector row on the dual-arm tasks too: it stands beside each hand's row.
         paper = PAPER_BC[task].get("ee" if variant.startswith("ee_") else variant, "-")
-        minutes = [
-            [r["train_seconds"] / 60 for r in runs if r.get("cpu", "CPU not recorded") == c] for c in cpus
-        ]
+        minutes = [[r["train_seconds"] / 60 for r in runs if cpu(r) == c] for c in cpus]
         rows.append([label, _with_seeds(rates), ", ".join(str(r["seed"]) for r in runs), f"{paper} %" if paper != "-"
                      else "-", _stage_cell(runs), " / ".join(f"{max(m):.0f}" if m else "-" for m in minutes)])  # fmt: skip
     stages = " / ".join(next(iter(bc["runs"]))["stage_breakdown"]["first_missed_stage"])
