@@ -52,6 +52,7 @@ from fm_il.tasks import TASKS  # noqa: E402
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert  # noqa: E402
 
 MODEL = "train/checkpoints/last/pretrained_model"
+BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
 # settings, made for training from scratch. "gentle": a smaller learning rate and exploration noise, for a
 # BC policy that already succeeds: with the paper's log-std of -1 (a standard deviation of 0.37 in the
@@ -88,13 +89,17 @@ def shipped_copy(task: str, run: dict) -> Path | None:
 
 
 def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
-    """(pretrained_model dir, BC result) of the recipe's BC run (its run folder, else the shipped copy of it);
-    trains it when neither exists."""
+    """(pretrained_model dir, BC result) of the recipe's BC run (its run folder, else the shipped copy of it,
+    else the copy an earlier call trained under ``--output-dir``); trains it when none exists, so a resumed
+    fine-tuning does not train its starting point again."""
     run = bc_run(args.task, args.variant, seed, args.expert)
     if run is not None and (Path(run["run_dir"]) / MODEL).exists():
         return Path(run["run_dir"]) / MODEL, run
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
+    run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}"
+    if (finished := run_dir / BC_RESULT).exists():  # trained here before a deadline stopped the fine-tuning
+        return run_dir / MODEL, json.loads(finished.read_text())
     recipe = ROWS[RECIPE]
     dataset = bc_dataset(args.task, args.expert, recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
@@ -104,9 +109,9 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
 
     generate_dataset(args.task, dataset, n_episodes=recipe.demos, seed=0, expert=args.expert, resume=dataset.exists(),
                      progress=False)  # fmt: skip
-    run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}"
     info = train(args.variant, rargs, seed, extra=recipe.flags, run=run_dir)
     info |= evaluate(run_dir / MODEL, run_dir / "eval", rargs, seed)
+    finished.write_text(json.dumps(info, indent=1))
     return run_dir / MODEL, info
 
 

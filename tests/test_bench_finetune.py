@@ -39,3 +39,51 @@ def test_a_run_started_from_the_shipped_copy_names_the_bc_run_it_came_from(task)
     assert start["bc_checkpoint"] == str(shipped_policy(task))
     assert start["bc_run_dir"] == run["run_dir"] != start["bc_checkpoint"]
     assert start["bc_success_rate"] == run["success_rate"]
+
+
+def _bc_args(tmp_path):
+    import argparse
+
+    # a seed no BC table records, so the starting point is one bench_finetune trains itself
+    return argparse.Namespace(task="OpenCabinetDoor-v0", variant="fm_ma_target", expert="scripted",
+                              output_dir=tmp_path, eval_episodes=2, eval_batch_size=1)  # fmt: skip
+
+
+def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, monkeypatch):
+    import json
+
+    from benchmarks import bench_finetune
+
+    def must_not_train(*args, **kwargs):
+        raise AssertionError("trained the starting point again")
+
+    monkeypatch.setattr(bench_finetune, "train", must_not_train)
+    run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
+    run_dir.mkdir(parents=True)
+    (run_dir / bench_finetune.BC_RESULT).write_text(
+        json.dumps({"run_dir": str(run_dir), "success_rate": 0.4})
+    )
+    model, info = bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)
+    assert model == run_dir / bench_finetune.MODEL
+    assert info == {"run_dir": str(run_dir), "success_rate": 0.4}
+
+
+def test_a_bc_run_stopped_before_its_evaluation_is_trained_again(tmp_path, monkeypatch):
+    import fm_il_data_gen.generate
+    from benchmarks import bench_finetune
+
+    calls = []
+    monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
+    monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: calls.append("train") or {"run_dir": "r"})
+    monkeypatch.setattr(
+        bench_finetune, "evaluate", lambda *a, **k: calls.append("eval") or {"success_rate": 0.5}
+    )
+    run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
+    run_dir.mkdir(parents=True)
+    (run_dir / "train.log").write_text("step:100 loss:0.5\n")  # an attempt a deadline or crash cut short
+    _, info = bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)
+    assert calls == ["generate", "train", "eval"]
+    assert info == {"run_dir": "r", "success_rate": 0.5}
+    # finished now: the next call takes it as it is
+    assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)[1] == info
+    assert calls == ["generate", "train", "eval"]
