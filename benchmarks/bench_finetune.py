@@ -97,7 +97,8 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
         return Path(run["run_dir"]) / MODEL, run
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
-    run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}"
+    # named for the expert whose demos it learns from, so a run on another expert's demos is never taken for it
+    run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}{expert_suffix(args.expert)}"
     if (finished := run_dir / BC_RESULT).exists():  # trained here before a deadline stopped the fine-tuning
         return run_dir / MODEL, json.loads(finished.read_text())
     recipe = ROWS[RECIPE]

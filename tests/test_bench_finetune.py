@@ -41,11 +41,11 @@ def test_a_run_started_from_the_shipped_copy_names_the_bc_run_it_came_from(task)
     assert start["bc_success_rate"] == run["success_rate"]
 
 
-def _bc_args(tmp_path):
+def _bc_args(tmp_path, expert="scripted"):
     import argparse
 
     # a seed no BC table records, so the starting point is one bench_finetune trains itself
-    return argparse.Namespace(task="OpenCabinetDoor-v0", variant="fm_ma_target", expert="scripted",
+    return argparse.Namespace(task="OpenCabinetDoor-v0", variant="fm_ma_target", expert=expert,
                               output_dir=tmp_path, eval_episodes=2, eval_batch_size=1)  # fmt: skip
 
 
@@ -57,7 +57,10 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
     def must_not_train(*args, **kwargs):
         raise AssertionError("trained the starting point again")
 
+    import fm_il_data_gen.generate
+
     monkeypatch.setattr(bench_finetune, "train", must_not_train)
+    monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: None)
     run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
     run_dir.mkdir(parents=True)
     (run_dir / bench_finetune.BC_RESULT).write_text(
@@ -66,6 +69,9 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
     model, info = bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)
     assert model == run_dir / bench_finetune.MODEL
     assert info == {"run_dir": str(run_dir), "success_rate": 0.4}
+    # the same variant and seed on the RL expert's demos is another run: it is trained, not taken from this one
+    with pytest.raises(AssertionError, match="trained the starting point again"):
+        bench_finetune.bc_checkpoint(_bc_args(tmp_path, expert="rl"), 4242)
 
 
 def test_a_bc_run_stopped_before_its_evaluation_is_trained_again(tmp_path, monkeypatch):
