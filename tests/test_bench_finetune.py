@@ -1,7 +1,13 @@
-"""The fine-tuning benchmark starts from the BC run it names: its run folder, else the package's copy of it."""
+"""The fine-tuning benchmark starts from the BC run it names: its run folder, else the package's copy of it, else
+the copy it trained itself."""
+
+import argparse
+import json
 
 import pytest
 
+import fm_il_data_gen.generate
+from benchmarks import bench_finetune
 from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
 from benchmarks.common import run_expert
 from fm_il.shipped import provenance, shipped_policy, shipped_tasks
@@ -42,22 +48,14 @@ def test_a_run_started_from_the_shipped_copy_names_the_bc_run_it_came_from(task)
 
 
 def _bc_args(tmp_path, expert="scripted"):
-    import argparse
-
     # a seed no BC table records, so the starting point is one bench_finetune trains itself
     return argparse.Namespace(task="OpenCabinetDoor-v0", variant="fm_ma_target", expert=expert,
                               output_dir=tmp_path, eval_episodes=2, eval_batch_size=1)  # fmt: skip
 
 
 def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, monkeypatch):
-    import json
-
-    from benchmarks import bench_finetune
-
     def must_not_train(*args, **kwargs):
         raise AssertionError("trained the starting point again")
-
-    import fm_il_data_gen.generate
 
     monkeypatch.setattr(bench_finetune, "train", must_not_train)
     monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: None)
@@ -75,9 +73,6 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
 
 
 def test_a_bc_run_stopped_before_its_evaluation_is_trained_again(tmp_path, monkeypatch):
-    import fm_il_data_gen.generate
-    from benchmarks import bench_finetune
-
     calls = []
     monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
     monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: calls.append("train") or {"run_dir": "r"})
