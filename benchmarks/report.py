@@ -28,6 +28,12 @@ def _source(name: str, script: str) -> list[str]:
     return ["", f"Source: `benchmarks/results/{name}.json` (`python -m benchmarks.{script}`).", ""]
 
 
+def _measured_on(records: list[dict]) -> str:
+    """Where the benchmarks' times come from: the CPU models their ``machine`` blocks record."""
+    cpus = sorted({(r.get("machine") or {}).get("cpu_model", "CPU not recorded") for r in records})
+    return f" Times measured on: {', '.join(cpus)}."
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return lines + ["| " + " | ".join(r) + " |" for r in rows]
@@ -79,9 +85,8 @@ def _shipped_table() -> list[str]:
 
 
 def _generation_table() -> list[str]:
-    rows, names = [], sorted(p.stem for p in RESULTS.glob("generate_*.json"))
-    for name in names:
-        gen = _load(name)
+    rows, records = [], [_load(name) for name in sorted(p.stem for p in RESULTS.glob("generate_*.json"))]
+    for gen in records:
         h = gen["expert_success_heldout"]
         rows.append([f"`{gen['task']}`", run_expert(gen), f"{gen['episodes']} / {gen['attempts']}", f"{gen['generate_seconds']:.0f} s "
                      f"({gen['frames_per_second']:.0f} frames/s)", f"{100 * gen['expert_success_train']:.0f} %",
@@ -90,13 +95,13 @@ def _generation_table() -> list[str]:
         return []
     return _table(["100-demo dataset", "expert", "demos / attempts", "generation time",
                    "expert success, training objects", "expert success, held-out objects (episodes)"], rows) + [
-        "", "Sources: `benchmarks/results/generate_<task>.json` (`python -m benchmarks.bench_generate`).", ""]  # fmt: skip
+        "", "Sources: `benchmarks/results/generate_<task>.json` (`python -m benchmarks.bench_generate`)."
+        + _measured_on(records), ""]  # fmt: skip
 
 
 def _env_table() -> list[str]:
-    rows = []
-    for name in sorted(p.stem for p in RESULTS.glob("env_*.json")):
-        env = _load(name)
+    rows, records = [], [_load(name) for name in sorted(p.stem for p in RESULTS.glob("env_*.json"))]
+    for env in records:
         by = {b["backend"]: b for b in env["backends"]}
         rows.append([f"`{env['task']}`", env["camera"], *(f"{by[k]['steps_per_second_median']:.0f}" if k in by else "-"
                      for k in ("ray", "gl"))])  # fmt: skip
@@ -104,7 +109,8 @@ def _env_table() -> list[str]:
         return []
     return _table(["env speed with the 1200-point cloud every step", "cameras", "steps/s, `ray` (median)",
                    "steps/s, `gl`"], rows) + [
-        "", "Sources: `benchmarks/results/env_<task>.json` (`python -m benchmarks.bench_env`).", ""]  # fmt: skip
+        "", "Sources: `benchmarks/results/env_<task>.json` (`python -m benchmarks.bench_env`)."
+        + _measured_on(records), ""]  # fmt: skip
 
 
 def _speed_summary() -> list[str]:
@@ -251,6 +257,7 @@ START_LABELS = {
 
 def _finetune_table(name: str) -> list[str]:
     ft = _load(name)
+    cpus = sorted({r.get("cpu", "CPU not recorded") for r in ft["runs"]})  # times are per CPU
     rows = []
     for r in ft["runs"]:
         speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
@@ -258,14 +265,15 @@ def _finetune_table(name: str) -> list[str]:
                      f"{run_expert(r)} expert's", f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
                      f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
                      f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
-                     f"{statistics.median(speeds):.0f}" if speeds else "-"])  # fmt: skip
+                     f"{statistics.median(speeds):.0f}" if speeds else "-"]
+                    + ([r.get("cpu", "CPU not recorded")] if len(cpus) > 1 else []))  # fmt: skip
     policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
     header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC trained on demos", "BC as trained", "start (one action per step)",
-              "after fine-tuning", "env steps", "time", "collection env steps/s (median)"]  # fmt: skip
+              "after fine-tuning", "env steps", "time", "collection env steps/s (median)"] + (["CPU"] if len(cpus) > 1 else [])  # fmt: skip
     lead = (f"PPO fine-tuning of BC policies on {ft['task']} (the BC recipe's {policy}, one run per seed): success on "
             "held-out objects (50 episodes per run) of the BC policy as trained (action chunks), of the fine-tuning's "
             "start (the same weights executing one action per step, as PPO acts) and of its last checkpoint; "
-            "fine-tuning on the training objects:")  # fmt: skip
+            "fine-tuning on the training objects" + (f" (CPU: {cpus[0]}):" if len(cpus) == 1 else ":"))  # fmt: skip
     return (
         [lead, ""]
         + _table(header, rows)

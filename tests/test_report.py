@@ -171,3 +171,18 @@ def test_task_bc_gives_the_longest_training_time_per_cpu_model(monkeypatch):
     header, row = [line for line in report._task_bc_table("PushChair-v0") if line.startswith("| ")][:2]
     assert header.endswith("| longest training run, minutes (CPU not recorded / Xeon A / Xeon B) |")
     assert row.endswith("| 9 / 22 / 47 |")
+
+
+def test_env_and_generation_tables_name_the_cpus_their_times_come_from(tmp_path, monkeypatch):
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    for task, cpu in (("PickObject-v0", "Xeon A"), ("MoveBucket-v0", "Xeon B")):
+        env = {"task": task, "camera": "head", "machine": {"cpu_model": cpu},
+               "backends": [{"backend": "ray", "steps_per_second_median": 100.0}]}  # fmt: skip
+        (tmp_path / f"env_{task}.json").write_text(json.dumps(env))
+    gen = {"task": "PickObject-v0", "episodes": 100, "attempts": 100, "generate_seconds": 60.0, "frames_per_second": 50.0,
+           "expert_success_train": 1.0, "expert_success_heldout": {"success_rate": 1.0, "episodes": 50}}  # fmt: skip
+    # an old record, written before ``machine`` was recorded
+    (tmp_path / "generate_PickObject-v0.json").write_text(json.dumps(gen))
+    env_lines, gen_lines = "\n".join(report._env_table()), "\n".join(report._generation_table())
+    assert "Times measured on: Xeon A, Xeon B." in env_lines
+    assert "Times measured on: CPU not recorded." in gen_lines

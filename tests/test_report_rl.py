@@ -19,7 +19,7 @@ def test_rl_tables_render(tmp_path, monkeypatch):
     point = {"env_steps": 1000, "update": {"collect_steps_per_s": 80.0}}
     run = {"seed": 1000, "settings": "gentle", "settings_flags": ["--ppo.lr=3e-5"], "policy": "frameminer_ma", "frames": ["base", "ee"], "bc_success_rate": 0.82,
            "start": {"success_rate": 0.8}, "final": {"success_rate": 0.86}, "env_steps": 100000,
-           "finetune_wall_s": 1500.0, "curve": [{"env_steps": 0, "update": None}, point]}  # fmt: skip
+           "finetune_wall_s": 1500.0, "curve": [{"env_steps": 0, "update": None}, point], "cpu": "Xeon A"}  # fmt: skip
     (tmp_path / "finetune_PickObject-v0.json").write_text(
         json.dumps({"task": "PickObject-v0", "runs": [run]})
     )
@@ -33,3 +33,20 @@ def test_rl_tables_render(tmp_path, monkeypatch):
         in lines
     )
     assert "finetune_PickObject-v0.png" in lines
+    assert "(CPU: Xeon A):" in lines  # one CPU: named once, in the lead
+
+
+def test_finetune_table_names_each_rows_cpu_when_runs_differ(tmp_path, monkeypatch):
+    """Fine-tuning times are only comparable on one CPU: rows from two machines each say which."""
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    point = {"env_steps": 1000, "update": {"collect_steps_per_s": 80.0}}
+    runs = [{"seed": seed, "settings": "gentle", "settings_flags": [], "policy": "fm_pointnet", "frames": ["ee"],
+             "bc_success_rate": 0.5, "start": {"success_rate": 0.4}, "final": {"success_rate": 0.3},
+             "env_steps": 100000, "finetune_wall_s": 600.0, "curve": [point], "cpu": cpu}
+            for seed, cpu in ((1000, "Xeon A"), (1001, "Xeon B"))]  # fmt: skip
+    (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
+    lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
+    assert "| collection env steps/s (median) | CPU |" in lines
+    assert "| 100,000 | 10 min | 80 | Xeon A |" in lines
+    assert "| 100,000 | 10 min | 80 | Xeon B |" in lines
+    assert "(CPU:" not in lines
