@@ -28,6 +28,11 @@ def _source(name: str, script: str) -> list[str]:
     return ["", f"Source: `benchmarks/results/{name}.json` (`python -m benchmarks.{script}`).", ""]
 
 
+def run_cpu(run: dict) -> str:
+    """The CPU model a benchmark run record names (its times are only comparable on that model)."""
+    return run.get("cpu", "CPU not recorded")
+
+
 def _measured_on(records: list[dict]) -> str:
     """Where the benchmarks' times come from: the CPU models their ``machine`` blocks record."""
     cpus = sorted({(r.get("machine") or {}).get("cpu_model", "CPU not recorded") for r in records})
@@ -257,7 +262,7 @@ START_LABELS = {
 
 def _finetune_table(name: str) -> list[str]:
     ft = _load(name)
-    cpus = sorted({r.get("cpu", "CPU not recorded") for r in ft["runs"]})  # times are per CPU
+    cpus = sorted({run_cpu(r) for r in ft["runs"]})  # times are per CPU
     rows = []
     for r in ft["runs"]:
         speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
@@ -266,7 +271,7 @@ def _finetune_table(name: str) -> list[str]:
                      f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
                      f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
                      f"{statistics.median(speeds):.0f}" if speeds else "-"]
-                    + ([r.get("cpu", "CPU not recorded")] if len(cpus) > 1 else []))  # fmt: skip
+                    + ([run_cpu(r)] if len(cpus) > 1 else []))  # fmt: skip
     policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
     header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC trained on demos", "BC as trained", "start (one action per step)",
               "after fine-tuning", "env steps", "time", "collection env steps/s (median)"] + (["CPU"] if len(cpus) > 1 else [])  # fmt: skip
@@ -387,10 +392,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
 
     # Training times differ between CPU models (this project has run on two Xeons, one twice as fast): one
     # longest time per model, in the header's order.
-    def cpu(r: dict) -> str:
-        return r.get("cpu", "CPU not recorded")
-
-    cpus = sorted({cpu(r) for rs in by_variant.values() for r in rs})
+    cpus = sorted({run_cpu(r) for rs in by_variant.values() for r in rs})
     rows = []
     for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
@@ -398,7 +400,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
         label = _policy_label(runs[0]["policy"], runs[0]["frames"])
         # The paper has one end-effector row on the dual-arm tasks too: it stands beside each hand's row.
         paper = PAPER_BC[task].get("ee" if variant.startswith("ee_") else variant, "-")
-        minutes = [[r["train_seconds"] / 60 for r in runs if cpu(r) == c] for c in cpus]
+        minutes = [[r["train_seconds"] / 60 for r in runs if run_cpu(r) == c] for c in cpus]
         rows.append([label, _with_seeds(rates), ", ".join(str(r["seed"]) for r in runs), f"{paper} %" if paper != "-"
                      else "-", _stage_cell(runs), " / ".join(f"{max(m):.0f}" if m else "-" for m in minutes)])  # fmt: skip
     stages = " / ".join(next(iter(bc["runs"]))["stage_breakdown"]["first_missed_stage"])
