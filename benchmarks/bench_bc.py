@@ -16,6 +16,7 @@ same budget accumulate across invocations (``--variants fm_tg`` adds or replaces
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import os
 import re
@@ -25,8 +26,8 @@ import subprocess
 import time
 from pathlib import Path
 
-from benchmarks.common import RESULTS, write_result
-from fm_il.cli import eval_command, eval_summary, lerobot_train_command, policy_flags
+from benchmarks.common import RESULTS, cpu_model, run_until, torch_threads, write_result
+from fm_il.cli import _lerobot_script, eval_command, eval_summary, lerobot_train_command, policy_flags
 from fm_il.frames import check_frames
 from fm_il.tasks import task_spec
 
@@ -59,11 +60,12 @@ def variant_frames(variant: str, task: str) -> list[str]:
 FRAMEMINERS = {policy for policy, _ in VARIANTS.values()} - {"fm_pointnet"}  # one backbone pass per frame
 
 
-def run_seconds(r: dict, threads: int | None = None) -> float:
-    """A record's train + eval time at its training steps over this run's (``steps_ratio``), scaled by its
-    ``threads`` over ``threads`` (the run about to start) when both are known: a two-thread run alone on the
-    machine took about half as long as the same run at one thread beside another."""
-    seconds = r["train_seconds"] * r.get("steps_ratio", 1.0) + r["eval_seconds"]
+def run_seconds(r: dict, threads: int | None = None, remaining: float = 1.0) -> float:
+    """A record's train + eval time at its training steps over this run's (``steps_ratio``), of which the
+    ``remaining`` fraction of the training is left, scaled by its ``threads`` over ``threads`` (the run about
+    to start) when both are known: a two-thread run alone on the machine took about half as long as the same
+    run at one thread beside another."""
+    seconds = r["train_seconds"] * r.get("steps_ratio", 1.0) * remaining + r["eval_seconds"]
     return seconds * (r["threads"] / threads if threads and "threads" in r else 1.0)
 
 
@@ -96,8 +98,10 @@ def expected_seconds(
     other_tasks: list[dict] = (),
     threads: int | None = None,
     cpu: str | None = None,
+    remaining: float = 1.0,
 ) -> float | None:
-    """How long a run of ``variant`` takes (train + eval), conservatively: the longest recorded run of the same
+    """How long a run of ``variant`` takes (train + eval; ``remaining``: the fraction of its training left,
+    for a resumed run), conservatively: the longest recorded run of the same
     variant on this task, else the longest of the same policy type and number of frames on any task, else of
     any FrameMiner (one backbone per frame, like any other) with as many frames, else of the same policy type,
     else of any kind, scaled by the number of frames (one backbone pass per frame);
@@ -115,7 +119,8 @@ def expected_seconds(
     def longest(rs: list[dict]) -> float | None:
         rs = [r for r in rs if "train_seconds" in r and "eval_seconds" in r]
         rs = [r for r in rs if r.get("cpu") == cpu] or rs  # this CPU model's own records, where it has some
-        times = [run_seconds(r, threads) * n_frames / len(r["frames"]) * slowdown[r.get("cpu")] for r in rs]
+        times = [run_seconds(r, threads, remaining) * n_frames / len(r["frames"]) * slowdown[r.get("cpu")]
+                 for r in rs]  # fmt: skip
         return max(times) if times else None
 
     for rs in ([r for r in runs if r["variant"] == variant],
@@ -137,28 +142,84 @@ MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw", "fm_ma_bf16", "fm_ma_bf16_ev
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 
+TRAIN_PARTS = "train_parts.json"  # a resumable run's arguments and parts (steps, seconds, CPU model, threads)
+LAST = "train/checkpoints/last"
+
+
+def checkpoint_step(run: Path) -> int | None:
+    """The training step of ``run``'s last checkpoint; None without one."""
+    state = run / LAST / "training_state/training_step.json"
+    return json.loads(state.read_text())["step"] if state.exists() else None
+
+
+def steps_trained(run: Path) -> int:
+    """How many steps a resumable run (``train(save_every=...)``) has trained and will not train again."""
+    return (checkpoint_step(run) or 0) if (run / TRAIN_PARTS).exists() else 0
+
+
+def keep_last_checkpoint(run: Path) -> None:
+    """Remove every checkpoint of ``run`` but the last: a resumable run saves often and needs only that one."""
+    checkpoints = run / LAST
+    if checkpoints.is_symlink():
+        for old in checkpoints.parent.iterdir():
+            if old.name not in ("last", checkpoints.resolve().name):
+                shutil.rmtree(old)
+
+
 def train(
-    variant: str, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (), run: Path | None = None
-) -> dict:
-    """``fm-il train`` of one variant and seed (``extra``: more lerobot-train flags, e.g. a recipe's)."""
+    variant: str, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (), run: Path | None = None,
+    save_every: int | None = None, deadline: dt.datetime | None = None,
+) -> dict | None:  # fmt: skip
+    """``fm-il train`` of one variant and seed (``extra``: more lerobot-train flags, e.g. a recipe's).
+
+    With ``save_every`` the run is resumable: it checkpoints every ``save_every`` steps, stops at ``deadline``
+    (returning None), and the next call on the same run folder continues it from its last checkpoint with
+    LeRobot's ``--resume`` (optimizer, scheduler, RNG and data order restored: the weights equal an
+    uninterrupted run's). Its ``train_seconds`` sum the parts' (an upper bound: a stopped part's steps after
+    its last checkpoint are trained again) and its ``cpu`` / ``threads`` are the parts' (joined when they
+    differ: a run may span two sessions on two machines). Without ``save_every`` a run folder left by an
+    interrupted call is trained afresh."""
     policy_type, frames = VARIANTS[variant][0], variant_frames(variant, args.task)
     run = run or Path(args.output_dir) / f"{variant}_seed{seed}"
     run.mkdir(parents=True, exist_ok=True)
-    if (run / "train").exists():  # an interrupted earlier attempt: lerobot-train refuses to overwrite
-        shutil.rmtree(run / "train")
     flags = policy_flags(policy_type, frames) + list(EXTRA_FLAGS.get(variant, ())) + list(extra)
-    t0 = time.perf_counter()
-    with open(run / "train.log", "w") as log_file:
-        subprocess.run(
-            lerobot_train_command(args.task, args.dataset, flags, args.steps, args.batch_size, num_workers=0,
-                                  output_dir=run / "train", log_freq=100, extra=(f"--seed={seed}",),
-                                  fast_data=True),
-            check=True, env=ENV, stdout=log_file, stderr=subprocess.STDOUT,
-        )  # fmt: skip
-    train_s = time.perf_counter() - t0
+    # what the run trains: an earlier part is continued only if it trained the same
+    what = {"dataset": str(args.dataset), "steps": args.steps, "batch_size": args.batch_size, "seed": seed,
+            "flags": flags}  # fmt: skip
+    parts_file = run / TRAIN_PARTS
+    earlier = json.loads(parts_file.read_text()) if save_every and parts_file.exists() else {}
+    parts = earlier["parts"] if earlier.get("run") == what else []
+    step = checkpoint_step(run) if parts else None
+    if step is None:  # a fresh start: an earlier attempt without a checkpoint to resume is discarded
+        parts = []
+        if (run / "train").exists():  # lerobot-train refuses to overwrite
+            shutil.rmtree(run / "train")
+        (run / "train.log").write_text("")
+    if step is None or step < args.steps:
+        if step is None:
+            cmd = lerobot_train_command(args.task, args.dataset, flags, args.steps, args.batch_size, num_workers=0,
+                                        output_dir=run / "train", log_freq=100, extra=(f"--seed={seed}",),
+                                        fast_data=True, save_freq=save_every)  # fmt: skip
+        else:
+            config = run / LAST / "pretrained_model/train_config.json"
+            cmd = [_lerobot_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
+        t0 = time.perf_counter()
+        finished = run_until(cmd, run / "train.log", ENV, deadline)
+        parts.append({"from_step": step or 0, "to_step": checkpoint_step(run) or 0,
+                      "seconds": time.perf_counter() - t0, "cpu": cpu_model(), "threads": torch_threads()})  # fmt: skip
+        if save_every:
+            parts_file.write_text(json.dumps({"run": what, "parts": parts}, indent=1))
+            keep_last_checkpoint(run)
+        if not finished:
+            return None
+    train_s = sum(p["seconds"] for p in parts)
     losses = [float(x) for x in re.findall(r" loss:([0-9.]+)", (run / "train.log").read_text())]
+    machine = {"cpu": " + ".join(dict.fromkeys(p["cpu"] for p in parts))}
+    if len({p["threads"] for p in parts}) == 1:
+        machine["threads"] = parts[0]["threads"]
     return {"run_dir": str(run), "train_seconds": train_s, "final_train_loss": losses[-1] if losses else None,
-            "train_samples_per_second": args.steps * args.batch_size / train_s, "train_flags": flags}  # fmt: skip
+            "train_samples_per_second": args.steps * args.batch_size / train_s, "train_flags": flags,
+            **machine, **({"train_parts": parts} if len(parts) > 1 else {})}  # fmt: skip
 
 
 def evaluate(

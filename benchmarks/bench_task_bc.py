@@ -9,10 +9,14 @@ with the flags of ``bench_recipe.ROWS[RECIPE]`` and one ``fm-il eval`` on 50 hel
 from training seed + 1000; success and the stage breakdown). Results accumulate in
 benchmarks/results/bc_<task>.json after every run (a run already there on the same expert's demos is skipped
 unless ``--force``; when a task's default expert changes, every row is rerun on the new expert's demos beside
-the old rows), so a long table can be built over several sessions. ``--deadline`` (UTC) skips every run that
-would not finish by then, judged from the longest recorded run of its kind, scaled to this queue's threads
-and to this CPU model (``expected_seconds``), so a queue can be started at a session's beginning and never
-leaves a half-trained run behind. Each run records its ``cpu`` and ``threads`` (``OMP_NUM_THREADS``, else
+the old rows), so a long table can be built over several sessions. Every run is resumable: it checkpoints
+every ``SAVE_EVERY`` steps and a later call continues it (``bench_bc.train``; the weights are those of an
+uninterrupted run). ``--deadline`` (UTC) stops training then: the queue takes the first run it expects to end
+by the deadline, judged from the longest recorded run of its kind, scaled to this queue's threads, to this CPU
+model and to the training left (``expected_seconds``); when no run left would end by then, it trains the
+furthest-along one (started runs first) until the deadline, so a run longer than a session (a FrameMiner at one
+thread on a slow CPU) is built over several; it never starts an evaluation that would end after the
+deadline. Each run records its ``cpu`` and ``threads`` (``OMP_NUM_THREADS``, else
 every core). Two queues may share a task (disjoint ``--seeds`` or ``--variants``, e.g. one thread each):
 the second waits while the first generates the demos, and each adds its runs to the results file as it is on
 disk (``save_run``).
@@ -22,10 +26,12 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import json
+import shutil
 from pathlib import Path
 
-from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, train, variant_frames
+from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, steps_trained, train, variant_frames
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import (
     RESULTS,
@@ -43,6 +49,8 @@ from benchmarks.common import (
 from fm_il.tasks import TASKS, task_spec
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert
 from fm_il_data_gen.generate import generate_dataset
+
+SAVE_EVERY = 1000  # steps between a run's checkpoints: the most a run stopped at the deadline trains again
 
 
 def task_variants(task: str) -> list[str]:
@@ -63,6 +71,20 @@ def other_task_runs(task: str, steps: int) -> list[dict]:
         if "recipe" in record:  # bc_PickObject-v0.json is bench_bc's (another layout)
             out += [r | {"steps_ratio": steps / record["steps"]} for r in record.get("runs", [])]
     return out
+
+
+def pick_run[K](
+    pending: list[K], left: dict[K, float | None], least: dict[K, float | None], started: dict[K, bool],
+    deadline: dt.datetime | None, now: dt.datetime,
+) -> tuple[K, bool] | None:  # fmt: skip
+    """The next of ``pending`` to train and whether it is expected to end by ``deadline``: the first whose
+    ``left`` (expected seconds to its end) fits, else, to fill the time left, the first already ``started``
+    (else the first of all) whose ``least`` (one checkpoint's training and an evaluation) fits, trained until
+    the deadline and continued by the next call; None when not even that fits."""
+    if fitting := [k for k in pending if fits(deadline, left[k], now)]:
+        return fitting[0], True
+    partial = [k for k in sorted(pending, key=lambda k: not started[k]) if fits(deadline, least[k], now)]
+    return (partial[0], False) if partial else None
 
 
 def run_name(variant: str, seed: int, expert: str) -> str:
@@ -126,30 +148,53 @@ def main() -> None:
     header = {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags), "steps": steps,
               "batch_size": recipe.batch_size, "eval_split": "test"}  # fmt: skip
 
-    cpu = cpu_model()
-    for seed in args.seeds:
-        for variant in args.variants:
-            runs = load_results(path).get("runs", [])  # with another queue's runs finished meanwhile
-            if any(same_run(r, variant, seed, expert) for r in runs) and not args.force:
-                continue
-            others = other_task_runs(args.task, steps)
-            expected = expected_seconds(runs, variant, args.task, others, torch_threads(), cpu)
-            if deadline is not None and not any(r.get("cpu") == cpu for r in [*runs, *others]):
-                print(f"no run recorded on this CPU ({cpu}) yet: the deadline judges from other CPUs' runs, as "
-                      "they took there")  # fmt: skip
-            if not fits(deadline, expected, dt.datetime.now(dt.UTC)):
-                print(
-                    f"skipping {variant} seed {seed}: about {expected / 60:.0f} min would end after the deadline"
-                )
-                continue
-            run = out / run_name(variant, seed, expert)
-            info = train(variant, rargs, seed, extra=recipe.flags, run=run)
-            info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
-            save_run(path, header, demos, {"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
-                "frames": variant_frames(variant, args.task), "cpu": cpu, "threads": torch_threads(),
-                **info})  # fmt: skip
-            print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
-                              "success_rate": info["success_rate"]}), flush=True)  # fmt: skip
+    cpu, threads = cpu_model(), torch_threads()
+    pending = [(seed, variant) for seed in args.seeds for variant in args.variants]
+    while pending:
+        runs = load_results(path).get("runs", [])  # with another queue's runs finished meanwhile
+        if not args.force:
+            pending = [(s, v) for s, v in pending if not any(same_run(r, v, s, expert) for r in runs)]
+        folders = {(s, v): out / run_name(v, s, expert) for s, v in pending}
+        others = other_task_runs(args.task, steps)
+        estimate = functools.partial(expected_seconds, runs, task=args.task, other_tasks=others, threads=threads,
+                                     cpu=cpu)  # fmt: skip
+        left = {(s, v): estimate(v, remaining=1 - steps_trained(folders[s, v]) / steps) for s, v in pending}
+        # one checkpoint interval's training and an evaluation: the least worth starting before the deadline
+        least = {(s, v): estimate(v, remaining=SAVE_EVERY / steps) for s, v in pending}
+        if deadline is not None and not any(r.get("cpu") == cpu for r in [*runs, *others]):
+            print(f"no run recorded on this CPU ({cpu}) yet: the deadline judges from other CPUs' runs, as "
+                  "they took there")  # fmt: skip
+        choice = pick_run(pending, left, least, {k: steps_trained(f) > 0 for k, f in folders.items()}, deadline,
+                          dt.datetime.now(dt.UTC))  # fmt: skip
+        if choice is None:
+            for seed, variant in pending:
+                print(f"skipping {variant} seed {seed}: about {left[seed, variant] / 60:.0f} min would end after "
+                      "the deadline")  # fmt: skip
+            break
+        (seed, variant), ends = choice
+        run = folders[seed, variant]
+        if not ends:
+            print(f"{variant} seed {seed}: about {left[seed, variant] / 60:.0f} min would end after the deadline "
+                  "(as would every run left): trained until then; the same command continues it", flush=True)  # fmt: skip
+        if args.force and steps_trained(run) >= steps:  # a recorded run's finished training: train it afresh
+            shutil.rmtree(run)
+        info = train(variant, rargs, seed, recipe.flags, run, save_every=SAVE_EVERY, deadline=deadline)
+        if info is None:
+            print(f"{variant} seed {seed}: stopped at the deadline after {steps_trained(run)} of {steps} steps: "
+                  "the same command continues it")  # fmt: skip
+            break
+        if not fits(deadline, estimate(variant, remaining=0.0), dt.datetime.now(dt.UTC)):
+            print(f"{variant} seed {seed}: trained; its evaluation would end after the deadline: the same command "
+                  "evaluates it")  # fmt: skip
+            break
+        info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
+        # info names the CPU model and threads its training ran on
+        record = {"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
+                  "frames": variant_frames(variant, args.task), **info}  # fmt: skip
+        save_run(path, header, demos, record)
+        print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
+                          "success_rate": info["success_rate"]}), flush=True)  # fmt: skip
+        pending.remove((seed, variant))
 
 
 if __name__ == "__main__":

@@ -72,9 +72,10 @@ def fits(deadline: dt.datetime | None, expected: float | None, now: dt.datetime)
 
 
 def run_until(cmd: list[str], log: Path, env: dict, deadline: dt.datetime | None) -> bool:
-    """Run ``cmd`` (output appended to ``log``) to its end, or stop it at ``deadline``: for the resumable RL
-    runs, which checkpoint as they go and are continued by the next call. Returns whether it finished.
-    The command runs in its own process group, so stopping it also stops its vector-env worker processes."""
+    """Run ``cmd`` (output appended to ``log``) to its end, or stop it at ``deadline``: for the resumable
+    runs (RL, BC with checkpoints), which checkpoint as they go and are continued by the next call. Returns
+    whether it finished. The command runs in its own process group, so stopping it also stops its vector-env
+    worker processes; the group is stopped too when this process is interrupted (Ctrl-C)."""
     with open(log, "a") as out:
         proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         timeout = None if deadline is None else max(0.0, (deadline - dt.datetime.now(dt.UTC)).total_seconds())
@@ -85,6 +86,10 @@ def run_until(cmd: list[str], log: Path, env: dict, deadline: dt.datetime | None
             proc.wait()
             out.write(f"\n[stopped at the deadline {deadline:%H:%M} UTC: the same command resumes]\n")
             return False
+        except BaseException:  # KeyboardInterrupt: its own session does not see the terminal's Ctrl-C
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait()
+            raise
     if code:
         raise subprocess.CalledProcessError(code, cmd)
     return True

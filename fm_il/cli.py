@@ -22,17 +22,17 @@ def _lerobot_script(name: str) -> str:
 def lerobot_train_command(
     task: str, dataset: Path | str, policy: list[str] | tuple[str, ...], steps: int, batch_size: int,
     num_workers: int, output_dir: Path | str, log_freq: int, extra: tuple[str, ...] = (),
-    fast_data: bool = False,
+    fast_data: bool = False, save_freq: int | None = None,
 ) -> list[str]:  # fmt: skip
-    """Training command on a local fm-il dataset, on the CPU, saving at the end only. ``policy`` holds the
-    ``--policy.*`` flags. ``fast_data`` runs ``fm-il train`` (LeRobot's loop, in-memory dataset) instead
-    of ``lerobot-train``; the arguments are the same."""
+    """Training command on a local fm-il dataset, on the CPU, saving every ``save_freq`` steps (default: at the
+    end only). ``policy`` holds the ``--policy.*`` flags. ``fast_data`` runs ``fm-il train`` (LeRobot's loop,
+    in-memory dataset) instead of ``lerobot-train``; the arguments are the same."""
     head = [_lerobot_script("fm-il"), "train"] if fast_data else [_lerobot_script("lerobot-train")]
     return [
         *head, *policy,
         f"--dataset.repo_id=fm_il/{task}", f"--dataset.root={dataset}", "--policy.device=cpu",
         "--policy.push_to_hub=false", f"--steps={steps}", f"--batch_size={batch_size}",
-        f"--num_workers={num_workers}", f"--save_freq={steps}", f"--log_freq={log_freq}",
+        f"--num_workers={num_workers}", f"--save_freq={save_freq or steps}", f"--log_freq={log_freq}",
         f"--output_dir={output_dir}", "--wandb.enable=false", *extra,
     ]  # fmt: skip
 

@@ -1,15 +1,20 @@
-"""The BC benchmark's deadline (which runs it still starts) and its results file (shared by two queues)."""
+"""The BC benchmark's deadline (which runs it still starts), its resumable runs and its results file (shared by
+two queues)."""
 
+import argparse
 import datetime as dt
 import json
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
 
 from benchmarks import common
-from benchmarks.bench_bc import expected_seconds
-from benchmarks.bench_task_bc import run_name, same_run, save_run
+from benchmarks.bench_bc import ENV, TRAIN_PARTS, expected_seconds, steps_trained, train
+from benchmarks.bench_task_bc import pick_run, run_name, same_run, save_run
 from benchmarks.common import bc_datasets, fits, parse_deadline, task_dataset_root
+from fm_il.cli import lerobot_train_command
 
 TASK = "MoveBucket-v0"
 
@@ -130,3 +135,67 @@ def test_save_run_adds_to_the_file_on_disk_so_two_queues_keep_each_others_runs(t
     assert rates == [(1000, "rl", 0.7), (1000, "scripted", 0.4), (1001, "rl", 0.6)]
     datasets = bc_datasets(saved)
     assert list(datasets) == ["rl", "scripted"] and datasets["scripted"]["expert_success"] == 0.9
+
+
+def test_pick_run_takes_the_first_run_that_ends_by_the_deadline_else_fills_the_time_with_a_started_one():
+    now = dt.datetime(2026, 12, 15, 3, 0, tzinfo=dt.UTC)
+    deadline = now + dt.timedelta(hours=1)
+    left = {"a": 7200.0, "b": 3000.0, "c": 5000.0}
+    least = {"a": 600.0, "b": 300.0, "c": 500.0}
+    fresh = dict.fromkeys(left, False)
+    assert pick_run(["a", "b", "c"], left, least, fresh, deadline, now) == ("b", True)
+    assert pick_run(["a", "c"], left, least, fresh, deadline, now) == ("a", False)  # none ends: the first
+    started = fresh | {"c": True}
+    assert pick_run(["a", "c"], left, least, started, deadline, now) == ("c", False)  # the started one first
+    assert pick_run(["a"], left, {"a": 3601.0}, fresh, deadline, now) is None  # not one checkpoint's worth
+    assert pick_run(["a", "c"], left, least, fresh, None, now) == ("a", True)  # no deadline: in order
+
+
+def test_expected_seconds_of_a_resumed_run_counts_the_training_left_and_the_whole_evaluation():
+    assert expected_seconds(RUNS, "base", TASK, remaining=0.5) == 700.0  # 1200 / 2 + 100
+    assert expected_seconds(RUNS, "base", TASK, remaining=0.0) == 100.0  # trained: the evaluation only
+
+
+def _model(run: Path) -> bytes:
+    return (run / "train/checkpoints/last/pretrained_model/model.safetensors").read_bytes()
+
+
+def test_a_bc_run_stopped_after_a_checkpoint_resumes_to_the_uninterrupted_weights(tiny_dataset, tmp_path):
+    args = argparse.Namespace(task="PickObject-v0", dataset=str(tiny_dataset), steps=4, batch_size=4)
+    whole = train("base", args, 7, run=tmp_path / "whole", save_every=2)
+    assert "train_parts" not in whole and whole["cpu"] == common.cpu_model() and whole["threads"] >= 1
+    assert sorted(p.name for p in (tmp_path / "whole/train/checkpoints").iterdir()) == ["000004", "last"]
+
+    # The folder a part stopped between its checkpoints at steps 2 and 4 leaves: the last checkpoint at 2.
+    stopped = tmp_path / "stopped"
+    subprocess.run(lerobot_train_command(args.task, args.dataset, whole["train_flags"], 4, 4, num_workers=0,
+                                         output_dir=stopped / "train", log_freq=1, extra=("--seed=7",),
+                                         fast_data=True, save_freq=2),
+                   check=True, env=ENV, capture_output=True)  # fmt: skip
+    checkpoints = stopped / "train/checkpoints"
+    shutil.rmtree(checkpoints / "000004")
+    (checkpoints / "last").unlink()
+    (checkpoints / "last").symlink_to("000002")
+    earlier = json.loads((tmp_path / "whole" / TRAIN_PARTS).read_text())["run"]
+    part = {"from_step": 0, "to_step": 2, "seconds": 5.0, "cpu": "an earlier CPU", "threads": 1}
+    (stopped / TRAIN_PARTS).write_text(json.dumps({"run": earlier, "parts": [part]}))
+    assert steps_trained(stopped) == 2
+
+    resumed = train("base", args, 7, run=stopped, save_every=2)
+    assert [(p["from_step"], p["to_step"]) for p in resumed["train_parts"]] == [(0, 2), (2, 4)]
+    assert resumed["train_seconds"] == pytest.approx(5.0 + resumed["train_parts"][1]["seconds"])
+    assert resumed["cpu"] == f"an earlier CPU + {common.cpu_model()}"
+    assert _model(stopped) == _model(tmp_path / "whole")  # optimizer, RNG and data order restored
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000004", "last"]
+    # Another run's arguments (here the seed) do not continue this folder: it is trained afresh.
+    assert "train_parts" not in train("base", args, 8, run=stopped, save_every=2)
+
+
+def test_a_bc_run_stopped_at_the_deadline_before_its_first_checkpoint_starts_afresh(tiny_dataset, tmp_path):
+    args = argparse.Namespace(task="PickObject-v0", dataset=str(tiny_dataset), steps=2, batch_size=4)
+    run = tmp_path / "run"
+    passed = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
+    assert train("base", args, 7, run=run, save_every=1, deadline=passed) is None
+    assert steps_trained(run) == 0 and "stopped at the deadline" in (run / "train.log").read_text()
+    info = train("base", args, 7, run=run, save_every=1)
+    assert "train_parts" not in info and steps_trained(run) == 2
