@@ -12,6 +12,7 @@ import pytest
 
 from benchmarks import common
 from benchmarks.bench_bc import ENV, TRAIN_PARTS, expected_seconds, steps_trained, train
+from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.bench_task_bc import pick_run, run_name, same_run, save_run
 from benchmarks.common import bc_datasets, fits, parse_deadline, task_dataset_root
 from fm_il.cli import lerobot_train_command
@@ -162,7 +163,8 @@ def _model(run: Path) -> bytes:
 
 def test_a_bc_run_stopped_after_a_checkpoint_resumes_to_the_uninterrupted_weights(tiny_dataset, tmp_path):
     args = argparse.Namespace(task="PickObject-v0", dataset=str(tiny_dataset), steps=4, batch_size=4)
-    whole = train("base", args, 7, run=tmp_path / "whole", save_every=2)
+    recipe = ROWS[RECIPE].flags  # the benchmark's: EMA weights, a warm-up schedule, augmentation
+    whole = train("base", args, 7, recipe, tmp_path / "whole", save_every=2)
     assert "train_parts" not in whole and whole["cpu"] == common.cpu_model() and whole["threads"] >= 1
     assert sorted(p.name for p in (tmp_path / "whole/train/checkpoints").iterdir()) == ["000004", "last"]
 
@@ -181,14 +183,15 @@ def test_a_bc_run_stopped_after_a_checkpoint_resumes_to_the_uninterrupted_weight
     (stopped / TRAIN_PARTS).write_text(json.dumps({"run": earlier, "parts": [part]}))
     assert steps_trained(stopped) == 2
 
-    resumed = train("base", args, 7, run=stopped, save_every=2)
+    resumed = train("base", args, 7, recipe, stopped, save_every=2)
     assert [(p["from_step"], p["to_step"]) for p in resumed["train_parts"]] == [(0, 2), (2, 4)]
     assert resumed["train_seconds"] == pytest.approx(5.0 + resumed["train_parts"][1]["seconds"])
     assert resumed["cpu"] == f"an earlier CPU + {common.cpu_model()}"
+    assert "Resuming data order at epoch" in (stopped / "train.log").read_text()  # from step 2, not afresh
     assert _model(stopped) == _model(tmp_path / "whole")  # optimizer, RNG and data order restored
     assert sorted(p.name for p in checkpoints.iterdir()) == ["000004", "last"]
     # Another run's arguments (here the seed) do not continue this folder: it is trained afresh.
-    assert "train_parts" not in train("base", args, 8, run=stopped, save_every=2)
+    assert "train_parts" not in train("base", args, 8, recipe, stopped, save_every=2)
 
 
 def test_a_bc_run_stopped_at_the_deadline_before_its_first_checkpoint_starts_afresh(tiny_dataset, tmp_path):
