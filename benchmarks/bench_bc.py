@@ -142,6 +142,7 @@ MAIN_VARIANTS = ("base", "ee", "fm_ma", "fm_ma_mw", "fm_ma_bf16", "fm_ma_bf16_ev
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 
+SAVE_EVERY = 1000  # steps between a resumable run's checkpoints: the most a stopped run trains again
 TRAIN_PARTS = "train_parts.json"  # a resumable run's arguments and parts (steps, seconds, CPU model, threads)
 LAST = "train/checkpoints/last"
 

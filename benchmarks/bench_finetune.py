@@ -31,7 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 
-from benchmarks.bench_bc import ENV, VARIANTS, evaluate, train, variant_frames  # noqa: E402
+from benchmarks.bench_bc import ENV, SAVE_EVERY, VARIANTS, evaluate, train, variant_frames  # noqa: E402
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, recipe_row  # noqa: E402
 from benchmarks.common import (  # noqa: E402
     RESULTS,
@@ -88,10 +88,11 @@ def shipped_copy(task: str, run: dict) -> Path | None:
     return shipped_policy(task) if same == ours else None
 
 
-def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
+def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | None:
     """(pretrained_model dir, BC result) of the recipe's BC run (its run folder, else the shipped copy of it,
     else the copy an earlier call trained under ``--output-dir``); trains it when none exists, so a resumed
-    fine-tuning does not train its starting point again."""
+    fine-tuning does not train its starting point again. That training is resumable too: None when
+    ``--deadline`` stopped it (the next call continues it from its last checkpoint)."""
     run = bc_run(args.task, args.variant, seed, args.expert)
     if run is not None and (Path(run["run_dir"]) / MODEL).exists():
         return Path(run["run_dir"]) / MODEL, run
@@ -110,7 +111,11 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict]:
 
     generate_dataset(args.task, dataset, n_episodes=recipe.demos, seed=0, expert=args.expert, resume=dataset.exists(),
                      progress=False)  # fmt: skip
-    info = train(args.variant, rargs, seed, extra=recipe.flags, run=run_dir)
+    info = train(
+        args.variant, rargs, seed, recipe.flags, run_dir, save_every=SAVE_EVERY, deadline=args.deadline
+    )
+    if info is None:
+        return None
     info |= evaluate(run_dir / MODEL, run_dir / "eval", rargs, seed)
     finished.write_text(json.dumps(info, indent=1))
     return run_dir / MODEL, info
@@ -201,7 +206,7 @@ def main() -> None:
     p.add_argument(
         "--deadline",
         default=None,
-        help="UTC HH:MM or ISO time: stop fine-tuning then (the same command resumes)",
+        help="UTC HH:MM or ISO time: stop training (BC or fine-tuning) then (the same command resumes)",
     )
     args = p.parse_args()
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
@@ -216,7 +221,10 @@ def main() -> None:
             done = any(run_key(r) == key and r["env_steps"] == args.env_steps for r in runs)
             if done and not args.force:
                 continue
-            model, bc = bc_checkpoint(args, seed)
+            if (start := bc_checkpoint(args, seed)) is None:
+                print(f"stopped at the deadline; rerun the same command to go on with seed {seed}'s BC run")
+                return
+            model, bc = start
             out = args.output_dir / f"{args.variant}_{settings}_seed{seed}{expert_suffix(args.expert)}"
             curve = finetune(args, model, seed, out, settings)
             if curve is None:

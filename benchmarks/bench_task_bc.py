@@ -31,7 +31,15 @@ import json
 import shutil
 from pathlib import Path
 
-from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, steps_trained, train, variant_frames
+from benchmarks.bench_bc import (
+    SAVE_EVERY,
+    VARIANTS,
+    evaluate,
+    expected_seconds,
+    steps_trained,
+    train,
+    variant_frames,
+)
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import (
     RESULTS,
@@ -49,8 +57,6 @@ from benchmarks.common import (
 from fm_il.tasks import TASKS, task_spec
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert
 from fm_il_data_gen.generate import generate_dataset
-
-SAVE_EVERY = 1000  # steps between a run's checkpoints: the most a run stopped at the deadline trains again
 
 
 def task_variants(task: str) -> list[str]:

@@ -50,7 +50,7 @@ def test_a_run_started_from_the_shipped_copy_names_the_bc_run_it_came_from(task)
 def _bc_args(tmp_path, expert="scripted"):
     # a seed no BC table records, so the starting point is one bench_finetune trains itself
     return argparse.Namespace(task="OpenCabinetDoor-v0", variant="fm_ma_target", expert=expert,
-                              output_dir=tmp_path, eval_episodes=2, eval_batch_size=1)  # fmt: skip
+                              output_dir=tmp_path, eval_episodes=2, eval_batch_size=1, deadline=None)  # fmt: skip
 
 
 def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, monkeypatch):
@@ -72,10 +72,20 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
         bench_finetune.bc_checkpoint(_bc_args(tmp_path, expert="rl"), 4242)
 
 
-def test_a_bc_run_stopped_before_its_evaluation_is_trained_again(tmp_path, monkeypatch):
+def test_a_bc_run_cut_short_is_trained_on_and_evaluated_only_once_trained(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
-    monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: calls.append("train") or {"run_dir": "r"})
+    monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: calls.append("train") or None)  # deadline
+    assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242) is None and calls == ["generate", "train"]
+    calls.clear()
+
+    # resumable, bounded by the deadline: bench_bc.train continues the run folder from its last checkpoint
+    def train(*args, save_every, deadline):
+        calls.append("train")
+        assert save_every == bench_finetune.SAVE_EVERY and deadline is None
+        return {"run_dir": "r"}
+
+    monkeypatch.setattr(bench_finetune, "train", train)
     monkeypatch.setattr(
         bench_finetune, "evaluate", lambda *a, **k: calls.append("eval") or {"success_rate": 0.5}
     )
