@@ -182,8 +182,8 @@ def main() -> None:
         if not ends:
             print(f"{variant} seed {seed}: about {left[seed, variant] / 60:.0f} min would end after the deadline "
                   "(as would every run left): trained until then; the same command continues it", flush=True)  # fmt: skip
-        if args.force and steps_trained(run) >= steps:  # a recorded run's finished training: train it afresh
-            shutil.rmtree(run)
+        if any(same_run(r, variant, seed, expert) for r in runs) and steps_trained(run) >= steps:
+            shutil.rmtree(run)  # --force on a recorded run: its finished training is trained afresh
         info = train(variant, rargs, seed, recipe.flags, run, save_every=SAVE_EVERY, deadline=deadline)
         if info is None:
             print(f"{variant} seed {seed}: stopped at the deadline after {steps_trained(run)} of {steps} steps: "
