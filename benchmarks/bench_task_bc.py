@@ -14,7 +14,7 @@ every ``SAVE_EVERY`` steps and a later call continues it (``bench_bc.train``; on
 weights are an uninterrupted run's). ``--deadline`` (UTC) stops training then: the queue takes the first run it expects to end
 by the deadline, judged from the longest recorded run of its kind, scaled to this queue's threads, to this CPU
 model and to the training left (``expected_seconds``); when no run left would end by then, it trains the
-furthest-along one (started runs first) until the deadline, so a run longer than a session (a FrameMiner at one
+first started run (else the first of all) until the deadline, so a run longer than a session (a FrameMiner at one
 thread on a slow CPU) is built over several; it never starts an evaluation that would end after the
 deadline. Each run records its ``cpu`` and ``threads`` (``OMP_NUM_THREADS``, else
 every core). Two queues may share a task (disjoint ``--seeds`` or ``--variants``, e.g. one thread each):
