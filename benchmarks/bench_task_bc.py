@@ -10,16 +10,16 @@ from training seed + 1000; success and the stage breakdown). Results accumulate 
 benchmarks/results/bc_<task>.json after every run (a run already there on the same expert's demos is skipped
 unless ``--force``; when a task's default expert changes, every row is rerun on the new expert's demos beside
 the old rows), so a long table can be built over several sessions. Every run is resumable: it checkpoints
-every ``SAVE_EVERY`` steps and a later call continues it (``bench_bc.train``; on the same machine and threads the
-weights are an uninterrupted run's). ``--deadline`` (UTC) stops training then: the queue takes the first run it expects to end
-by the deadline, judged from the longest recorded run of its kind, scaled to this queue's threads, to this CPU
-model and to the training left (``expected_seconds``); when no run left would end by then, it trains the
-first started run (else the first of all) until the deadline, so a run longer than a session (a FrameMiner at one
-thread on a slow CPU) is built over several; it never starts an evaluation that would end after the
-deadline. Each run records its ``cpu`` and ``threads`` (``OMP_NUM_THREADS``, else
-every core). Two queues may share a task (disjoint ``--seeds`` or ``--variants``, e.g. one thread each):
-the second waits while the first generates the demos, and each adds its runs to the results file as it is on
-disk (``save_run``).
+every ``SAVE_EVERY`` steps and a later call continues it (``bench_bc.train``; on the same machine and threads
+the weights are an uninterrupted run's). ``--deadline`` (UTC) stops training then: the queue takes the first
+run it expects to end by the deadline, judged from the longest recorded run of its kind, scaled to this
+queue's threads, to this CPU model and to the training left (``expected_seconds``); when no run left would end
+by then, it trains the first started run (else the first of all) until the deadline, so a run longer than a
+session (a FrameMiner at one thread on a slow CPU) is built over several; it never starts an evaluation that
+would end after the deadline. Each run records its ``cpu`` and ``threads`` (``OMP_NUM_THREADS``, else every
+core). Two queues may share a task (disjoint ``--seeds`` or ``--variants``, e.g. one thread each): the second
+waits while the first generates the demos, and each adds its runs to the results file as it is on disk
+(``save_run``).
 """
 
 from __future__ import annotations
