@@ -176,10 +176,10 @@ def train(
     With ``save_every`` the run is resumable: it checkpoints every ``save_every`` steps, stops at ``deadline``
     (returning None), and the next call on the same run folder continues it from its last checkpoint with
     LeRobot's ``--resume`` (optimizer, scheduler, RNG and data order restored: on the same machine and threads
-    the weights are an uninterrupted run's, bit for bit; tested). Its ``train_seconds`` sum the parts' (an upper bound: a stopped part's steps after
-    its last checkpoint are trained again) and its ``cpu`` / ``threads`` are the parts' (joined when they
-    differ: a run may span two sessions on two machines). Without ``save_every`` a run folder left by an
-    interrupted call is trained afresh."""
+    the weights are an uninterrupted run's, bit for bit; tested). Its ``train_seconds`` sum the parts' (an
+    upper bound: a stopped part's steps after its last checkpoint are trained again) and its ``cpu`` /
+    ``threads`` are the parts' (joined when they differ: a run may span two sessions on two machines). Without
+    ``save_every`` a run folder left by an interrupted call is trained afresh."""
     policy_type, frames = VARIANTS[variant][0], variant_frames(variant, args.task)
     run = run or Path(args.output_dir) / f"{variant}_seed{seed}"
     run.mkdir(parents=True, exist_ok=True)

@@ -164,13 +164,14 @@ def main() -> None:
         others = other_task_runs(args.task, steps)
         estimate = functools.partial(expected_seconds, runs, task=args.task, other_tasks=others, threads=threads,
                                      cpu=cpu)  # fmt: skip
-        left = {(s, v): estimate(v, remaining=1 - steps_trained(folders[s, v]) / steps) for s, v in pending}
+        trained = {key: steps_trained(folder) for key, folder in folders.items()}
+        left = {(s, v): estimate(v, remaining=1 - trained[s, v] / steps) for s, v in pending}
         # one checkpoint interval's training and an evaluation: the least worth starting before the deadline
         least = {(s, v): estimate(v, remaining=SAVE_EVERY / steps) for s, v in pending}
         if deadline is not None and not any(r.get("cpu") == cpu for r in [*runs, *others]):
             print(f"no run recorded on this CPU ({cpu}) yet: the deadline judges from other CPUs' runs, as "
                   "they took there")  # fmt: skip
-        choice = pick_run(pending, left, least, {k: steps_trained(f) > 0 for k, f in folders.items()}, deadline,
+        choice = pick_run(pending, left, least, {k: n > 0 for k, n in trained.items()}, deadline,
                           dt.datetime.now(dt.UTC))  # fmt: skip
         if choice is None:
             for seed, variant in pending:
@@ -182,7 +183,7 @@ def main() -> None:
         if not ends:
             print(f"{variant} seed {seed}: about {left[seed, variant] / 60:.0f} min would end after the deadline "
                   "(as would every run left): trained until then; the same command continues it", flush=True)  # fmt: skip
-        if any(same_run(r, variant, seed, expert) for r in runs) and steps_trained(run) >= steps:
+        if any(same_run(r, variant, seed, expert) for r in runs) and trained[seed, variant] >= steps:
             shutil.rmtree(run)  # --force on a recorded run: its finished training is trained afresh
         info = train(variant, rargs, seed, recipe.flags, run, save_every=SAVE_EVERY, deadline=deadline)
         if info is None:
