@@ -416,16 +416,40 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
              + ":", ""]  # fmt: skip
     if not rows:
         return lines[:1] + ["", "No run has finished on these demos yet.", ""]
-    return lines + _table(header, rows) + _source(f"bc_{task}", "bench_task_bc")
+    marked = any(_counted_successes(r) for rs in by_variant.values() for r in rs)
+    return (
+        lines
+        + _table(header, rows)
+        + (["", COUNTED_SUCCESSES] if marked else [])
+        + _source(f"bc_{task}", "bench_task_bc")
+    )
+
+
+# Said under a table with a cell that ``_stage_cell`` marks.
+COUNTED_SUCCESSES = (
+    'A stage cell\'s "(incl. N successful)": its runs were evaluated before `fm-il eval` counted only failed '
+    "episodes (December 2026), when an episode that succeeded without ever passing an earlier stage's test "
+    "counted under that stage; N such episodes are in the counts, and the records cannot tell them apart."
+)
+
+
+def _counted_successes(run: dict) -> int:
+    """Successful episodes that ``run``'s stage counts hold (records from before the breakdown counted failed
+    episodes only): its successes beyond the breakdown's ``succeeded``."""
+    successes = sum(bool(e["success"]) for e in run.get("episodes", []))
+    return max(0, successes - run["stage_breakdown"]["first_missed_stage"].get("succeeded", 0))
 
 
 def _stage_cell(runs: list[dict]) -> str:
-    """Episodes by the first stage they missed, summed over the runs: reach / grasp / lift / at goal / hold."""
+    """Failed episodes by the first stage they missed, summed over the runs: reach / grasp / lift / at goal /
+    hold, marked with the successful episodes that old records count too (``COUNTED_SUCCESSES``)."""
     total: dict[str, int] = {}
     for r in runs:
         for stage, n in r["stage_breakdown"]["first_missed_stage"].items():
             total[stage] = total.get(stage, 0) + n
-    return " / ".join(str(n) for stage, n in total.items() if stage != "succeeded")
+    counted = sum(_counted_successes(r) for r in runs)
+    cell = " / ".join(str(n) for stage, n in total.items() if stage != "succeeded")
+    return cell + (f" (incl. {counted} successful)" if counted else "")
 
 
 def _mean_std(rates: list[float]) -> str:

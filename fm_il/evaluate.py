@@ -5,9 +5,9 @@ exactly what ``lerobot-eval`` writes. The one addition: after each batched rollo
 asked for their ``episode_stages()`` (the first step at which each of the task's stages, e.g. reach /
 grasp / lift / at_goal / hold, was reached; the sub-envs are frozen at their episode's end, see
 ``FrameMiningEnvConfig.create_envs``), and ``eval_info.json`` gets an ``fm_il_stages`` block: per
-episode (seed, success, stages) and a breakdown of the episodes by the first stage they missed
-(``succeeded`` for those that missed none). That tells a grasp failure from a drop or a wobbly hold,
-which a success rate cannot.
+episode (seed, success, stages) and a breakdown of the failed episodes by the first stage they missed
+(``succeeded`` for those that reached the last stage, the success). That tells a grasp failure from a
+drop or a wobbly hold, which a success rate cannot.
 """
 
 from __future__ import annotations
@@ -21,7 +21,12 @@ SUCCEEDED = "succeeded"
 
 
 def first_missed_stage(stages: dict[str, int | None]) -> str:
-    """The first stage (in the task's order) that was never reached, or ``SUCCEEDED``."""
+    """The first stage (in the task's order) that a failed episode never reached, or ``SUCCEEDED`` when the
+    last stage (the success) was reached: a policy may succeed without ever passing an earlier stage's test
+    (the drawer's target-frame policies do, in a few episodes), and such an episode did not fail there."""
+    names = list(stages)
+    if names and stages[names[-1]] is not None:
+        return SUCCEEDED
     return next((name for name, step in stages.items() if step is None), SUCCEEDED)
 
 

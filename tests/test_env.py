@@ -101,15 +101,19 @@ def test_stage_breakdown_counts_the_first_missed_stage():
     from fm_il.evaluate import first_missed_stage, stage_breakdown
 
     names = ["reach", "grasp", "hold"]
+    # The fifth episode succeeded without ever passing the reach test: it counts as succeeded, not as a reach
+    # failure (the breakdown is of the failed episodes), and still not as having reached `reach`.
     episodes = [{"stages": {"reach": 3, "grasp": None, "hold": None}}, {"stages": {"reach": 2, "grasp": 5, "hold": 9}},
-                {"stages": {"reach": None, "grasp": None, "hold": None}}, {"stages": {"reach": 1, "grasp": 4, "hold": 8}}]  # fmt: skip
+                {"stages": {"reach": None, "grasp": None, "hold": None}}, {"stages": {"reach": 1, "grasp": 4, "hold": 8}},
+                {"stages": {"reach": None, "grasp": 6, "hold": 10}}]  # fmt: skip
     assert (
         first_missed_stage(episodes[0]["stages"]) == "grasp"
         and first_missed_stage(episodes[1]["stages"]) == "succeeded"
+        and first_missed_stage(episodes[4]["stages"]) == "succeeded"
     )
     b = stage_breakdown(episodes, names)
-    assert b["first_missed_stage"] == {"reach": 1, "grasp": 1, "hold": 0, "succeeded": 2}
-    assert b["reached"] == {"reach": 3, "grasp": 2, "hold": 2} and b["fraction"]["succeeded"] == 0.5
+    assert b["first_missed_stage"] == {"reach": 1, "grasp": 1, "hold": 0, "succeeded": 3}
+    assert b["reached"] == {"reach": 3, "grasp": 3, "hold": 3} and b["fraction"]["succeeded"] == 0.6
 
 
 def test_render_returns_rgb(env):

@@ -173,6 +173,25 @@ def test_task_bc_gives_the_longest_training_time_per_cpu_model(monkeypatch):
     assert row.endswith("| 9 / 22 / 47 |")
 
 
+def test_task_bc_marks_stage_counts_that_hold_successful_episodes(monkeypatch):
+    def run(seed, successes, succeeded):
+        episodes = [{"seed": i, "success": i < successes} for i in range(2)]
+        breakdown = {"first_missed_stage": {"reach": 2 - succeeded, "succeeded": succeeded}}
+        return bc_run("base", "fm_pointnet", ["base"], successes / 2, seed, episodes=episodes) | {
+            "stage_breakdown": breakdown
+        }
+
+    bc = bc_record([run(1000, 1, 1), run(1001, 2, 2)])  # failed episodes only: no mark
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    lines = report._task_bc_table("PushChair-v0")
+    assert any(line.endswith("| 1 | 1 |") for line in lines) and report.COUNTED_SUCCESSES not in lines
+
+    bc["runs"].append(run(1002, 2, 1))  # an old record: one successful episode counted under `reach`
+    lines = report._task_bc_table("PushChair-v0")
+    assert any(line.endswith("| 2 (incl. 1 successful) | 1 |") for line in lines)
+    assert report.COUNTED_SUCCESSES in lines
+
+
 def test_env_and_generation_tables_name_the_cpus_their_times_come_from(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     for task, cpu in (("PickObject-v0", "Xeon A"), ("MoveBucket-v0", "Xeon B")):
