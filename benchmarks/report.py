@@ -428,8 +428,9 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
 # Said under a table with a cell that ``_stage_cell`` marks.
 COUNTED_SUCCESSES = (
     'A stage cell\'s "(incl. N successful)": its runs were evaluated before `fm-il eval` counted only failed '
-    "episodes (December 2026), when an episode that succeeded without ever passing an earlier stage's test "
-    "counted under that stage; N such episodes are in the counts, and the records cannot tell them apart."
+    "episodes (commit 4a95ee6, December 2026), when an episode that succeeded without ever passing an earlier "
+    "stage's test counted under that stage; N such episodes are in the counts, and the records cannot tell "
+    "them apart."
 )
 
 
