@@ -430,7 +430,7 @@ COUNTED_SUCCESSES = (
     'A stage cell\'s "(incl. N successful)": its runs were evaluated before `fm-il eval` counted only failed '
     "episodes (commit 4a95ee6, December 2026), when an episode that succeeded without ever passing an earlier "
     "stage's test counted under that stage; N such episodes are in the counts, and the records cannot tell "
-    "them apart."
+    "them apart (`python -m benchmarks.recount_stages` recounts a record whose run's eval folder is kept)."
 )
 
 
