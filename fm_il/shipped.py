@@ -76,7 +76,11 @@ def ship_checkpoint(
 
     checkpoint = Path(checkpoint)
     out = (root or shipped_root()) / task_spec(task).name
-    shipped = policy_with_ema_adopted(PreTrainedConfig.from_pretrained(checkpoint), checkpoint)
+    # a resumed run's config names its checkpoint on the training machine as ``pretrained_path``: cleared, so
+    # a shipped policy's config does not depend on how its run was trained (loading sets it to the copy's path)
+    shipped = policy_with_ema_adopted(
+        PreTrainedConfig.from_pretrained(checkpoint), checkpoint, pretrained_path=None
+    )
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)

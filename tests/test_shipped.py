@@ -42,11 +42,13 @@ def test_a_shipped_copy_acts_as_its_checkpoint_evaluated(tmp_path):
         for p in trained.parameters():
             p.add_(0.05 * torch.randn_like(p))
     live = {k: v.clone() for k, v in trained.named_parameters()}
+    trained.config.pretrained_path = tmp_path / "resumed_from"  # as a resumed run's checkpoint names it
     trained.save_pretrained(ckpt)
     (ckpt / "train_config.json").write_text("{}")
     out = shipped.ship_checkpoint(ckpt, TASK, {"task": TASK}, root=tmp_path / "pretrained")
     assert json.loads((out / "provenance.json").read_text()) == {"task": TASK}
     assert (out / "policy_preprocessor.json").exists() and (out / "train_config.json").exists()
+    assert json.loads((out / "config.json").read_text())["pretrained_path"] is None
 
     evaluated = policy_cls.from_pretrained(ckpt, config=PreTrainedConfig.from_pretrained(ckpt))  # average in
     copy = policy_cls.from_pretrained(out, config=PreTrainedConfig.from_pretrained(out))
