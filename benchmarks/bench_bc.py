@@ -26,7 +26,17 @@ import subprocess
 import time
 from pathlib import Path
 
-from benchmarks.common import RESULTS, cpu_model, run_until, torch_threads, write_result
+from benchmarks.common import (
+    RESULTS,
+    RUN_CHECKPOINT,
+    RUN_EVAL,
+    RUN_MODEL,
+    RUN_TRAIN,
+    cpu_model,
+    run_until,
+    torch_threads,
+    write_result,
+)
 from fm_il.cli import _lerobot_script, eval_command, eval_summary, lerobot_train_command, policy_flags
 from fm_il.frames import check_frames
 from fm_il.tasks import task_spec
@@ -144,12 +154,11 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 SAVE_EVERY = 1000  # steps between a resumable run's checkpoints: the most a stopped run trains again
 TRAIN_PARTS = "train_parts.json"  # a resumable run's arguments and parts (steps, seconds, CPU model, threads)
-LAST = "train/checkpoints/last"
 
 
 def checkpoint_step(run: Path) -> int | None:
     """The training step of ``run``'s last checkpoint; None without one."""
-    state = run / LAST / "training_state/training_step.json"
+    state = run / RUN_CHECKPOINT / "training_state/training_step.json"
     return json.loads(state.read_text())["step"] if state.exists() else None
 
 
@@ -160,7 +169,7 @@ def steps_trained(run: Path) -> int:
 
 def keep_last_checkpoint(run: Path) -> None:
     """Remove every checkpoint of ``run`` but the last: a resumable run saves often and needs only that one."""
-    checkpoints = run / LAST
+    checkpoints = run / RUN_CHECKPOINT
     if checkpoints.is_symlink():
         for old in checkpoints.parent.iterdir():
             if old.name not in ("last", checkpoints.resolve().name):
@@ -193,16 +202,16 @@ def train(
     step = checkpoint_step(run) if parts else None
     if step is None:  # a fresh start: an earlier attempt without a checkpoint to resume is discarded
         parts = []
-        if (run / "train").exists():  # lerobot-train refuses to overwrite
-            shutil.rmtree(run / "train")
+        if (run / RUN_TRAIN).exists():  # lerobot-train refuses to overwrite
+            shutil.rmtree(run / RUN_TRAIN)
         (run / "train.log").write_text("")
     if step is None or step < args.steps:
         if step is None:
             cmd = lerobot_train_command(args.task, args.dataset, flags, args.steps, args.batch_size, num_workers=0,
-                                        output_dir=run / "train", log_freq=100, extra=(f"--seed={seed}",),
+                                        output_dir=run / RUN_TRAIN, log_freq=100, extra=(f"--seed={seed}",),
                                         fast_data=True, save_freq=save_every)  # fmt: skip
         else:
-            config = run / LAST / "pretrained_model/train_config.json"
+            config = run / RUN_MODEL / "train_config.json"
             cmd = [_lerobot_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
         t0 = time.perf_counter()
         finished = run_until(cmd, run / "train.log", ENV, deadline)
@@ -260,12 +269,11 @@ def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[di
             )
         run = Path(src["run_dir"])
         info = {"run_dir": str(run), "trained_as": source, "eval_flags": list(flags)}
-        info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / f"eval_{variant}", args, seed,
+        info |= evaluate(run / RUN_MODEL, run / f"eval_{variant}", args, seed,
                          extra=flags)  # fmt: skip
     else:
         info = train(variant, args, seed)
-        info |= evaluate(Path(info["run_dir"]) / "train/checkpoints/last/pretrained_model",
-                         Path(info["run_dir"]) / "eval", args, seed)  # fmt: skip
+        info |= evaluate(Path(info["run_dir"]) / RUN_MODEL, Path(info["run_dir"]) / RUN_EVAL, args, seed)
     return {"variant": variant, "policy": policy_type, "frames": frames, "seed": seed, **info}
 
 

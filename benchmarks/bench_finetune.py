@@ -35,6 +35,8 @@ from benchmarks.bench_bc import ENV, SAVE_EVERY, VARIANTS, evaluate, train, vari
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, recipe_row  # noqa: E402
 from benchmarks.common import (  # noqa: E402
     RESULTS,
+    RUN_EVAL,
+    RUN_MODEL,
     can_resume,
     cpu_model,
     expert_suffix,
@@ -51,7 +53,6 @@ from fm_il.shipped import provenance, shipped_policy  # noqa: E402
 from fm_il.tasks import TASKS  # noqa: E402
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert  # noqa: E402
 
-MODEL = "train/checkpoints/last/pretrained_model"
 BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
 # settings, made for training from scratch. "gentle": a smaller learning rate and exploration noise, for a
@@ -94,14 +95,14 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | No
     fine-tuning does not train its starting point again. That training is resumable too: None when
     ``--deadline`` stopped it (the next call continues it from its last checkpoint)."""
     run = bc_run(args.task, args.variant, seed, args.expert)
-    if run is not None and (Path(run["run_dir"]) / MODEL).exists():
-        return Path(run["run_dir"]) / MODEL, run
+    if run is not None and (Path(run["run_dir"]) / RUN_MODEL).exists():
+        return Path(run["run_dir"]) / RUN_MODEL, run
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
     # named for the expert whose demos it learns from, so a run on another expert's demos is never taken for it
     run_dir = args.output_dir / "bc" / f"{args.variant}_seed{seed}{expert_suffix(args.expert)}"
     if (finished := run_dir / BC_RESULT).exists():  # trained here before a deadline stopped the fine-tuning
-        return run_dir / MODEL, json.loads(finished.read_text())
+        return run_dir / RUN_MODEL, json.loads(finished.read_text())
     recipe = ROWS[RECIPE]
     dataset = bc_dataset(args.task, args.expert, recipe.demos)
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
@@ -116,9 +117,9 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | No
     )
     if info is None:
         return None
-    info |= evaluate(run_dir / MODEL, run_dir / "eval", rargs, seed)
+    info |= evaluate(run_dir / RUN_MODEL, run_dir / RUN_EVAL, rargs, seed)
     finished.write_text(json.dumps(info, indent=1))
-    return run_dir / MODEL, info
+    return run_dir / RUN_MODEL, info
 
 
 def starting_point(model: Path, bc: dict) -> dict:

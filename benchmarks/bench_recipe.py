@@ -34,6 +34,8 @@ from pathlib import Path
 from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, train, variant_frames
 from benchmarks.common import (
     RESULTS,
+    RUN_EVAL,
+    RUN_MODEL,
     cpu_model,
     expert_suffix,
     fits,
@@ -164,7 +166,7 @@ ROWS[RECIPE + expert_suffix("rl")] = dataclasses.replace(
 def export_train_config(run: Path, dest: Path) -> None:
     """A finished run's ``train_config.json`` (LeRobot's own) as a shipped config: the dataset features and
     the run's paths left for LeRobot to fill in, so ``fm-il train --config_path=...`` reruns it."""
-    cfg = json.loads((run / "train/checkpoints/last/pretrained_model/train_config.json").read_text())
+    cfg = json.loads((run / RUN_MODEL / "train_config.json").read_text())
     cfg["policy"]["input_features"], cfg["policy"]["output_features"] = {}, {}
     cfg["output_dir"] = cfg["job_name"] = cfg["checkpoint_path"] = None
     dest.write_text(json.dumps(cfg, indent=2) + "\n")
@@ -246,9 +248,7 @@ def main() -> None:
                               "after the deadline")  # fmt: skip
                         continue
                     info = train(variant, rargs, seed, extra=row.flags, run=run)
-                    info |= evaluate(
-                        run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed
-                    )
+                    info |= evaluate(run / RUN_MODEL, run / RUN_EVAL, rargs, seed)
                     done = {"row": row_name, "variant": variant, "seed": seed, "policy": VARIANTS[variant][0],
                             "frames": variant_frames(variant, args.task), "steps": row.steps, "batch_size": row.batch_size,
                             "demos": row.demos, "expert": row.expert, "cpu": cpu_model(), "threads": torch_threads(), **info,
@@ -260,7 +260,7 @@ def main() -> None:
                         flush=True,
                     )
                 if args.train_objects and "train_objects" not in done:
-                    done["train_objects"] = evaluate(run / "train/checkpoints/last/pretrained_model",
+                    done["train_objects"] = evaluate(run / RUN_MODEL,
                                                      run / "eval_train_objects", rargs, seed, split="train")  # fmt: skip
                     save()
                     print(json.dumps({"row": row_name, "variant": variant, "seed": seed, "train_objects":
@@ -270,7 +270,7 @@ def main() -> None:
                 for eval_seed in args.eval_seeds:
                     if any(e["eval_seed"] == eval_seed for e in done["reevaluations"]):
                         continue
-                    res = evaluate(run / "train/checkpoints/last/pretrained_model", run / f"eval_{eval_seed}",
+                    res = evaluate(run / RUN_MODEL, run / f"eval_{eval_seed}",
                                    rargs, seed, eval_seed=eval_seed)  # fmt: skip
                     if (
                         eval_seed == done["eval_seed"]

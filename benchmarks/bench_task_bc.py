@@ -43,6 +43,8 @@ from benchmarks.bench_bc import (
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import (
     RESULTS,
+    RUN_EVAL,
+    RUN_MODEL,
     bc_datasets,
     cpu_model,
     expert_suffix,
@@ -194,7 +196,7 @@ def main() -> None:
             print(f"{variant} seed {seed}: trained; its evaluation would end after the deadline: the same command "
                   "evaluates it")  # fmt: skip
             break
-        info |= evaluate(run / "train/checkpoints/last/pretrained_model", run / "eval", rargs, seed)
+        info |= evaluate(run / RUN_MODEL, run / RUN_EVAL, rargs, seed)
         # info names the CPU model and threads its training ran on
         record = {"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
                   "frames": variant_frames(variant, args.task), **info}  # fmt: skip

@@ -15,6 +15,12 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# A benchmark run's folder (bench_bc.train / evaluate): lerobot-train's output, its last checkpoint and the
+# held-out evaluation; every benchmark that reads a run folder takes these.
+RUN_TRAIN = Path("train")
+RUN_CHECKPOINT = RUN_TRAIN / "checkpoints" / "last"
+RUN_MODEL = RUN_CHECKPOINT / "pretrained_model"
+RUN_EVAL = Path("eval")
 
 
 def task_dataset_root(task: str, demos: int = 100, expert: str = "scripted") -> Path:

@@ -15,10 +15,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from benchmarks.common import RESULTS, locked
+from benchmarks.common import RESULTS, RUN_EVAL, locked
 from fm_il.evaluate import stage_breakdown
 
-EVAL_INFO = Path("eval") / "eval_info.json"  # under a run's folder, where bench_bc.evaluate writes it
+EVAL_INFO = RUN_EVAL / "eval_info.json"  # under a run's folder, where bench_bc.evaluate writes it
 
 
 def recounted(run: dict) -> dict | None:

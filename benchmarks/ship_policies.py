@@ -21,13 +21,12 @@ import json
 from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, recipe_row
-from benchmarks.common import RESULTS, run_expert, same_run, write_result
+from benchmarks.common import RESULTS, RUN_MODEL, run_expert, same_run, write_result
 from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
 from fm_il_data_gen.experts import EXPERT_KINDS
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
-CHECKPOINT = Path("train") / "checkpoints" / "last" / "pretrained_model"
 
 
 def candidates(task: str) -> tuple[str, list[dict]]:
@@ -43,7 +42,7 @@ def candidates(task: str) -> tuple[str, list[dict]]:
 
 
 def checkpoint_of(run: dict) -> Path:
-    return Path(run["run_dir"]) / CHECKPOINT
+    return Path(run["run_dir"]) / RUN_MODEL
 
 
 def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:

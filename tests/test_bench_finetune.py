@@ -9,7 +9,7 @@ import pytest
 import fm_il_data_gen.generate
 from benchmarks import bench_finetune
 from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
-from benchmarks.common import run_expert
+from benchmarks.common import RUN_MODEL, run_expert
 from fm_il.shipped import provenance, shipped_policy, shipped_tasks
 
 
@@ -65,7 +65,7 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
         json.dumps({"run_dir": str(run_dir), "success_rate": 0.4})
     )
     model, info = bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)
-    assert model == run_dir / bench_finetune.MODEL
+    assert model == run_dir / RUN_MODEL
     assert info == {"run_dir": str(run_dir), "success_rate": 0.4}
     # the same variant and seed on the RL expert's demos is another run: it is trained, not taken from this one
     with pytest.raises(AssertionError, match="trained the starting point again"):

@@ -4,13 +4,14 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.ship_policies import CHECKPOINT, decide
+from benchmarks.common import RUN_MODEL
+from benchmarks.ship_policies import decide
 
 
 def run(variant: str, seed: int, success: float, run_dir: Path, with_checkpoint: bool) -> dict:
     if with_checkpoint:
-        (run_dir / CHECKPOINT).mkdir(parents=True)
-        (run_dir / CHECKPOINT / "model.safetensors").write_bytes(b"weights")
+        (run_dir / RUN_MODEL).mkdir(parents=True)
+        (run_dir / RUN_MODEL / "model.safetensors").write_bytes(b"weights")
     return {"variant": variant, "seed": seed, "success_rate": success, "run_dir": str(run_dir)}
 
 
