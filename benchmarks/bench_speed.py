@@ -16,7 +16,9 @@ shapes, since the counter cannot see inside a C++ op), the achieved GFLOP/s, and
 of large plain matmuls (4096^3 fp32 and bf16, and one PointNet layer's shape), so each configuration's
 fraction of what this machine's matmul reaches is in the JSON. The CPU model is recorded with it: the
 fused kernel is ~2x faster relative to plain on an AVX-512 + AMX Xeon than on an AVX2-only EPYC.
-Writes benchmarks/results/speed.json.
+Writes benchmarks/results/speed_<cpu>.json (``common.cpu_slug`` of the CPU model): one file per CPU model,
+since every number in it holds for that model only. On a CPU without bf16 matmuls (no AMX, no AVX512-BF16)
+the ``bf16`` rows and the bf16 matmul are left out: ``fast_bf16`` runs the float32 kernel there.
 """
 
 from __future__ import annotations
@@ -31,11 +33,11 @@ import time
 
 import torch
 
-from benchmarks.common import write_result
+from benchmarks.common import cpu_model, cpu_slug, write_result
 from fm_il.fast_dataset import InMemoryLeRobotDataset
 from lerobot_policy_fm_il import POLICIES
 from lerobot_policy_fm_il.backbones import MultiFramePointNet
-from lerobot_policy_fm_il.backbones.fused import load_fused_kernel
+from lerobot_policy_fm_il.backbones.fused import bf16_supported, load_fused_kernel
 from lerobot_policy_fm_il.backbones.pointnet import backbone_path
 
 FRAMES3 = ["base", "ee", "target"]
@@ -51,6 +53,23 @@ CONFIGS: dict[str, tuple[str, dict]] = {
     "fast_fm_fc_3frames": ("frameminer_fc", {"frames": FRAMES3}),
     "fast_fm_tg_3frames": ("frameminer_tg", {"frames": FRAMES3}),
 }
+
+
+def is_bf16(name: str) -> bool:
+    """Whether configuration ``name`` runs the kernel's bfloat16 matmuls."""
+    return CONFIGS[name][1].get("pointnet_impl") == "fast_bf16"
+
+
+def configs_to_run(asked: list[str] | None, bf16: bool) -> list[str]:
+    """The configurations to time: ``asked``, else every one this CPU runs (the bf16 ones only where it has
+    bf16 matmuls: elsewhere ``fast_bf16`` falls back to the float32 kernel, and its row would repeat ``fast``'s)."""
+    if asked is None:
+        return [name for name in CONFIGS if bf16 or not is_bf16(name)]
+    if not bf16 and (without := [name for name in asked if is_bf16(name)]):
+        raise ValueError(
+            f"{without} need bf16 matmuls (AMX or AVX512-BF16), which this CPU ({cpu_model()}) lacks"
+        )
+    return asked
 
 
 def kernel_build_seconds() -> float:
@@ -157,11 +176,22 @@ def main() -> None:
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--infer-iters", type=int, default=20)
     p.add_argument("--data-batches", type=int, default=20)
-    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    p.add_argument(
+        "--configs",
+        nargs="+",
+        default=None,
+        choices=list(CONFIGS),
+        help="default: every configuration this CPU runs (the bf16 ones only with bf16 matmuls)",
+    )
     p.add_argument("--no-sparse", action="store_true", help="skip the sparse-conv row (it runs on 1 thread)")
     args = p.parse_args()
     threads = torch.get_num_threads()
     fused = load_fused_kernel()  # build it (or load the cached build) before timing anything
+    bf16 = bf16_supported()
+    try:
+        args.configs = configs_to_run(args.configs, bf16)
+    except ValueError as e:
+        p.error(str(e))
     build_s = kernel_build_seconds() if fused else None
     torch.manual_seed(0)
     t0 = time.perf_counter()
@@ -201,10 +231,11 @@ def main() -> None:
     # The machine's matmul speed, measured in this run: what the achieved GFLOP/s are a fraction of.
     n_rows = args.batch_size * ds.meta.features["observation.point_cloud"]["shape"][0]
     matmul = {"fp32_4096": matmul_gflops(4096, 4096, 4096, torch.float32),
-              "bf16_4096": matmul_gflops(4096, 4096, 4096, torch.bfloat16),
               f"fp32_pointnet_layer_{n_rows}x128x300": matmul_gflops(n_rows, 128, 300, torch.float32)}  # fmt: skip
+    if bf16:  # the reference of the bf16 rows only (without AMX torch's bf16 matmul is far slower than fp32)
+        matmul["bf16_4096"] = matmul_gflops(4096, 4096, 4096, torch.bfloat16)
     for name, res in results.items():
-        ref = matmul["bf16_4096"] if "bf16" in name else matmul["fp32_4096"]
+        ref = matmul["bf16_4096"] if is_bf16(name) else matmul["fp32_4096"]
         res["fraction_of_large_matmul"] = res["train_gflops_achieved"] / ref
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -232,9 +263,10 @@ def main() -> None:
     def ratio(a, b, key="train_samples_per_second"):
         return results[a][key] / results[b][key] if a in results and b in results else None
 
-    write_result("speed", {
+    write_result(f"speed_{cpu_slug(cpu_model())}", {
         "n_points": ds.meta.features["observation.point_cloud"]["shape"][0], "batch_size": args.batch_size,
         "threads": threads, "rounds": args.rounds, "fused_kernel": fused, "fused_kernel_build_seconds": build_s,
+        "bf16_supported": bf16,
         "configs": results, "matmul_gflops": matmul, "data": data,
         "ratios": {
             "fm_ma_3frames_train_speedup_fast_vs_plain": ratio("fast_fm_ma_3frames", "plain_fm_ma_3frames"),

@@ -8,6 +8,7 @@ import fcntl
 import json
 import os
 import platform
+import re
 import shutil
 import signal
 import subprocess
@@ -130,6 +131,13 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def cpu_slug(model: str) -> str:
+    """A CPU model as a file-name part (``Intel(R) Xeon(R) Processor @ 2.00GHz`` -> ``intel-xeon-processor-2-00ghz``):
+    results that only mean something on one CPU model (``bench_speed``) keep one file per model."""
+    bare = re.sub(r"\((r|tm)\)", "", model.lower())
+    return re.sub(r"[^a-z0-9]+", "-", bare).strip("-") or "unknown-cpu"
 
 
 def cpu_features() -> dict[str, bool]:

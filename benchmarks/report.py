@@ -118,18 +118,29 @@ def _env_table() -> list[str]:
         + _measured_on(records), ""]  # fmt: skip
 
 
+def _speed_results() -> list[str]:
+    """The policy-compute results, one file per CPU model (``bench_speed``), in name order."""
+    return sorted(p.stem for p in RESULTS.glob("speed_*.json"))
+
+
 def _speed_summary() -> list[str]:
-    speed = _load("speed")
-    if not speed:
-        return []
-    c, d = speed["configs"], speed["data"]
-    fm = c["fast_fm_ma_3frames"]
-    return [f"Policy compute on this CPU ({speed['machine'].get('cpu_model', '?')}, {speed['threads']} threads): "
-            f"FM-MA with 3 frames trains at {fm['train_samples_per_second']:.0f} samples/s (batch "
-            f"{speed['batch_size']}, {speed['n_points']} points) and acts in {fm['inference_ms_per_step_batch1']:.1f} ms "
-            f"at batch 1; `fm-il train` feeds {d['in_memory_samples_per_second']:.0f} samples/s from memory. "
-            "The full table: benchmarks/README.md. Source: `benchmarks/results/speed.json` "
-            "(`python -m benchmarks.bench_speed`).", ""]  # fmt: skip
+    """One line per CPU model measured: its times hold on that model only."""
+    lines = []
+    for name in _speed_results():
+        speed = _load(name)
+        c, d = speed["configs"], speed["data"]
+        fm = c["fast_fm_ma_3frames"]
+        lines += [f"Policy compute on {speed['machine'].get('cpu_model', '?')} ({speed['threads']} threads): "
+                  f"FM-MA with 3 frames trains at {fm['train_samples_per_second']:.0f} samples/s (batch "
+                  f"{speed['batch_size']}, {speed['n_points']} points; plain PyTorch "
+                  f"{c['plain_fm_ma_3frames']['train_samples_per_second']:.0f}) and acts in "
+                  f"{fm['inference_ms_per_step_batch1']:.1f} ms at batch 1; `fm-il train` feeds "
+                  f"{d['in_memory_samples_per_second']:.0f} samples/s from memory "
+                  f"(`benchmarks/results/{name}.json`).", ""]  # fmt: skip
+    if lines:
+        lines += ["The full tables: benchmarks/README.md; `python -m benchmarks.bench_speed` measures the CPU it "
+                  "runs on.", ""]  # fmt: skip
+    return lines
 
 
 def _demo_line() -> list[str]:
@@ -145,8 +156,8 @@ def _demo_line() -> list[str]:
 
 def _speed_tables() -> list[str]:
     lines = []
-    speed = _load("speed")
-    if speed:
+    for name in _speed_results():
+        speed = _load(name)
         labels = {
             "plain_1frame": "single frame, plain (reference autograd)",
             "plain_fm_ma_3frames": "FM-MA 3 frames, plain",
@@ -179,23 +190,31 @@ def _speed_tables() -> list[str]:
         if "matmul_gflops" in speed:
             mm = speed["matmul_gflops"]
             layer = next(k for k in mm if k.startswith("fp32_pointnet_layer"))
-            lines += ["", f"Plain matmuls in the same run: 4096^3 fp32 {mm['fp32_4096']:.0f} GFLOP/s, bf16 "
-                          f"{mm['bf16_4096']:.0f} GFLOP/s; one PointNet layer ({layer.split('_')[-1]}) fp32 "
-                          f"{mm[layer]:.0f} GFLOP/s. The percentages above are of the 4096^3 matmul of the "
-                          "same precision."]  # fmt: skip
+            bf16 = f", bf16 {mm['bf16_4096']:.0f} GFLOP/s" if "bf16_4096" in mm else ""
+            lines += ["", f"Plain matmuls in the same run: 4096^3 fp32 {mm['fp32_4096']:.0f} GFLOP/s{bf16}; one "
+                          f"PointNet layer ({layer.split('_')[-1]}) fp32 {mm[layer]:.0f} GFLOP/s. The percentages "
+                          "above are of the 4096^3 matmul of the same precision."]  # fmt: skip
+            if not speed.get("bf16_supported", True):
+                lines += ["", "No bf16 rows: this CPU has no bf16 matmuls (AMX or AVX512-BF16), so "
+                              "`--policy.pointnet_impl=fast_bf16` runs the float32 kernel here."]  # fmt: skip
         r, d = speed["ratios"], speed["data"]
+
+        def bf16_part(key: str, text: str, r: dict = r) -> str:  # a bf16 row's ratio, where this CPU has them
+            return text.format(r[key]) if r.get(key) is not None else ""
+
         lines += [
             "",
             f"Ratios in the same run, FM-MA with 3 frames: training fast / plain = "
-            f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x (bf16 "
-            f"{r['fm_ma_3frames_train_speedup_bf16_vs_plain']:.2f}x, PyTorch-ops fast path "
-            f"{r['fm_ma_3frames_train_speedup_torchops_vs_plain']:.2f}x; fused kernel / PyTorch ops "
-            f"{r['fm_ma_3frames_train_speedup_fused_vs_torchops']:.2f}x); cost per sample / single frame = "
-            f"{r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, {r['fm_ma_3frames_cost_vs_1frame_bf16']:.2f}x bf16, "
+            f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x ("
+            + bf16_part("fm_ma_3frames_train_speedup_bf16_vs_plain", "bf16 {:.2f}x, ") +
+            f"PyTorch-ops fast path {r['fm_ma_3frames_train_speedup_torchops_vs_plain']:.2f}x; fused kernel / "
+            f"PyTorch ops {r['fm_ma_3frames_train_speedup_fused_vs_torchops']:.2f}x); cost per sample / single "
+            f"frame = {r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, "
+            + bf16_part("fm_ma_3frames_cost_vs_1frame_bf16", "{:.2f}x bf16, ") +
             f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain; fast FM-MA / plain single frame = "
             f"{r['fm_ma_3frames_fast_cost_vs_1frame_plain']:.2f}x; inference plain / fast = "
-            f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x (bf16 "
-            f"{r['fm_ma_3frames_inference_speedup_bf16_vs_plain']:.2f}x).",
+            f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x"
+            + bf16_part("fm_ma_3frames_inference_speedup_bf16_vs_plain", " (bf16 {:.2f}x)") + ".",
             "",
         ]  # fmt: skip
         lines += _table(["training data path (shuffled DataLoader, batch 32, no workers)", "samples/s"], [
@@ -206,7 +225,7 @@ def _speed_tables() -> list[str]:
         if speed.get("fused_kernel_build_seconds"):
             lines += ["", f"Fused kernel: a fresh build (empty extension cache) took "
                           f"{speed['fused_kernel_build_seconds']:.0f} s, once per machine."]  # fmt: skip
-        lines += _source("speed", "bench_speed")
+        lines += _source(name, "bench_speed")
     return lines
 
 

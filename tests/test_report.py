@@ -3,6 +3,7 @@
 import json
 
 from benchmarks import report
+from benchmarks.common import cpu_slug
 
 
 def test_both_blocks_render_from_the_results(tmp_path, monkeypatch):
@@ -205,3 +206,51 @@ def test_env_and_generation_tables_name_the_cpus_their_times_come_from(tmp_path,
     env_lines, gen_lines = "\n".join(report._env_table()), "\n".join(report._generation_table())
     assert "Times measured on: Xeon A, Xeon B." in env_lines
     assert "Times measured on: CPU not recorded." in gen_lines
+
+
+def speed_record(cpu: str, bf16: bool) -> dict:
+    """A ``bench_speed`` record with what the report reads; without bf16 matmuls its bf16 rows are absent."""
+    row = {"train_samples_per_second": 100.0, "inference_ms_per_step_batch1": 3.0}
+    names = [
+        "plain_1frame",
+        "plain_fm_ma_3frames",
+        "torchops_fm_ma_3frames",
+        "fast_1frame",
+        "fast_fm_ma_3frames",
+    ]
+    names += ["bf16_1frame", "bf16_fm_ma_3frames"] if bf16 else []
+    ratios = {"fm_ma_3frames_train_speedup_fast_vs_plain": 4.0, "fm_ma_3frames_train_speedup_torchops_vs_plain": 3.0,
+              "fm_ma_3frames_train_speedup_fused_vs_torchops": 1.3, "fm_ma_3frames_cost_vs_1frame_fast": 2.9,
+              "fm_ma_3frames_cost_vs_1frame_plain": 3.4, "fm_ma_3frames_fast_cost_vs_1frame_plain": 0.6,
+              "fm_ma_3frames_inference_speedup_fast_vs_plain": 1.2, "fm_ma_3frames_train_speedup_bf16_vs_plain": None,
+              "fm_ma_3frames_cost_vs_1frame_bf16": None, "fm_ma_3frames_inference_speedup_bf16_vs_plain": None}  # fmt: skip
+    if bf16:
+        ratios |= {"fm_ma_3frames_train_speedup_bf16_vs_plain": 7.0, "fm_ma_3frames_cost_vs_1frame_bf16": 3.0,
+                   "fm_ma_3frames_inference_speedup_bf16_vs_plain": 2.0}  # fmt: skip
+    return {"machine": {"cpu_model": cpu}, "n_points": 1200, "batch_size": 32, "threads": 2, "bf16_supported": bf16,
+            "configs": {n: dict(row) for n in names}, "ratios": ratios,
+            "matmul_gflops": {"fp32_4096": 80.0, "fp32_pointnet_layer_38400x128x300": 60.0,
+                              **({"bf16_4096": 500.0} if bf16 else {})},
+            "data": {"lerobot_dataset_samples_per_second": 300.0, "in_memory_samples_per_second": 3e4,
+                     "in_memory_load_seconds": 1.0, "frames": 10, "in_memory_speedup": 100.0}}  # fmt: skip
+
+
+def test_speed_renders_one_block_per_cpu_and_leaves_bf16_out_where_the_cpu_has_none(tmp_path, monkeypatch):
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    for cpu, bf16 in (("AMD EPYC", False), ("Intel(R) Xeon(R) Processor", True)):
+        (tmp_path / f"speed_{cpu_slug(cpu)}.json").write_text(json.dumps(speed_record(cpu, bf16)))
+    summary, tables = "\n".join(report._speed_summary()), "\n".join(report._speed_tables())
+    assert (
+        "Policy compute on AMD EPYC (2 threads)" in summary
+        and "Policy compute on Intel(R) Xeon(R)" in summary
+    )
+    epyc, xeon = tables.split("CPU: Intel(R) Xeon(R) Processor")
+    assert "CPU: AMD EPYC" in epyc and "fast + bf16 matmuls" not in epyc and "fast + bf16 matmuls" in xeon
+    assert "No bf16 rows" in epyc and "bf16 7.00x" not in epyc and "None" not in tables
+    assert "bf16 7.00x" in xeon and "bf16 500 GFLOP/s" in xeon and "No bf16 rows" not in xeon
+    assert "`benchmarks/results/speed_amd-epyc.json`" in epyc
+
+
+def test_cpu_slug_names_a_file_per_cpu_model():
+    assert cpu_slug("Intel(R) Xeon(R) Processor @ 2.00GHz") == "intel-xeon-processor-2-00ghz"
+    assert cpu_slug("AMD EPYC") == "amd-epyc" and cpu_slug("") == "unknown-cpu"

@@ -8,7 +8,7 @@ matmuls (fp32, or bf16 on AMX); ``benchmarks/bench_speed.py`` measures it agains
 It is compiled with ``torch.utils.cpp_extension`` for the machine it runs on (``-march=native``; the
 build directory name carries a hash of the source, the torch version and the CPU flags, so a cache shared
 by different machines never serves a foreign binary). The first build takes a few tens of seconds
-(``fused_kernel_build_seconds`` in speed.json) and is cached under ``$TORCH_EXTENSIONS_DIR`` (torch's
+(``fused_kernel_build_seconds`` in speed_<cpu>.json) and is cached under ``$TORCH_EXTENSIONS_DIR`` (torch's
 default: ``~/.cache/torch_extensions``). If the build fails, callers fall back to the PyTorch path, which
 gives the same numbers to float rounding (tested); ``--policy.pointnet_impl=torch_ops`` chooses that
 path outright. Only CPU tensors are ever passed here (``pointnet.backbone_path``).
