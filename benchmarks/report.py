@@ -33,6 +33,12 @@ def run_cpu(run: dict) -> str:
     return run.get("cpu", "CPU not recorded")
 
 
+def run_machine(run: dict) -> str:
+    """A training run's CPU model and threads (where recorded): its time compares only with runs on both."""
+    threads = run.get("threads")
+    return run_cpu(run) + ("" if threads is None else f", {threads} thread{'s' if threads > 1 else ''}")
+
+
 def _measured_on(records: list[dict]) -> str:
     """Where the benchmarks' times come from: the CPU models their ``machine`` blocks record."""
     cpus = sorted({(r.get("machine") or {}).get("cpu_model", "CPU not recorded") for r in records})
@@ -409,9 +415,9 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
         if run_expert(r) == expert:
             by_variant.setdefault(r["variant"], []).append(r)
 
-    # Training times differ between CPU models (this project has run on two Xeons, one twice as fast): one
-    # longest time per model, in the header's order.
-    cpus = sorted({run_cpu(r) for rs in by_variant.values() for r in rs})
+    # Training times differ between CPU models (two Xeons, one twice as fast, and an EPYC) and thread counts:
+    # one longest time per model and threads, in the header's order.
+    cpus = sorted({run_machine(r) for rs in by_variant.values() for r in rs})
     rows = []
     for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
@@ -419,7 +425,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
         label = _policy_label(runs[0]["policy"], runs[0]["frames"])
         # The paper has one end-effector row on the dual-arm tasks too: it stands beside each hand's row.
         paper = PAPER_BC[task].get("ee" if variant.startswith("ee_") else variant, "-")
-        minutes = [[r["train_seconds"] / 60 for r in runs if run_cpu(r) == c] for c in cpus]
+        minutes = [[r["train_seconds"] / 60 for r in runs if run_machine(r) == c] for c in cpus]
         rows.append([label, _with_seeds(rates), ", ".join(str(r["seed"]) for r in runs), f"{paper} %" if paper != "-"
                      else "-", _stage_cell(runs), " / ".join(f"{max(m):.0f}" if m else "-" for m in minutes)])  # fmt: skip
     stages = " / ".join(next(iter(bc["runs"]))["stage_breakdown"]["first_missed_stage"])

@@ -173,6 +173,11 @@ def test_task_bc_gives_the_longest_training_time_per_cpu_model(monkeypatch):
     assert header.endswith("| longest training run, minutes (CPU not recorded / Xeon A / Xeon B) |")
     assert row.endswith("| 9 / 22 / 47 |")
 
+    bc["runs"] += [run(1004, 30, cpu="Xeon B", threads=2)]  # two threads: not comparable with one thread
+    header, row = [line for line in report._task_bc_table("PushChair-v0") if line.startswith("| ")][:2]
+    assert header.endswith("(CPU not recorded / Xeon A / Xeon B / Xeon B, 2 threads) |")
+    assert row.endswith("| 9 / 22 / 47 / 30 |")
+
 
 def test_task_bc_marks_stage_counts_that_hold_successful_episodes(monkeypatch):
     def run(seed, successes, succeeded):
