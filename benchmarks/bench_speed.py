@@ -15,8 +15,8 @@ PyTorch's FlopCounterMode for every PyTorch op, plus the fused kernel's matmuls 
 shapes, since the counter cannot see inside a C++ op), the achieved GFLOP/s, and the same run's GFLOP/s
 of large plain matmuls (4096^3 fp32 and bf16, and one PointNet layer's shape), so each configuration's
 fraction of what this machine's matmul reaches is in the JSON. The CPU model is recorded with it: how much the
-fused kernel gains over plain depends on the CPU (FM-MA 3 frames: 6.9x on the AVX-512 + AMX Xeon, 5.6x on
-an AVX2-only EPYC; the results files give each).
+fused kernel gains over plain depends on the CPU (AVX-512 and AMX, or AVX2 only), so each model's ratios are
+its own file's.
 Writes benchmarks/results/speed_<cpu>.json (``common.cpu_slug`` of the CPU model): one file per CPU model,
 since every number in it holds for that model only. On a CPU without bf16 matmuls (no AMX, no AVX512-BF16)
 the ``bf16`` rows and the bf16 matmul are left out: ``fast_bf16`` runs the float32 kernel there.
