@@ -160,6 +160,11 @@ def _demo_line() -> list[str]:
             ". Source: `benchmarks/results/demo.json` (`python -m benchmarks.bench_demo`).", ""]  # fmt: skip
 
 
+def _ratio_part(ratios: dict, key: str, text: str) -> str:
+    """``text`` with the ratio ``key``, or nothing where the run has none (a bf16 ratio on a CPU without bf16)."""
+    return text.format(ratios[key]) if ratios.get(key) is not None else ""
+
+
 def _speed_tables() -> list[str]:
     lines = []
     for name in _speed_results():
@@ -204,23 +209,19 @@ def _speed_tables() -> list[str]:
                 lines += ["", "No bf16 rows: this CPU has no bf16 matmuls (AMX or AVX512-BF16), so "
                               "`--policy.pointnet_impl=fast_bf16` runs the float32 kernel here."]  # fmt: skip
         r, d = speed["ratios"], speed["data"]
-
-        def bf16_part(key: str, text: str, r: dict = r) -> str:  # a bf16 row's ratio, where this CPU has them
-            return text.format(r[key]) if r.get(key) is not None else ""
-
         lines += [
             "",
             f"Ratios in the same run, FM-MA with 3 frames: training fast / plain = "
             f"{r['fm_ma_3frames_train_speedup_fast_vs_plain']:.2f}x ("
-            + bf16_part("fm_ma_3frames_train_speedup_bf16_vs_plain", "bf16 {:.2f}x, ") +
+            + _ratio_part(r, "fm_ma_3frames_train_speedup_bf16_vs_plain", "bf16 {:.2f}x, ") +
             f"PyTorch-ops fast path {r['fm_ma_3frames_train_speedup_torchops_vs_plain']:.2f}x; fused kernel / "
             f"PyTorch ops {r['fm_ma_3frames_train_speedup_fused_vs_torchops']:.2f}x); cost per sample / single "
             f"frame = {r['fm_ma_3frames_cost_vs_1frame_fast']:.2f}x fast, "
-            + bf16_part("fm_ma_3frames_cost_vs_1frame_bf16", "{:.2f}x bf16, ") +
+            + _ratio_part(r, "fm_ma_3frames_cost_vs_1frame_bf16", "{:.2f}x bf16, ") +
             f"{r['fm_ma_3frames_cost_vs_1frame_plain']:.2f}x plain; fast FM-MA / plain single frame = "
             f"{r['fm_ma_3frames_fast_cost_vs_1frame_plain']:.2f}x; inference plain / fast = "
             f"{r['fm_ma_3frames_inference_speedup_fast_vs_plain']:.2f}x"
-            + bf16_part("fm_ma_3frames_inference_speedup_bf16_vs_plain", " (bf16 {:.2f}x)") + ".",
+            + _ratio_part(r, "fm_ma_3frames_inference_speedup_bf16_vs_plain", " (bf16 {:.2f}x)") + ".",
             "",
         ]  # fmt: skip
         lines += _table(["training data path (shuffled DataLoader, batch 32, no workers)", "samples/s"], [
