@@ -33,6 +33,7 @@ from benchmarks.common import (
     RUN_MODEL,
     RUN_TRAIN,
     cpu_model,
+    run_model,
     run_until,
     torch_threads,
     write_result,
@@ -273,7 +274,7 @@ def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[di
                          extra=flags)  # fmt: skip
     else:
         info = train(variant, args, seed)
-        info |= evaluate(Path(info["run_dir"]) / RUN_MODEL, Path(info["run_dir"]) / RUN_EVAL, args, seed)
+        info |= evaluate(run_model(info), Path(info["run_dir"]) / RUN_EVAL, args, seed)
     return {"variant": variant, "policy": policy_type, "frames": frames, "seed": seed, **info}
 
 

@@ -42,6 +42,7 @@ from benchmarks.common import (  # noqa: E402
     expert_suffix,
     parse_deadline,
     run_expert,
+    run_model,
     run_until,
     write_result,
 )
@@ -95,8 +96,8 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | No
     fine-tuning does not train its starting point again. That training is resumable too: None when
     ``--deadline`` stopped it (the next call continues it from its last checkpoint)."""
     run = bc_run(args.task, args.variant, seed, args.expert)
-    if run is not None and (Path(run["run_dir"]) / RUN_MODEL).exists():
-        return Path(run["run_dir"]) / RUN_MODEL, run
+    if run is not None and run_model(run).exists():
+        return run_model(run), run
     if run is not None and (shipped := shipped_copy(args.task, run)) is not None:
         return shipped, run
     # named for the expert whose demos it learns from, so a run on another expert's demos is never taken for it

@@ -24,6 +24,11 @@ RUN_MODEL = RUN_CHECKPOINT / "pretrained_model"
 RUN_EVAL = Path("eval")
 
 
+def run_model(record: dict) -> Path:
+    """The trained policy of a benchmark run record (its ``run_dir``'s last checkpoint)."""
+    return Path(record["run_dir"]) / RUN_MODEL
+
+
 def task_dataset_root(task: str, demos: int = 100, expert: str = "scripted") -> Path:
     """Where a task benchmark keeps its ``expert``'s demos (seed 0): shared by bench_generate, bench_task_bc and
     bench_finetune. Another expert's demos get another folder (``<task>_<demos>_<expert>``; the scripted ones

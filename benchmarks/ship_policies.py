@@ -21,7 +21,7 @@ import json
 from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, recipe_row
-from benchmarks.common import RESULTS, RUN_MODEL, run_expert, same_run, write_result
+from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
 from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
 from fm_il.tasks import TASKS
 from fm_il_data_gen.experts import EXPERT_KINDS
@@ -42,7 +42,7 @@ def candidates(task: str) -> tuple[str, list[dict]]:
 
 
 def checkpoint_of(run: dict) -> Path:
-    return Path(run["run_dir"]) / RUN_MODEL
+    return run_model(run)
 
 
 def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
