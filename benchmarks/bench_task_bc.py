@@ -31,6 +31,8 @@ import json
 import shutil
 from pathlib import Path
 
+from lerobot.datasets.io_utils import load_info
+
 from benchmarks.bench_bc import (
     SAVE_EVERY,
     VARIANTS,
@@ -58,7 +60,7 @@ from benchmarks.common import (
 )
 from fm_il.tasks import TASKS, task_spec
 from fm_il_data_gen.experts import EXPERT_KINDS, default_expert
-from fm_il_data_gen.generate import generate_dataset
+from fm_il_data_gen.generate import GenerationResult, generate_dataset
 
 
 def task_variants(task: str) -> list[str]:
@@ -99,6 +101,15 @@ def run_name(variant: str, seed: int, expert: str) -> str:
     """A run's folder: another expert's run must not replace the scripted run's checkpoint (``train`` starts
     a run folder afresh), so it names its expert."""
     return f"{variant}_seed{seed}{expert_suffix(expert)}"
+
+
+def demo_set_record(gen: GenerationResult, expert: str) -> dict:
+    """The results file's record of the demos the runs learn from. Its frame count goes into every run too
+    (``demo_total_frames``): a set regenerated on another CPU model is other trajectories (the expert's
+    rollouts round differently there), and a run must say which set it learned from. Read from the dataset's
+    metadata: ``gen.frames`` counts only the frames the last (resumed) generation call wrote."""
+    return {"root": str(gen.root), "expert": expert, "episodes": gen.episodes, "attempts": gen.attempts,
+            "expert_success": gen.success_rate, "total_frames": load_info(Path(gen.root)).total_frames}  # fmt: skip
 
 
 def load_results(path: Path) -> dict:
@@ -151,8 +162,7 @@ def main() -> None:
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(out))  # fmt: skip
 
-    demos = {"root": str(dataset), "expert": expert, "episodes": gen.episodes, "attempts": gen.attempts,
-             "expert_success": gen.success_rate}  # fmt: skip
+    demos = demo_set_record(gen, expert)
     header = {"task": args.task, "recipe": RECIPE, "recipe_flags": list(recipe.flags), "steps": steps,
               "batch_size": recipe.batch_size, "eval_split": "test"}  # fmt: skip
 
@@ -199,7 +209,7 @@ def main() -> None:
         info |= evaluate(run / RUN_MODEL, run / RUN_EVAL, rargs, seed)
         # info names the CPU model and threads its training ran on
         record = {"variant": variant, "seed": seed, "expert": expert, "policy": VARIANTS[variant][0],
-                  "frames": variant_frames(variant, args.task), **info}  # fmt: skip
+                  "frames": variant_frames(variant, args.task), "demo_total_frames": demos["total_frames"], **info}  # fmt: skip
         save_run(path, header, demos, record)
         print(json.dumps({"task": args.task, "variant": variant, "seed": seed,
                           "success_rate": info["success_rate"]}), flush=True)  # fmt: skip

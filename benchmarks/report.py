@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections import Counter
 from pathlib import Path
 
 from benchmarks.common import RESULTS, bc_datasets, run_expert
@@ -435,7 +436,8 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
               f"failed episodes by first missed stage, all seeds: {stages}",
               "longest training run, minutes" + (f" ({' / '.join(cpus)})" if len(cpus) > 1 else "")]  # fmt: skip
     lines = [f"BC on {task} with the recommended recipe (`{bc['recipe']}`, {bc['steps']} x {bc['batch_size']}) from "
-             f"{ds['episodes']} {expert} expert demos (expert success {100 * ds['expert_success']:.0f} % while "
+             f"{ds['episodes']} {expert} expert demos (" + (f"{ds['total_frames']} frames, " if "total_frames" in ds
+             else "") + f"expert success {100 * ds['expert_success']:.0f} % while "
              "generating" + ("; the runs from before the task's default expert changed" if later else "")
              + "); held-out objects, 50 episodes per training seed" + (" (the paper has one end-effector row on the "
              "dual-arm tasks: it stands beside each hand's)" if any(v.startswith("ee_") for v in by_variant) else "")
@@ -447,6 +449,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
         lines
         + _table(header, rows)
         + (["", COUNTED_SUCCESSES] if marked else [])
+        + _demo_sets_note([r for rs in by_variant.values() for r in rs])
         + _source(f"bc_{task}", "bench_task_bc")
     )
 
@@ -458,6 +461,18 @@ COUNTED_SUCCESSES = (
     "stage's test counted under that stage; N such episodes are in the counts, and the records cannot tell "
     "them apart (`python -m benchmarks.recount_stages` recounts a record whose run's eval folder is kept)."
 )
+
+
+def _demo_sets_note(runs: list[dict]) -> list[str]:
+    """Said under a table whose runs learned from demo sets of different sizes (the same expert and seeds, the set
+    regenerated on another CPU model: its rollouts round differently there). Runs from before a run recorded its
+    demo set's ``demo_total_frames`` are left out: nothing tells which set they learned from."""
+    counts = Counter(r["demo_total_frames"] for r in runs if "demo_total_frames" in r)
+    if len(counts) < 2:
+        return []
+    sets = "; ".join(f"{frames} frames: {n} run{'s' * (n > 1)}" for frames, n in sorted(counts.items()))
+    return ["", f"The runs learned from {len(counts)} versions of this demo set ({sets}): the same expert and "
+            "seeds, regenerated on another CPU model, where its rollouts round differently."]  # fmt: skip
 
 
 def _counted_successes(run: dict) -> int:

@@ -9,11 +9,12 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
 from benchmarks import common
 from benchmarks.bench_bc import ENV, TRAIN_PARTS, expected_seconds, steps_trained, train
 from benchmarks.bench_recipe import RECIPE, ROWS
-from benchmarks.bench_task_bc import pick_run, run_name, same_run, save_run
+from benchmarks.bench_task_bc import demo_set_record, pick_run, run_name, same_run, save_run
 from benchmarks.common import bc_datasets, fits, parse_deadline, task_dataset_root
 from fm_il.cli import lerobot_train_command
 
@@ -202,3 +203,17 @@ def test_a_bc_run_stopped_at_the_deadline_before_its_first_checkpoint_starts_afr
     assert steps_trained(run) == 0 and "stopped at the deadline" in (run / "train.log").read_text()
     info = train("base", args, 7, run=run, save_every=1)
     assert "train_parts" not in info and steps_trained(run) == 2
+
+
+def test_the_demo_set_record_counts_the_whole_sets_frames_also_when_generation_resumed_a_finished_set(
+    tiny_dataset, tmp_path
+):
+    from fm_il_data_gen.generate import generate_dataset
+
+    root = tmp_path / "demos"
+    shutil.copytree(tiny_dataset, root)
+    gen = generate_dataset("PickObject-v0", root, n_episodes=2, seed=0, resume=True, progress=False)
+    assert gen.frames == 0  # the resumed call wrote nothing: the count must come from the dataset
+    demos = demo_set_record(gen, "scripted")
+    total = LeRobotDatasetMetadata("fm_il/PickObject-v0", root=root).total_frames
+    assert demos["total_frames"] == total > 0 and demos["episodes"] == 2 and demos["root"] == str(root)

@@ -198,6 +198,28 @@ def test_task_bc_marks_stage_counts_that_hold_successful_episodes(monkeypatch):
     assert report.COUNTED_SUCCESSES in lines
 
 
+def test_task_bc_says_when_its_runs_learned_from_different_versions_of_the_demo_set(monkeypatch):
+    def run(seed, **frames):
+        return bc_run("base", "fm_pointnet", ["base"], 0.5, seed, **frames)
+
+    bc = bc_record([run(1000), run(1001, demo_total_frames=8513)])  # one from before runs recorded the count
+    bc["dataset"]["total_frames"] = 8513
+    monkeypatch.setattr(report, "_load", lambda name: bc)
+    lines = report._task_bc_table("PushChair-v0")
+    assert "(8513 frames, expert success 100 %" in lines[0]
+    assert not any(line.startswith("The runs learned from") for line in lines)
+
+    bc["runs"] += [
+        run(1002, demo_total_frames=8511),
+        run(1003, demo_total_frames=8513),
+    ]  # regenerated elsewhere
+    note = [
+        line for line in report._task_bc_table("PushChair-v0") if line.startswith("The runs learned from")
+    ]
+    assert note == ["The runs learned from 2 versions of this demo set (8511 frames: 1 run; 8513 frames: 2 runs): the "
+                    "same expert and seeds, regenerated on another CPU model, where its rollouts round differently."]  # fmt: skip
+
+
 def test_env_and_generation_tables_name_the_cpus_their_times_come_from(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     for task, cpu in (("PickObject-v0", "Xeon A"), ("MoveBucket-v0", "Xeon B")):
