@@ -435,8 +435,13 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
     header = ["policy", "success (per seed)", "training seeds", "paper (BC, 5 seeds)",
               f"failed episodes by first missed stage, all seeds: {stages}",
               "longest training run, minutes" + (f" ({' / '.join(cpus)})" if len(cpus) > 1 else "")]  # fmt: skip
+    table_runs = [r for rs in by_variant.values() for r in rs]
+    # The set's size only where every run says it learned from that set (older runs did not record it).
+    same_set = "total_frames" in ds and all(
+        r.get("demo_total_frames") == ds["total_frames"] for r in table_runs
+    )
     lines = [f"BC on {task} with the recommended recipe (`{bc['recipe']}`, {bc['steps']} x {bc['batch_size']}) from "
-             f"{ds['episodes']} {expert} expert demos (" + (f"{ds['total_frames']} frames, " if "total_frames" in ds
+             f"{ds['episodes']} {expert} expert demos (" + (f"{ds['total_frames']} frames, " if same_set
              else "") + f"expert success {100 * ds['expert_success']:.0f} % while "
              "generating" + ("; the runs from before the task's default expert changed" if later else "")
              + "); held-out objects, 50 episodes per training seed" + (" (the paper has one end-effector row on the "
@@ -449,7 +454,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
         lines
         + _table(header, rows)
         + (["", COUNTED_SUCCESSES] if marked else [])
-        + _demo_sets_note([r for rs in by_variant.values() for r in rs])
+        + _demo_sets_note(table_runs)
         + _source(f"bc_{task}", "bench_task_bc")
     )
 

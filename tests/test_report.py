@@ -206,8 +206,10 @@ def test_task_bc_says_when_its_runs_learned_from_different_versions_of_the_demo_
     bc["dataset"]["total_frames"] = 8513
     monkeypatch.setattr(report, "_load", lambda name: bc)
     lines = report._task_bc_table("PushChair-v0")
-    assert "(8513 frames, expert success 100 %" in lines[0]
+    assert "(expert success 100 %" in lines[0]  # the first run may have learned from another set
     assert not any(line.startswith("The runs learned from") for line in lines)
+    bc["runs"][0]["demo_total_frames"] = 8513
+    assert "(8513 frames, expert success 100 %" in report._task_bc_table("PushChair-v0")[0]
 
     bc["runs"] += [
         run(1002, demo_total_frames=8511),
@@ -216,7 +218,7 @@ def test_task_bc_says_when_its_runs_learned_from_different_versions_of_the_demo_
     note = [
         line for line in report._task_bc_table("PushChair-v0") if line.startswith("The runs learned from")
     ]
-    assert note == ["The runs learned from 2 versions of this demo set (8511 frames: 1 run; 8513 frames: 2 runs): the "
+    assert note == ["The runs learned from 2 versions of this demo set (8511 frames: 1 run; 8513 frames: 3 runs): the "
                     "same expert and seeds, regenerated on another CPU model, where its rollouts round differently."]  # fmt: skip
 
 
