@@ -419,7 +419,8 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
 
     # Training times differ between CPU models (two Xeons, one twice as fast, and an EPYC) and thread counts:
     # one longest time per model and threads, in the header's order.
-    cpus = sorted({run_machine(r) for rs in by_variant.values() for r in rs})
+    table_runs = [r for rs in by_variant.values() for r in rs]
+    cpus = sorted({run_machine(r) for r in table_runs})
     rows = []
     for variant, runs in sorted(by_variant.items(), key=lambda item: _row_order(item[1][0])):
         runs = sorted(runs, key=lambda r: r["seed"])
@@ -435,7 +436,6 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
     header = ["policy", "success (per seed)", "training seeds", "paper (BC, 5 seeds)",
               f"failed episodes by first missed stage, all seeds: {stages}",
               "longest training run, minutes" + (f" ({' / '.join(cpus)})" if len(cpus) > 1 else "")]  # fmt: skip
-    table_runs = [r for rs in by_variant.values() for r in rs]
     # The set's size only where every run says it learned from that set (older runs did not record it).
     same_set = "total_frames" in ds and all(
         r.get("demo_total_frames") == ds["total_frames"] for r in table_runs
@@ -449,7 +449,7 @@ def _expert_bc_table(task: str, bc: dict, expert: str, ds: dict, later: bool) ->
              + ":", ""]  # fmt: skip
     if not rows:
         return lines[:1] + ["", "No run has finished on these demos yet.", ""]
-    marked = any(_counted_successes(r) for rs in by_variant.values() for r in rs)
+    marked = any(_counted_successes(r) for r in table_runs)
     return (
         lines
         + _table(header, rows)
@@ -470,8 +470,8 @@ COUNTED_SUCCESSES = (
 
 def _demo_sets_note(runs: list[dict]) -> list[str]:
     """Said under a table whose runs learned from demo sets of different sizes (the same expert and seeds, the set
-    regenerated on another CPU model: its rollouts round differently there). Runs from before a run recorded its
-    demo set's ``demo_total_frames`` are left out: nothing tells which set they learned from."""
+    regenerated on another CPU model: its rollouts round differently there). Runs recorded before runs kept
+    their demo set's ``demo_total_frames`` are left out: nothing tells which set they learned from."""
     counts = Counter(r["demo_total_frames"] for r in runs if "demo_total_frames" in r)
     if len(counts) < 2:
         return []

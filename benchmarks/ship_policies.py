@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, recipe_row
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
@@ -41,10 +40,6 @@ def candidates(task: str) -> tuple[str, list[dict]]:
     return name, [r for r in runs if r["variant"] in FM_MA_VARIANTS and keep(r) and "success_rate" in r]
 
 
-def checkpoint_of(run: dict) -> Path:
-    return run_model(run)
-
-
 def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     """What to do for a task: (``"keep"``, ``"ship"`` or ``"missing"``, its best run). The best run (highest
     held-out success, ties: the lower seed) is kept when it is the one ``shipped`` (the task's
@@ -52,7 +47,7 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     best = max(runs, key=lambda r: (r["success_rate"], -r["seed"]))
     if shipped is not None and same_run(shipped, best["variant"], best["seed"], run_expert(best)):
         return "keep", best
-    ready = (checkpoint_of(best) / "model.safetensors").exists()
+    ready = (run_model(best) / "model.safetensors").exists()
     return ("ship" if ready else "missing"), best
 
 
@@ -77,7 +72,7 @@ def main() -> None:
             }
             for r in runs
         ]
-        checkpoint = checkpoint_of(best)
+        checkpoint = run_model(best)
         if action == "keep":
             shipped[task]["chosen_from"] = chosen_from
             record = {k: v for k, v in shipped[task].items() if k not in ("bytes", "path")}
