@@ -163,9 +163,27 @@ def checkpoint_step(run: Path) -> int | None:
     return json.loads(state.read_text())["step"] if state.exists() else None
 
 
-def steps_trained(run: Path) -> int:
-    """How many steps a resumable run (``train(save_every=...)``) has trained and will not train again."""
-    return (checkpoint_step(run) or 0) if (run / TRAIN_PARTS).exists() else 0
+def train_identity(variant: str, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = ()) -> dict:
+    """What ``train`` trains (dataset, steps, batch size, seed, lerobot-train flags): a resumable run's earlier
+    part is continued only if it trained the same."""
+    policy_type, frames = VARIANTS[variant][0], variant_frames(variant, args.task)
+    flags = policy_flags(policy_type, frames) + list(EXTRA_FLAGS.get(variant, ())) + list(extra)
+    return {"dataset": str(args.dataset), "steps": args.steps, "batch_size": args.batch_size, "seed": seed,
+            "flags": flags}  # fmt: skip
+
+
+def earlier_parts(run: Path, what: dict) -> list[dict]:
+    """The parts earlier calls trained of the run ``what`` in the folder ``run``; [] where the folder holds none
+    or another run's."""
+    parts_file = run / TRAIN_PARTS
+    earlier = json.loads(parts_file.read_text()) if parts_file.exists() else {}
+    return earlier["parts"] if earlier.get("run") == what else []
+
+
+def steps_trained(run: Path, what: dict) -> int:
+    """How many steps of the run ``what`` a resumable folder ``run`` (``train(save_every=...)``) has trained and
+    will not train again."""
+    return (checkpoint_step(run) or 0) if earlier_parts(run, what) else 0
 
 
 def keep_last_checkpoint(run: Path) -> None:
@@ -190,16 +208,11 @@ def train(
     upper bound: a stopped part's steps after its last checkpoint are trained again) and its ``cpu`` /
     ``threads`` are the parts' (joined when they differ: a run may span two sessions on two machines). Without
     ``save_every`` a run folder left by an interrupted call is trained afresh."""
-    policy_type, frames = VARIANTS[variant][0], variant_frames(variant, args.task)
     run = run or Path(args.output_dir) / f"{variant}_seed{seed}"
     run.mkdir(parents=True, exist_ok=True)
-    flags = policy_flags(policy_type, frames) + list(EXTRA_FLAGS.get(variant, ())) + list(extra)
-    # what the run trains: an earlier part is continued only if it trained the same
-    what = {"dataset": str(args.dataset), "steps": args.steps, "batch_size": args.batch_size, "seed": seed,
-            "flags": flags}  # fmt: skip
-    parts_file = run / TRAIN_PARTS
-    earlier = json.loads(parts_file.read_text()) if save_every and parts_file.exists() else {}
-    parts = earlier["parts"] if earlier.get("run") == what else []
+    what = train_identity(variant, args, seed, extra)
+    flags, parts_file = what["flags"], run / TRAIN_PARTS
+    parts = earlier_parts(run, what) if save_every else []
     step = checkpoint_step(run) if parts else None
     if step is None:  # a fresh start: an earlier attempt without a checkpoint to resume is discarded
         parts = []

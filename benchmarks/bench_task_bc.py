@@ -40,6 +40,7 @@ from benchmarks.bench_bc import (
     expected_seconds,
     steps_trained,
     train,
+    train_identity,
     variant_frames,
 )
 from benchmarks.bench_recipe import RECIPE, ROWS
@@ -176,7 +177,8 @@ def main() -> None:
         others = other_task_runs(args.task, steps)
         estimate = functools.partial(expected_seconds, runs, task=args.task, other_tasks=others, threads=threads,
                                      cpu=cpu)  # fmt: skip
-        trained = {key: steps_trained(folder) for key, folder in folders.items()}
+        what = {(s, v): train_identity(v, rargs, s, recipe.flags) for s, v in pending}
+        trained = {key: steps_trained(folder, what[key]) for key, folder in folders.items()}
         left = {(s, v): estimate(v, remaining=1 - trained[s, v] / steps) for s, v in pending}
         # one checkpoint interval's training and an evaluation: the least worth starting before the deadline
         least = {(s, v): estimate(v, remaining=SAVE_EVERY / steps) for s, v in pending}
@@ -199,8 +201,9 @@ def main() -> None:
             shutil.rmtree(run)  # --force on a recorded run: its finished training is trained afresh
         info = train(variant, rargs, seed, recipe.flags, run, save_every=SAVE_EVERY, deadline=deadline)
         if info is None:
-            print(f"{variant} seed {seed}: stopped at the deadline after {steps_trained(run)} of {steps} steps: "
-                  "the same command continues it")  # fmt: skip
+            done = steps_trained(run, what[seed, variant])
+            print(f"{variant} seed {seed}: stopped at the deadline after {done} of {steps} steps: the same command "
+                  "continues it")  # fmt: skip
             break
         if not fits(deadline, estimate(variant, remaining=0.0), dt.datetime.now(dt.UTC)):
             print(f"{variant} seed {seed}: trained; its evaluation would end after the deadline: the same command "

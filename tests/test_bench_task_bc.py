@@ -12,7 +12,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
 from benchmarks import common
-from benchmarks.bench_bc import ENV, TRAIN_PARTS, expected_seconds, steps_trained, train
+from benchmarks.bench_bc import ENV, TRAIN_PARTS, expected_seconds, steps_trained, train, train_identity
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.bench_task_bc import demo_set_record, pick_run, run_name, same_run, save_run
 from benchmarks.common import bc_datasets, fits, parse_deadline, task_dataset_root
@@ -182,7 +182,8 @@ def test_a_bc_run_stopped_after_a_checkpoint_resumes_to_the_uninterrupted_weight
     earlier = json.loads((tmp_path / "whole" / TRAIN_PARTS).read_text())["run"]
     part = {"from_step": 0, "to_step": 2, "seconds": 5.0, "cpu": "an earlier CPU", "threads": 1}
     (stopped / TRAIN_PARTS).write_text(json.dumps({"run": earlier, "parts": [part]}))
-    assert steps_trained(stopped) == 2
+    assert steps_trained(stopped, train_identity("base", args, 7, recipe)) == 2
+    assert steps_trained(stopped, train_identity("base", args, 8, recipe)) == 0  # another run's folder
 
     resumed = train("base", args, 7, recipe, stopped, save_every=2)
     assert [(p["from_step"], p["to_step"]) for p in resumed["train_parts"]] == [(0, 2), (2, 4)]
@@ -200,9 +201,10 @@ def test_a_bc_run_stopped_at_the_deadline_before_its_first_checkpoint_starts_afr
     run = tmp_path / "run"
     passed = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
     assert train("base", args, 7, run=run, save_every=1, deadline=passed) is None
-    assert steps_trained(run) == 0 and "stopped at the deadline" in (run / "train.log").read_text()
+    what = train_identity("base", args, 7)
+    assert steps_trained(run, what) == 0 and "stopped at the deadline" in (run / "train.log").read_text()
     info = train("base", args, 7, run=run, save_every=1)
-    assert "train_parts" not in info and steps_trained(run) == 2
+    assert "train_parts" not in info and steps_trained(run, what) == 2
 
 
 def test_the_demo_set_record_counts_the_whole_sets_frames_also_when_generation_resumed_a_finished_set(
