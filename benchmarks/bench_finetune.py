@@ -7,9 +7,9 @@ For every PPO setting (``--settings``, see ``SETTINGS``) and seed: the BC checkp
 (default FM-MA) trained with the recommended recipe and that seed on ``--expert``'s demos (default: those
 the package's shipped policy of the task was trained on, so one seed's starting point is that policy; taken
 from ``bench_recipe`` (PickObject) or ``bench_task_bc`` (other tasks) when it exists, trained the same way
-otherwise), then
+otherwise; ``--deadline`` stops that training and the next call continues it), then
 ``fm-il finetune`` for ``--env-steps`` on the training objects (resumed if an earlier run stopped, e.g. at
-``--deadline``, which stops the fine-tuning, not a BC training), then ``fm-il eval`` on 50 held-out
+``--deadline``), then ``fm-il eval`` on 50 held-out
 episodes (seeds from training seed + 1000, as the BC tables) of (a) the fine-tuning's starting point (the
 BC weights executing one action per step, as PPO acts) and (b) the fine-tuned checkpoint. The BC
 checkpoint's own success (chunks executed ``n_action_steps`` at a time) is copied from its BC results for
