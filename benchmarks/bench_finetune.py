@@ -1,9 +1,18 @@
-"""PPO fine-tuning of BC policies: held-out success before and after a fixed budget, and learning curves.
+"""RL fine-tuning of BC policies: held-out success before and after a fixed budget, and learning curves.
 
     .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --seeds 1000 1001
-    .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001
+    .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001 --env-steps 200000
+    .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --settings gentle paper   # PPO rows
 
-For every PPO setting (``--settings``, see ``SETTINGS``) and seed: the BC checkpoint of ``--variant``
+``--settings residual_td3`` (the default, ``fm-il finetune``'s default method): every seed fine-tunes the
+package's shipped BC policy of the task (the seed is the fine-tuning's), ``--env-steps`` env steps; then
+``fm-il eval`` on ``--eval-episodes`` held-out episodes with seeds from ``FINAL_EVAL_SEED`` (episodes that
+chose nothing: not the BC tables' that chose the shipped policy, not the run's periodic ones) of the BC
+policy and of the run's ``best/`` (the checkpoint with the highest training-object success). Beside it the
+same invocation measures the env's own speed (random actions, the same vector env) so the record has both
+env steps/s.
+
+PPO settings (``paper``, ``gentle``): for every seed, the BC checkpoint of ``--variant``
 (default FM-MA) trained with the recommended recipe and that seed on ``--expert``'s demos (default: those
 the package's shipped policy of the task was trained on, so one seed's starting point is that policy; taken
 from ``bench_recipe`` (PickObject) or ``bench_task_bc`` (other tasks) when it exists, trained the same way
@@ -60,7 +69,11 @@ BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained an
 # BC policy that already succeeds: with the paper's log-std of -1 (a standard deviation of 0.37 in the
 # normalised action space) a diagnostic run's PickObject training episodes never succeeded (the object is
 # never static at the goal while the hand jitters) and its first update wrecked the policy.
-SETTINGS = {"paper": (), "gentle": ("--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5")}
+SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5"),
+            "residual_td3": ("--algo=residual_td3",)}  # fmt: skip
+RESIDUAL = "residual_td3"
+FINAL_EVAL_SEED = 100_000  # first episode seed of the final held-out evaluation of residual rows
+PERIODIC_EVAL_SEED = 50_000  # the residual runs' periodic evaluations (the learning curve)
 
 
 def bc_run(task: str, variant: str, seed: int, expert: str | None = None) -> dict | None:
@@ -151,9 +164,13 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
     if done.exists() and json.loads(done.read_text())[-1]["env_steps"] >= args.env_steps:
         return json.loads(done.read_text())
     resume = can_resume(out)
+    if settings == RESIDUAL:
+        budget = [f"--td3.total_env_steps={args.env_steps}", f"--eval_seed={PERIODIC_EVAL_SEED}",
+                  f"--eval_episodes={args.periodic_episodes}"]  # fmt: skip
+    else:
+        budget = [f"--ppo.total_env_steps={args.env_steps}", f"--eval_seed={seed + 1000}"]
     cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
-           f"--output_dir={out}", f"--seed={seed}", f"--ppo.total_env_steps={args.env_steps}",
-           f"--eval_freq={args.eval_freq}", f"--eval_seed={seed + 1000}", "--policy.device=cpu",
+           f"--output_dir={out}", f"--seed={seed}", *budget, f"--eval_freq={args.eval_freq}", "--policy.device=cpu",
            f"--resume={str(resume).lower()}", *SETTINGS[settings]]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, args.deadline):
@@ -175,13 +192,17 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
         label = f"{run['settings']}, seed {run['seed']}" + (
             "" if demos == "scripted" else f", {demos} expert's demos"
         )
-        ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)
+        line = ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)[0]
+        if "eval_train" in curve[0]:  # residual rows: the training objects, which choose the result
+            ax_s.plot(steps, [p["eval_train"]["pc_success"] for p in curve], ls=":", color=line.get_color())
         train = [
             (p["env_steps"], p["train_return_mean"]) for p in curve if p["train_return_mean"] is not None
         ]
         ax_r.plot(*zip(*train, strict=True), marker=".", label=label)
     ax_s.set(
-        xlabel="env steps", ylabel="held-out success (%)", title=f"{task}: periodic evaluation (10 episodes)"
+        xlabel="env steps",
+        ylabel="success (%)",
+        title=f"{task}: periodic evaluation (held out; dotted: training objects)",
     )
     ax_r.set(xlabel="env steps", ylabel="episode return", title="training episodes (last 20)")
     ax_s.legend()
@@ -191,16 +212,97 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def loop_speeds(
+    task: str, model: Path, num_envs: int, steps: int = 300, repeats: int = 3
+) -> dict[str, float]:
+    """Env steps/s of the training vector env alone (random actions) and with the policy in the loop (the
+    frozen base + the residual actor choosing every action, as fine-tuning collects, no updates): medians
+    of ``repeats``, measured back to back in this process."""
+    import statistics
+    import time
+
+    import numpy as np
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+    from fm_il.rl.finetune import load_residual_policy, observation_batcher
+    from fm_il.rl.ppo import make_vector_env
+    from fm_il.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, ResidualTD3Config, Segment
+    from fm_il.tasks import task_spec
+
+    envs = make_vector_env(task_spec(task).gym_id, {"split": "train", "render_mode": None}, num_envs,
+                           end_on_success=True)  # fmt: skip
+    envs.reset(seed=0)
+    rng, alone = np.random.default_rng(0), []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            envs.step(rng.uniform(-1, 1, size=envs.action_space.shape))
+        alone.append(steps * num_envs / (time.perf_counter() - t0))
+    cfg = PreTrainedConfig.from_pretrained(model)
+    cfg.pretrained_path = model
+    td3 = ResidualTD3Config(learning_starts=10**12)  # collection only
+    policy, pre, post = load_residual_policy(cfg, model, td3, torch.device("cpu"))
+    algo = ResidualTD3(policy.residual, policy.residual_obs_dim, policy.action_dim, td3, 0)
+    segment = Segment(envs, FrozenBase(policy, observation_batcher(FrameMiningEnvConfig(task=task), pre), num_envs),
+                      algo, Replay(steps * num_envs, policy.residual_obs_dim, policy.action_dim), None,
+                      lambda a: post(a).numpy(), [])  # fmt: skip
+    in_loop = []
+    for r in range(repeats):
+        segment.replay.size = segment.replay.cursor = 0
+        t0 = time.perf_counter()
+        segment.run(steps, seed=r)
+        in_loop.append(steps * num_envs / (time.perf_counter() - t0))
+    envs.close()
+    return {
+        "env_only_steps_per_s": statistics.median(alone),
+        "policy_in_loop_steps_per_s": statistics.median(in_loop),
+    }
+
+
+def residual_run(args: argparse.Namespace, seed: int) -> dict:
+    """One residual TD3 row: fine-tune the shipped policy (resumable at ``--deadline``), then evaluate the BC
+    policy and the run's ``best/`` on the same fresh held-out episodes."""
+    import statistics
+
+    from fm_il.rl.finetune import BEST, run_summary
+
+    model, prov = shipped_policy(args.task), provenance(args.task)
+    out = args.output_dir / f"{RESIDUAL}_seed{seed}"
+    curve = finetune(args, model, seed, out, RESIDUAL)
+    if curve is None:
+        raise SystemExit(f"stopped at the deadline; rerun the same command to resume {out}")
+    eargs = argparse.Namespace(
+        task=args.task, eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size
+    )
+    bc = evaluate(model, out / "eval_bc", eargs, seed, eval_seed=FINAL_EVAL_SEED)
+    final = evaluate(out / BEST, out / "eval_final", eargs, seed, eval_seed=FINAL_EVAL_SEED)
+    speeds = [p["update"]["env_steps_per_s"] for p in curve[1:]]
+    summary = run_summary(out)
+    num_envs = summary["td3"]["num_envs"]
+    return {"seed": seed, "settings": RESIDUAL, "settings_flags": list(SETTINGS[RESIDUAL]), "expert": run_expert(prov),
+            "variant": prov["variant"], "policy": prov["policy"], "frames": prov["frames"],
+            "env_steps": curve[-1]["env_steps"], "bc_checkpoint": str(model), "bc_run_dir": prov.get("run_dir"),
+            "bc_success_rate": bc["success_rate"], "start": bc, "final": final,
+            "chosen_env_steps": summary["best"]["env_steps"], "demos": summary["demos"],
+            "curve": curve, "finetune_wall_s": curve[-1]["wall_s"], "num_envs": num_envs,
+            "env_steps_per_s_median": statistics.median(speeds) if speeds else None,
+            **loop_speeds(args.task, model, num_envs), "cpu": cpu_model()}  # fmt: skip
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--variant", default="fm_ma", choices=sorted(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001])
-    p.add_argument("--settings", nargs="+", default=["gentle"], choices=sorted(SETTINGS))
+    p.add_argument("--settings", nargs="+", default=[RESIDUAL], choices=sorted(SETTINGS))
     p.add_argument("--expert", default=None, choices=EXPERT_KINDS,
                    help="whose demos the BC starting points were trained on (default: the shipped policy's)")  # fmt: skip
     p.add_argument("--env-steps", type=int, default=100_000, help="the fine-tuning budget per seed")
     p.add_argument("--eval-freq", type=int, default=20_000)
+    p.add_argument("--periodic-episodes", type=int, default=20,
+                   help="residual rows: episodes per split of every periodic evaluation")  # fmt: skip
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", type=Path, default=None, help="default outputs/bench_finetune/<task>")
@@ -222,6 +324,12 @@ def main() -> None:
             key = (seed, settings, args.expert)
             done = any(run_key(r) == key and r["env_steps"] == args.env_steps for r in runs)
             if done and not args.force:
+                continue
+            if settings == RESIDUAL:
+                runs = [r for r in runs if run_key(r) != key] + [residual_run(args, seed)]
+                runs.sort(key=lambda r: (run_expert(r), r["settings"], r["seed"]))
+                write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
+                plot(args.task, runs, RESULTS / f"{name}.png")
                 continue
             if (start := bc_checkpoint(args, seed)) is None:
                 print(f"stopped at the deadline; rerun the same command to go on with seed {seed}'s BC run")

@@ -289,9 +289,52 @@ START_LABELS = {
 
 def _finetune_table(name: str) -> list[str]:
     ft = _load(name)
-    cpus = sorted({run_cpu(r) for r in ft["runs"]})  # times are per CPU
+    residual = [r for r in ft["runs"] if r["settings"] == "residual_td3"]
+    ppo = [r for r in ft["runs"] if r["settings"] != "residual_td3"]
+    lines = _residual_table(ft["task"], name, residual) if residual else []
+    if ppo:
+        lines += _ppo_table(ft["task"], ppo)
+    return (
+        lines
+        + ["", f"![fine-tuning curves, {ft['task']}](benchmarks/results/{name}.png)"]
+        + _source(name, "bench_finetune")
+    )
+
+
+def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
+    """Residual TD3 from the shipped BC policy: BC and the chosen checkpoint on the same fresh held-out episodes."""
+    cpus = sorted({run_cpu(r) for r in runs})
     rows = []
-    for r in ft["runs"]:
+    for r in runs:
+        speed = r.get("env_steps_per_s_median")
+        rows.append([str(r["seed"]), f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
+                     f"{r['chosen_env_steps']:,}", f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
+                     f"{speed:.0f}" if speed else "-", f"{r['policy_in_loop_steps_per_s']:.0f}",
+                     f"{r['env_only_steps_per_s']:.0f}",
+                     f"{r['demos']['transitions']:,}" if r.get("demos") else "none"]
+                    + ([run_cpu(r)] if len(cpus) > 1 else []))  # fmt: skip
+    if len(runs) > 1:
+        mean = lambda key: statistics.mean(100 * r[key]["success_rate"] for r in runs)  # noqa: E731
+        rows.append(["mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %"] + [""] * (len(rows[0]) - 3))
+    policy = _policy_label(runs[0]["policy"], runs[0]["frames"])
+    n = runs[0]["final"]["n_episodes"]
+    header = [f"residual TD3, {task}, {policy}: fine-tuning seed", f"BC (shipped), {n} held-out episodes",
+              "after fine-tuning, same episodes", "chosen at env steps (training objects)", "env steps", "time",
+              "env steps/s, training (policy + updates, median)", "env steps/s, policy in the loop (no updates)",
+              "env steps/s, env alone", "demo transitions replayed"] + (
+              ["CPU"] if len(cpus) > 1 else [])  # fmt: skip
+    lead = (f"Residual RL fine-tuning (`fm-il finetune`, the default `--algo residual_td3`) of the shipped {task} "
+            f"policy ({policy}): success on {n} held-out episodes that chose nothing (seeds from "
+            f"{runs[0]['final']['eval_seed']}), of the BC policy and of the checkpoint with the highest success on "
+            f"the training objects; fine-tuning on the training objects. The paper's PPO from scratch, FM-MA, 4-20 M "
+            f"env steps: {PAPER_RL_FM_MA[task]} %" + (f" (CPU: {cpus[0]})." if len(cpus) == 1 else "."))  # fmt: skip
+    return [lead, ""] + _table(header, rows) + [""]
+
+
+def _ppo_table(task: str, runs: list[dict]) -> list[str]:
+    cpus = sorted({run_cpu(r) for r in runs})  # times are per CPU
+    rows = []
+    for r in runs:
         speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
         rows.append([f"{r['settings']} ({' '.join(r['settings_flags']) or 'defaults'}), {r['seed']}",
                      f"{run_expert(r)} expert's", f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
@@ -299,19 +342,14 @@ def _finetune_table(name: str) -> list[str]:
                      f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
                      f"{statistics.median(speeds):.0f}" if speeds else "-"]
                     + ([run_cpu(r)] if len(cpus) > 1 else []))  # fmt: skip
-    policy = _policy_label(ft["runs"][0]["policy"], ft["runs"][0]["frames"])
-    header = [f"PPO fine-tuning, {ft['task']}, {policy}: settings, seed", "BC trained on demos", "BC as trained", "start (one action per step)",
+    policy = _policy_label(runs[0]["policy"], runs[0]["frames"])
+    header = [f"PPO fine-tuning (the comparison rows), {task}, {policy}: settings, seed", "BC trained on demos", "BC as trained", "start (one action per step)",
               "after fine-tuning", "env steps", "time", "collection env steps/s (median)"] + (["CPU"] if len(cpus) > 1 else [])  # fmt: skip
-    lead = (f"PPO fine-tuning of BC policies on {ft['task']} (the BC recipe's {policy}, one run per seed): success on "
+    lead = (f"PPO fine-tuning (`--algo ppo`) of BC policies on {task} (the BC recipe's {policy}, one run per seed): success on "
             "held-out objects (50 episodes per run) of the BC policy as trained (action chunks), of the fine-tuning's "
             "start (the same weights executing one action per step, as PPO acts) and of its last checkpoint; "
             "fine-tuning on the training objects" + (f" (CPU: {cpus[0]}):" if len(cpus) == 1 else ":"))  # fmt: skip
-    return (
-        [lead, ""]
-        + _table(header, rows)
-        + ["", f"![fine-tuning curves, {ft['task']}](benchmarks/results/{name}.png)"]
-        + _source(name, "bench_finetune")
-    )
+    return [lead, ""] + _table(header, rows)
 
 
 def _weights_block(name: str) -> list[str]:
@@ -374,6 +412,12 @@ PAPER_BC = {
     "PushChair-v0": {"base": "38 ± 3", "ee": "28 ± 2", "fm_ma": "42 ± 4"},
     "MoveBucket-v0": {"base": "76 ± 4", "ee": "80 ± 2", "fm_ma": "91 ± 2"},
 }
+
+
+# The paper's online RL (PPO from scratch, 4-20 M env steps), FM-MA, success %: quoted for comparison from
+# the Frame Mining paper via ../shared/notes/frame-mining-reference.md, not fm-il measurements.
+PAPER_RL_FM_MA = {"OpenCabinetDoor-v0": "84 ± 2", "OpenCabinetDrawer-v0": "93 ± 1", "PushChair-v0": "36 ± 4",
+                  "MoveBucket-v0": "81 ± 3", "PickObject-v0": "94 ± 2"}  # fmt: skip
 
 
 POLICY_NAMES = {"frameminer_ma": "FM-MA", "frameminer_fc": "FM-FC", "frameminer_tg": "FM-TG"}

@@ -220,9 +220,10 @@ PASSTHROUGH = {
              "episodes counted by the first stage they missed. Every argument is lerobot-eval's, plus "
              "--task T: --env.type=frame_mining --env.task=T and, without --policy.path, the policy "
              "shipped for T (fm-il eval --task PickObject-v0 --eval.n_episodes=10)."),
-    "finetune": (cmd_finetune, "PPO fine-tuning of a BC checkpoint (skrl's PPO; LeRobot checkpoints and evaluation)",
+    "finetune": (cmd_finetune, "RL fine-tuning of a BC checkpoint (residual TD3 on the frozen policy, or --algo ppo)",
                  "fm-il finetune --policy.path=<pretrained_model> --env.task=PickObject-v0 --output_dir=DIR "
-                 "[--ppo.total_env_steps=100000 --eval_freq=20000 --resume=true]: see fm_il/rl/finetune.py"),
+                 "[--algo=residual_td3|ppo --td3.total_env_steps=200000 --eval_freq=20000 --resume=true]: "
+                 "see fm_il/rl/finetune.py"),
 }  # fmt: skip
 
 

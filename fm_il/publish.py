@@ -126,11 +126,14 @@ def publish_dataset(
 
 
 def _training_of(model: Path) -> tuple[str, dict[str, Any]]:
-    """("bc", LeRobot's train_config) or ("ppo", fm-il finetune's finetune_config) of a checkpoint."""
+    """("bc", LeRobot's train_config) or ("finetune", fm-il finetune's finetune_config, with its
+    ``finetune_result.json`` as ``result`` where there is one) of a checkpoint."""
     if (model / "train_config.json").exists():
         return "bc", json.loads((model / "train_config.json").read_text())
     if (model / "finetune_config.json").exists():
-        return "ppo", json.loads((model / "finetune_config.json").read_text())
+        config = json.loads((model / "finetune_config.json").read_text())
+        result = model / "finetune_result.json"
+        return "finetune", config | ({"result": json.loads(result.read_text())} if result.exists() else {})
     raise FileNotFoundError(
         f"{model} has neither train_config.json nor finetune_config.json: pass a pretrained_model folder written "
         "by `fm-il train` / `lerobot-train` or `fm-il finetune`"
@@ -160,7 +163,7 @@ def _train_command(train_config: dict[str, Any]) -> str:
 def _task_of(kind: str, config: dict[str, Any], task: str | None) -> str:
     if task is not None:
         return task_spec(task).name
-    if kind == "ppo":
+    if kind == "finetune":
         return task_spec(config["env"]["task"]).name
     repo = config["dataset"]["repo_id"]
     name = repo.split("/")[-1]
@@ -206,7 +209,7 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
 # {config["type"]} on {task} ({", ".join(frames)})
 
 A point-cloud policy trained with fm-il {_version()} (Frame Mining, CoRL 2022, on MuJoCo ports of
-its tasks): {"behaviour cloning through LeRobot" if kind == "bc" else "behaviour cloning, then PPO fine-tuning"}.
+its tasks): {"behaviour cloning through LeRobot" if kind == "bc" else _finetune_kind(training)}.
 
 - **Policy type:** `{config["type"]}`; frames: {", ".join(f"`{f}`" for f in frames)}; backbone: \
 `{config.get("backbone", "pointnet")}`{f"; mixing: `{config['mixing']}`" if config.get("mixing") else ""}.
@@ -232,6 +235,12 @@ fm-il finetune --policy.path={repo_id} --env.task={task} --output_dir=outputs/fi
     return ModelCard(text)
 
 
+def _finetune_kind(finetune_config: dict[str, Any]) -> str:
+    if finetune_config.get("algo", "ppo") == "ppo":
+        return "behaviour cloning, then PPO fine-tuning"
+    return "behaviour cloning, then residual RL fine-tuning (TD3)"
+
+
 def _training_lines(
     kind: str, training: dict[str, Any], train_config: dict[str, Any] | None, dataset: str
 ) -> str:
@@ -239,12 +248,28 @@ def _training_lines(
     if kind == "bc":
         return (f"- **Training data:** {link}, {training['steps']} steps, batch {training['batch_size']}, seed "
                 f"{training['seed']}.\n- **Training command:** `{_train_command(training)}`")  # fmt: skip
-    ppo, env = training.get("ppo", {}), training.get("env", {})
-    lines = [f"- **Fine-tuning:** PPO (`fm-il finetune`, skrl), {ppo.get('total_env_steps', '?')} env steps on the "
-             f"training objects of {env.get('task', '?')}, seed {training.get('seed', '?')}; every setting: "
-             "`finetune_config.json`.",
-             f"- **Fine-tuning command:** `fm-il finetune --policy.path=<the BC policy> --env.task={env.get('task', '?')} "
-             f"--ppo.total_env_steps={ppo.get('total_env_steps', '?')} --output_dir=<dir>`"]  # fmt: skip
+    task = training.get("env", {}).get("task", "?")
+    if training.get("algo", "ppo") == "ppo":
+        ppo = training.get("ppo", {})
+        lines = [f"- **Fine-tuning:** PPO (`fm-il finetune --algo ppo`, skrl), {ppo.get('total_env_steps', '?')} env steps "
+                 f"on the training objects of {task}, seed {training.get('seed', '?')}; every setting: "
+                 "`finetune_config.json`.",
+                 f"- **Fine-tuning command:** `fm-il finetune --algo ppo --policy.path=<the BC policy> --env.task={task} "
+                 f"--ppo.total_env_steps={ppo.get('total_env_steps', '?')} --output_dir=<dir>`"]  # fmt: skip
+    else:
+        td3, result = training.get("td3", {}), (training.get("result") or {})
+        steps = result.get("env_steps", td3.get("total_env_steps", "?"))
+        lines = [f"- **Fine-tuning:** residual TD3 (`fm-il finetune --algo residual_td3`): the BC policy frozen and "
+                 f"executing as trained, plus a learned correction of at most {td3.get('scale', '?')} per normalised "
+                 f"action dimension; {steps} env steps on the training objects of {task}, seed "
+                 f"{training.get('seed', '?')}; every setting: `finetune_config.json`.",
+                 f"- **Fine-tuning command:** `fm-il finetune --policy.path=<the BC policy> --env.task={task} "
+                 f"--td3.total_env_steps={td3.get('total_env_steps', '?')} --output_dir=<dir>`"]  # fmt: skip
+        if result:
+            start, now = result["start"], result["eval"]
+            lines.append(f"- **Before / after (the run's periodic evaluation, {result['eval_episodes']} held-out "
+                         f"episodes each):** BC {start['pc_success']:.0f} % -> {now['pc_success']:.0f} % after "
+                         f"{steps} env steps (checkpoint chosen on the training objects).")  # fmt: skip
     if train_config is not None:
         lines.append(
             f"- **BC before it:** {link}, {train_config['steps']} steps; `{_train_command(train_config)}`"

@@ -98,3 +98,51 @@ def test_a_bc_run_cut_short_is_trained_on_and_evaluated_only_once_trained(tmp_pa
     # finished now: the next call takes it as it is
     assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)[1] == info
     assert calls == ["generate", "train", "eval"]
+
+
+def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh_episodes(
+    tmp_path, monkeypatch
+):
+    """The reported before / after come from one episode set that chose nothing: not the BC table's episodes
+    that chose the shipped policy, not the run's periodic ones, and after = the run's best/ (chosen on the
+    training objects), not its last checkpoint."""
+    from fm_il.rl.finetune import BEST, RUN
+
+    task, out = "PickObject-v0", tmp_path / "PickObject-v0"
+    curve = [{"env_steps": 0, "wall_s": 0.0, "update": None},
+             {"env_steps": 20000, "wall_s": 600.0, "update": {"env_steps_per_s": 40.0}},
+             {"env_steps": 40000, "wall_s": 1300.0, "update": {"env_steps_per_s": 44.0}}]  # fmt: skip
+    run_dir = out / "residual_td3_seed7"
+    run_dir.mkdir(parents=True)
+    (run_dir / RUN).write_text(
+        json.dumps({"best": {"env_steps": 20000}, "td3": {"num_envs": 2}, "demos": None})
+    )
+    evaluated = []
+
+    def evaluate(model, where, args, seed, eval_seed=None, split="test"):
+        evaluated.append((model, eval_seed, split, args.eval_episodes))
+        return {
+            "success_rate": 0.5 + 0.1 * len(evaluated),
+            "n_episodes": args.eval_episodes,
+            "eval_seed": eval_seed,
+        }
+
+    monkeypatch.setattr(bench_finetune, "finetune", lambda *a: curve)
+    monkeypatch.setattr(bench_finetune, "evaluate", evaluate)
+    monkeypatch.setattr(bench_finetune, "loop_speeds", lambda *a: {"env_only_steps_per_s": 300.0})
+    args = argparse.Namespace(task=task, output_dir=out, eval_episodes=100, eval_batch_size=5)
+    row = bench_finetune.residual_run(args, 7)
+    prov = provenance(task)
+    assert evaluated == [(shipped_policy(task), bench_finetune.FINAL_EVAL_SEED, "test", 100),
+                         (run_dir / BEST, bench_finetune.FINAL_EVAL_SEED, "test", 100)]  # fmt: skip
+    chose_shipped = range(prov["eval_seed"], prov["eval_seed"] + prov["n_episodes"])
+    periodic = range(bench_finetune.PERIODIC_EVAL_SEED, bench_finetune.PERIODIC_EVAL_SEED + 1000)
+    fresh = range(bench_finetune.FINAL_EVAL_SEED, bench_finetune.FINAL_EVAL_SEED + 100)
+    assert not set(fresh) & (set(chose_shipped) | set(periodic))
+    assert (row["start"]["success_rate"], row["final"]["success_rate"]) == (0.6, 0.7)
+    assert (
+        row["chosen_env_steps"] == 20000
+        and row["env_steps"] == 40000
+        and row["env_steps_per_s_median"] == 42.0
+    )
+    assert (row["variant"], row["seed"], row["settings"]) == (prov["variant"], 7, "residual_td3")

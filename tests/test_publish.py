@@ -165,8 +165,8 @@ def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained
     assert online.returncode == 0, online.stderr[-3000:]
 
     finetune_main([f"--policy.path={repo}", "--env.task=PickObject-v0", "--env.episode_length=6",
-                   f"--output_dir={tmp_path / 'ft'}", "--ppo.num_envs=2", "--ppo.rollout_steps=6",
-                   "--ppo.minibatch_size=4", "--ppo.total_env_steps=12", "--eval_episodes=1",
+                   f"--output_dir={tmp_path / 'ft'}", "--td3.num_envs=1", "--td3.learning_starts=2",
+                   "--td3.batch_size=4", "--td3.total_env_steps=12", "--eval_episodes=1",
                    "--eval_batch_size=1", "--eval_freq=12"])  # fmt: skip
     assert (tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model" / "config.json").exists()
 
@@ -184,13 +184,34 @@ def test_a_fine_tuned_policy_publishes_with_its_fine_tuning_on_the_card(trained,
 
     model, eval_info = trained
     finetune_main([f"--policy.path={model}", "--env.task=PickObject-v0", "--env.episode_length=6",
-                   f"--output_dir={tmp_path / 'ft'}", "--ppo.num_envs=2", "--ppo.rollout_steps=6",
+                   f"--output_dir={tmp_path / 'ft'}", "--algo=ppo", "--ppo.num_envs=2", "--ppo.rollout_steps=6",
                    "--ppo.minibatch_size=4", "--ppo.total_env_steps=12", "--eval_episodes=1",
                    "--eval_batch_size=1", "--eval_freq=12"])  # fmt: skip
     tuned = tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model"
     out = Path(publish_policy(tuned, "me/pick-ppo", dry_run=tmp_path / "dry", eval_info=eval_info))
     assert (out / "finetune_config.json").exists() and not (out / "train_config.json").exists()
     card = (out / "README.md").read_text()
-    for expected in ("behaviour cloning, then PPO fine-tuning", "PPO (`fm-il finetune`, skrl), 12 env steps",
+    for expected in ("behaviour cloning, then PPO fine-tuning", "PPO (`fm-il finetune --algo ppo`, skrl), 12 env steps",
                      "--env.task=PickObject-v0", "**BC before it:**", "2 steps", "- fm_il/PickObject-v0"):  # fmt: skip
+        assert expected in card, expected
+
+
+def test_a_residual_fine_tuned_policy_publishes_with_its_base_method_and_numbers(trained, tmp_path):
+    from fm_il.rl.finetune import BEST
+    from fm_il.rl.finetune import main as finetune_main
+
+    model, eval_info = trained
+    finetune_main([f"--policy.path={model}", "--env.task=PickObject-v0", "--env.episode_length=6",
+                   f"--output_dir={tmp_path / 'ft'}", "--td3.num_envs=1", "--td3.learning_starts=2",
+                   "--td3.batch_size=4", "--td3.total_env_steps=12", "--eval_episodes=1",
+                   "--eval_batch_size=1", "--eval_freq=12"])  # fmt: skip
+    out = Path(
+        publish_policy(tmp_path / "ft" / BEST, "me/pick-res", dry_run=tmp_path / "dry", eval_info=eval_info)
+    )
+    card = (out / "README.md").read_text()
+    result = json.loads((out / "finetune_result.json").read_text())
+    for expected in ("then residual RL fine-tuning (TD3)", "residual TD3 (`fm-il finetune --algo residual_td3`)",
+                     f"{result['env_steps']} env steps on the training objects of PickObject-v0",
+                     f"BC {result['start']['pc_success']:.0f} % -> {result['eval']['pc_success']:.0f} %",
+                     "**BC before it:**"):  # fmt: skip
         assert expected in card, expected

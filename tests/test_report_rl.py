@@ -50,3 +50,29 @@ def test_finetune_table_names_each_rows_cpu_when_runs_differ(tmp_path, monkeypat
     assert "| 100,000 | 10 min | 80 | Xeon A |" in lines
     assert "| 100,000 | 10 min | 80 | Xeon B |" in lines
     assert "(CPU:" not in lines
+
+
+def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_papers_rl(tmp_path, monkeypatch):
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    split = {"n_episodes": 100, "eval_seed": 100000}
+    runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": [], "policy": "frameminer_ma",
+             "frames": ["base", "ee"], "start": {**split, "success_rate": 0.8}, "final": {**split, "success_rate": after},
+             "chosen_env_steps": 40000, "env_steps": 100000, "finetune_wall_s": 2400.0, "env_steps_per_s_median": 45.2,
+             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "curve": [], "cpu": "EPYC"}
+            for seed, after in ((1000, 0.9), (1001, 0.96))]  # fmt: skip
+    ppo = {"seed": 1000, "settings": "paper", "settings_flags": ["--algo=ppo"], "policy": "frameminer_ma",
+           "frames": ["base", "ee"], "bc_success_rate": 0.84, "start": {"success_rate": 0.82},
+           "final": {"success_rate": 0.0}, "env_steps": 100000, "finetune_wall_s": 1860.0,
+           "curve": [{"update": {"collect_steps_per_s": 83.0}}], "cpu": "EPYC"}  # fmt: skip
+    (tmp_path / "finetune_PickObject-v0.json").write_text(
+        json.dumps({"task": "PickObject-v0", "runs": [*runs, ppo]})
+    )
+    lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
+    assert "| 1000 | 80 % | 90 % | 40,000 | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |" in lines
+    assert "| mean | 80 % | 93 % |" in lines
+    assert "FM-MA, 4-20 M env steps: 94 ± 2 %" in lines and "seeds from 100000" in lines
+    assert (
+        "| paper (--algo=ppo), 1000 | scripted expert's | 84 % | 82 % | 0 % | 100,000 | 31 min | 83 |"
+        in lines
+    )
+    assert lines.index("Residual RL fine-tuning") < lines.index("PPO fine-tuning (`--algo ppo`)")

@@ -16,6 +16,7 @@ from lerobot.policies.factory import get_policy_class, make_policy_config, make_
 
 from fm_il.cli import _lerobot_script
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.errors import ConfigError
 from fm_il.rl.actor_critic import INITIAL_LOG_STD, PointCloudActorCritic
 from fm_il.rl.finetune import CURVE, PRETRAINED, load_policy_for_rl, main, observation_batcher
 from fm_il.rl.ppo import CHECKPOINTS, flatten_observations, success_flags, terminal_observations
@@ -176,7 +177,7 @@ def test_terminal_observations_replace_only_the_rows_that_reset():
 
 def run_finetune(out: Path, ckpt: Path, *extra: str) -> None:
     main([f"--policy.path={ckpt}", f"--env.task={TASK}", "--env.episode_length=6", f"--output_dir={out}",
-          "--ppo.num_envs=2", "--ppo.rollout_steps=6", "--ppo.minibatch_size=4", "--ppo.critic_warmup_updates=1",
+          "--algo=ppo", "--ppo.num_envs=2", "--ppo.rollout_steps=6", "--ppo.minibatch_size=4", "--ppo.critic_warmup_updates=1",
           "--eval_episodes=1", "--eval_batch_size=1", "--eval_freq=12", *extra])  # fmt: skip
 
 
@@ -224,5 +225,5 @@ def test_finetuned_checkpoint_loads_in_lerobot_eval_and_acts_deterministically(t
 
 
 def test_finetune_without_a_policy_says_what_is_missing(tmp_path):
-    with pytest.raises(ValueError, match="needs a trained policy: --policy.path"):
+    with pytest.raises(ConfigError, match="needs a trained policy: --policy.path"):
         main([f"--env.task={TASK}", f"--output_dir={tmp_path / 'ft'}"])

@@ -1,10 +1,20 @@
-"""``fm-il finetune``: PPO fine-tuning of a BC-trained fm-il policy on its task (skrl's PPO).
+"""``fm-il finetune``: RL fine-tuning of a BC-trained fm-il policy on its task.
 
     fm-il finetune --policy.path=outputs/.../pretrained_model --env.task=PickObject-v0 \
-        --ppo.total_env_steps=100000 --output_dir=outputs/finetune/pick_fm_ma
+        --td3.total_env_steps=200000 --output_dir=outputs/finetune/pick_fm_ma
 
 The policy is any fm-il type (``fm_pointnet``, ``frameminer_ma``, ``frameminer_fc``, ``frameminer_tg``).
-Its action becomes the mean of a Gaussian (``fm_il.rl.actor_critic``); skrl's PPO updates it from
+``--algo`` chooses how:
+
+* ``residual_td3`` (the default, ``fm_il.rl.residual_td3``): the BC policy stays frozen and executes as it
+  was trained; a bounded residual correction is learned on top of it with TD3 on the sparse success
+  reward. At zero env steps the policy is the BC policy, action for action. Every ``eval_freq`` env steps
+  it is evaluated on ``eval_episodes`` episodes of the training objects (which choose ``best/``, the
+  result) and as many held-out ones (the learning curve only), and checkpointed.
+* ``ppo`` (the comparison row; the paper's PPO settings): the whole network trained by skrl's PPO, one
+  action per step, as below.
+
+With ``ppo`` the policy's action becomes the mean of a Gaussian (``fm_il.rl.actor_critic``); skrl's PPO updates it from
 rollouts on the task's training objects in ``ppo.num_envs`` gymnasium async envs (one process each, so
 both cores simulate while the learner waits). Every ``eval_freq`` env steps the policy is evaluated with
 LeRobot's own ``eval_policy_all`` (the code path of ``lerobot-eval``, deterministic: the mean action) on
@@ -24,6 +34,7 @@ import dataclasses
 import json
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +47,9 @@ from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.errors import ConfigError
 from fm_il.rl.ppo import (
+    CHECKPOINTS,
     PPOConfig,
     Rollouts,
     build_agent,
@@ -46,11 +59,16 @@ from fm_il.rl.ppo import (
     open_run_dir,
     recent_episodes,
 )
+from fm_il.rl.residual_td3 import ResidualTD3Config
 from lerobot_policy_fm_il import POLICIES  # importing it registers the fm-il policy configs with LeRobot
 
 PRETRAINED = "pretrained_model"
 TRAINING_STATE = "training_state.pt"
 CURVE = "curve.json"
+RUN = "run.json"  # residual_td3: the chosen checkpoint, the settings, the demos replayed
+BEST = "best"  # residual_td3: the checkpoint with the highest training-object success (a pretrained_model)
+REPLAY = "replay.pt"  # residual_td3: the replay, kept in the newest checkpoint only
+ALGOS = ("residual_td3", "ppo")
 
 
 def _default_env() -> FrameMiningEnvConfig:
@@ -62,15 +80,17 @@ class FinetuneConfig:
     # The BC checkpoint: --policy.path=<pretrained_model dir or Hub repo id> (a LeRobot path field).
     policy: PreTrainedConfig | None = None
     env: FrameMiningEnvConfig = field(default_factory=_default_env)
+    algo: str = "residual_td3"  # one of ALGOS
+    td3: ResidualTD3Config = field(default_factory=ResidualTD3Config)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     output_dir: Path | None = None
     resume: bool = False
     seed: int = 1000
     # Env steps between evaluations and checkpoints (there is also one at the start and one at the end).
     eval_freq: int = 20_000
-    eval_episodes: int = 10
+    eval_episodes: int = 20  # per split (residual_td3 evaluates training and held-out objects)
     eval_batch_size: int = 5
-    eval_seed: int = 2000  # the held-out episodes' first seed, the same at every evaluation
+    eval_seed: int = 2000  # the first episode seed, the same at every evaluation
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
@@ -80,15 +100,18 @@ class FinetuneConfig:
             self.policy.pretrained_path = Path(policy_path)
 
     def validate(self) -> None:
+        if self.algo not in ALGOS:
+            raise ConfigError(f"unknown --algo {self.algo!r}; choose one of {list(ALGOS)}")
         if self.policy is None or self.policy.pretrained_path is None:
-            raise ValueError("fm-il finetune needs a trained policy: --policy.path=<pretrained_model dir>")
+            raise ConfigError("fm-il finetune needs a trained policy: --policy.path=<pretrained_model dir>")
         if self.policy.type not in POLICIES:
             raise ValueError(
                 f"fm-il finetune fine-tunes fm-il policies ({sorted(POLICIES)}), got {self.policy.type!r}"
             )
         if self.output_dir is None:
-            raise ValueError("--output_dir is required (checkpoints and the learning curve go there)")
-        self.ppo.validate()
+            raise ConfigError("--output_dir is required (checkpoints and the learning curve go there)")
+        check_policy_fits_task(self.policy, self.env.task)
+        self.td3.validate() if self.algo == "residual_td3" else self.ppo.validate()
         for name in ("eval_freq", "eval_episodes", "eval_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -99,6 +122,33 @@ class FinetuneConfig:
 
 
 # ---- the policy ---------------------------------------------------------------------------------------
+def feature_shapes(cfg) -> dict[str, tuple]:
+    """A policy config's (or an env config's) feature shapes under LeRobot keys."""
+    feats = {**(cfg.input_features or {}), **(cfg.output_features or {})}
+    return {k: tuple(f.shape) for k, f in feats.items()}
+
+
+def check_policy_fits_task(policy_cfg: PreTrainedConfig, task: str) -> None:
+    """The policy's state, point cloud and action have the task's shapes; else an error naming the tasks
+    that the checkpoint does fit."""
+    from fm_il.tasks import TASKS
+
+    def task_shapes(name: str) -> dict[str, tuple]:
+        env = FrameMiningEnvConfig(task=name)
+        return {env.features_map[k]: tuple(f.shape) for k, f in env.features.items()}
+
+    ours = feature_shapes(policy_cfg)
+    keys = ("observation.state", "observation.point_cloud", "action")
+    if all(ours.get(k) == task_shapes(task).get(k) for k in keys):
+        return
+    fits = [t for t in TASKS if all(ours.get(k) == task_shapes(t).get(k) for k in keys)]
+    raise ConfigError(
+        f"the policy at {policy_cfg.pretrained_path} was trained for {' or '.join(fits) or 'another task'}, not "
+        f"{task} (state / point cloud / action shapes {[ours.get(k) for k in keys]}): pass --env.task="
+        f"{fits[0] if fits else '<its task>'} or a checkpoint trained on {task}"
+    )
+
+
 def load_policy_for_rl(policy_cfg: PreTrainedConfig, weights: Path | str, device: torch.device):
     """The checkpoint's policy, ready for PPO, and its LeRobot pre/post-processors.
 
@@ -192,12 +242,17 @@ def evaluate(policy, pre, post, env_cfg: FrameMiningEnvConfig, cfg: FinetuneConf
 
 # ---- the loop ------------------------------------------------------------------------------------------------
 def finetune(cfg: FinetuneConfig) -> dict:
-    """Fine-tune and return the learning curve (also written to ``<output_dir>/curve.json``)."""
+    """Fine-tune with ``cfg.algo`` and return the learning curve (also in ``<output_dir>/curve.json``)."""
+    cfg.validate()
+    return finetune_residual(cfg) if cfg.algo == "residual_td3" else finetune_ppo(cfg)
+
+
+def finetune_ppo(cfg: FinetuneConfig) -> dict:
+    """PPO on the whole network (``--algo ppo``)."""
     from lerobot.utils.random_utils import set_seed
 
     from fm_il.rl.actor_critic import PointCloudActorCritic
 
-    cfg.validate()
     out = Path(cfg.output_dir)
     last = open_run_dir(out, cfg.resume, "--resume=true")
     device = torch.device(cfg.policy.device or "cpu")
@@ -258,6 +313,176 @@ def finetune(cfg: FinetuneConfig) -> dict:
     bar.close()
     envs.close()
     return {"curve": progress["curve"], "env_steps": progress["env_steps"], "wall_s": progress["wall_s"]}
+
+
+# ---- residual TD3 (--algo residual_td3) ------------------------------------------------------------------
+def with_residual(policy, hidden: list[int], scale: float):
+    """The same policy with an (untrained, zero) residual actor: every BC weight copied, the new config
+    naming the residual so the saved checkpoint rebuilds it."""
+    new = type(policy)(dataclasses.replace(policy.config, residual_mlp=list(hidden), residual_scale=scale))
+    result = new.load_state_dict(policy.state_dict(), strict=False)
+    foreign = [k for k in result.missing_keys if not k.startswith("residual.")] + list(result.unexpected_keys)
+    if foreign:
+        raise RuntimeError(f"the BC weights do not fit the residual policy: {foreign}")
+    return new
+
+
+def load_residual_policy(policy_cfg: PreTrainedConfig, weights: Path | str, td3: ResidualTD3Config,
+                         device: torch.device):  # fmt: skip
+    """The checkpoint's policy as its evaluation runs it (EMA adopted, chunks and ensembling kept), with a
+    residual actor (a new zero one for a BC checkpoint), frozen but for the residual; its processors."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from fm_il.shipped import policy_with_ema_adopted
+
+    policy = policy_with_ema_adopted(policy_cfg, weights, device=str(device), pretrained_path=None)
+    if policy.residual is None:
+        policy = with_residual(policy, td3.actor_mlp, td3.scale)
+    policy.to(device).eval().requires_grad_(False)
+    policy.residual.requires_grad_(True)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(weights),
+                                         preprocessor_overrides={"device_processor": {"device": str(device)}})  # fmt: skip
+    return policy, pre, post
+
+
+def demo_episodes(root: str | Path, task: str) -> list[dict[str, torch.Tensor]]:
+    """A demo dataset's episodes (LeRobot keys; ``action`` in env units), read with LeRobot's dataset."""
+    from fm_il.fast_dataset import InMemoryLeRobotDataset
+
+    ds = InMemoryLeRobotDataset(f"fm_il/{task}", root=root)
+    cols, episodes = ds._columns, []
+    keys = [k for k in cols if k.startswith("observation.")] + ["action", "next.success"]
+    for ep in ds.meta.episodes:
+        rows = (cols["episode_index"] == int(ep["episode_index"])).nonzero().squeeze(1)
+        episodes.append({k: cols[k][rows].float() for k in keys})
+    return episodes
+
+
+def demo_root(cfg: FinetuneConfig) -> Path | None:
+    """``--td3.demos``, else the dataset the BC checkpoint was trained on (its train_config.json) if it is
+    on disk; None: online data only."""
+    if cfg.td3.demos:
+        root = Path(cfg.td3.demos)
+        if not (root / "meta" / "info.json").exists():
+            raise ConfigError(f"--td3.demos={root} is not a LeRobot dataset (no meta/info.json)")
+        return root
+    train_config = Path(cfg.policy.pretrained_path) / "train_config.json"
+    if train_config.exists():
+        root = (json.loads(train_config.read_text()).get("dataset") or {}).get("root")
+        if root and (Path(root) / "meta" / "info.json").exists():
+            return Path(root)
+    logging.warning("fm-il finetune: no demo dataset found (--td3.demos): the replay holds online data only")
+    return None
+
+
+def finetune_residual(cfg: FinetuneConfig) -> dict:
+    """Residual TD3 on the frozen BC policy; see ``fm_il.rl.residual_td3``."""
+    from lerobot.utils.random_utils import set_seed
+
+    from fm_il.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, Segment, relabel_demos, save_state
+
+    td3, out = cfg.td3, Path(cfg.output_dir)
+    last = open_run_dir(out, cfg.resume, "--resume=true")
+    device = torch.device(cfg.policy.device or "cpu")
+    set_seed(cfg.seed)
+    weights, policy_cfg = cfg.policy.pretrained_path, cfg.policy
+    if cfg.resume:  # the checkpoint's own config: it names the residual actor
+        weights = last / PRETRAINED
+        policy_cfg = dataclasses.replace(PreTrainedConfig.from_pretrained(weights), device=cfg.policy.device)
+    policy, pre, post = load_residual_policy(policy_cfg, weights, td3, device)
+    obs_dim, action_dim = policy.residual_obs_dim, policy.action_dim
+    algo = ResidualTD3(policy.residual, obs_dim, action_dim, td3, cfg.seed, device)
+    replay = Replay(td3.buffer_size, obs_dim, action_dim)
+    demos, root = None, demo_root(cfg)
+    if root is not None:
+        transitions = relabel_demos(
+            policy, pre, demo_episodes(root, cfg.env.task), td3.scale, td3.n_step, td3.gamma
+        )
+        demos = Replay(len(transitions), obs_dim, action_dim)
+        demos.add(transitions)
+    progress = {"env_steps": 0, "segments": 0, "wall_s": 0.0, "curve": [], "train_episodes": [], "best": None,
+                "demos": None if root is None else {"root": str(root), "transitions": len(demos)}}  # fmt: skip
+    if cfg.resume:
+        state = torch.load(last / TRAINING_STATE, map_location="cpu", weights_only=False)
+        algo.load_state_dict(state["algo"])
+        replay.load_state_dict(torch.load(last / REPLAY, map_location="cpu", weights_only=False))
+        progress = state["progress"]
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+    splits = {
+        "eval": dataclasses.replace(cfg.env, split="test"),
+        "eval_train": dataclasses.replace(cfg.env, split="train"),
+    }
+
+    def evaluate_and_save(stats: dict | None = None) -> None:
+        """A point of the learning curve, a checkpoint (``last`` -> it), ``best/`` if it is the best on the
+        training objects so far (the start, the BC policy itself, included)."""
+        point = {"env_steps": progress["env_steps"], "wall_s": progress["wall_s"], "updates": algo.updates,
+                 **recent_episodes(progress["train_episodes"]), "update": stats,
+                 **{k: evaluate(policy, pre, post, env_cfg, cfg) for k, env_cfg in splits.items()}}  # fmt: skip
+        progress["curve"].append(point)
+        ckpt = checkpoint_dir(out, progress["env_steps"])
+        model_dir = ckpt / PRETRAINED
+        for thing in (policy, pre, post):
+            thing.save_pretrained(model_dir)
+        with open(model_dir / "finetune_config.json", "w") as f, draccus.config_type("json"):
+            draccus.dump(cfg, f, indent=2)
+        # What a model card says of the fine-tuning: the BC start and this checkpoint, the same episodes.
+        result = {"algo": cfg.algo, "bc_policy": str(cfg.policy.pretrained_path), "env_steps": progress["env_steps"],
+                  "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed, "start": progress["curve"][0]["eval"],
+                  "eval": point["eval"], "eval_train": point["eval_train"]}  # fmt: skip
+        (model_dir / "finetune_result.json").write_text(json.dumps(result, indent=1))
+        best = progress["best"]
+        if best is None or point["eval_train"]["pc_success"] > best["train_success"]:
+            progress["best"] = {
+                "env_steps": progress["env_steps"],
+                "train_success": point["eval_train"]["pc_success"],
+            }
+            tmp = out / f".{BEST}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(model_dir, tmp)
+            shutil.rmtree(out / BEST, ignore_errors=True)
+            tmp.rename(out / BEST)
+        save_state(ckpt / REPLAY, replay.state_dict())
+        save_state(ckpt / TRAINING_STATE, {"algo": algo.state_dict(), "progress": progress,
+                   "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()})  # fmt: skip
+        (out / CURVE).write_text(json.dumps(progress["curve"], indent=1))
+        summary = {"best": progress["best"], "td3": dataclasses.asdict(td3), "demos": progress["demos"]}
+        (out / RUN).write_text(json.dumps(summary, indent=1))
+        link_last(ckpt)
+        for older in (out / CHECKPOINTS).glob(f"*/{REPLAY}"):  # only the newest checkpoint resumes
+            if older.parent.resolve() != ckpt.resolve():
+                older.unlink()
+
+    if not progress["curve"]:
+        evaluate_and_save()  # the BC policy itself: the curve's first point
+    envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
+                           end_on_success=True)  # fmt: skip
+    base = FrozenBase(policy, observation_batcher(cfg.env, pre), td3.num_envs)
+    segment = Segment(
+        envs, base, algo, replay, demos, lambda a: post(a).cpu().numpy(), progress["train_episodes"]
+    )
+    bar = tqdm(total=td3.total_env_steps, initial=progress["env_steps"], desc="residual TD3", unit="step")
+    t_start = time.perf_counter() - progress["wall_s"]
+    while progress["env_steps"] < td3.total_env_steps:
+        steps = max(1, min(cfg.eval_freq, td3.total_env_steps - progress["env_steps"]) // td3.num_envs)
+        t0 = time.perf_counter()
+        stats = segment.run(steps, seed=cfg.seed + 7919 * (progress["segments"] + 1), on_step=bar.update)
+        stats["env_steps_per_s"] = steps * td3.num_envs / (time.perf_counter() - t0)
+        progress["env_steps"] += steps * td3.num_envs
+        progress["segments"] += 1
+        progress["wall_s"] = time.perf_counter() - t_start
+        bar.set_postfix(train_success=recent_episodes(progress["train_episodes"])["train_success"])
+        evaluate_and_save(stats)
+    bar.close()
+    envs.close()
+    return {"curve": progress["curve"], "env_steps": progress["env_steps"], "wall_s": progress["wall_s"],
+            "best": progress["best"]}  # fmt: skip
+
+
+def run_summary(out: Path) -> dict:
+    """A residual run's ``run.json``: ``best`` (env steps, training-object success), ``td3``, ``demos``."""
+    return json.loads((Path(out) / RUN).read_text())
 
 
 @parser.wrap()

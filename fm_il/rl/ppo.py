@@ -100,10 +100,14 @@ def link_last(ckpt: Path) -> None:
 
 
 def make_vector_env(
-    gym_id: str, kwargs: dict, num_envs: int, wrapper: type[gym.Wrapper] | None = None
+    gym_id: str,
+    kwargs: dict,
+    num_envs: int,
+    wrapper: type[gym.Wrapper] | None = None,
+    end_on_success: bool = False,
 ) -> gym.vector.VectorEnv:
     """Auto-resetting vector env for training, one process per env (one: in this process). Episodes run
-    to their time limit even after success (``end_on_success=False``, see the env). ``SAME_STEP``: the
+    to their time limit even after success unless ``end_on_success`` (see the env). ``SAME_STEP``: the
     observation returned with a finished episode is the next episode's first, the finished one's is in
     ``info["final_obs"]`` (no step of the vector env is a reset step that ignores the action).
     ``wrapper`` (a class, so it reaches the env processes) wraps each env."""
@@ -112,7 +116,7 @@ def make_vector_env(
     def make_one() -> gym.Env:
         import fm_il.envs  # noqa: F401  (registers the tasks in a fresh env process)
 
-        env = gym.make(gym_id, disable_env_checker=True, end_on_success=False, **kwargs)
+        env = gym.make(gym_id, disable_env_checker=True, end_on_success=end_on_success, **kwargs)
         return wrapper(env) if wrapper is not None else env
 
     fns = [make_one] * num_envs

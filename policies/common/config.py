@@ -90,6 +90,11 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     chunk_size: int = 1
     n_action_steps: int = 1
     temporal_ensemble_coeff: float | None = None
+    # Set by RL fine-tuning (fm-il finetune --algo residual_td3; common.residual): the hidden layers of the
+    # residual actor whose bounded correction, at most residual_scale per normalised action dimension, is
+    # added to the BC action. None: a BC policy (no residual).
+    residual_mlp: list[int] | None = None
+    residual_scale: float = 0.1
     # Only the frame-independent robot state and the action are normalised. The cloud and the goal
     # are frame-dependent: per-channel stats computed in the capture frame would be wrong after the
     # frame transform, so they are passed through as they are (see the processor).
@@ -129,6 +134,8 @@ class PointCloudPolicyConfig(PreTrainedConfig):
                 f"need chunk_size >= 1 and 1 <= n_action_steps <= chunk_size, got chunk_size="
                 f"{self.chunk_size}, n_action_steps={self.n_action_steps}"
             )
+        if not self.residual_scale > 0:
+            raise ConfigError(f"residual_scale must be > 0, got {self.residual_scale}")
         if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
             raise ConfigError(
                 f"temporal ensembling predicts at every step: n_action_steps must be 1, got {self.n_action_steps}"

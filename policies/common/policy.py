@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-from collections import deque
-
 import torch
 import torch.nn.functional as F  # noqa: N812
-from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor
@@ -15,6 +12,7 @@ from lerobot_policy_fm_il.common.augment import augment_batch, augmentation_enab
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
 from lerobot_policy_fm_il.common.ema import WeightEMA
 from lerobot_policy_fm_il.common.encoder import MultiFrameEncoder
+from lerobot_policy_fm_il.common.residual import ChunkExecutor, ResidualActor, residual_observation
 
 
 class PointCloudPolicy(PreTrainedPolicy):
@@ -34,15 +32,28 @@ class PointCloudPolicy(PreTrainedPolicy):
         self.out_dim = self.chunk_size * self.action_dim
         self.encoder = MultiFrameEncoder(config)
         self.build_head()
+        # RL fine-tuning's bounded correction (common.residual); None for a BC policy.
+        self.residual = (
+            ResidualActor(self.residual_obs_dim, self.action_dim, list(config.residual_mlp))
+            if config.residual_mlp
+            else None
+        )
         # Built last, over every parameter above. While swapped, the modules hold the average.
         self._ema_swapped = False
         self.ema = WeightEMA(list(self.named_parameters()), config.ema_decay) if config.ema_decay else None
-        self._queue: deque[Tensor] = deque()
-        coeff = config.temporal_ensemble_coeff
-        self._ensembler = ACTTemporalEnsembler(coeff, self.chunk_size) if coeff is not None else None
+        self.executor = self.new_executor()
 
     def build_head(self) -> None:
         raise NotImplementedError
+
+    @property
+    def residual_obs_dim(self) -> int:
+        """Size of ``residual_observation``: every frame's features, then the base action."""
+        return len(self.encoder.frames) * self.encoder.feature_dim + self.action_dim
+
+    def new_executor(self) -> ChunkExecutor:
+        cfg = self.config
+        return ChunkExecutor(self.chunk_size, cfg.n_action_steps, cfg.temporal_ensemble_coeff)
 
     def head_forward(self, features: Tensor) -> Tensor:
         raise NotImplementedError
@@ -78,13 +89,14 @@ class PointCloudPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         """Clear the queued actions of the current chunk (and the temporal ensemble) between episodes."""
-        self._queue.clear()
-        if self._ensembler is not None:
-            self._ensembler.reset()
+        self.executor.reset()
 
     def predict(self, batch: dict[str, Tensor]) -> Tensor:
         """Normalised action chunk ``(B, chunk_size, A)`` from a preprocessed batch."""
-        out = self.head_forward(self.encoder(batch))
+        return self.chunk_from_features(self.encoder(batch))
+
+    def chunk_from_features(self, features: Tensor) -> Tensor:
+        out = self.head_forward(features)
         return out.view(out.shape[0], self.chunk_size, self.action_dim)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
@@ -118,10 +130,14 @@ class PointCloudPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The action ``(B, A)`` to execute now: from the temporal ensemble, or the next of the
-        ``n_action_steps`` queued from the last chunk (a new chunk is predicted when they run out)."""
-        if self._ensembler is not None:
-            return self._ensembler.update(self.predict(batch))
-        if not self._queue:
-            chunk = self.predict(batch)[:, : self.config.n_action_steps]
-            self._queue.extend(chunk.transpose(0, 1))
-        return self._queue.popleft()
+        ``n_action_steps`` queued from the last chunk (a new chunk is predicted when they run out); a
+        fine-tuned policy adds its residual correction to it."""
+        if self.residual is None:
+            return self.executor.next(lambda: self.predict(batch))
+        features = self.encoder(batch)
+        base = self.executor.next(lambda: self.chunk_from_features(features))
+        return self.corrected(base, self.residual(residual_observation(features, base)))
+
+    def corrected(self, base: Tensor, residual: Tensor) -> Tensor:
+        """The executed action: the base action plus the scaled residual ``r`` in ``[-1, 1]``."""
+        return base + self.config.residual_scale * residual

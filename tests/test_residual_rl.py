@@ -1,0 +1,243 @@
+"""Residual TD3 fine-tuning (``fm-il finetune``'s default): it starts exactly where BC ends, its pieces
+(n-step returns, demo relabelling, per-env chunk execution) do what they say, it resumes bit for bit, and
+its checkpoints are ordinary LeRobot policies."""
+
+import json
+import os
+import subprocess
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.factory import make_env, make_env_pre_post_processors
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.scripts.lerobot_eval import eval_policy_all
+from test_rl import TASK, write_checkpoint
+
+from fm_il.cli import _lerobot_script
+from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.errors import ConfigError
+from fm_il.rl.finetune import (
+    BEST,
+    CURVE,
+    PRETRAINED,
+    REPLAY,
+    TRAINING_STATE,
+    load_residual_policy,
+    main,
+    observation_batcher,
+    with_residual,
+)
+from fm_il.rl.ppo import CHECKPOINTS
+from fm_il.rl.residual_td3 import FrozenBase, NStep, Replay, ResidualTD3Config, relabel_demos
+from fm_il.shipped import shipped_policy
+
+ENV_CFG = FrameMiningEnvConfig(task=TASK)
+
+
+def observations(seeds=(0, 1), steps: int = 0):
+    """PickObject observations of ``len(seeds)`` episodes after ``steps`` random actions, batched."""
+    env = gym.make("fm_il/PickObject-v0", render_mode=None, disable_env_checker=True)
+    out = []
+    for s in seeds:
+        obs, _ = env.reset(seed=s)
+        for _ in range(steps):
+            obs, *_ = env.step(env.action_space.sample())
+        out.append(obs)
+    env.close()
+    return {k: torch.as_tensor(np.stack([o[k] for o in out])) for k in out[0]}
+
+
+def bc_and_residual(tmp_path, **overrides):
+    """A BC checkpoint (random weights) and its residual policy as fine-tuning loads it."""
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", **overrides)
+    cfg = PreTrainedConfig.from_pretrained(ckpt)
+    cfg.pretrained_path = ckpt
+    bc = get_policy_class("frameminer_ma").from_pretrained(ckpt).eval()
+    policy, pre, post = load_residual_policy(cfg, ckpt, ResidualTD3Config(), torch.device("cpu"))
+    return bc, policy, pre
+
+
+@pytest.mark.parametrize("execution", [{"temporal_ensemble_coeff": 0.01}, {"n_action_steps": 3}, {}])
+def test_a_zero_residual_executes_the_base_policy_bit_for_bit(tmp_path, execution):
+    bc, policy, pre = bc_and_residual(tmp_path, chunk_size=4, **execution)
+    assert policy.residual is not None and policy.config.residual_mlp == [256, 256]
+    batches = [
+        pre({ENV_CFG.features_map[k]: v for k, v in observations(steps=s).items()}) for s in (0, 2, 4, 6)
+    ]
+    bc.reset(), policy.reset()
+    for batch in batches:
+        assert torch.equal(policy.select_action(dict(batch)), bc.select_action(dict(batch)))
+    # A trained residual moves the action by at most residual_scale per dimension.
+    with torch.no_grad():
+        policy.residual.mlp.out.bias.fill_(10.0)
+    bc.reset(), policy.reset()
+    for batch in batches:
+        delta = policy.select_action(dict(batch)) - bc.select_action(dict(batch))
+        assert torch.allclose(delta, torch.full_like(delta, policy.config.residual_scale), atol=1e-6)
+
+
+def test_the_frozen_base_keeps_one_executor_per_env(tmp_path):
+    """Per-env execution equals the policy's own batched execution for episodes that start together, and an
+    env whose episode restarts gets a fresh executor without touching the other's."""
+    bc, policy, pre = bc_and_residual(tmp_path, chunk_size=4, temporal_ensemble_coeff=0.01)
+    base = FrozenBase(policy, observation_batcher(ENV_CFG, pre), 2)
+    steps = [observations(steps=s) for s in (0, 1, 2)]
+    bc.reset()
+    for obs in steps:
+        _, base_action = base.observe(obs)
+        expected = bc.select_action(pre({ENV_CFG.features_map[k]: v for k, v in obs.items()}))
+        assert torch.equal(base_action, expected)
+    base.reset([1])  # env 1 starts a new episode: its action is its first chunk's first action
+    _, base_action = base.observe(steps[0])
+    first = policy.predict(pre({ENV_CFG.features_map[k]: v for k, v in steps[0].items()}))[:, 0]
+    assert torch.equal(base_action[1], first[1]) and not torch.equal(base_action[0], first[0])
+
+
+def test_n_step_returns_by_hand():
+    obs = [torch.full((2,), float(t)) for t in range(6)]
+    act = torch.zeros(1)
+    acc, g = NStep(3, 0.9), 0.9
+    assert acc.push(obs[0], act, 0.0, obs[1], False, False) == []
+    assert acc.push(obs[1], act, 0.0, obs[2], False, False) == []
+    (t0,) = acc.push(obs[2], act, 1.0, obs[3], False, False)  # a full window: bootstrap with gamma^3
+    assert (t0.ret, t0.discount, t0.next_obs[0].item()) == (pytest.approx(g**2), pytest.approx(g**3), 3.0)
+    done = acc.push(obs[3], act, 1.0, obs[4], True, True)  # success: every pending step, no bootstrap
+    assert [round(t.ret, 6) for t in done] == [round(g + g**2, 6), round(1 + g, 6), 1.0]
+    assert [t.discount for t in done] == [0.0, 0.0, 0.0] and [t.obs[0].item() for t in done] == [1, 2, 3]
+    acc.push(obs[0], act, 0.0, obs[1], False, False)
+    (cut,) = acc.push(obs[1], act, 0.0, obs[2], False, True)[1:]  # a time limit: bootstrapped
+    assert cut.discount == pytest.approx(g) and cut.next_obs[0].item() == 2.0
+
+
+def test_replay_samples_what_it_holds_and_restores_its_state():
+    replay = Replay(4, 2, 1)
+    for t in range(6):  # the ring overwrites the two oldest
+        replay.add(
+            NStep(1, 0.5).push(
+                torch.full((2,), float(t)), torch.zeros(1), float(t), torch.zeros(2), False, False
+            )
+        )
+    assert len(replay) == 4 and sorted(replay.ret.tolist()) == [2.0, 3.0, 4.0, 5.0]
+    batch = replay.sample(64, torch.Generator().manual_seed(0))
+    assert set(batch["ret"].tolist()) <= {2.0, 3.0, 4.0, 5.0} and torch.equal(
+        batch["obs"][:, 0], batch["ret"]
+    )
+    copy = Replay(4, 2, 1)
+    copy.load_state_dict(replay.state_dict())
+    assert all(torch.equal(getattr(copy, k), getattr(replay, k)) for k in Replay.FIELDS)
+
+
+def test_demos_are_relabelled_as_residuals_of_the_base(tmp_path):
+    _, policy, pre = bc_and_residual(tmp_path, chunk_size=4, temporal_ensemble_coeff=0.01)
+    obs = observations(seeds=(0,), steps=0)
+    frames = [observations(seeds=(0,), steps=s) for s in range(3)]
+    episode = {ENV_CFG.features_map[k]: torch.cat([f[k] for f in frames]).float() for k in obs}
+    # Demo actions: the base's own (unnormalised) actions, plus 0.05 (normalised) on dimension 0 and a big
+    # push on dimension 1 (clipped to the largest residual).
+    executor = policy.new_executor()
+    batch = pre(dict(episode))
+    chunks = policy.predict(batch)
+    base = torch.cat([executor.next(lambda t=t: chunks[t : t + 1]) for t in range(3)])
+    normalised = base + torch.tensor([0.05, 1.0, 0.0, 0.0])
+    unnormalise = make_pre_post_processors(policy.config, pretrained_path=str(tmp_path / "bc"))[1]
+    episode["action"] = unnormalise(normalised)
+    episode["next.success"] = torch.tensor([[False], [False], [True]])
+    transitions = relabel_demos(policy, pre, [episode], scale=0.1, n_step=2, gamma=0.9)
+    assert len(transitions) == 3
+    labels = torch.stack([t.action for t in transitions])
+    assert torch.allclose(labels[:, 0], torch.full((3,), 0.5), atol=1e-4) and torch.all(labels[:, 1] == 1.0)
+    assert torch.allclose(labels[:, 2:], torch.zeros(3, 2), atol=1e-4)
+    assert [round(t.ret, 6) for t in transitions] == [0.0, 0.9, 1.0] and transitions[-1].discount == 0.0
+    assert transitions[0].discount == pytest.approx(0.81)
+    assert torch.equal(transitions[0].obs[-4:], base[0])  # the observation ends with the base action
+
+
+def finetune(out, ckpt, *extra):
+    main([f"--policy.path={ckpt}", f"--env.task={TASK}", "--env.episode_length=8", f"--output_dir={out}",
+          "--td3.num_envs=1", "--td3.learning_starts=4", "--td3.critic_warmup_updates=2", "--td3.batch_size=8",
+          "--td3.updates_per_env_step=1", "--td3.buffer_size=64", "--eval_episodes=1", "--eval_batch_size=1",
+          "--eval_freq=8", "--policy.device=cpu", *extra])  # fmt: skip
+
+
+def test_resume_continues_bit_for_bit_and_only_the_newest_checkpoint_keeps_the_replay(tmp_path):
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4, temporal_ensemble_coeff=0.01)
+    finetune(tmp_path / "straight", ckpt, "--td3.total_env_steps=24")
+    finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=8")
+    with pytest.raises(FileExistsError, match="--resume"):
+        finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=24")
+    finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=24", "--resume=true")
+    a, b = (tmp_path / d / CHECKPOINTS / "last" for d in ("straight", "resumed"))
+    assert a.resolve().name == b.resolve().name == "000000024"
+    wa, wb = (get_policy_class("frameminer_ma").from_pretrained(d / PRETRAINED).state_dict() for d in (a, b))
+    assert any(k.startswith("residual.") and wa[k].abs().sum() > 0 for k in wa)  # the residual learned
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    sa, sb = (torch.load(d / TRAINING_STATE, weights_only=False)["algo"] for d in (a, b))
+    assert sa["updates"] == sb["updates"] > 0
+    assert all(torch.equal(sa["critics"][k], sb["critics"][k]) for k in sa["critics"])
+    ca, cb = (json.loads((tmp_path / d / CURVE).read_text()) for d in ("straight", "resumed"))
+    strip = ("wall_s", "update")
+    assert [{k: v for k, v in p.items() if k not in strip} for p in ca] == [
+        {k: v for k, v in p.items() if k not in strip} for p in cb
+    ]
+    kept = sorted(p.parent.name for p in (tmp_path / "straight" / CHECKPOINTS).glob(f"0*/{REPLAY}"))
+    assert kept == ["000000024"]
+    assert (tmp_path / "straight" / BEST / "config.json").exists()
+
+
+def test_the_start_is_the_bc_policy_episode_for_episode(tmp_path):
+    """The shipped BC policy and the fine-tuning's zero-residual policy, saved and loaded as lerobot-eval
+    loads them, on the same held-out episodes: identical outcomes, episode for episode."""
+    bc_path = shipped_policy(TASK)
+    cfg = PreTrainedConfig.from_pretrained(bc_path)
+    cfg.pretrained_path = bc_path
+    start, pre, post = load_residual_policy(cfg, bc_path, ResidualTD3Config(), torch.device("cpu"))
+    for thing in (start, pre, post):
+        thing.save_pretrained(tmp_path / "start")
+    env_cfg = FrameMiningEnvConfig(task=TASK, episode_length=60)
+    results = []
+    for path in (bc_path, tmp_path / "start"):
+        pcfg = PreTrainedConfig.from_pretrained(path)
+        policy = get_policy_class(pcfg.type).from_pretrained(str(path), config=pcfg).eval()
+        p_pre, p_post = make_pre_post_processors(pcfg, pretrained_path=str(path))
+        e_pre, e_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=pcfg)
+        envs = make_env(env_cfg, n_envs=2)
+        with torch.no_grad():
+            info = eval_policy_all(envs, policy, e_pre, e_post, p_pre, p_post, n_episodes=4, start_seed=7)
+        metrics = info["per_task"][0]["metrics"]
+        results.append((metrics["successes"], metrics["sum_rewards"]))
+    assert results[0] == results[1] and len(results[0][0]) == 4
+    assert json.loads((tmp_path / "start" / "config.json").read_text())["residual_mlp"] == [256, 256]
+
+
+def test_a_fine_tuned_checkpoint_runs_in_lerobot_eval(tmp_path):
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4, n_action_steps=2)
+    finetune(tmp_path / "ft", ckpt, "--td3.total_env_steps=8")
+    model = tmp_path / "ft" / BEST
+    done = subprocess.run(
+        [_lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining", f"--env.task={TASK}",
+         "--env.episode_length=6", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+         f"--output_dir={tmp_path / 'eval'}"],
+        env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "eval" / "eval_info.json").exists()
+
+
+def test_bad_algo_and_another_tasks_checkpoint_are_named(tmp_path):
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma")
+    with pytest.raises(ConfigError, match="unknown --algo 'sac'; choose one of"):
+        finetune(tmp_path / "a", ckpt, "--algo=sac")
+    with pytest.raises(ConfigError, match="trained for PickObject-v0, not OpenCabinetDoor-v0"):
+        main([f"--policy.path={ckpt}", "--env.task=OpenCabinetDoor-v0", f"--output_dir={tmp_path / 'b'}"])
+
+
+def test_with_residual_keeps_every_bc_weight(tmp_path):
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma")
+    bc = get_policy_class("frameminer_ma").from_pretrained(ckpt)
+    tuned = with_residual(bc, [32], 0.2)
+    assert tuned.config.residual_scale == 0.2 and tuned.residual.mlp.out.weight.abs().sum() == 0
+    state = tuned.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in bc.state_dict().items())
