@@ -85,15 +85,26 @@ def _shipped_table() -> list[str]:
     shipped = _load("shipped_policies")
     if not shipped or not shipped["shipped"]:
         return []
-    rows = [[f"`{task}`", _policy_label(r["policy"], r["frames"]), f"{100 * r['held_out_success']:.0f} %",
+
+    def fresh(r: dict) -> str:
+        f = r.get("fresh_eval")
+        return f"{100 * f['success_rate']:.0f} % ({f['n_episodes']})" if f else "not measured yet"
+
+    rows = [[f"`{task}`", _policy_label(r["policy"], r["frames"]), fresh(r), f"{100 * r['held_out_success']:.0f} %",
              f"{r['n_episodes']}", f"{len(r['chosen_from'])} ({', '.join(f'{100 * c['success']:.0f}' for c in r['chosen_from'])})",
              f"{r['bytes'] / 1e6:.1f} MB"] for task, r in sorted(shipped["shipped"].items())]  # fmt: skip
-    return _table(["shipped policy (`fm-il eval --task T`)", "policy", "held-out success in its benchmark",
-                   "episodes", "chosen from runs (their success %)", "size"], rows) + [
+    return _table(["shipped policy (`fm-il eval --task T`)", "policy", "held-out success (fresh episodes)",
+                   "in the benchmark that chose it", "its episodes", "chosen from runs (their success %)", "size"], rows) + [
         "",
-        "Each is the best FM-MA run of its task's BC benchmark, so its number is the best of those runs, "
-        "not their mean (the tables below have the means).",
+        "Each is the best FM-MA run of its task's BC benchmark, so its benchmark number is the best of those runs "
+        f"on the episodes that chose it; the stated success is a fresh evaluation on held-out episodes that chose "
+        f"nothing (seeds from {_fresh_seed(shipped)}). The tables below have the means.",
     ] + _source("shipped_policies", "ship_policies")  # fmt: skip
+
+
+def _fresh_seed(shipped: dict) -> str:
+    seeds = {r["fresh_eval"]["eval_seed"] for r in shipped["shipped"].values() if r.get("fresh_eval")}
+    return ", ".join(str(s) for s in sorted(seeds)) or "-"
 
 
 def _generation_table() -> list[str]:

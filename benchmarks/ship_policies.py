@@ -10,14 +10,19 @@ lists what shipped. Checkpoints live under outputs/, which a fresh
 clone lacks: when the best run is the one already shipped it stays (its record is refreshed), and when the
 best run's checkpoint is gone nothing changes for that task and the script says so, so a fresh clone never
 replaces a shipped policy by a worse run merely because that run's checkpoint is the only one at hand.
-Choosing by held-out success makes the shipped number the best of its candidates, which the provenance
-says; the benchmark tables report the means.
+Choosing by held-out success makes the benchmark's number the best of its candidates, so it is not what a
+user should expect: every shipped policy is then evaluated on ``--fresh-episodes`` (100) held-out episodes
+that chose nothing (seeds from ``FRESH_EVAL_SEED``), and that is its stated success (``fresh_eval`` in its
+provenance; the README's shipped table, ``make demo``'s summary). A policy whose weights have not changed
+since its fresh evaluation is not evaluated again.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, recipe_row
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
@@ -26,6 +31,30 @@ from fm_il.tasks import TASKS
 from fm_il_data_gen.experts import EXPERT_KINDS
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
+# First episode seed of the fresh evaluation: far from every seed that chose a policy (the BC tables' held-out
+# episodes start at training seed + 1000, fine-tuning's periodic and final ones at 50 000 and 100 000).
+FRESH_EVAL_SEED = 300_000
+FRESH_EPISODES = 100
+
+
+def weights_digest(policy_dir: Path) -> str:
+    return hashlib.sha256((policy_dir / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
+def fresh_evaluation(task: str, episodes: int, record: dict) -> dict:
+    """``record["fresh_eval"]`` if it is of the shipped weights with ``episodes`` episodes, else a new one:
+    ``fm-il eval`` of the shipped policy on ``episodes`` held-out episodes from ``FRESH_EVAL_SEED``."""
+    from benchmarks.bench_bc import evaluate
+
+    digest = weights_digest(shipped_policy(task))
+    old = record.get("fresh_eval")
+    if old and old.get("weights") == digest and old["n_episodes"] == episodes:
+        return old
+    args = argparse.Namespace(task=task, eval_episodes=episodes, eval_batch_size=5)
+    out = Path("outputs/ship_policies") / task / "fresh_eval"
+    result = evaluate(shipped_policy(task), out, args, seed=0, eval_seed=FRESH_EVAL_SEED)
+    keep = ("success_rate", "n_episodes", "eval_seed", "eval_split", "stage_breakdown", "eval_seconds")
+    return {k: result[k] for k in keep} | {"weights": digest}
 
 
 def candidates(task: str) -> tuple[str, list[dict]]:
@@ -54,7 +83,11 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=sorted(TASKS))
+    p.add_argument("--fresh-episodes", type=int, default=FRESH_EPISODES,
+                   help="held-out episodes of the fresh evaluation that states each shipped policy's success")  # fmt: skip
     args = p.parse_args()
+    if args.fresh_episodes < 1:
+        raise SystemExit(f"--fresh-episodes must be >= 1, got {args.fresh_episodes}")
     previous = RESULTS / "shipped_policies.json"
     shipped = json.loads(previous.read_text())["shipped"] if previous.exists() else {}
     for task in args.tasks:
@@ -75,9 +108,11 @@ def main() -> None:
         checkpoint = run_model(best)
         if action == "keep":
             shipped[task]["chosen_from"] = chosen_from
+            shipped[task]["fresh_eval"] = fresh_evaluation(task, args.fresh_episodes, shipped[task])
             record = {k: v for k, v in shipped[task].items() if k not in ("bytes", "path")}
             write_provenance(shipped_policy(task), record)
-            print(f"{task}: {best['variant']} seed {best['seed']} is still the best of {len(runs)}; kept")
+            print(f"{task}: {best['variant']} seed {best['seed']} is still the best of {len(runs)}; kept "
+                  f"({shipped[task]['fresh_eval']['success_rate']:.0%} on {args.fresh_episodes} fresh episodes)")  # fmt: skip
             continue
         if action == "missing":
             print(f"{task}: the best run, {best['variant']} seed {best['seed']}, has no checkpoint at {checkpoint} "
@@ -91,10 +126,13 @@ def main() -> None:
             "train_flags": best["train_flags"], "chosen_from": chosen_from,
         }  # fmt: skip
         out = ship_checkpoint(checkpoint, task, record)
+        record["fresh_eval"] = fresh_evaluation(task, args.fresh_episodes, record)
+        write_provenance(out, record)
         size = sum(f.stat().st_size for f in out.iterdir())
         shipped[task] = {**record, "bytes": size, "path": str(out.relative_to(shipped_root().parent.parent))}
         print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
-              f"of {len(runs)}) -> {out} ({size / 1e6:.1f} MB)")  # fmt: skip
+              f"of {len(runs)}; {record['fresh_eval']['success_rate']:.0%} on {args.fresh_episodes} fresh episodes) "
+              f"-> {out} ({size / 1e6:.1f} MB)")  # fmt: skip
     write_result("shipped_policies", {"command": "python -m benchmarks.ship_policies", "shipped": shipped})
 
 

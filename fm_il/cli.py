@@ -178,8 +178,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if shipped:
         print(f"shipped policy ({shipped['policy']}, frames {'+'.join(shipped['frames'])}, trained on 100 demos): "
               f"{shipped['pc_success']:.1f}% success over {shipped['n_episodes']} held-out episodes here "
-              f"({shipped['benchmark_success']:.0%} over {shipped['benchmark_episodes']} in its benchmark, the best "
-              f"of {shipped['chosen_from']} runs)")  # fmt: skip
+              f"(stated: {shipped['stated_success']:.0%} over {shipped['stated_episodes']} held-out episodes "
+              + ("that played no part in choosing it" if shipped["stated_fresh"] else "of the benchmark that chose it")
+              + f" from {shipped['chosen_from']} runs)")  # fmt: skip
         print(f"its rollout: {shipped['strip']}")
     (out / "summary.json").write_text(
         json.dumps({"brief_run": overall, "shipped": shipped}, indent=1, default=str)
@@ -199,12 +200,18 @@ def _demo_shipped_policy(args: argparse.Namespace, out: Path, env: dict) -> dict
                                 output_dir=eval_dir), check=True, env=env)  # fmt: skip
     overall = eval_summary(eval_dir)
     record = provenance(args.task)
+    # The stated success: the fresh evaluation on episodes that chose nothing, where ship_policies made one.
+    stated = record.get("fresh_eval") or {
+        "success_rate": record["held_out_success"],
+        "n_episodes": record["n_episodes"],
+    }
     video = sorted((eval_dir / "videos").rglob("*.mp4"))[0]
     strip = video_frame_strip(video, out / "shipped_rollout.png",
                               title=f"{args.task}: shipped {record['policy']} on a held-out object ({video.stem})")  # fmt: skip
     return {"policy": record["policy"], "frames": record["frames"], "pc_success": overall["pc_success"],
-            "n_episodes": overall["n_episodes"], "benchmark_success": record["held_out_success"],
-            "benchmark_episodes": record["n_episodes"], "chosen_from": len(record["chosen_from"]),
+            "n_episodes": overall["n_episodes"], "stated_success": stated["success_rate"],
+            "stated_episodes": stated["n_episodes"], "stated_fresh": "fresh_eval" in record,
+            "chosen_from": len(record["chosen_from"]),
             "strip": str(strip)}  # fmt: skip
 
 

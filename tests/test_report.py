@@ -16,7 +16,10 @@ def test_both_blocks_render_from_the_results(tmp_path, monkeypatch):
     top, rest = readme.read_text(), details.read_text()
     assert top.startswith("before\n") and top.endswith("after\n") and "STALE-BLOCK" not in top
     shipped = json.loads((report.RESULTS / "shipped_policies.json").read_text())["shipped"]["PickObject-v0"]
-    row = f"| `PickObject-v0` | FM-MA (base + ee) | {100 * shipped['held_out_success']:.0f} % | {shipped['n_episodes']} |"
+    fresh = shipped.get("fresh_eval")
+    stated = f"{100 * fresh['success_rate']:.0f} % ({fresh['n_episodes']})" if fresh else "not measured yet"
+    row = (f"| `PickObject-v0` | FM-MA (base + ee) | {stated} | {100 * shipped['held_out_success']:.0f} % | "
+           f"{shipped['n_episodes']} |")  # fmt: skip
     assert row in top
     assert "BC on OpenCabinetDrawer-v0 with the recommended recipe" in top  # the headline tables stay on top
     assert "policy compute (" in rest and "policy compute (" not in top  # the long tables moved

@@ -35,3 +35,37 @@ def test_decide_breaks_ties_by_the_lower_seed(tmp_path: Path):
     low = run("fm_ma", 1000, 0.70, tmp_path / "a", with_checkpoint=True)
     high = run("fm_ma", 1002, 0.70, tmp_path / "b", with_checkpoint=True)
     assert decide([high, low], None) == ("ship", low)
+
+
+def test_the_fresh_evaluation_is_of_the_shipped_weights_and_reused_only_for_them(tmp_path, monkeypatch):
+    """The stated success comes from episodes that chose nothing; it is measured again when the weights or the
+    episode count change, never carried over to other weights."""
+    import benchmarks.bench_bc
+    from benchmarks import ship_policies
+
+    policy = tmp_path / "PickObject-v0"
+    policy.mkdir()
+    (policy / "model.safetensors").write_bytes(b"weights A")
+    monkeypatch.setattr(ship_policies, "shipped_policy", lambda task: policy)
+    calls = []
+
+    def evaluate(model, out, args, seed, eval_seed=None, split="test"):
+        calls.append((model, args.eval_episodes, eval_seed))
+        return {"success_rate": 0.8, "n_episodes": args.eval_episodes, "eval_seed": eval_seed, "eval_split": split,
+                "stage_breakdown": {}, "eval_seconds": 1.0}  # fmt: skip
+
+    monkeypatch.setattr(benchmarks.bench_bc, "evaluate", evaluate)
+    record = {"held_out_success": 0.9, "eval_seed": 2002, "n_episodes": 50}
+    record["fresh_eval"] = ship_policies.fresh_evaluation("PickObject-v0", 100, record)
+    assert calls == [(policy, 100, ship_policies.FRESH_EVAL_SEED)]
+    assert not set(range(2002, 2052)) & set(
+        range(ship_policies.FRESH_EVAL_SEED, ship_policies.FRESH_EVAL_SEED + 100)
+    )
+    assert (
+        ship_policies.fresh_evaluation("PickObject-v0", 100, record) is record["fresh_eval"]
+        and len(calls) == 1
+    )
+    ship_policies.fresh_evaluation("PickObject-v0", 200, record)
+    (policy / "model.safetensors").write_bytes(b"weights B")
+    ship_policies.fresh_evaluation("PickObject-v0", 100, record)
+    assert [c[1] for c in calls] == [100, 200, 100]

@@ -59,11 +59,20 @@ class ResidualTD3Config:
     tau: float = 0.005  # Polyak averaging of the target networks
     batch_size: int = 256
     updates_per_env_step: float = 0.5  # gradient steps per env step (UTD)
-    actor_lr: float = 1e-4
+    # The actor learns slowly on purpose: at 1e-4 a PickObject run's critic-driven corrections took the
+    # policy from 70 % to 25 % held-out success within 20 000 env steps (benchmarks/README.md, session 31).
+    # ResFiT uses 1e-6 with 4 actor updates per env step; 1e-5 at a quarter of an actor update per env
+    # step moves the residual about as far per env step.
+    actor_lr: float = 1e-5
     critic_lr: float = 3e-4
     policy_delay: int = 2  # critic updates per actor update
     learning_starts: int = 2_000  # online transitions before the first update
-    critic_warmup_updates: int = 2_000  # updates of the critics alone before the actor learns
+    critic_warmup_updates: int = 5_000  # updates of the critics alone before the actor learns
+    # TD3+BC's actor loss (Fujimoto & Gu 2021): -alpha * Q / mean|Q| + mean(r^2), r the residual in [-1, 1]:
+    # the residual stays small (the BC action) unless the critic consistently prefers another. Without it
+    # (None: plain TD3, -Q) the actor follows the critic's action-gradient noise to saturated, bang-bang
+    # corrections: mean |r| 0.84 after 20 000 env steps in the run above.
+    bc_alpha: float | None = 2.5
     buffer_size: int = 200_000  # online transitions kept (the oldest are overwritten)
     # BC demos (a LeRobotDataset root) replayed as residuals; None: the dataset named in the BC checkpoint's
     # train_config.json if it is on disk, else online data only.
@@ -290,8 +299,15 @@ class ResidualTD3:
         stats = {"critic_loss": float(critic_loss.detach()), "q_mean": float(q.detach().mean())}
         self.updates += 1
         if self.updates > cfg.critic_warmup_updates and self.updates % cfg.policy_delay == 0:
-            # TD3's actor loss: the first critic only (the others add compute and no signal of their own).
-            actor_loss = -self.critics.nets[0](torch.cat([obs, self.actor(obs)], dim=-1)).mean()
+            # The first critic only, as TD3 (the others add compute and no signal of their own).
+            residual = self.actor(obs)
+            q = self.critics.nets[0](torch.cat([obs, residual], dim=-1))
+            if cfg.bc_alpha is None:
+                actor_loss = -q.mean()
+            else:
+                lam = cfg.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
+                actor_loss = -lam * q.mean() + residual.pow(2).mean()
+                stats["residual_sq"] = float(residual.detach().pow(2).mean())
             self.actor_opt.zero_grad()
             actor_loss.backward()
             self.actor_opt.step()
