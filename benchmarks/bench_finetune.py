@@ -157,7 +157,8 @@ def study_expert(task: str) -> str:
         return default_expert(task)
 
 
-def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settings: str) -> list[dict] | None:
+def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settings: str,
+             extra: tuple[str, ...] = ()) -> list[dict] | None:  # fmt: skip
     """``fm-il finetune`` to ``--env-steps`` (continuing an interrupted run); returns its learning curve, or
     None when ``--deadline`` stopped it first."""
     done = out / CURVE
@@ -171,7 +172,7 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
         budget = [f"--ppo.total_env_steps={args.env_steps}", f"--eval_seed={seed + 1000}"]
     cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
            f"--output_dir={out}", f"--seed={seed}", *budget, f"--eval_freq={args.eval_freq}", "--policy.device=cpu",
-           f"--resume={str(resume).lower()}", *SETTINGS[settings]]  # fmt: skip
+           f"--resume={str(resume).lower()}", *SETTINGS[settings], *extra]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, args.deadline):
         return None
@@ -267,10 +268,16 @@ def residual_run(args: argparse.Namespace, seed: int) -> dict:
     import statistics
 
     from fm_il.rl.finetune import BEST, run_summary
+    from fm_il_data_gen.generate import generate_dataset
 
     model, prov = shipped_policy(args.task), provenance(args.task)
     out = args.output_dir / f"{RESIDUAL}_seed{seed}"
-    curve = finetune(args, model, seed, out, RESIDUAL)
+    # the demos the shipped policy learned from, replayed as residuals (made again where outputs/ lacks them)
+    demos = bc_dataset(args.task, run_expert(prov), ROWS[RECIPE].demos)
+    if not (out / CURVE).exists():
+        generate_dataset(args.task, demos, n_episodes=ROWS[RECIPE].demos, seed=0, expert=run_expert(prov),
+                         resume=demos.exists(), progress=False)  # fmt: skip
+    curve = finetune(args, model, seed, out, RESIDUAL, (f"--td3.demos={demos}",))
     if curve is None:
         raise SystemExit(f"stopped at the deadline; rerun the same command to resume {out}")
     eargs = argparse.Namespace(

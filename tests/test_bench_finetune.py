@@ -127,6 +127,7 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
             "eval_seed": eval_seed,
         }
 
+    (run_dir / "curve.json").write_text(json.dumps(curve))  # finished: no demos to make
     monkeypatch.setattr(bench_finetune, "finetune", lambda *a: curve)
     monkeypatch.setattr(bench_finetune, "evaluate", evaluate)
     monkeypatch.setattr(bench_finetune, "loop_speeds", lambda *a: {"env_only_steps_per_s": 300.0})

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from fm_il.rl.loop import run_training
 from fm_il.rl.ppo import (
     PPOConfig,
     Rollouts,
@@ -45,6 +46,7 @@ from fm_il.rl.ppo import (
     link_last,
     make_vector_env,
     open_run_dir,
+    ppo_unit,
     recent_episodes,
 )
 from fm_il.rl.residual import ScriptedActionObservation
@@ -209,28 +211,13 @@ def train(args: argparse.Namespace) -> dict:
         progress["curve"].append(point)
         save(out, progress["env_steps"], actor, critic, agent, progress)
 
-    if not progress["curve"]:
-        evaluate_and_save(None)  # the cloned policy
-    bar = tqdm(
-        total=ppo.n_updates * ppo.samples_per_update, initial=progress["env_steps"], desc="PPO", unit="step"
-    )
     rollouts = Rollouts(envs, agent, ppo, "cpu", lambda a: a.numpy(), progress["train_episodes"],
                         seed=args.seed + 1_000_003 * progress["updates"])  # fmt: skip
-    t_start = time.perf_counter() - progress["wall_s"]
-    while progress["updates"] < ppo.n_updates:
-        actor.frozen = progress["updates"] < ppo.critic_warmup_updates
-        stats = rollouts.collect_and_update(bar.update)
-        progress["updates"] += 1
-        progress["env_steps"] += ppo.samples_per_update
-        progress["wall_s"] = time.perf_counter() - t_start
-        bar.set_postfix(train_success=recent_episodes(progress["train_episodes"])["train_success"])
-        steps = progress["env_steps"]
-        if (
-            steps // args.eval_freq > (steps - ppo.samples_per_update) // args.eval_freq
-            or progress["updates"] == ppo.n_updates
-        ):
-            evaluate_and_save(stats)
-    bar.close()
+    unit = ppo_unit(rollouts, progress, lambda frozen: setattr(actor, "frozen", frozen))
+    # the cloned (or scripted) start is the curve's first point
+    run_training(
+        progress, ppo.n_updates * ppo.samples_per_update, args.eval_freq, unit, evaluate_and_save, "PPO"
+    )
     envs.close()
     return progress
 

@@ -44,10 +44,10 @@ import numpy as np
 import torch
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
-from tqdm import tqdm
 
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.errors import ConfigError
+from fm_il.rl.loop import run_training
 from fm_il.rl.ppo import (
     CHECKPOINTS,
     PPOConfig,
@@ -57,6 +57,7 @@ from fm_il.rl.ppo import (
     link_last,
     make_vector_env,
     open_run_dir,
+    ppo_unit,
     recent_episodes,
 )
 from fm_il.rl.residual_td3 import ResidualTD3Config
@@ -190,12 +191,7 @@ def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
 def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
     """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it."""
     ckpt = checkpoint_dir(out, env_steps)
-    model_dir = ckpt / PRETRAINED
-    policy.save_pretrained(model_dir)
-    pre.save_pretrained(model_dir)
-    post.save_pretrained(model_dir)
-    with open(model_dir / "finetune_config.json", "w") as f, draccus.config_type("json"):
-        draccus.dump(cfg, f, indent=2)  # JSON, as LeRobot writes train_config.json (draccus' default is YAML)
+    save_policy_folder(ckpt / PRETRAINED, policy, pre, post, cfg)
     torch.save(
         {
             "log_std": model.log_std.detach().cpu(),
@@ -210,6 +206,14 @@ def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, 
     )
     link_last(ckpt)
     return ckpt
+
+
+def save_policy_folder(model_dir: Path, policy, pre, post, cfg) -> None:
+    """A LeRobot ``pretrained_model`` folder (weights, config, processors) with ``finetune_config.json``."""
+    for thing in (policy, pre, post):
+        thing.save_pretrained(model_dir)
+    with open(model_dir / "finetune_config.json", "w") as f, draccus.config_type("json"):
+        draccus.dump(cfg, f, indent=2)  # JSON, as LeRobot writes train_config.json (draccus' default is YAML)
 
 
 def load_training_state(ckpt: Path, model, agent) -> dict:
@@ -283,34 +287,14 @@ def finetune_ppo(cfg: FinetuneConfig) -> dict:
         log_point({"eval": evaluate(policy, pre, post, eval_env_cfg, cfg), "update": stats})
         save_checkpoint(out, progress["env_steps"], policy, pre, post, model, agent, progress, cfg)
 
-    if not progress["curve"]:
-        evaluate_and_save()  # the BC policy itself: the curve's first point
-
     ppo = cfg.ppo
-    bar = tqdm(
-        total=ppo.n_updates * ppo.samples_per_update, initial=progress["env_steps"], desc="PPO", unit="step"
-    )
     # New episodes after a resume (the ones in flight when it stopped are not restored).
     rollouts = Rollouts(envs, agent, ppo, device, lambda actions: post(actions).numpy(),
                         progress["train_episodes"], seed=cfg.seed + 1_000_003 * progress["updates"])  # fmt: skip
-    t_start = time.perf_counter() - progress["wall_s"]
-    while progress["updates"] < ppo.n_updates:
-        model.actor_frozen = progress["updates"] < ppo.critic_warmup_updates
-        stats = rollouts.collect_and_update(bar.update)
-        progress["updates"] += 1
-        progress["env_steps"] += ppo.samples_per_update
-        progress["wall_s"] = time.perf_counter() - t_start
-        recent = recent_episodes(progress["train_episodes"])
-        bar.set_postfix(
-            train_success=recent["train_success"], log_std=f"{float(model.log_std.detach().mean()):.2f}"
-        )
-        steps, per_update = progress["env_steps"], ppo.samples_per_update
-        if (
-            steps // cfg.eval_freq > (steps - per_update) // cfg.eval_freq
-            or progress["updates"] == ppo.n_updates
-        ):
-            evaluate_and_save(stats)
-    bar.close()
+    unit = ppo_unit(rollouts, progress, lambda frozen: setattr(model, "actor_frozen", frozen))
+    run_training(
+        progress, ppo.n_updates * ppo.samples_per_update, cfg.eval_freq, unit, evaluate_and_save, "PPO"
+    )
     envs.close()
     return {"curve": progress["curve"], "env_steps": progress["env_steps"], "wall_s": progress["wall_s"]}
 
@@ -423,10 +407,7 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         progress["curve"].append(point)
         ckpt = checkpoint_dir(out, progress["env_steps"])
         model_dir = ckpt / PRETRAINED
-        for thing in (policy, pre, post):
-            thing.save_pretrained(model_dir)
-        with open(model_dir / "finetune_config.json", "w") as f, draccus.config_type("json"):
-            draccus.dump(cfg, f, indent=2)
+        save_policy_folder(model_dir, policy, pre, post, cfg)
         # What a model card says of the fine-tuning: the BC start and this checkpoint, the same episodes.
         result = {"algo": cfg.algo, "bc_policy": str(cfg.policy.pretrained_path), "env_steps": progress["env_steps"],
                   "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed, "start": progress["curve"][0]["eval"],
@@ -454,27 +435,23 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
             if older.parent.resolve() != ckpt.resolve():
                 older.unlink()
 
-    if not progress["curve"]:
-        evaluate_and_save()  # the BC policy itself: the curve's first point
     envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
                            end_on_success=True)  # fmt: skip
     base = FrozenBase(policy, observation_batcher(cfg.env, pre), td3.num_envs)
     segment = Segment(
         envs, base, algo, replay, demos, lambda a: post(a).cpu().numpy(), progress["train_episodes"]
     )
-    bar = tqdm(total=td3.total_env_steps, initial=progress["env_steps"], desc="residual TD3", unit="step")
-    t_start = time.perf_counter() - progress["wall_s"]
-    while progress["env_steps"] < td3.total_env_steps:
+
+    def unit(on_step) -> tuple[int, dict]:
+        """One segment: up to the next evaluation, from fresh episodes (seeded by the segment's index)."""
         steps = max(1, min(cfg.eval_freq, td3.total_env_steps - progress["env_steps"]) // td3.num_envs)
         t0 = time.perf_counter()
-        stats = segment.run(steps, seed=cfg.seed + 7919 * (progress["segments"] + 1), on_step=bar.update)
+        stats = segment.run(steps, seed=cfg.seed + 7919 * (progress["segments"] + 1), on_step=on_step)
         stats["env_steps_per_s"] = steps * td3.num_envs / (time.perf_counter() - t0)
-        progress["env_steps"] += steps * td3.num_envs
         progress["segments"] += 1
-        progress["wall_s"] = time.perf_counter() - t_start
-        bar.set_postfix(train_success=recent_episodes(progress["train_episodes"])["train_success"])
-        evaluate_and_save(stats)
-    bar.close()
+        return steps * td3.num_envs, stats
+
+    run_training(progress, td3.total_env_steps, cfg.eval_freq, unit, evaluate_and_save, "residual TD3")
     envs.close()
     return {"curve": progress["curve"], "env_steps": progress["env_steps"], "wall_s": progress["wall_s"],
             "best": progress["best"]}  # fmt: skip

@@ -249,6 +249,19 @@ class Rollouts:
         return stats | {"collect_steps_per_s": ppo.samples_per_update / collect_s, "update_s": update_s}
 
 
+def ppo_unit(rollouts: Rollouts, progress: dict, freeze_actor: Callable[[bool], None]):
+    """``fm_il.rl.loop.run_training``'s unit for PPO: one rollout and its update; the actor is frozen during
+    the critic warm-up (the first ``critic_warmup_updates`` updates)."""
+
+    def unit(on_step: Callable[[int], None]) -> tuple[int, dict]:
+        freeze_actor(progress["updates"] < rollouts.ppo.critic_warmup_updates)
+        stats = rollouts.collect_and_update(on_step)
+        progress["updates"] += 1
+        return rollouts.ppo.samples_per_update, stats
+
+    return unit
+
+
 def recent_episodes(episodes: list, n: int = 20) -> dict[str, float | None]:
     """Mean return and success of the last ``n`` finished training episodes."""
     recent = episodes[-n:]

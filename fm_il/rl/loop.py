@@ -1,0 +1,48 @@
+"""The one training loop of fm-il's RL (``fm-il finetune`` with either algorithm, ``fm-il expert train``):
+collect and update in units, count env steps and wall time, evaluate and checkpoint on a fixed grid of env
+steps, and resume from what the last checkpoint saved.
+
+What a unit is belongs to the algorithm: one PPO rollout and its update, or one residual TD3 segment. So does
+what a checkpoint holds (``checkpoint``, called with the last unit's statistics): the loop only says when.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from tqdm import tqdm
+
+from fm_il.rl.ppo import recent_episodes
+
+
+def run_training(
+    progress: dict,
+    total_env_steps: int,
+    eval_freq: int,
+    unit: Callable[[Callable[[int], None]], tuple[int, dict]],
+    checkpoint: Callable[[dict | None], None],
+    desc: str,
+) -> dict:
+    """Run ``unit`` until ``progress["env_steps"]`` reaches ``total_env_steps``. ``unit(on_step)`` collects (calling
+    ``on_step(n)`` as env steps pass) and updates, and returns (env steps it took, statistics). ``checkpoint``
+    runs at the start of a new run (the untrained policy is the curve's first point), whenever the env steps
+    cross a multiple of ``eval_freq``, and at the end. ``progress`` holds ``env_steps``, ``wall_s``,
+    ``curve`` and ``train_episodes`` and is what a checkpoint saves; a resumed run passes it back."""
+    if not progress["curve"]:
+        checkpoint(None)
+    bar = tqdm(total=total_env_steps, initial=progress["env_steps"], desc=desc, unit="step")
+    t_start = time.perf_counter() - progress["wall_s"]
+    while progress["env_steps"] < total_env_steps:
+        before = progress["env_steps"]
+        steps, stats = unit(bar.update)
+        progress["env_steps"] += steps
+        progress["wall_s"] = time.perf_counter() - t_start
+        bar.set_postfix(train_success=recent_episodes(progress["train_episodes"])["train_success"])
+        if (
+            progress["env_steps"] // eval_freq > before // eval_freq
+            or progress["env_steps"] >= total_env_steps
+        ):
+            checkpoint(stats)
+    bar.close()
+    return progress
