@@ -70,8 +70,16 @@ BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained an
 # normalised action space) a diagnostic run's PickObject training episodes never succeeded (the object is
 # never static at the goal while the hand jitters) and its first update wrecked the policy.
 SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5"),
-            "residual_td3": ("--algo=residual_td3",)}  # fmt: skip
+            "residual_td3": ("--algo=residual_td3",),
+            # the same on the task's dense reward (fm_il.rl.residual_td3.ResidualTD3Config.reward)
+            "residual_td3_dense": ("--algo=residual_td3", "--td3.reward=dense")}  # fmt: skip
 RESIDUAL = "residual_td3"
+
+
+def is_residual(settings: str) -> bool:
+    return SETTINGS[settings][0] == "--algo=residual_td3"
+
+
 FINAL_EVAL_SEED = 100_000  # first episode seed of the final held-out evaluation of residual rows
 PERIODIC_EVAL_SEED = 50_000  # the residual runs' periodic evaluations (the learning curve)
 
@@ -165,7 +173,7 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
     if done.exists() and json.loads(done.read_text())[-1]["env_steps"] >= args.env_steps:
         return json.loads(done.read_text())
     resume = can_resume(out)
-    if settings == RESIDUAL:
+    if is_residual(settings):
         budget = [f"--td3.total_env_steps={args.env_steps}", f"--eval_seed={PERIODIC_EVAL_SEED}",
                   f"--eval_episodes={args.periodic_episodes}"]  # fmt: skip
     else:
@@ -262,7 +270,7 @@ def loop_speeds(
     }
 
 
-def residual_run(args: argparse.Namespace, seed: int) -> dict:
+def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) -> dict:
     """One residual TD3 row: fine-tune the shipped policy (resumable at ``--deadline``), then evaluate the BC
     policy and the run's ``best/`` on the same fresh held-out episodes."""
     import statistics
@@ -271,13 +279,13 @@ def residual_run(args: argparse.Namespace, seed: int) -> dict:
     from fm_il_data_gen.generate import generate_dataset
 
     model, prov = shipped_policy(args.task), provenance(args.task)
-    out = args.output_dir / f"{RESIDUAL}_seed{seed}"
+    out = args.output_dir / f"{settings}_seed{seed}"
     # the demos the shipped policy learned from, replayed as residuals (made again where outputs/ lacks them)
     demos = bc_dataset(args.task, run_expert(prov), ROWS[RECIPE].demos)
     if not (out / CURVE).exists():
         generate_dataset(args.task, demos, n_episodes=ROWS[RECIPE].demos, seed=0, expert=run_expert(prov),
                          resume=demos.exists(), progress=False)  # fmt: skip
-    curve = finetune(args, model, seed, out, RESIDUAL, (f"--td3.demos={demos}",))
+    curve = finetune(args, model, seed, out, settings, (f"--td3.demos={demos}",))
     if curve is None:
         raise SystemExit(f"stopped at the deadline; rerun the same command to resume {out}")
     eargs = argparse.Namespace(
@@ -288,7 +296,7 @@ def residual_run(args: argparse.Namespace, seed: int) -> dict:
     speeds = [p["update"]["env_steps_per_s"] for p in curve[1:]]
     summary = run_summary(out)
     num_envs = summary["td3"]["num_envs"]
-    return {"seed": seed, "settings": RESIDUAL, "settings_flags": list(SETTINGS[RESIDUAL]), "expert": run_expert(prov),
+    return {"seed": seed, "settings": settings, "settings_flags": list(SETTINGS[settings]), "expert": run_expert(prov),
             "variant": prov["variant"], "policy": prov["policy"], "frames": prov["frames"],
             "env_steps": curve[-1]["env_steps"], "bc_checkpoint": str(model), "bc_run_dir": prov.get("run_dir"),
             "bc_success_rate": bc["success_rate"], "start": bc, "final": final,
@@ -332,8 +340,8 @@ def main() -> None:
             done = any(run_key(r) == key and r["env_steps"] == args.env_steps for r in runs)
             if done and not args.force:
                 continue
-            if settings == RESIDUAL:
-                runs = [r for r in runs if run_key(r) != key] + [residual_run(args, seed)]
+            if is_residual(settings):
+                runs = [r for r in runs if run_key(r) != key] + [residual_run(args, seed, settings)]
                 runs.sort(key=lambda r: (run_expert(r), r["settings"], r["seed"]))
                 write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
                 plot(args.task, runs, RESULTS / f"{name}.png")

@@ -300,8 +300,8 @@ START_LABELS = {
 
 def _finetune_table(name: str) -> list[str]:
     ft = _load(name)
-    residual = [r for r in ft["runs"] if r["settings"] == "residual_td3"]
-    ppo = [r for r in ft["runs"] if r["settings"] != "residual_td3"]
+    residual = [r for r in ft["runs"] if r["settings"].startswith("residual_td3")]
+    ppo = [r for r in ft["runs"] if not r["settings"].startswith("residual_td3")]
     lines = _residual_table(ft["task"], name, residual) if residual else []
     if ppo:
         lines += _ppo_table(ft["task"], ppo)
@@ -313,23 +313,16 @@ def _finetune_table(name: str) -> list[str]:
 
 
 def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
-    """Residual TD3 from the shipped BC policy: BC and the chosen checkpoint on the same fresh held-out episodes."""
+    """Residual TD3 from the shipped BC policy: BC and the chosen checkpoint on the same fresh held-out episodes,
+    one row per run and, for settings with several seeds, their mean."""
     cpus = sorted({run_cpu(r) for r in runs})
-    rows = []
+    groups: dict[str, list[dict]] = {}
     for r in runs:
-        speed = r.get("env_steps_per_s_median")
-        rows.append([str(r["seed"]), f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
-                     f"{r['chosen_env_steps']:,}", f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
-                     f"{speed:.0f}" if speed else "-", f"{r['policy_in_loop_steps_per_s']:.0f}",
-                     f"{r['env_only_steps_per_s']:.0f}",
-                     f"{r['demos']['transitions']:,}" if r.get("demos") else "none"]
-                    + ([run_cpu(r)] if len(cpus) > 1 else []))  # fmt: skip
-    if len(runs) > 1:
-        mean = lambda key: statistics.mean(100 * r[key]["success_rate"] for r in runs)  # noqa: E731
-        rows.append(["mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %"] + [""] * (len(rows[0]) - 3))
+        groups.setdefault(r["settings"], []).append(r)
+    rows = [row for group in groups.values() for row in _residual_rows(group, cpus)]
     policy = _policy_label(runs[0]["policy"], runs[0]["frames"])
     n = runs[0]["final"]["n_episodes"]
-    header = [f"residual TD3, {task}, {policy}: fine-tuning seed", f"BC (shipped), {n} held-out episodes",
+    header = [f"residual TD3, {task}, {policy}: settings, fine-tuning seed", f"BC (shipped), {n} held-out episodes",
               "after fine-tuning, same episodes", "chosen at env steps (training objects)", "env steps", "time",
               "env steps/s, training (policy + updates, median)", "env steps/s, policy in the loop (no updates)",
               "env steps/s, env alone", "demo transitions replayed"] + (
@@ -340,6 +333,26 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
             f"the training objects; fine-tuning on the training objects. The paper's PPO from scratch, FM-MA, 4-20 M "
             f"env steps: {PAPER_RL_FM_MA[task]} %" + (f" (CPU: {cpus[0]})." if len(cpus) == 1 else "."))  # fmt: skip
     return [lead, ""] + _table(header, rows) + [""]
+
+
+def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
+    """One settings' runs, then their mean where there are several."""
+    label = f"{runs[0]['settings']} ({' '.join(runs[0]['settings_flags'][1:]) or 'defaults'})"
+    rows = []
+    for r in runs:
+        speed = r.get("env_steps_per_s_median")
+        rows.append([f"{label}, {r['seed']}", f"{100 * r['start']['success_rate']:.0f} %",
+                     f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}", f"{r['env_steps']:,}",
+                     f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",
+                     f"{r['policy_in_loop_steps_per_s']:.0f}", f"{r['env_only_steps_per_s']:.0f}",
+                     f"{r['demos']['transitions']:,}" if r.get("demos") else "none"]
+                    + ([run_cpu(r)] if len(cpus) > 1 else []))  # fmt: skip
+    if len(runs) > 1:
+        mean = lambda key: statistics.mean(100 * r[key]["success_rate"] for r in runs)  # noqa: E731
+        rows.append(
+            [f"{label}, mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %"] + [""] * (len(rows[0]) - 3)
+        )
+    return rows
 
 
 def _ppo_table(task: str, runs: list[dict]) -> list[str]:

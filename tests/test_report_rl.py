@@ -55,7 +55,7 @@ def test_finetune_table_names_each_rows_cpu_when_runs_differ(tmp_path, monkeypat
 def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_papers_rl(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     split = {"n_episodes": 100, "eval_seed": 100000}
-    runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": [], "policy": "frameminer_ma",
+    runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": ["--algo=residual_td3"], "policy": "frameminer_ma",
              "frames": ["base", "ee"], "start": {**split, "success_rate": 0.8}, "final": {**split, "success_rate": after},
              "chosen_env_steps": 40000, "env_steps": 100000, "finetune_wall_s": 2400.0, "env_steps_per_s_median": 45.2,
              "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "curve": [], "cpu": "EPYC"}
@@ -68,8 +68,11 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
         json.dumps({"task": "PickObject-v0", "runs": [*runs, ppo]})
     )
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
-    assert "| 1000 | 80 % | 90 % | 40,000 | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |" in lines
-    assert "| mean | 80 % | 93 % |" in lines
+    assert (
+        "| residual_td3 (defaults), 1000 | 80 % | 90 % | 40,000 | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |"
+        in lines
+    )
+    assert "| residual_td3 (defaults), mean | 80 % | 93 % |" in lines
     assert "FM-MA, 4-20 M env steps: 94 ± 2 %" in lines and "seeds from 100000" in lines
     assert (
         "| paper (--algo=ppo), 1000 | scripted expert's | 84 % | 82 % | 0 % | 100,000 | 31 min | 83 |"

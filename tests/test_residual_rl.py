@@ -145,7 +145,7 @@ def test_demos_are_relabelled_as_residuals_of_the_base(tmp_path):
     unnormalise = make_pre_post_processors(policy.config, pretrained_path=str(tmp_path / "bc"))[1]
     episode["action"] = unnormalise(normalised)
     episode["next.success"] = torch.tensor([[False], [False], [True]])
-    transitions = relabel_demos(policy, pre, [episode], scale=0.1, n_step=2, gamma=0.9)
+    transitions = relabel_demos(policy, pre, [episode], ResidualTD3Config(scale=0.1, n_step=2, gamma=0.9))
     assert len(transitions) == 3
     labels = torch.stack([t.action for t in transitions])
     assert torch.allclose(labels[:, 0], torch.full((3,), 0.5), atol=1e-4) and torch.all(labels[:, 1] == 1.0)
@@ -153,6 +153,15 @@ def test_demos_are_relabelled_as_residuals_of_the_base(tmp_path):
     assert [round(t.ret, 6) for t in transitions] == [0.0, 0.9, 1.0] and transitions[-1].discount == 0.0
     assert transitions[0].discount == pytest.approx(0.81)
     assert torch.equal(transitions[0].obs[-4:], base[0])  # the observation ends with the base action
+    # The dense reward: the env's at every step, and the success step's worth gamma / (1 - gamma) more.
+    episode["next.reward"] = torch.tensor([[0.2], [0.5], [1.0]])
+    dense = relabel_demos(
+        policy, pre, [episode], ResidualTD3Config(scale=0.1, n_step=2, gamma=0.9, reward="dense")
+    )
+    success_value = 1.0 + 0.9 / 0.1
+    assert [round(t.ret, 6) for t in dense] == [round(0.2 + 0.9 * 0.5, 6), round(0.5 + 0.9 * success_value, 6),
+                                                round(success_value, 6)]  # fmt: skip
+    assert [round(t.discount, 6) for t in dense] == [0.81, 0.0, 0.0]
 
 
 def finetune(out, ckpt, *extra):

@@ -335,7 +335,7 @@ def demo_episodes(root: str | Path, task: str) -> list[dict[str, torch.Tensor]]:
 
     ds = InMemoryLeRobotDataset(f"fm_il/{task}", root=root)
     cols, episodes = ds._columns, []
-    keys = [k for k in cols if k.startswith("observation.")] + ["action", "next.success"]
+    keys = [k for k in cols if k.startswith("observation.")] + ["action", "next.reward", "next.success"]
     for ep in ds.meta.episodes:
         rows = (cols["episode_index"] == int(ep["episode_index"])).nonzero().squeeze(1)
         episodes.append({k: cols[k][rows].float() for k in keys})
@@ -379,9 +379,7 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
     replay = Replay(td3.buffer_size, obs_dim, action_dim)
     demos, root = None, demo_root(cfg)
     if root is not None:
-        transitions = relabel_demos(
-            policy, pre, demo_episodes(root, cfg.env.task), td3.scale, td3.n_step, td3.gamma
-        )
+        transitions = relabel_demos(policy, pre, demo_episodes(root, cfg.env.task), td3)
         demos = Replay(len(transitions), obs_dim, action_dim)
         demos.add(transitions)
     progress = {"env_steps": 0, "segments": 0, "wall_s": 0.0, "curve": [], "train_episodes": [], "best": None,

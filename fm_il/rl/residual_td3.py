@@ -38,6 +38,8 @@ from torch import Tensor, nn
 from fm_il.errors import ConfigError
 from lerobot_policy_fm_il.common.residual import ChunkExecutor, residual_observation
 
+REWARDS = ("sparse", "dense")
+
 
 @dataclass
 class ResidualTD3Config:
@@ -74,6 +76,10 @@ class ResidualTD3Config:
     # corrections: mean |r| 0.84 after 20 000 env steps in the run above.
     bc_alpha: float | None = 2.5
     buffer_size: int = 200_000  # online transitions kept (the oldest are overwritten)
+    # "sparse": 1 at the step that succeeds (the episode ends there), else 0. "dense": the task's staged
+    # reward in [0, 1] at every step, and at the success the value of staying there (reward 1 for ever,
+    # gamma / (1 - gamma)), so that ending an episode by succeeding never forfeits reward still to come.
+    reward: str = "sparse"
     # BC demos (a LeRobotDataset root) replayed as residuals; None: the dataset named in the BC checkpoint's
     # train_config.json if it is on disk, else online data only.
     demos: str | None = None
@@ -89,8 +95,16 @@ class ResidualTD3Config:
         for name in ("scale", "updates_per_env_step"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"td3.{name} must be > 0, got {getattr(self, name)}")
-        if not 0 < self.gamma <= 1 or not 0 <= self.demo_fraction < 1 or not 0 < self.tau <= 1:
-            raise ConfigError("need 0 < td3.gamma <= 1, 0 <= td3.demo_fraction < 1 and 0 < td3.tau <= 1")
+        if not 0 < self.gamma < 1 or not 0 <= self.demo_fraction < 1 or not 0 < self.tau <= 1:
+            raise ConfigError("need 0 < td3.gamma < 1, 0 <= td3.demo_fraction < 1 and 0 < td3.tau <= 1")
+        if self.reward not in REWARDS:
+            raise ConfigError(f"unknown td3.reward {self.reward!r}; choose one of {list(REWARDS)}")
+
+    def rl_reward(self, env_reward: float, success: bool) -> float:
+        """The reward TD3 learns from (``reward``) for one step: the env's, and whether it succeeded."""
+        if self.reward == "sparse":
+            return float(success)
+        return float(env_reward) + (self.gamma / (1.0 - self.gamma) if success else 0.0)
 
 
 # ---- networks -----------------------------------------------------------------------------------------
@@ -225,17 +239,18 @@ class FrozenBase:
 
 
 # ---- demos relabelled as residuals --------------------------------------------------------------------------
-def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]], scale: float, n_step: int,
-                  gamma: float) -> list[Transition]:  # fmt: skip
-    """Each demo episode (LeRobot batch keys, frames in order, ``action`` in env units and
+def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]],
+                  cfg: ResidualTD3Config) -> list[Transition]:  # fmt: skip
+    """Each demo episode (LeRobot batch keys, frames in order, ``action`` in env units, ``next.reward`` and
     ``next.success``) through the frozen base as it would execute it: residual label
     ``clip((demo action - base action) / scale, -1, 1)`` in the normalised action space, reward
-    ``next.success``, the episode's last step a success (terminal) or a time-limit end (bootstrapped)."""
+    ``cfg.rl_reward``, the episode's last step a success (terminal) or a time-limit end (bootstrapped)."""
+    scale = cfg.scale
     transitions: list[Transition] = []
     executor: ChunkExecutor = base_policy.new_executor()
     for ep in episodes:
         executor.reset()
-        batch = preprocessor({k: v for k, v in ep.items() if k != "next.success"})
+        batch = preprocessor({k: v for k, v in ep.items() if not k.startswith("next.")})
         with torch.no_grad():
             features = base_policy.encoder(batch)
             chunks = base_policy.chunk_from_features(features)
@@ -244,15 +259,15 @@ def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]], 
         obs = residual_observation(features, bases)
         labels = ((batch["action"] - bases) / scale).clamp(-1.0, 1.0)
         success = ep["next.success"].reshape(-1).bool()
-        acc = NStep(n_step, gamma)
+        env_reward = ep["next.reward"].reshape(-1) if "next.reward" in ep else torch.zeros(n)
+        acc = NStep(cfg.n_step, cfg.gamma)
         for t in range(n):
             last = t == n - 1
             # The step after the last frame is not in the dataset: a success ends the episode (no
             # bootstrap needed); otherwise the last frame's own observation stands in for it.
             nxt = obs[t] if last else obs[t + 1]
-            transitions += acc.push(
-                obs[t], labels[t], float(success[t]), nxt, bool(success[t]) and last, last
-            )
+            reward = cfg.rl_reward(float(env_reward[t]), bool(success[t]))
+            transitions += acc.push(obs[t], labels[t], reward, nxt, bool(success[t]) and last, last)
     return transitions
 
 
@@ -383,9 +398,9 @@ class Segment:
             if step_async:  # the updates run while the env processes simulate
                 envs.step_async(action)
                 stats += self._updates(n)
-                next_obs, _, terminated, truncated, info = envs.step_wait()
+                next_obs, env_reward, terminated, truncated, info = envs.step_wait()
             else:
-                next_obs, _, terminated, truncated, info = envs.step(action)
+                next_obs, env_reward, terminated, truncated, info = envs.step(action)
                 stats += self._updates(n)
             success = terminated  # the training envs end an episode at its success and only then
             last = truncated | (step == steps - 1)  # the segment's end cuts the episodes in flight
@@ -404,9 +419,11 @@ class Segment:
             next_r_obs, next_base = base.observe(_rows(next_obs, np.arange(n)))
             for i in range(n):
                 nxt = final[i] if final[i] is not None else next_r_obs[i]
-                self.replay.add(acc[i].push(r_obs[i], residual[i], float(success[i]), nxt, bool(terminated[i]),
-                                            bool(ended[i])))  # fmt: skip
-                returns[i] += float(success[i])
+                reward = cfg.rl_reward(float(env_reward[i]), bool(success[i]))
+                self.replay.add(
+                    acc[i].push(r_obs[i], residual[i], reward, nxt, bool(terminated[i]), bool(ended[i]))
+                )
+                returns[i] += reward
                 if ended[i] and (terminated[i] or truncated[i]):
                     self.episodes.append((float(returns[i]), bool(success[i])))
                     returns[i] = 0.0
