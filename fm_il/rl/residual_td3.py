@@ -2,7 +2,7 @@
 
 The BC policy runs exactly as it was trained (its chunks, temporal ensembling, EMA weights), frozen; a small
 actor learns a bounded correction of its action (``lerobot_policy_fm_il.common.residual``) with TD3 on the
-task's sparse success reward, from the frozen per-frame features plus the base action. This is ResFiT's
+task's sparse success reward (or its dense reward: ``ResidualTD3Config.reward``), from the frozen per-frame features plus the base action. This is ResFiT's
 recipe (residual off-policy RL for BC policies, 2025): zero-initialised residual, residual scale 0.1,
 fixed Gaussian exploration, LayerNorm critics, n-step returns, a critic-only warm-up, and the BC demos in
 the replay with their actions relabelled as residuals (``(demo - base) / scale``), sampled half and half
@@ -44,7 +44,8 @@ REWARDS = ("sparse", "dense")
 @dataclass
 class ResidualTD3Config:
     """ResFiT's settings (``residual_td3.py`` in amazon-science/residual-offpolicy-rl) sized for a 2-core
-    CPU: two critics instead of ten, half an update per env step instead of four."""
+    CPU (two critics instead of ten, half an update per env step instead of four), with TD3+BC's actor loss
+    and a larger actor learning rate to make up for the fewer updates (see ``actor_lr`` and ``bc_alpha``)."""
 
     total_env_steps: int = 200_000  # summed over the envs
     num_envs: int = 2  # env processes
@@ -385,6 +386,7 @@ class Segment:
     def run(self, steps: int, seed: int, on_step: Callable[[int], None] = lambda n: None) -> dict:
         envs, base, algo, cfg = self.envs, self.base, self.algo, self.algo.cfg
         n = envs.num_envs
+        self.update_credit = 0.0  # a segment owes no fraction of an update to the last (a resume starts here)
         obs, _ = envs.reset(seed=seed)
         base.reset(range(n))
         acc = [NStep(cfg.n_step, cfg.gamma) for _ in range(n)]
