@@ -193,7 +193,10 @@ def run_key(run: dict) -> tuple[int, str, str]:
 
 
 def plot(task: str, runs: list[dict], path: Path) -> None:
-    fig, (ax_s, ax_r) = plt.subplots(1, 2, figsize=(10, 3.4))
+    """Per run: periodic held-out success (residual rows also the training objects, dotted), the training
+    episodes' success and their return (the learning signal: PPO's dense reward, residual TD3's own reward),
+    against env steps."""
+    fig, (ax_s, ax_t, ax_r) = plt.subplots(1, 3, figsize=(15, 3.8))
     for run in runs:
         curve = run["curve"]
         steps = [p["env_steps"] for p in curve]
@@ -204,20 +207,18 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
         line = ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)[0]
         if "eval_train" in curve[0]:  # residual rows: the training objects, which choose the result
             ax_s.plot(steps, [p["eval_train"]["pc_success"] for p in curve], ls=":", color=line.get_color())
-        train = [
-            (p["env_steps"], p["train_return_mean"]) for p in curve if p["train_return_mean"] is not None
-        ]
-        ax_r.plot(*zip(*train, strict=True), marker=".", label=label)
-    ax_s.set(
-        xlabel="env steps",
-        ylabel="success (%)",
-        title=f"{task}: periodic evaluation (held out; dotted: training objects)",
-    )
-    ax_r.set(xlabel="env steps", ylabel="episode return", title="training episodes (last 20)")
-    ax_s.legend()
-    for ax in (ax_s, ax_r):
+        trained = [p for p in curve if p["train_return_mean"] is not None]
+        ax_t.plot([p["env_steps"] for p in trained], [100 * p["train_success"] for p in trained], marker=".")
+        ax_r.plot([p["env_steps"] for p in trained], [p["train_return_mean"] for p in trained], marker=".")
+    ax_s.set(xlabel="env steps", ylabel="success (%)", title=f"{task}: periodic evaluation")
+    ax_t.set(xlabel="env steps", ylabel="success (%)", title="training episodes (last 20): success")
+    ax_r.set(xlabel="env steps", ylabel="return", title="training episodes (last 20): return")
+    ax_s.legend(fontsize=7)
+    for ax in (ax_s, ax_t, ax_r):
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
-    fig.tight_layout()
+    fig.text(0.01, 0.01, "dotted: the same policy on training objects (residual rows; they choose the result)",
+             fontsize=7)  # fmt: skip
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=120)
 
 
