@@ -68,12 +68,3 @@ class ChunkExecutor:
         if not self.queue:
             self.queue.extend(chunk()[:, : self.n_action_steps].transpose(0, 1))
         return self.queue.popleft()
-
-    def state(self) -> dict:
-        """Everything ``next`` depends on besides its argument (for a bit-exact resume)."""
-        ens = self.ensembler
-        return {
-            "queue": list(self.queue),
-            "ensembled": None if ens is None else ens.ensembled_actions,
-            "count": None if ens is None else ens.ensembled_actions_count,
-        }
