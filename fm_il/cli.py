@@ -307,17 +307,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] and argv[0] in PASSTHROUGH and argv[1:2] not in (["-h"], ["--help"]):
-        # Everything after `train` / `eval` is lerobot's; argparse would try to parse its --flags.
-        return PASSTHROUGH[argv[0]][0](argparse.Namespace(lerobot_args=argv[1:]))
-    args = build_parser().parse_args(argv)
-    np.set_printoptions(precision=3, suppress=True)
     from fm_il.errors import ConfigError
 
+    if argv[:1] and argv[0] in PASSTHROUGH and argv[1:2] not in (["-h"], ["--help"]):
+        # Everything after `train` / `eval` is lerobot's; argparse would try to parse its --flags.
+        command, run = argv[0], lambda: PASSTHROUGH[argv[0]][0](argparse.Namespace(lerobot_args=argv[1:]))
+    else:
+        args = build_parser().parse_args(argv)
+        np.set_printoptions(precision=3, suppress=True)
+        command, run = args.command, lambda: args.fn(args)
     try:
-        return int(args.fn(args) or 0)
+        return int(run() or 0)
     except ConfigError as exc:  # a bad value on the command line: say which, without a traceback
-        print(f"fm-il {args.command}: error: {exc}", file=sys.stderr)
+        print(f"fm-il {command}: error: {exc}", file=sys.stderr)
         return 2
 
 

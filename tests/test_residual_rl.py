@@ -250,3 +250,17 @@ def test_with_residual_keeps_every_bc_weight(tmp_path):
     assert tuned.config.residual_scale == 0.2 and tuned.residual.mlp.out.weight.abs().sum() == 0
     state = tuned.state_dict()
     assert all(torch.equal(v, state[k]) for k, v in bc.state_dict().items())
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [(["--env.task=OpenCabinetDoor-v0"], "trained for PickObject-v0, not OpenCabinetDoor-v0"),
+     (["--env.task=PickObject-v0", "--algo=sac"], "unknown --algo 'sac'; choose one of")],
+)  # fmt: skip
+def test_the_cli_ends_a_bad_finetune_in_one_line(tmp_path, args, expected):
+    out = subprocess.run(
+        [_lerobot_script("fm-il"), "finetune", f"--policy.path={shipped_policy(TASK)}", f"--output_dir={tmp_path}/ft", *args],
+        env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "fm-il finetune: error: " in out.stderr and expected in out.stderr

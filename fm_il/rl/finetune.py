@@ -123,30 +123,27 @@ class FinetuneConfig:
 
 
 # ---- the policy ---------------------------------------------------------------------------------------
-def feature_shapes(cfg) -> dict[str, tuple]:
-    """A policy config's (or an env config's) feature shapes under LeRobot keys."""
-    feats = {**(cfg.input_features or {}), **(cfg.output_features or {})}
-    return {k: tuple(f.shape) for k, f in feats.items()}
-
-
 def check_policy_fits_task(policy_cfg: PreTrainedConfig, task: str) -> None:
     """The policy's state, point cloud and action have the task's shapes; else an error naming the tasks
     that the checkpoint does fit."""
     from fm_il.tasks import TASKS
 
-    def task_shapes(name: str) -> dict[str, tuple]:
-        env = FrameMiningEnvConfig(task=name)
-        return {env.features_map[k]: tuple(f.shape) for k, f in env.features.items()}
-
-    ours = feature_shapes(policy_cfg)
     keys = ("observation.state", "observation.point_cloud", "action")
-    if all(ours.get(k) == task_shapes(task).get(k) for k in keys):
+    features = {**(policy_cfg.input_features or {}), **(policy_cfg.output_features or {})}
+    ours = [tuple(features[k].shape) if k in features else None for k in keys]
+
+    def fits(name: str) -> bool:
+        env = FrameMiningEnvConfig(task=name)
+        shapes = {env.features_map[k]: tuple(f.shape) for k, f in env.features.items()}
+        return ours == [shapes.get(k) for k in keys]
+
+    if fits(task):
         return
-    fits = [t for t in TASKS if all(ours.get(k) == task_shapes(t).get(k) for k in keys)]
+    tasks = [t for t in TASKS if fits(t)]
     raise ConfigError(
-        f"the policy at {policy_cfg.pretrained_path} was trained for {' or '.join(fits) or 'another task'}, not "
-        f"{task} (state / point cloud / action shapes {[ours.get(k) for k in keys]}): pass --env.task="
-        f"{fits[0] if fits else '<its task>'} or a checkpoint trained on {task}"
+        f"the policy at {policy_cfg.pretrained_path} was trained for {' or '.join(tasks) or 'another task'}, not "
+        f"{task} (state / point cloud / action shapes {ours}): pass --env.task="
+        f"{tasks[0] if tasks else '<its task>'} or a checkpoint trained on {task}"
     )
 
 
