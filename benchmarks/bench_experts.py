@@ -53,8 +53,8 @@ def train(
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
     resume = can_resume(out)
-    cmd = [_lerobot_script("fm-il"), "expert", "train", "--task", task, "--output-dir", str(out),
-           "--ppo.total_env_steps", str(env_steps), "--start", start, *extra] + (["--resume"] if resume else [])  # fmt: skip
+    cmd = [_lerobot_script("fm-il"), "expert", "train", f"--task={task}", f"--output_dir={out}",
+           f"--ppo.total_env_steps={env_steps}", f"--start={start}", *extra, f"--resume={str(resume).lower()}"]  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, deadline):
         return None
@@ -76,7 +76,7 @@ def main() -> None:
         "--expert-args",
         nargs=argparse.REMAINDER,
         default=[],
-        help="more `fm-il expert train` flags, e.g. --ppo.lr 3e-5 --ppo.initial_log_std -2.5 (last)",
+        help="more `fm-il expert train` flags, e.g. --ppo.lr=3e-5 --ppo.initial_log_std=-2.5 (last)",
     )
     p.add_argument("--install", action="store_true", help="ship each run's best policy in the package")
     p.add_argument("--force", action="store_true")

@@ -309,9 +309,14 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     from fm_il.errors import ConfigError
 
-    if argv[:1] and argv[0] in PASSTHROUGH and argv[1:2] not in (["-h"], ["--help"]):
+    asks_help = bool({"-h", "--help"} & set(argv[1:3]))
+    if argv[:1] and argv[0] in PASSTHROUGH and not asks_help:
         # Everything after `train` / `eval` is lerobot's; argparse would try to parse its --flags.
         command, run = argv[0], lambda: PASSTHROUGH[argv[0]][0](argparse.Namespace(lerobot_args=argv[1:]))
+    elif argv[:2] == ["expert", "train"] and not asks_help:  # draccus's flags, as for finetune
+        from fm_il.rl.expert import train_main
+
+        command, run = "expert train", lambda: train_main(argv[2:])
     else:
         args = build_parser().parse_args(argv)
         np.set_printoptions(precision=3, suppress=True)

@@ -3,6 +3,7 @@
 
 import json
 import os
+import socket
 import subprocess
 import sys
 
@@ -13,24 +14,36 @@ from fm_il.cli import _lerobot_script
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def accelerate_cpu_launch(n_processes: int) -> list[str]:
     """The documented command: accelerate's torchrun launcher (selected by --multi_gpu whatever the
-    device); with --policy.device=cpu LeRobot's Accelerator(cpu=True) then forms a gloo group."""
+    device); with --policy.device=cpu LeRobot's Accelerator(cpu=True) then forms a gloo group. On a free
+    port: with torchrun's default (29500) two such jobs on one machine join each other's rendezvous and hang."""
     return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", f"--num_processes={n_processes}",
-            "--num_machines=1", "--mixed_precision=no", "--dynamo_backend=no"]  # fmt: skip
+            "--num_machines=1", "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={free_port()}"]  # fmt: skip
 
 
 @pytest.mark.parametrize("entry", ["fm-il train", "lerobot-train"])
 def test_two_cpu_processes_train_one_policy(entry, tiny_dataset, tmp_path):
     script = ["-m", "fm_il.cli", "train"] if entry == "fm-il train" else [_lerobot_script("lerobot-train")]
     out = tmp_path / "run"
-    run = subprocess.run(
-        [*accelerate_cpu_launch(2), *script, "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
-         "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
-         "--policy.push_to_hub=false", "--steps=3", "--batch_size=4", "--save_freq=3", "--log_freq=1",
-         "--num_workers=0", f"--output_dir={out}", "--wandb.enable=false"],
-        env=ENV, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+    try:
+        run = subprocess.run(
+            [*accelerate_cpu_launch(2), *script, "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
+             "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
+             "--policy.push_to_hub=false", "--steps=3", "--batch_size=4", "--save_freq=3", "--log_freq=1",
+             "--num_workers=0", f"--output_dir={out}", "--wandb.enable=false"],
+            env=ENV, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+    except (
+        subprocess.TimeoutExpired
+    ) as exc:  # say where it stopped (both ranks' last lines), not only that it did
+        pytest.fail(f"{entry} with 2 processes hung; its last output:\n{(exc.stderr or b'')[-4000:]!r}")
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-4000:]
     assert "Effective batch size: 4 x 2 = 8" in log  # two processes, each its own half of every batch

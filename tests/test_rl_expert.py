@@ -2,6 +2,7 @@
 
 import json
 
+import draccus
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -53,14 +54,11 @@ def test_behaviour_cloning_fits_a_linear_expert():
 
 
 def train_args(out, **kw):
-    parser = __import__("argparse").ArgumentParser()
-    rl_expert.add_arguments(parser.add_subparsers(dest="cmd"))
-    argv = ["expert", "train", "--task", "PickObject-v0", "--output-dir", str(out), "--demos", "3", "--bc-epochs",
-            "2", "--ppo.total_env_steps", "80", "--ppo.num_envs", "1", "--ppo.rollout_steps", "40", "--eval-freq", "40",
-            "--eval-episodes", "1"]  # fmt: skip
-    for k, v in kw.items():
-        argv += [f"--{k}", str(v)] if v is not True else [f"--{k}"]
-    return parser.parse_args(argv)
+    """The config `fm-il expert train --task=PickObject-v0 --output_dir=OUT ...` parses into (draccus)."""
+    argv = ["--task=PickObject-v0", f"--output_dir={out}", "--demos=3", "--bc_epochs=2", "--ppo.total_env_steps=80",
+            "--ppo.num_envs=1", "--ppo.rollout_steps=40", "--eval_freq=40", "--eval_episodes=1"]  # fmt: skip
+    argv += [f"--{k}={v}" for k, v in kw.items()]
+    return draccus.parse(rl_expert.ExpertTrainConfig, args=argv)
 
 
 def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
@@ -74,7 +72,7 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     ).resolve().name == "000000080"
     with pytest.raises(FileExistsError, match="--resume"):
         rl_expert.train(train_args(out))
-    progress = rl_expert.train(train_args(out, **{"ppo.total_env_steps": 120, "resume": True}))
+    progress = rl_expert.train(train_args(out, **{"ppo.total_env_steps": 120, "resume": "true"}))
     assert [p["env_steps"] for p in progress["curve"]] == [0, 40, 80, 120]
 
     from fm_il_data_gen.experts import default_expert, make_expert, rl
@@ -252,3 +250,20 @@ def test_a_shipped_expert_acts_and_its_comparison_decides_the_default(task):
         assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1.0)
         env.step(action)
     env.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [(["--task=Nope-v0"], "unknown or missing --task 'Nope-v0'; choose one of"),
+     (["--task=PickObject-v0", "--start=scratch"], "unknown --start 'scratch'; choose one of"),
+     (["--task=PickObject-v0", "--ppo.num_envs=0"], "ppo.num_envs must be >= 1, got 0")],
+)  # fmt: skip
+def test_expert_train_takes_draccus_flags_and_ends_bad_ones_in_one_line(tmp_path, capsys, args, expected):
+    """`fm-il expert train` parses its flags as `fm-il finetune` does (one config system) and a bad value
+    is one line naming it, before anything is written."""
+    from fm_il.cli import main
+
+    assert main(["expert", "train", f"--output_dir={tmp_path / 'run'}", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fm-il expert train: error: ") and expected in err and "Traceback" not in err
+    assert err.count("\n") == 1 and not (tmp_path / "run").exists()

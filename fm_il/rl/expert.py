@@ -1,7 +1,7 @@
 """``fm-il expert``: state-based RL experts trained on the simulator's privileged state.
 
-    fm-il expert train --task OpenCabinetDrawer-v0 --output-dir outputs/experts/OpenCabinetDrawer-v0 \
-        [--ppo.total_env_steps 500000 --ppo.lr 3e-5 ...: every PPOConfig field, as in fm-il finetune]
+    fm-il expert train --task=OpenCabinetDrawer-v0 --output_dir=outputs/experts/OpenCabinetDrawer-v0 \
+        [--ppo.total_env_steps=500000 --ppo.lr=3e-5 ...: every ExpertTrainConfig / PPOConfig field]
     fm-il expert eval --task OpenCabinetDrawer-v0 --expert rl --split test --episodes 50
     fm-il expert install --task OpenCabinetDrawer-v0 --run outputs/experts/OpenCabinetDrawer-v0
 
@@ -11,10 +11,10 @@ the scripted expert, either cloned from it (``--start clone``: MSE on the succes
 rendered) or as the scripted expert's action plus a correction that starts at zero (``--start residual``,
 ``fm_il.rl.residual``), then improved with skrl's PPO (``fm_il.rl.ppo``: the paper's settings unless
 ``--ppo.*`` says otherwise) on the task's dense reward, also on the training objects.
-Every ``--eval-freq`` env steps the deterministic policy (the Gaussian's mean) is evaluated on
-``--eval-episodes`` episodes of the training objects and as many of the held-out ones, and a checkpoint
+Every ``--eval_freq`` env steps the deterministic policy (the Gaussian's mean) is evaluated on
+``--eval_episodes`` episodes of the training objects and as many of the held-out ones, and a checkpoint
 is written; ``best/`` keeps the one with the highest training-object success (the held-out objects are
-for reporting, never for choosing; a residual expert's start, the scripted expert itself, is not a candidate). ``--resume`` continues from ``checkpoints/last``. The result acts on
+for reporting, never for choosing; a residual expert's start, the scripted expert itself, is not a candidate). ``--resume=true`` continues from ``checkpoints/last``. The result acts on
 its own: ``fm_il_data_gen.experts.rl.RLExpert`` reads only ``env.privileged_state()``.
 
 ``install`` copies a run's ``best/`` into the package (``fm_il_data_gen/experts/rl_weights/<task>``) with
@@ -22,22 +22,23 @@ the success of both experts on the same training-object episodes; ``fm-il genera
 RL expert wherever that success is at least the scripted one's.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: draccus reads ExpertTrainConfig's real annotations.
 import argparse
-import dataclasses
 import json
 import shutil
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import draccus
 import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from fm_il.rl.loop import run_training
+from fm_il.errors import ConfigError
+from fm_il.rl.loop import RunConfig, run_training
 from fm_il.rl.ppo import (
     PPOConfig,
     Rollouts,
@@ -54,6 +55,7 @@ from fm_il.rl.state_policy import StateActor, StateCritic, StatePolicy
 from fm_il.tasks import SPLITS, TASKS, task_spec
 
 BEST, POLICY, TRAINING_STATE = "best", "policy", "training_state.pt"
+STARTS = ("clone", "residual")
 PROGRESS = "progress.json"
 SCRIPTED_SEED = 10_000  # first seed of the scripted demos (the datasets use 0...)
 EVAL_SEED = 20_000  # first seed of every periodic evaluation (the same episodes each time)
@@ -154,13 +156,41 @@ def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, p
     return ckpt
 
 
-def train(args: argparse.Namespace) -> dict:
+@dataclass
+class ExpertTrainConfig(RunConfig):
+    """``fm-il expert train``: the loop's settings (:class:`RunConfig`: ``--output_dir`` defaults to
+    outputs/experts/<task>) plus the expert's."""
+
+    task: str = ""  # required: one of fm_il.tasks.TASKS
+    # clone: an MLP cloned from the scripted expert; residual: the scripted expert's action plus a learned
+    # correction that starts at zero (fm_il.rl.residual)
+    start: str = "clone"
+    demos: int = 200  # scripted episodes to clone (the successful ones are kept)
+    bc_epochs: int = 30
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(total_env_steps=500_000))
+    eval_freq: int = 50_000
+
+    def validate(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"unknown or missing --task {self.task!r}; choose one of {sorted(TASKS)}")
+        if self.start not in STARTS:
+            raise ConfigError(f"unknown --start {self.start!r}; choose one of {list(STARTS)}")
+        if self.demos < 1 or self.bc_epochs < 0:
+            raise ConfigError(
+                f"--demos must be >= 1 and --bc_epochs >= 0, got {self.demos}, {self.bc_epochs}"
+            )
+        super().validate()
+        self.ppo.validate()
+
+
+def train(args: ExpertTrainConfig) -> dict:
+    args.validate()
     spec = task_spec(args.task)
     out = Path(args.output_dir or f"outputs/experts/{args.task}")
     last = open_run_dir(out, args.resume, "--resume")
     torch.manual_seed(args.seed)
-    ppo = PPOConfig(**{f.name: getattr(args, f"ppo.{f.name}") for f in dataclasses.fields(PPOConfig)})
-    ppo.validate()
+    ppo = args.ppo
     residual = args.start == "residual"
     envs = make_vector_env(spec.gym_id, {"split": "train", "observation": "state", "render_mode": None},
                            ppo.num_envs, ScriptedActionObservation if residual else None)  # fmt: skip
@@ -280,13 +310,17 @@ def write_card(dest: Path) -> None:
     (dest / "README.md").write_text(expert_card(config, comparison))
 
 
-def add_ppo_arguments(parser: argparse.ArgumentParser, **defaults) -> None:
-    """``--ppo.<field>`` for every ``PPOConfig`` field (the same flags as ``fm-il finetune``)."""
-    for f in dataclasses.fields(PPOConfig):
-        default = defaults.get(f.name, f.default)
-        kind = float if f.name == "lr" else type(f.default)
-        parser.add_argument(f"--ppo.{f.name}", dest=f"ppo.{f.name}", type=kind, default=default,
-                            help=f"(default {default})")  # fmt: skip
+def train_main(argv: list[str]) -> int:
+    """``fm-il expert train ARGS``: ARGS parsed by draccus into :class:`ExpertTrainConfig`, the same config
+    system (and the same ``--ppo.*``, ``--output_dir``, ``--eval_freq`` flags) as ``fm-il finetune``."""
+    cfg = draccus.parse(ExpertTrainConfig, args=argv)
+    print(json.dumps(train(cfg)["best"]))
+    return 0
+
+
+TRAIN_HELP = ("fm-il expert train --task=T [--start=clone|residual --output_dir=DIR --ppo.total_env_steps=500000 "
+              "--eval_freq=50000 --resume=true ...]: every field of fm_il.rl.expert.ExpertTrainConfig, parsed by "
+              "draccus as in fm-il finetune")  # fmt: skip
 
 
 def add_arguments(sub: argparse._SubParsersAction) -> None:
@@ -294,21 +328,11 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
 
     e = sub.add_parser("expert", help="state-based RL experts: train, evaluate, install into the package")
     esub = e.add_subparsers(dest="expert_command", required=True)
-    t = esub.add_parser("train", help="clone the scripted expert, then PPO on the privileged state")
-    t.add_argument("--task", required=True, choices=sorted(TASKS))
-    t.add_argument("--output-dir", default=None, help="default outputs/experts/<task>")
-    t.add_argument("--start", choices=["clone", "residual"], default="clone",
-                   help="clone: an MLP cloned from the scripted expert; residual: the scripted expert's action plus "
-                        "a learned correction that starts at zero (fm_il.rl.residual)")  # fmt: skip
-    t.add_argument("--demos", type=int, default=200, help="scripted episodes to clone (successful ones kept)")
-    t.add_argument("--bc-epochs", type=int, default=30)
-    add_ppo_arguments(t, total_env_steps=500_000)
-    t.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    t.add_argument("--eval-freq", type=int, default=50_000)
-    t.add_argument("--eval-episodes", type=int, default=20)
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--resume", action="store_true")
-    t.set_defaults(fn=lambda a: print(json.dumps(train(a)["best"])))
+    # `expert train` is parsed by draccus (fm_il.cli passes its arguments through); this entry is its help.
+    t = esub.add_parser("train", help="clone the scripted expert, then PPO on the privileged state",
+                        description=TRAIN_HELP)  # fmt: skip
+    t.add_argument("draccus_args", nargs=argparse.REMAINDER, help="ExpertTrainConfig fields")
+    t.set_defaults(fn=lambda a: train_main(a.draccus_args))
     v = esub.add_parser("eval", help="success of an expert on training or held-out objects")
     v.add_argument("--task", required=True, choices=sorted(TASKS))
     v.add_argument("--expert", choices=EXPERT_KINDS, default="rl")

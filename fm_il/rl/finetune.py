@@ -47,7 +47,7 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.errors import ConfigError
-from fm_il.rl.loop import run_training
+from fm_il.rl.loop import RunConfig, run_training
 from fm_il.rl.ppo import (
     CHECKPOINTS,
     PPOConfig,
@@ -77,19 +77,14 @@ def _default_env() -> FrameMiningEnvConfig:
 
 
 @dataclass
-class FinetuneConfig:
+class FinetuneConfig(RunConfig):
     # The BC checkpoint: --policy.path=<pretrained_model dir or Hub repo id> (a LeRobot path field).
     policy: PreTrainedConfig | None = None
     env: FrameMiningEnvConfig = field(default_factory=_default_env)
     algo: str = "residual_td3"  # one of ALGOS
     td3: ResidualTD3Config = field(default_factory=ResidualTD3Config)
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    output_dir: Path | None = None
-    resume: bool = False
     seed: int = 1000
-    # Env steps between evaluations and checkpoints (there is also one at the start and one at the end).
-    eval_freq: int = 20_000
-    eval_episodes: int = 20  # per split (residual_td3 evaluates training and held-out objects)
     eval_batch_size: int = 5
     eval_seed: int = 2000  # the first episode seed, the same at every evaluation
 
@@ -106,16 +101,16 @@ class FinetuneConfig:
         if self.policy is None or self.policy.pretrained_path is None:
             raise ConfigError("fm-il finetune needs a trained policy: --policy.path=<pretrained_model dir>")
         if self.policy.type not in POLICIES:
-            raise ValueError(
+            raise ConfigError(
                 f"fm-il finetune fine-tunes fm-il policies ({sorted(POLICIES)}), got {self.policy.type!r}"
             )
         if self.output_dir is None:
             raise ConfigError("--output_dir is required (checkpoints and the learning curve go there)")
         check_policy_fits_task(self.policy, self.env.task)
         self.td3.validate() if self.algo == "residual_td3" else self.ppo.validate()
-        for name in ("eval_freq", "eval_episodes", "eval_batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        super().validate()
+        if self.eval_batch_size < 1:
+            raise ConfigError(f"--eval_batch_size must be >= 1, got {self.eval_batch_size}")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:

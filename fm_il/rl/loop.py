@@ -4,16 +4,38 @@ steps, and resume from what the last checkpoint saved.
 
 What a unit is belongs to the algorithm: one PPO rollout and its update, or one residual TD3 segment. So does
 what a checkpoint holds (``checkpoint``, called with the last unit's statistics): the loop only says when.
+:class:`RunConfig` is the part of the configuration every such run has; each command's draccus config extends it,
+so ``--output_dir``, ``--resume``, ``--seed``, ``--eval_freq`` and ``--eval_episodes`` mean the same everywhere.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: draccus reads the config classes' real annotations.
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 
 from tqdm import tqdm
 
+from fm_il.errors import ConfigError
 from fm_il.rl.ppo import recent_episodes
+
+
+@dataclass
+class RunConfig:
+    """The settings of the loop itself, shared by ``fm-il finetune`` and ``fm-il expert train``."""
+
+    output_dir: Path | None = None  # checkpoints, the learning curve and best/ go there
+    resume: bool = False  # continue from output_dir/checkpoints/last
+    seed: int = 0
+    eval_freq: int = (
+        20_000  # env steps between evaluations and checkpoints (also one at the start and the end)
+    )
+    eval_episodes: int = 20  # per split: training objects (they choose best/) and held-out (the curve only)
+
+    def validate(self) -> None:
+        for name in ("eval_freq", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name} must be >= 1, got {getattr(self, name)}")
 
 
 def run_training(
