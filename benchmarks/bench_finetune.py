@@ -72,7 +72,10 @@ BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained an
 SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5"),
             "residual_td3": ("--algo=residual_td3",),
             # the same on the task's dense reward (fm_il.rl.residual_td3.ResidualTD3Config.reward)
-            "residual_td3_dense": ("--algo=residual_td3", "--td3.reward=dense")}  # fmt: skip
+            "residual_td3_dense": ("--algo=residual_td3", "--td3.reward=dense"),
+            # a 4x looser tether to the BC action (TD3+BC's alpha), and none (plain TD3 at the default actor lr)
+            "residual_td3_bc10": ("--algo=residual_td3", "--td3.bc_alpha=10"),
+            "residual_td3_plain": ("--algo=residual_td3", "--td3.bc_alpha=null")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

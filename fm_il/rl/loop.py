@@ -9,11 +9,14 @@ so ``--output_dir``, ``--resume``, ``--seed``, ``--eval_freq`` and ``--eval_epis
 """
 
 # No `from __future__ import annotations`: draccus reads the config classes' real annotations.
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
 
 from fm_il.errors import ConfigError
@@ -36,6 +39,25 @@ class RunConfig:
         for name in ("eval_freq", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name} must be >= 1, got {getattr(self, name)}")
+
+
+def collection_threads(num_envs: int) -> int:
+    """Torch intra-op threads for the learner while ``num_envs`` env processes simulate: the cores they
+    leave. On 2 cores with 2 envs a second torch thread only contends with them: the policy in the loop
+    ran at 89-124 env steps/s with 2 threads and 148-150 with 1, and with updates 50-52 vs 48-54
+    (PickObject-v0, AMD EPYC, session 32; ``benchmarks.bench_finetune`` ``loop_speeds`` measures it)."""
+    return max(1, (os.cpu_count() or 1) - num_envs)
+
+
+@contextmanager
+def intra_op_threads(n: int) -> Iterator[None]:
+    """``torch.set_num_threads(n)`` inside the block only (evaluation keeps LeRobot's own setting)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def run_training(

@@ -36,6 +36,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from fm_il.errors import ConfigError
+from fm_il.rl.loop import collection_threads, intra_op_threads
 from lerobot_policy_fm_il.common.residual import ChunkExecutor, residual_observation
 
 REWARDS = ("sparse", "dense")
@@ -384,6 +385,10 @@ class Segment:
         return stats
 
     def run(self, steps: int, seed: int, on_step: Callable[[int], None] = lambda n: None) -> dict:
+        with intra_op_threads(collection_threads(self.envs.num_envs)):
+            return self._run(steps, seed, on_step)
+
+    def _run(self, steps: int, seed: int, on_step: Callable[[int], None]) -> dict:
         envs, base, algo, cfg = self.envs, self.base, self.algo, self.algo.cfg
         n = envs.num_envs
         self.update_credit = 0.0  # a segment owes no fraction of an update to the last (a resume starts here)
