@@ -47,6 +47,7 @@ from benchmarks.common import (  # noqa: E402
     RUN_EVAL,
     RUN_MODEL,
     can_resume,
+    cpu_features,
     cpu_model,
     expert_suffix,
     parse_deadline,
@@ -307,7 +308,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             "chosen_env_steps": summary["best"]["env_steps"], "demos": summary["demos"],
             "curve": curve, "finetune_wall_s": curve[-1]["wall_s"], "num_envs": num_envs,
             "env_steps_per_s_median": statistics.median(speeds) if speeds else None,
-            **loop_speeds(args.task, model, num_envs), "cpu": cpu_model()}  # fmt: skip
+            **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
 def main() -> None:

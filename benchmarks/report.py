@@ -30,8 +30,13 @@ def _source(name: str, script: str) -> list[str]:
 
 
 def run_cpu(run: dict) -> str:
-    """The CPU model a benchmark run record names (its times are only comparable on that model)."""
-    return run.get("cpu", "CPU not recorded")
+    """The CPU model a benchmark run record names (its times are only comparable on that model), with its
+    widest vector extension where the run recorded them: one model name ("AMD EPYC") covers machines with
+    and without AVX-512, and the fused kernel's speed differs between them."""
+    features = run.get("cpu_features")
+    isa = None if features is None else ("AMX" if features["amx_bf16"] else "AVX-512" if features["avx512f"]
+                                         else "AVX2" if features["avx2"] else "no AVX2")  # fmt: skip
+    return run.get("cpu", "CPU not recorded") + ("" if isa is None else f" ({isa})")
 
 
 def run_machine(run: dict) -> str:
@@ -323,14 +328,16 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     policy = _policy_label(runs[0]["policy"], runs[0]["frames"])
     n = runs[0]["final"]["n_episodes"]
     header = [f"residual TD3, {task}, {policy}: settings, fine-tuning seed", f"BC (shipped), {n} held-out episodes",
-              "after fine-tuning, same episodes", "chosen at env steps (training objects)", "env steps", "time",
+              "after fine-tuning, same episodes", "chosen at env steps (training objects)",
+              "periodic held-out success: start / lowest", "env steps", "time",
               "env steps/s, training (policy + updates, median)", "env steps/s, policy in the loop (no updates)",
               "env steps/s, env alone", "demo transitions replayed"] + (
               ["CPU"] if len(cpus) > 1 else [])  # fmt: skip
     lead = (f"Residual RL fine-tuning (`fm-il finetune`, the default `--algo residual_td3`) of the shipped {task} "
             f"policy ({policy}): success on {n} held-out episodes that chose nothing (seeds from "
             f"{runs[0]['final']['eval_seed']}), of the BC policy and of the checkpoint with the highest success on "
-            f"the training objects; fine-tuning on the training objects. The paper's PPO from scratch, FM-MA, 4-20 M "
+            f"the training objects; fine-tuning on the training objects. The periodic evaluations (other held-out "
+            f"episodes: the learning curve) show whether a run ever lost the policy. The paper's PPO from scratch, FM-MA, 4-20 M "
             f"env steps: {PAPER_RL_FM_MA[task]} %" + (f" (CPU: {cpus[0]})." if len(cpus) == 1 else "."))  # fmt: skip
     return [lead, ""] + _table(header, rows) + [""]
 
@@ -341,8 +348,10 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     rows = []
     for r in runs:
         speed = r.get("env_steps_per_s_median")
+        periodic = [p["eval"]["pc_success"] for p in r["curve"]]
         rows.append([f"{label}, {r['seed']}", f"{100 * r['start']['success_rate']:.0f} %",
-                     f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}", f"{r['env_steps']:,}",
+                     f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
+                     f"{periodic[0]:.0f} / {min(periodic):.0f} %", f"{r['env_steps']:,}",
                      f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",
                      f"{r['policy_in_loop_steps_per_s']:.0f}", f"{r['env_only_steps_per_s']:.0f}",
                      f"{r['demos']['transitions']:,}" if r.get("demos") else "none"]

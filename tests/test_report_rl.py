@@ -58,8 +58,9 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": ["--algo=residual_td3"], "policy": "frameminer_ma",
              "frames": ["base", "ee"], "start": {**split, "success_rate": 0.8}, "final": {**split, "success_rate": after},
              "chosen_env_steps": 40000, "env_steps": 100000, "finetune_wall_s": 2400.0, "env_steps_per_s_median": 45.2,
-             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "curve": [], "cpu": "EPYC"}
-            for seed, after in ((1000, 0.9), (1001, 0.96))]  # fmt: skip
+             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "cpu": "EPYC",
+             "curve": [{"eval": {"pc_success": 70.0}}, {"eval": {"pc_success": low}}, {"eval": {"pc_success": 80.0}}]}
+            for seed, after, low in ((1000, 0.9, 65.0), (1001, 0.96, 75.0))]  # fmt: skip
     ppo = {"seed": 1000, "settings": "paper", "settings_flags": ["--algo=ppo"], "policy": "frameminer_ma",
            "frames": ["base", "ee"], "bc_success_rate": 0.84, "start": {"success_rate": 0.82},
            "final": {"success_rate": 0.0}, "env_steps": 100000, "finetune_wall_s": 1860.0,
@@ -69,7 +70,7 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     )
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
     assert (
-        "| residual_td3 (defaults), 1000 | 80 % | 90 % | 40,000 | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |"
+        "| residual_td3 (defaults), 1000 | 80 % | 90 % | 40,000 | 70 / 65 % | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |"
         in lines
     )
     assert "| residual_td3 (defaults), mean | 80 % | 93 % |" in lines
@@ -79,3 +80,14 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
         in lines
     )
     assert lines.index("Residual RL fine-tuning") < lines.index("PPO fine-tuning (`--algo ppo`)")
+
+
+def test_run_cpu_names_the_vector_extension_where_a_run_recorded_it():
+    """Two machines both called "AMD EPYC", one with AVX-512: their times must not share a label."""
+    no = {"avx2": True, "avx512f": False, "amx_bf16": False}
+    assert report.run_cpu({"cpu": "AMD EPYC"}) == "AMD EPYC"
+    assert report.run_cpu({"cpu": "AMD EPYC", "cpu_features": no}) == "AMD EPYC (AVX2)"
+    assert report.run_cpu({"cpu": "AMD EPYC", "cpu_features": no | {"avx512f": True}}) == "AMD EPYC (AVX-512)"
+    assert report.run_cpu(
+        {"cpu": "Xeon", "cpu_features": {"avx2": True, "avx512f": True, "amx_bf16": True}}
+    ) == ("Xeon (AMX)")
