@@ -20,13 +20,12 @@ since its fresh evaluation is not evaluated again.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, recipe_row
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
-from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, write_provenance
+from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, weights_digest, write_provenance
 from fm_il.tasks import TASKS
 from fm_il_data_gen.experts import EXPERT_KINDS
 
@@ -35,10 +34,6 @@ FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
 # episodes start at training seed + 1000, fine-tuning's periodic and final ones at 50 000 and 100 000).
 FRESH_EVAL_SEED = 300_000
 FRESH_EPISODES = 100
-
-
-def weights_digest(policy_dir: Path) -> str:
-    return hashlib.sha256((policy_dir / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 
 def fresh_evaluation(task: str, episodes: int, record: dict) -> dict:

@@ -175,7 +175,13 @@ def _task_of(kind: str, config: dict[str, Any], task: str | None) -> str:
 
 
 def _held_out_success(model: Path, task: str, eval_info: str | Path | None, episodes: int) -> dict[str, Any]:
-    """``lerobot-eval``'s overall metrics on held-out objects: read from ``eval_info`` or measured now."""
+    """``lerobot-eval``'s overall metrics on held-out objects: read from ``eval_info``, else a shipped policy's
+    fresh evaluation (the success the README and ``make demo`` state for it), else measured now."""
+    from fm_il.shipped import stated_fresh_eval
+
+    fresh = stated_fresh_eval(model) if eval_info is None else None
+    if fresh is not None:
+        return {"pc_success": 100.0 * fresh["success_rate"], "n_episodes": int(fresh["n_episodes"])}
     if eval_info is None:
         from fm_il.cli import eval_command
 

@@ -14,6 +14,7 @@ action.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shutil
 from importlib.resources import files
@@ -45,6 +46,19 @@ def shipped_policy(task: str) -> Path:
             f"no trained policy ships for {name}; shipped: {shipped_tasks()} (pass --policy.path)"
         )
     return path
+
+
+def weights_digest(policy_dir: Path) -> str:
+    """Which weights a record is of: a fresh evaluation stays a policy's stated success only while this matches."""
+    return hashlib.sha256((Path(policy_dir) / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
+def stated_fresh_eval(policy_dir: Path) -> dict[str, Any] | None:
+    """A shipped policy folder's fresh evaluation (``provenance.json`` ``fresh_eval``, written by
+    ``benchmarks.ship_policies`` on held-out episodes that chose nothing), if it is of these weights."""
+    path = Path(policy_dir) / PROVENANCE
+    fresh = json.loads(path.read_text()).get("fresh_eval") if path.exists() else None
+    return fresh if fresh and fresh.get("weights") == weights_digest(policy_dir) else None
 
 
 def provenance(task: str) -> dict[str, Any]:

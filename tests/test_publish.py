@@ -215,3 +215,27 @@ def test_a_residual_fine_tuned_policy_publishes_with_its_base_method_and_numbers
                      f"BC {result['start']['pc_success']:.0f} % -> {result['eval']['pc_success']:.0f} %",
                      "**BC before it:**"):  # fmt: skip
         assert expected in card, expected
+
+
+def test_a_shipped_policy_card_states_its_fresh_evaluation_and_only_for_its_own_weights(tmp_path):
+    """The card of a shipped policy says what the README and `make demo` say (its fresh evaluation on held-out
+    episodes that chose nothing); a copy whose weights changed is measured again instead."""
+    import shutil
+
+    from fm_il.shipped import provenance, shipped_policy
+
+    fresh = provenance("PickObject-v0")["fresh_eval"]
+    out = Path(
+        publish_policy(shipped_policy("PickObject-v0"), "me/pick", dry_run=tmp_path / "dry", eval_episodes=1)
+    )
+    assert (
+        f"**{100 * fresh['success_rate']:.1f} %** over {fresh['n_episodes']} episodes"
+        in (out / "README.md").read_text()
+    )
+    changed = tmp_path / "changed"
+    shutil.copytree(shipped_policy("PickObject-v0"), changed)
+    with open(changed / "model.safetensors", "ab") as f:
+        f.write(b" ")  # other bytes, other weights digest
+    from fm_il.shipped import stated_fresh_eval
+
+    assert stated_fresh_eval(shipped_policy("PickObject-v0")) == fresh and stated_fresh_eval(changed) is None
