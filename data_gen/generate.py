@@ -3,9 +3,14 @@
 Episode ``k`` is recorded from env seed ``seed + k`` (retries after an expert failure from seeds of
 their own, ``attempt_seed``), so a run is reproducible, a resumed run continues exactly where the
 interrupted one stopped, and shards (``--shard i/n``, a block of episodes each, on as many machines as
-you like) merge into the very dataset one process would have written (``merge_shards``). Progress is committed in chunks: every ``chunk_size``
-episodes the dataset is finalised (parquet footers written) and the attempt counter is saved next to
-it, so Ctrl-C or SIGTERM loses at most the episode being recorded and the dataset on disk always loads.
+you like) merge into the very dataset one process would have written (``merge_shards``).
+
+Crash-safe by design (``fm_il_data_gen.journal``): each recorded episode is made durable in a journal beside
+the dataset before it enters the dataset, and every ``chunk_size`` episodes the dataset is committed
+(finalised, its file list and metadata recorded atomically). A run killed at any moment, SIGKILL included,
+resumes with ``--resume`` from its last commit plus the journal's episodes, losing at most the episode that
+was being recorded; what the kill left half-written is removed and named. Ctrl-C and SIGTERM stop between
+frames.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, pose_key
 from fm_il.tasks import GOAL_DIM, task_spec
 from fm_il_data_gen.experts import default_expert, make_expert
+from fm_il_data_gen.journal import Journal, dataset_files, restore_commit, write_json_atomic
 
 PROGRESS_FILE = "fm_il_generation.json"
 SEEDING = "per_episode"  # how attempt seeds are chosen (``attempt_seed``); older datasets have none
@@ -155,7 +161,7 @@ def attempt_seed(seed: int, episode: int, retry: int) -> int:
 
 
 # What datasets written before these options existed had: no noise, the scripted expert and no shards.
-LEGACY_PROGRESS = {"action_noise": 0.0, "expert": "scripted", "shard": None}
+LEGACY_PROGRESS = {"action_noise": 0.0, "expert": "scripted", "shard": None, "first_episode": 0}
 
 
 def _check_resumable(root: Path, saved: dict, state: dict, n_episodes: int) -> dict:
@@ -198,40 +204,59 @@ def generate_dataset(
 ) -> GenerationResult:
     """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``, or when resuming the
     expert that began the dataset). ``shard``: record only that shard's block of the ``n_episodes`` episodes,
-    into ``shard.root(root)`` (``merge_shards`` joins the shards into ``root``)."""
+    into ``shard.root(root)`` (``merge_shards`` joins the shards into ``root``). Crash-safe at every moment
+    (``fm_il_data_gen.journal``): ``resume`` continues a run killed even by SIGKILL, losing at most the
+    episode that was being recorded."""
     spec = task_spec(task)
     root = Path(root) if shard is None else shard.root(Path(root))
     repo_id = repo_id or f"fm_il/{task}"
     progress_path = root / "meta" / PROGRESS_FILE
-    if root.exists() and overwrite:
-        shutil.rmtree(root)
-    if root.exists() and not resume:
+    journal = Journal(root)
+    if n_episodes < 1 or chunk_size < 1:
+        raise ConfigError(f"--episodes and --chunk-size must be >= 1, got {n_episodes} and {chunk_size}")
+    if overwrite:
+        shutil.rmtree(root, ignore_errors=True)
+        journal.remove()
+    if (root.exists() or journal.exists()) and not resume:
         raise FileExistsError(
             f"{root} already exists; pass --resume to continue it or --overwrite to replace it"
         )
-    if resume and root.exists() and not progress_path.exists():
-        raise FileNotFoundError(
-            f"{root} exists but has no {PROGRESS_FILE}: it was not made by `fm-il generate`"
-        )
-
-    saved = (
-        {**LEGACY_PROGRESS, **json.loads(progress_path.read_text())}
-        if resume and progress_path.exists()
-        else None
-    )
+    if progress_path.exists():
+        saved = {**LEGACY_PROGRESS, **json.loads(progress_path.read_text())}
+    elif journal.settings_path.exists():  # killed before its first commit: the journal is all there is
+        saved = {**json.loads(journal.settings_path.read_text()), "attempts": 0, "episodes": 0, "retry": 0,
+                 "episode_seeds": []}  # fmt: skip
+    elif root.exists():
+        raise ConfigError(f"{root} exists but has neither {PROGRESS_FILE} nor a journal: it was not made by "
+                          "`fm-il generate` (pass --overwrite to replace it)")  # fmt: skip
+    else:
+        saved = None
     if expert is None and saved is not None:
         # Resuming continues with the expert that began the dataset, even if the task's default has changed.
         expert = saved["expert"]
     expert = expert or default_expert(task)
     if action_noise < 0:
-        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+        raise ConfigError(f"--action-noise must be >= 0, got {action_noise}")
     block = range(n_episodes) if shard is None else shard.episodes(n_episodes)
     state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "action_noise": action_noise,
              "expert": expert, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
              "n_episodes": n_episodes, "first_episode": block.start, "attempts": 0, "episodes": 0, "retry": 0,
              "episode_seeds": [], "repo_id": repo_id}  # fmt: skip
     if saved is not None:
+        committed = progress_path.exists()
         state = _check_resumable(root, saved, state, n_episodes)
+        if not committed:  # killed before its first commit: whatever the kill left of the dataset goes
+            shutil.rmtree(root, ignore_errors=True)
+        elif saved.get("files") is not None:
+            for note in restore_commit(root, saved, journal, PROGRESS_FILE):
+                print(f"fm-il generate: repaired {root}: {note}")
+        # else: a dataset committed before fm-il kept file lists (it was finalised at each commit): as it is
+    settings = {k: v for k, v in state.items() if k not in COUNTERS}
+    journal.start(settings)
+    # Episodes made durable after the last commit go into the dataset first, exactly as recorded.
+    pending = journal.episodes(state["first_episode"] + state["episodes"])
+    if pending:
+        print(f"fm-il generate: {len(pending)} episode(s) recovered from the journal {journal.dir}")
     target = len(block) if shard is not None else n_episodes
 
     env = make_env(task, split=split, n_points=n_points, render_mode=None)
@@ -256,14 +281,19 @@ def generate_dataset(
                     if stop.requested:
                         break
                     episode = state["first_episode"] + state["episodes"]
-                    env_seed = attempt_seed(seed, episode, state["retry"])
-                    frames = _record_episode(env, actor, env_seed, task_text, action_noise)
-                    if stop.requested:  # interrupted mid-episode: drop it, it is re-recorded on resume
-                        break
-                    state["attempts"] += 1
-                    if frames is None:
-                        state["retry"] += 1
-                        continue
+                    if pending:
+                        frames, record = pending.pop(0)
+                        state["attempts"], env_seed = record["attempts"], record["seed"]
+                    else:
+                        env_seed = attempt_seed(seed, episode, state["retry"])
+                        frames = _record_episode(env, actor, env_seed, task_text, action_noise)
+                        if stop.requested:  # interrupted mid-episode: drop it, it is re-recorded on resume
+                            break
+                        state["attempts"] += 1
+                        if frames is None:
+                            state["retry"] += 1
+                            continue
+                        journal.add(episode, frames, {"attempts": state["attempts"], "seed": env_seed})
                     for f in frames:
                         ds.add_frame(f)
                     ds.save_episode()
@@ -276,19 +306,37 @@ def generate_dataset(
                     bar.set_postfix(success=f"{state['episodes'] / state['attempts']:.0%}")
             finally:
                 ds.finalize()
-                if state["episodes"] == 0:  # nothing worth keeping: a rerun starts clean
-                    shutil.rmtree(root)
-                else:
-                    progress_path.write_text(json.dumps(state, indent=1))
+                _commit(root, progress_path, journal, state)
         interrupted = stop.requested
     bar.close()
     env.close()
+    if state["episodes"] >= target:
+        journal.remove()  # the dataset is complete and committed: the journal has nothing left to recover
+    elif state["episodes"] == 0 and not pending:
+        shutil.rmtree(root, ignore_errors=True)  # nothing worth keeping: a rerun starts clean
+        journal.remove()
     if state["episodes"] < target and not interrupted:
         raise RuntimeError(
             f"the expert produced only {state['episodes']} successful episodes in {state['attempts']} attempts"
         )
     return GenerationResult(root, state["episodes"], frames_written, state["attempts"],
                             time.perf_counter() - start, interrupted)  # fmt: skip
+
+
+COUNTERS = ("attempts", "episodes", "retry", "episode_seeds", "files", "commit")
+
+
+def _commit(root: Path, progress_path: Path, journal: Journal, state: dict) -> None:
+    """The dataset as it is now (finalised) becomes what a resume trusts: its rewritten metadata copied into
+    the journal, every file and its size in the progress file (replaced atomically), then the committed
+    episodes dropped from the journal."""
+    if state["episodes"] == 0:
+        return
+    state["commit"] = journal.snapshot(root, state["episodes"])
+    state["files"] = dataset_files(root, PROGRESS_FILE)
+    write_json_atomic(progress_path, state)
+    journal.drop_before(state["first_episode"] + state["episodes"])
+    journal.drop_snapshots_except(state["commit"])
 
 
 def shard_roots(root: str | Path) -> list[Path]:
