@@ -116,3 +116,13 @@ def test_every_write_and_random_moments_then_resume_give_the_uninterrupted_datas
         proc.wait()
         resume(root)
         assert_same_dataset(root, ref)
+
+
+@pytest.mark.parametrize("episodes", ["0", "-3"])
+def test_no_episodes_is_a_named_error_not_an_empty_dataset(tmp_path, capsys, episodes):
+    from fm_il.cli import main
+
+    assert main(["generate", "--task", TASK, "--episodes", episodes, "--root", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err
+    assert f"fm-il generate: error: --episodes and --chunk-size must be >= 1, got {episodes}" in err
+    assert err.count("\n") == 1 and not (tmp_path / "ds").exists()
