@@ -9,45 +9,20 @@ leaves it (an opened-and-truncated JSON, a parquet file without its footer, a te
 N = 0 never kills; at the end the script prints ``WRITES <count>``, the number of such calls in a whole run.
 """
 
-import json
 import os
-import shutil
-import signal
 import sys
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-import pyarrow.parquet as pq
+import kill_switch
 
 TASK = "PickObject-v0"
 N_POINTS = 64
 
 
-def install_kill_switch(kill_at: int) -> list[int]:
-    count = [0]
-
-    def counted(owner, name):
-        real = getattr(owner, name)
-
-        def wrapper(*args, **kwargs):
-            count[0] += 1
-            if count[0] == kill_at:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return real(*args, **kwargs)
-
-        setattr(owner, name, wrapper)
-
-    for owner, name in ((json, "dump"), (pq.ParquetWriter, "write_table"), (pq.ParquetWriter, "close"),
-                        (pd.DataFrame, "to_parquet"), (os, "replace"), (shutil, "copy2"), (np, "savez")):  # fmt: skip
-        counted(owner, name)
-    return count
-
-
 def main() -> None:
     root, episodes, chunk, kill_at = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    count = install_kill_switch(kill_at)
+    count = kill_switch.install(kill_at, kill_switch.GENERATION_WRITES)
     from fm_il_data_gen.generate import generate_dataset
 
     generate_dataset(TASK, root, n_episodes=episodes, chunk_size=chunk, n_points=N_POINTS, expert="scripted",

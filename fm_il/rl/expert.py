@@ -43,8 +43,9 @@ from fm_il.rl.ppo import (
     PPOConfig,
     Rollouts,
     build_agent,
+    building_checkpoint,
     checkpoint_dir,
-    link_last,
+    link_best,
     make_vector_env,
     open_run_dir,
     ppo_unit,
@@ -134,13 +135,9 @@ def evaluate_policy(task: str, policy: StatePolicy, episodes: int) -> dict:
 
 
 def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, progress: dict) -> Path:
-    """``checkpoints/<steps>/`` (policy folder, RL training state, progress), ``last`` -> it, and ``best/``
-    replaced when this evaluation's training-object success is the highest so far."""
-    ckpt = checkpoint_dir(out, steps)
-    actor.policy.save_pretrained(ckpt / POLICY)
-    torch.save({"log_std": actor.log_std.detach().cpu(), "critic": critic.state_dict(),
-                "optimizer": agent.optimizer.state_dict(), "value_preprocessor": agent._value_preprocessor.state_dict(),
-                "torch_rng": torch.get_rng_state()}, ckpt / TRAINING_STATE)  # fmt: skip
+    """``checkpoints/<steps>/`` (policy folder with its evaluation, RL training state, progress), appearing
+    whole (``building_checkpoint``), ``last`` -> it, and ``best/`` -> its policy when this evaluation's
+    training-object success is the highest so far."""
     point = progress["curve"][-1]
     success = point["eval"]["train"]["success_rate"]
     # A residual expert's start is the scripted expert itself (its correction is zero), not a learned
@@ -148,12 +145,20 @@ def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, p
     learned = steps > 0 or progress.get("start", "clone") != "residual"
     if learned and (progress["best"] is None or success > progress["best"]["train_success"]):
         progress["best"] = {"env_steps": steps, "train_success": success}
-        shutil.rmtree(out / BEST, ignore_errors=True)
-        shutil.copytree(ckpt / POLICY, out / BEST)
-        (out / BEST / "evaluation.json").write_text(json.dumps(point, indent=1))
-    (ckpt / PROGRESS).write_text(json.dumps(progress, indent=1))
-    link_last(ckpt)
-    return ckpt
+    with building_checkpoint(out, steps) as ckpt:
+        actor.policy.save_pretrained(ckpt / POLICY)
+        (ckpt / POLICY / "evaluation.json").write_text(json.dumps(point, indent=1))
+        torch.save({"log_std": actor.log_std.detach().cpu(), "critic": critic.state_dict(),
+                    "optimizer": agent.optimizer.state_dict(), "value_preprocessor": agent._value_preprocessor.state_dict(),
+                    "torch_rng": torch.get_rng_state()}, ckpt / TRAINING_STATE)  # fmt: skip
+        (ckpt / PROGRESS).write_text(json.dumps(progress, indent=1))
+    link_best_of(out, progress)
+    return checkpoint_dir(out, steps)
+
+
+def link_best_of(out: Path, progress: dict) -> None:
+    if progress["best"] is not None:
+        link_best(out, BEST, progress["best"]["env_steps"], POLICY)
 
 
 @dataclass
@@ -188,16 +193,17 @@ def train(args: ExpertTrainConfig) -> dict:
     args.validate()
     spec = task_spec(args.task)
     out = Path(args.output_dir or f"outputs/experts/{args.task}")
-    last = open_run_dir(out, args.resume, "--resume")
+    last = open_run_dir(out, args.resume, "--resume=true")
     torch.manual_seed(args.seed)
     ppo = args.ppo
     residual = args.start == "residual"
     envs = make_vector_env(spec.gym_id, {"split": "train", "observation": "state", "render_mode": None},
                            ppo.num_envs, ScriptedActionObservation if residual else None)  # fmt: skip
     obs_space, action_space = envs.single_observation_space, envs.single_action_space
-    if args.resume:
+    if last:
         policy = StatePolicy.from_pretrained(last / POLICY)
         progress = json.loads((last / PROGRESS).read_text())
+        link_best_of(out, progress)  # a kill after `last` moved and before best/ did: set it from the record
     else:
         state_dim = spec.privileged_dim + (spec.action_dim if residual else 0)
         policy = StatePolicy(state_dim, spec.action_dim, args.hidden, task=args.task, residual=residual)
@@ -225,7 +231,7 @@ def train(args: ExpertTrainConfig) -> dict:
     actor = StateActor(policy, obs_space, action_space, "cpu", ppo.initial_log_std)
     critic = StateCritic(policy, obs_space, action_space, "cpu", args.hidden)
     agent = build_agent(actor, critic, obs_space, action_space, ppo, ppo.learning_rate(), str(out), "cpu")
-    if args.resume:
+    if last:
         state = torch.load(last / TRAINING_STATE, weights_only=False)
         with torch.no_grad():
             actor.log_std.copy_(state["log_std"])

@@ -34,7 +34,6 @@ import dataclasses
 import json
 import logging
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +44,7 @@ import torch
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
+from fm_il.atomic import write_json_atomic
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.errors import ConfigError
 from fm_il.rl.loop import RunConfig, run_training
@@ -53,8 +53,9 @@ from fm_il.rl.ppo import (
     PPOConfig,
     Rollouts,
     build_agent,
+    building_checkpoint,
     checkpoint_dir,
-    link_last,
+    link_best,
     make_vector_env,
     open_run_dir,
     ppo_unit,
@@ -181,23 +182,23 @@ def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
 
 # ---- checkpoints -------------------------------------------------------------------------------------------
 def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
-    """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it."""
-    ckpt = checkpoint_dir(out, env_steps)
-    save_policy_folder(ckpt / PRETRAINED, policy, pre, post, cfg)
-    torch.save(
-        {
-            "log_std": model.log_std.detach().cpu(),
-            "value_head": model.value_head.state_dict(),
-            "optimizer": agent.optimizer.state_dict(),
-            "value_preprocessor": agent._value_preprocessor.state_dict(),
-            "progress": progress,
-            "torch_rng": torch.get_rng_state(),
-            "numpy_rng": np.random.get_state(),
-        },
-        ckpt / TRAINING_STATE,
-    )
-    link_last(ckpt)
-    return ckpt
+    """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it
+    (the folder appears whole, ``building_checkpoint``)."""
+    with building_checkpoint(out, env_steps) as ckpt:
+        save_policy_folder(ckpt / PRETRAINED, policy, pre, post, cfg)
+        torch.save(
+            {
+                "log_std": model.log_std.detach().cpu(),
+                "value_head": model.value_head.state_dict(),
+                "optimizer": agent.optimizer.state_dict(),
+                "value_preprocessor": agent._value_preprocessor.state_dict(),
+                "progress": progress,
+                "torch_rng": torch.get_rng_state(),
+                "numpy_rng": np.random.get_state(),
+            },
+            ckpt / TRAINING_STATE,
+        )
+    return checkpoint_dir(out, env_steps)
 
 
 def save_policy_folder(model_dir: Path, policy, pre, post, cfg) -> None:
@@ -254,7 +255,7 @@ def finetune_ppo(cfg: FinetuneConfig) -> dict:
     device = torch.device(cfg.policy.device or "cpu")
     set_seed(cfg.seed)
 
-    weights = (last / PRETRAINED) if cfg.resume else cfg.policy.pretrained_path
+    weights = (last / PRETRAINED) if last else cfg.policy.pretrained_path
     policy, pre, post = load_policy_for_rl(cfg.policy, weights, device)
     envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, cfg.ppo.num_envs)
     eval_env_cfg = dataclasses.replace(cfg.env, split="test")
@@ -264,7 +265,7 @@ def finetune_ppo(cfg: FinetuneConfig) -> dict:
     lr = cfg.ppo.learning_rate(cfg.policy.type)
     agent = build_agent(model, model, obs_space, action_space, cfg.ppo, lr, str(out), device)
     progress = {"env_steps": 0, "updates": 0, "wall_s": 0.0, "curve": [], "train_episodes": []}
-    if cfg.resume:
+    if last:
         progress = load_training_state(last, model, agent)
 
     def log_point(extra: dict) -> None:
@@ -272,7 +273,7 @@ def finetune_ppo(cfg: FinetuneConfig) -> dict:
                  **recent_episodes(progress["train_episodes"]), "log_std_mean": float(model.log_std.detach().mean()),
                  **extra}  # fmt: skip
         progress["curve"].append(point)
-        (out / CURVE).write_text(json.dumps(progress["curve"], indent=1))
+        write_json_atomic(out / CURVE, progress["curve"])
 
     def evaluate_and_save(stats: dict | None = None) -> None:
         """One point of the learning curve (the last update's losses and speeds, the evaluation) + a checkpoint."""
@@ -355,14 +356,14 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
     """Residual TD3 on the frozen BC policy; see ``fm_il.rl.residual_td3``."""
     from lerobot.utils.random_utils import set_seed
 
-    from fm_il.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, Segment, relabel_demos, save_state
+    from fm_il.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, Segment, relabel_demos
 
     td3, out = cfg.td3, Path(cfg.output_dir)
     last = open_run_dir(out, cfg.resume, "--resume=true")
     device = torch.device(cfg.policy.device or "cpu")
     set_seed(cfg.seed)
     weights, policy_cfg = cfg.policy.pretrained_path, cfg.policy
-    if cfg.resume:  # the checkpoint's own config: it names the residual actor
+    if last:  # the checkpoint's own config: it names the residual actor
         weights = last / PRETRAINED
         policy_cfg = dataclasses.replace(PreTrainedConfig.from_pretrained(weights), device=cfg.policy.device)
     policy, pre, post = load_residual_policy(policy_cfg, weights, td3, device)
@@ -376,7 +377,7 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         demos.add(transitions)
     progress = {"env_steps": 0, "segments": 0, "wall_s": 0.0, "curve": [], "train_episodes": [], "best": None,
                 "demos": None if root is None else {"root": str(root), "transitions": len(demos)}}  # fmt: skip
-    if cfg.resume:
+    if last:
         state = torch.load(last / TRAINING_STATE, map_location="cpu", weights_only=False)
         algo.load_state_dict(state["algo"])
         replay.load_state_dict(torch.load(last / REPLAY, map_location="cpu", weights_only=False))
@@ -395,35 +396,39 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
                  **recent_episodes(progress["train_episodes"]), "update": stats,
                  **{k: evaluate(policy, pre, post, env_cfg, cfg) for k, env_cfg in splits.items()}}  # fmt: skip
         progress["curve"].append(point)
-        ckpt = checkpoint_dir(out, progress["env_steps"])
-        model_dir = ckpt / PRETRAINED
-        save_policy_folder(model_dir, policy, pre, post, cfg)
-        # What a model card says of the fine-tuning: the BC start and this checkpoint, the same episodes.
-        result = {"algo": cfg.algo, "bc_policy": str(cfg.policy.pretrained_path), "env_steps": progress["env_steps"],
-                  "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed, "start": progress["curve"][0]["eval"],
-                  "eval": point["eval"], "eval_train": point["eval_train"]}  # fmt: skip
-        (model_dir / "finetune_result.json").write_text(json.dumps(result, indent=1))
         best = progress["best"]
         if best is None or point["eval_train"]["pc_success"] > best["train_success"]:
             progress["best"] = {
                 "env_steps": progress["env_steps"],
                 "train_success": point["eval_train"]["pc_success"],
             }
-            tmp = out / f".{BEST}.tmp"
-            shutil.rmtree(tmp, ignore_errors=True)
-            shutil.copytree(model_dir, tmp)
-            shutil.rmtree(out / BEST, ignore_errors=True)
-            tmp.rename(out / BEST)
-        save_state(ckpt / REPLAY, replay.state_dict())
-        save_state(ckpt / TRAINING_STATE, {"algo": algo.state_dict(), "progress": progress,
-                   "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()})  # fmt: skip
-        (out / CURVE).write_text(json.dumps(progress["curve"], indent=1))
-        summary = {"best": progress["best"], "td3": dataclasses.asdict(td3), "demos": progress["demos"]}
-        (out / RUN).write_text(json.dumps(summary, indent=1))
-        link_last(ckpt)
+        with building_checkpoint(out, progress["env_steps"]) as ckpt:
+            model_dir = ckpt / PRETRAINED
+            save_policy_folder(model_dir, policy, pre, post, cfg)
+            # What a model card says of the fine-tuning: the BC start and this checkpoint, the same episodes.
+            result = {"algo": cfg.algo, "bc_policy": str(cfg.policy.pretrained_path), "env_steps": progress["env_steps"],
+                      "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed, "start": progress["curve"][0]["eval"],
+                      "eval": point["eval"], "eval_train": point["eval_train"]}  # fmt: skip
+            (model_dir / "finetune_result.json").write_text(json.dumps(result, indent=1))
+            torch.save(replay.state_dict(), ckpt / REPLAY)
+            torch.save({"algo": algo.state_dict(), "progress": progress, "torch_rng": torch.get_rng_state(),
+                        "numpy_rng": np.random.get_state()}, ckpt / TRAINING_STATE)  # fmt: skip
+        write_run_files()
         for older in (out / CHECKPOINTS).glob(f"*/{REPLAY}"):  # only the newest checkpoint resumes
-            if older.parent.resolve() != ckpt.resolve():
+            if older.parent.resolve() != checkpoint_dir(out, progress["env_steps"]).resolve():
                 older.unlink()
+
+    def write_run_files() -> None:
+        """``best/`` (a link to the chosen checkpoint's policy), ``curve.json`` and ``run.json``, from the
+        progress record, each replaced atomically: after a kill, a resume writes them again from it."""
+        link_best(out, BEST, progress["best"]["env_steps"], PRETRAINED)
+        write_json_atomic(out / CURVE, progress["curve"])
+        write_json_atomic(
+            out / RUN, {"best": progress["best"], "td3": dataclasses.asdict(td3), "demos": progress["demos"]}
+        )
+
+    if last:
+        write_run_files()
 
     envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
                            end_on_success=True)  # fmt: skip

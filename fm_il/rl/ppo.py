@@ -11,8 +11,10 @@ minibatches) is skrl's, unchanged.
 from __future__ import annotations
 
 import math
+import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from fm_il.atomic import publish_folder, replace_symlink
 from fm_il.errors import ConfigError
 
 
@@ -73,18 +76,24 @@ class PPOConfig:
 CHECKPOINTS = "checkpoints"
 
 
-def open_run_dir(out: Path, resume: bool, resume_flag: str) -> Path:
-    """Create ``out`` for a new run (refusing a non-empty one) or check that a run to resume is there;
-    returns ``checkpoints/last``. ``resume_flag`` is how the caller's CLI spells resuming."""
+def open_run_dir(out: Path, resume: bool, resume_flag: str) -> Path | None:
+    """Create ``out`` for a new run (refusing one that holds a run) or check that a run to resume is there;
+    returns ``checkpoints/last`` to resume from, or None for a new run. A run killed before its first
+    checkpoint was whole left only hidden half-written folders: resuming it starts it anew (and says so)."""
     last = out / CHECKPOINTS / "last"
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(
             f"{out} exists and is not empty: pass {resume_flag} to continue it, or another output dir"
         )
     if resume and not last.exists():
-        raise FileNotFoundError(f"{resume_flag} but {last} does not exist: nothing to resume")
+        leftovers = [p for p in out.rglob("*") if p.is_file()] if out.exists() else []
+        if any(not any(part.startswith(".") for part in p.relative_to(out).parts) for p in leftovers):
+            raise FileNotFoundError(f"{resume_flag} but {last} does not exist: nothing to resume")
+        print(f"{out}: no whole checkpoint yet (killed before the first one?); starting the run anew")
+        shutil.rmtree(out, ignore_errors=True)
+        resume = False
     out.mkdir(parents=True, exist_ok=True)
-    return last
+    return last if resume else None
 
 
 def checkpoint_dir(out: Path, env_steps: int) -> Path:
@@ -92,11 +101,30 @@ def checkpoint_dir(out: Path, env_steps: int) -> Path:
 
 
 def link_last(ckpt: Path) -> None:
-    """Point ``checkpoints/last`` at ``ckpt`` (a relative link, so the run directory can be moved)."""
-    last = ckpt.parent / "last"
-    if last.is_symlink() or last.exists():
-        last.unlink()
-    last.symlink_to(ckpt.name)
+    """Point ``checkpoints/last`` at ``ckpt`` (a relative link, so the run directory can be moved), in one
+    rename: a kill leaves it at the old checkpoint or the new one."""
+    replace_symlink(ckpt.parent / "last", ckpt.name)
+
+
+@contextmanager
+def building_checkpoint(out: Path, env_steps: int) -> Iterator[Path]:
+    """A hidden folder to write checkpoint ``env_steps`` into; on leaving the block it becomes
+    ``checkpoints/<env_steps>`` in one rename and ``last`` points at it. A kill at any moment leaves ``last``
+    at a whole checkpoint (what ``--resume`` reads) and at most a hidden half-written folder, rewritten
+    next time."""
+    ckpt = checkpoint_dir(out, env_steps)
+    building = ckpt.with_name(f".{ckpt.name}.tmp")
+    shutil.rmtree(building, ignore_errors=True)
+    building.mkdir(parents=True)
+    yield building
+    publish_folder(building, ckpt)
+    link_last(ckpt)
+
+
+def link_best(out: Path, best: str, env_steps: int, inner: str) -> None:
+    """``out/<best>`` -> ``checkpoints/<env_steps>/<inner>``: the chosen checkpoint's policy folder, no copy. Set
+    from the progress record after every checkpoint and on resume, so it can never disagree with it."""
+    replace_symlink(out / best, str(Path(CHECKPOINTS) / checkpoint_dir(out, env_steps).name / inner))
 
 
 def make_vector_env(

@@ -27,7 +27,6 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -438,10 +437,3 @@ class Segment:
             on_step(n)
         keys = sorted({k for s in stats for k in s})
         return {k: float(np.mean([s[k] for s in stats if k in s])) for k in keys} | {"updates": len(stats)}
-
-
-def save_state(path: Path, state: dict) -> None:
-    """``torch.save`` to a temporary name, then renamed: the file is whole or absent, never half-written."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)

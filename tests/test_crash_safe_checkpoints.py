@@ -1,0 +1,83 @@
+"""RL checkpoints survive SIGKILL: a residual fine-tuning killed at a checkpoint write (tests/crash_finetune.py,
+inside LeRobot's save_pretrained, torch.save, a rename or a link switch), then resumed, ends bit for bit as the
+uninterrupted run; `last` and `best/` only ever name whole checkpoints."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from crash_finetune import TOTAL_ENV_STEPS
+from lerobot.policies.factory import get_policy_class
+from test_rl import write_checkpoint
+
+from fm_il.rl.finetune import BEST, CURVE, PRETRAINED, RUN, TRAINING_STATE
+from fm_il.rl.ppo import CHECKPOINTS
+
+HARNESS = Path(__file__).with_name("crash_finetune.py")
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+
+
+def run_harness(bc: Path, out: Path, kill_at: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(HARNESS), str(bc), str(out), str(kill_at)], env=ENV,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory) -> tuple[Path, Path, int]:
+    """The BC checkpoint, an uninterrupted run and the number of checkpoint writes it made."""
+    tmp = tmp_path_factory.mktemp("ft")
+    bc = write_checkpoint(tmp / "bc", "frameminer_ma", chunk_size=4, temporal_ensemble_coeff=0.01)
+    run = run_harness(bc, tmp / "straight", 0)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return bc, tmp / "straight", int(run.stdout.split("WRITES")[-1])
+
+
+def assert_same_run(out: Path, ref: Path) -> None:
+    a, b = (d / CHECKPOINTS / "last" for d in (out, ref))
+    assert a.resolve().name == b.resolve().name == f"{TOTAL_ENV_STEPS:09d}"
+    wa, wb = (get_policy_class("frameminer_ma").from_pretrained(d / PRETRAINED).state_dict() for d in (a, b))
+    assert all(torch.equal(wa[k], wb[k]) for k in wb)
+    sa, sb = (torch.load(d / TRAINING_STATE, weights_only=False)["algo"] for d in (a, b))
+    assert sa["updates"] == sb["updates"] and all(
+        torch.equal(sa["critics"][k], sb["critics"][k]) for k in sb["critics"]
+    )
+    strip = ("wall_s", "update")
+    ca, cb = (
+        [{k: v for k, v in p.items() if k not in strip} for p in json.loads((d / CURVE).read_text())]
+        for d in (out, ref)
+    )
+    assert ca == cb
+    assert json.loads((out / RUN).read_text())["best"] == json.loads((ref / RUN).read_text())["best"]
+    assert (out / BEST).resolve().parent.name == (
+        ref / BEST
+    ).resolve().parent.name  # best/ names the same checkpoint
+    assert (out / BEST / "config.json").exists()
+    assert not [
+        p for p in (out / CHECKPOINTS).iterdir() if p.name.startswith(".")
+    ]  # no half-written folder left
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.3, 0.55, 0.8, 0.97])
+def test_a_kill_at_a_checkpoint_write_then_resume_ends_as_the_uninterrupted_run(straight, tmp_path, fraction):
+    bc, ref, writes = straight
+    out = tmp_path / "run"
+    run = run_harness(bc, out, max(1, round(fraction * writes)))
+    assert run.returncode == -signal.SIGKILL, run.stderr[-3000:]
+    resumed = run_harness(bc, out, 0)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert_same_run(out, ref)
+
+
+@pytest.mark.slow
+def test_a_kill_at_every_checkpoint_write_then_resume_ends_as_the_uninterrupted_run(straight, tmp_path):
+    bc, ref, writes = straight
+    for kill_at in range(1, writes + 1):
+        out = tmp_path / f"w{kill_at}"
+        assert run_harness(bc, out, kill_at).returncode == -signal.SIGKILL
+        assert run_harness(bc, out, 0).returncode == 0
+        assert_same_run(out, ref)
