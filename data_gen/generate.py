@@ -33,12 +33,13 @@ from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
+from fm_il.atomic import publish_folder, write_json_atomic
 from fm_il.envs import make_env
 from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, pose_key
 from fm_il.tasks import GOAL_DIM, task_spec
 from fm_il_data_gen.experts import default_expert, make_expert
-from fm_il_data_gen.journal import Journal, dataset_files, restore_commit, write_json_atomic
+from fm_il_data_gen.journal import Journal, dataset_files, restore_commit
 
 PROGRESS_FILE = "fm_il_generation.json"
 SEEDING = "per_episode"  # how attempt seeds are chosen (``attempt_seed``); older datasets have none
@@ -401,20 +402,24 @@ def merge_shards(root: str | Path, overwrite: bool = False) -> Path:
         for k in settings:
             if s[k] != states[0][k]:
                 raise ValueError(f"shard {r.name} has {k}={s[k]!r}, shard {roots[0].name} {states[0][k]!r}")
-    if root.exists():
-        if not overwrite:
-            raise FileExistsError(f"{root} already exists; pass --overwrite to replace it")
-        shutil.rmtree(root)
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"{root} already exists; pass --overwrite to replace it")
     repo_id = states[0].get("repo_id") or f"fm_il/{states[0]['task']}"
+    # Merged into a hidden folder that becomes `root` in one rename: a kill leaves no half-merged dataset
+    # where a later command would take it for a whole one (the next merge starts the hidden folder anew).
+    building = root.with_name(f".{root.name}.merging")
+    shutil.rmtree(building, ignore_errors=True)
     with _multidim_features_survive_aggregation():
         # concatenate_data=False: one data file per shard file (pandas cannot concatenate the
         # Array2D columns either, the same upstream issue).
         lerobot_aggregate.aggregate_datasets(
-            [repo_id] * len(roots), repo_id, roots=roots, aggr_root=root, concatenate_data=False
+            [repo_id] * len(roots), repo_id, roots=roots, aggr_root=building, concatenate_data=False
         )
     merged = {**{k: states[0][k] for k in settings}, "shard": None, "first_episode": 0,
               "attempts": sum(s["attempts"] for s in states), "episodes": sum(s["episodes"] for s in states),
               "retry": 0, "episode_seeds": [x for s in states for x in s["episode_seeds"]], "repo_id": repo_id,
               "merged_from": [r.name for r in roots]}  # fmt: skip
-    (root / "meta" / PROGRESS_FILE).write_text(json.dumps(merged, indent=1))
+    merged["files"] = dataset_files(building, PROGRESS_FILE)  # what a later --resume checks (restore_commit)
+    write_json_atomic(building / "meta" / PROGRESS_FILE, merged)
+    publish_folder(building, root)
     return root

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fm_il.atomic import fsync_dir, write_atomic, write_json_atomic
 from fm_il.errors import ConfigError
 
 # The metadata files LeRobot rewrites in place (everything else is written once, into new files).
@@ -40,29 +41,6 @@ TEXT_KEY = "task"  # a frame's one string field
 def journal_dir(root: Path) -> Path:
     """Beside the dataset, hidden (no glob of dataset names, e.g. the shards', picks it up)."""
     return root.with_name(f".{root.name}.fm_il_journal")
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """``data`` at ``path`` whole or not at all, durable once this returns (temporary name, fsync, rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def write_json_atomic(path: Path, value: dict) -> None:
-    write_atomic(path, (json.dumps(value, indent=1) + "\n").encode())
 
 
 class Journal:
@@ -141,7 +119,7 @@ class Journal:
                     os.fsync(f.fileno())
         shutil.rmtree(self.dir / name, ignore_errors=True)
         tmp.rename(self.dir / name)
-        _fsync_dir(self.dir)
+        fsync_dir(self.dir)
         return name
 
     def drop_snapshots_except(self, name: str) -> None:

@@ -1,6 +1,7 @@
 """Fault injection for ``fm-il generate``: run a generation that SIGKILLs itself at its N-th write.
 
     python tests/crash_generate.py ROOT EPISODES CHUNK_SIZE N
+    python tests/crash_generate.py merge ROOT N          # fm-il merge-shards --root ROOT --overwrite
 
 Every call that writes to the dataset or the journal (LeRobot's JSON metadata, the parquet writers' tables
 and footers, the tasks parquet, the journal's episode files, copies and atomic renames) is counted; the N-th
@@ -20,8 +21,16 @@ N_POINTS = 64
 
 
 def main() -> None:
-    root, episodes, chunk, kill_at = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if sys.argv[1] == "merge":
+        root, kill_at = Path(sys.argv[2]), int(sys.argv[3])
+        count = kill_switch.install(kill_at, kill_switch.GENERATION_WRITES)
+        from fm_il_data_gen.generate import merge_shards
+
+        merge_shards(root, overwrite=True)
+        print(f"WRITES {count[0]}")
+        return
+    root, episodes, chunk, kill_at = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     count = kill_switch.install(kill_at, kill_switch.GENERATION_WRITES)
     from fm_il_data_gen.generate import generate_dataset
 

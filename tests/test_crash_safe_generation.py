@@ -4,6 +4,7 @@ an uninterrupted run writes, episode for episode, and one LeRobot loads (tests/c
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -87,8 +88,6 @@ def test_resume_says_what_it_repaired_and_recovers_journaled_episodes(reference,
 
 
 def test_a_damaged_committed_file_is_refused_by_name(reference, tmp_path):
-    import shutil
-
     ref, _ = reference
     root = tmp_path / "ds"
     shutil.copytree(ref, root)
@@ -126,3 +125,30 @@ def test_no_episodes_is_a_named_error_not_an_empty_dataset(tmp_path, capsys, epi
     err = capsys.readouterr().err
     assert f"fm-il generate: error: --episodes and --chunk-size must be >= 1, got {episodes}" in err
     assert err.count("\n") == 1 and not (tmp_path / "ds").exists()
+
+
+def test_merge_shards_killed_at_any_write_leaves_the_old_root_or_none_and_reruns_whole(tmp_path):
+    """A kill inside LeRobot's aggregation never leaves a half-merged dataset at --root."""
+    from fm_il_data_gen.generate import Shard, merge_shards
+
+    root = tmp_path / "merged"
+    for i in range(2):
+        generate_dataset(TASK, root, n_episodes=2, n_points=N_POINTS, expert="scripted", shard=Shard(i, 2),
+                         progress=False)  # fmt: skip
+    ref = merge_shards(tmp_path / "merged")
+    reference = tmp_path / "reference"
+    ref.rename(reference)
+    run = subprocess.run([sys.executable, str(HARNESS), "merge", str(root), "0"], env=ENV, capture_output=True,
+                         text=True, timeout=300)  # fmt: skip
+    writes = int(run.stdout.split("WRITES")[-1])
+    root.rename(tmp_path / "spare")
+    for kill_at in sorted({1, writes // 2, writes - 1}):
+        run = subprocess.run([sys.executable, str(HARNESS), "merge", str(root), str(kill_at)], env=ENV,
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert run.returncode == -signal.SIGKILL and not root.exists()  # nothing a later command could trust
+        merge_shards(root, overwrite=True)
+        ours, theirs = (LeRobotDataset(f"fm_il/{TASK}", root=r) for r in (root, reference))
+        assert ours.num_frames == theirs.num_frames and ours.num_episodes == 2
+        a, b = ours.hf_dataset.with_format("numpy"), theirs.hf_dataset.with_format("numpy")
+        assert all(np.array_equal(a[c], b[c]) for c in theirs.hf_dataset.column_names)
+        shutil.rmtree(root)

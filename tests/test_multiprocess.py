@@ -23,7 +23,7 @@ def free_port() -> int:
 def accelerate_cpu_launch(n_processes: int) -> list[str]:
     """The documented command: accelerate's torchrun launcher (selected by --multi_gpu whatever the
     device); with --policy.device=cpu LeRobot's Accelerator(cpu=True) then forms a gloo group. On a free
-    port: with torchrun's default (29500) two such jobs on one machine join each other's rendezvous and hang."""
+    port: with torchrun's default (29500) a second such job on the machine cannot start its store."""
     return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", f"--num_processes={n_processes}",
             "--num_machines=1", "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={free_port()}"]  # fmt: skip
 
