@@ -124,6 +124,10 @@ def _record_episode(env, expert, seed: int, task_text: str, action_noise: float 
                 "task": task_text,
             }
         )
+        bad = [k for k, v in frame.items() if k != "task" and not np.isfinite(v).all()]
+        if bad:  # a simulation that diverged: never written; the attempt counts as a failure and is retried
+            print(f"fm-il generate: seed {seed}, frame {len(frames)}: {bad} not finite; episode dropped")
+            return None
         frames.append(frame)
         if terminated or truncated:
             return frames if info["is_success"] else None

@@ -21,6 +21,8 @@ import torch
 from lerobot.datasets.feature_utils import check_delta_timestamps, get_delta_indices
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from fm_il.errors import ConfigError
+
 
 class InMemoryLeRobotDataset(LeRobotDataset):
     def __init__(self, repo_id: str, *args: Any, delta_timestamps: dict | None = None, **kwargs: Any):
@@ -30,6 +32,7 @@ class InMemoryLeRobotDataset(LeRobotDataset):
             raise ValueError(f"InMemoryLeRobotDataset does not decode videos ({self.meta.video_keys})")
         arrays = self.hf_dataset.with_format("numpy")[:]
         self._columns = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        self._check_finite()
         self._tasks = list(self.meta.tasks.index)
         self._len = len(self.hf_dataset)
         self.delta_timestamps = delta_timestamps
@@ -39,6 +42,24 @@ class InMemoryLeRobotDataset(LeRobotDataset):
         logging.info(
             "fm-il: %s held in memory (%d frames, %d episodes)", repo_id, self._len, self.num_episodes
         )
+
+    def _check_finite(self) -> None:
+        """Every float value of the dataset, once at load (LeRobot's per-batch check only sees the frames a
+        batch happens to sample): the first non-finite one named by feature, episode and frame."""
+        for key, column in self._columns.items():
+            if not column.is_floating_point():
+                continue
+            bad = ~torch.isfinite(column.reshape(len(column), -1)).all(dim=1)
+            if bad.any():
+                row = int(bad.nonzero()[0, 0])
+                episode, frame = (
+                    int(self._columns["episode_index"][row]),
+                    int(self._columns["frame_index"][row]),
+                )
+                raise ConfigError(
+                    f"dataset {self.root}: {key} is not finite at episode {episode}, frame {frame} ({int(bad.sum())} "
+                    "frames in all); regenerate the dataset (fm-il generate never writes such values)"
+                )
 
     def _set_up_windows(self, delta_timestamps: dict[str, list[float]]) -> None:
         unknown = sorted(set(delta_timestamps) - set(self._columns))
