@@ -238,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     from fm_il.envs import TASKS
     from fm_il.tasks import SPLITS
 
-    p = argparse.ArgumentParser(prog="fm-il", description=__doc__)
+    p = OneLineParser(prog="fm-il", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     g = sub.add_parser("generate", help="write expert demos as a LeRobotDataset v3")
@@ -305,9 +305,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# What a user's input can be wrong with: a value (ConfigError: unknown names, counts out of range, a policy
+# for another task, a corrupt file, ...) or a path that exists or does not. Each ends in one line naming it;
+# FM_IL_TRACEBACK=1 shows the traceback as well.
+TRACEBACK_ENV = "FM_IL_TRACEBACK"
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's errors as one line (its own prints the whole usage first), pointing at ``-h``."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    from fm_il.errors import ConfigError
+    from fm_il.errors import USER_ERRORS
 
     asks_help = bool({"-h", "--help"} & set(argv[1:3]))
     if argv[:1] and argv[0] in PASSTHROUGH and not asks_help:
@@ -323,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
         command, run = args.command, lambda: args.fn(args)
     try:
         return int(run() or 0)
-    except ConfigError as exc:  # a bad value on the command line: say which, without a traceback
+    except USER_ERRORS as exc:  # a bad value or path on the command line: say which, without a traceback
+        if os.environ.get(TRACEBACK_ENV):
+            raise
         print(f"fm-il {command}: error: {exc}", file=sys.stderr)
         return 2
 

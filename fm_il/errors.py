@@ -10,3 +10,7 @@ class ConfigError(Exception):
     ``decode_dataclass``). Any other exception's message reaches the user's terminal, so an fm-il config
     that raises this one tells ``lerobot-train --policy.frame=hand`` what was wrong and what is valid.
     """
+
+
+# Every error a command-line user can cause and fix: fm-il's CLI ends each in one line (fm_il.cli.main).
+USER_ERRORS = (ConfigError, FileExistsError, FileNotFoundError, NotADirectoryError)

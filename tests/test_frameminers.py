@@ -191,7 +191,7 @@ def test_bad_configs_give_clear_errors():
     with pytest.raises(ConfigError, match="unknown mixing"):
         FrameMinerMAConfig(mixing="max", device="cpu")
     no_target = {k: v for k, v in FEATURES.items() if k != "observation.pose.target"}
-    with pytest.raises(ValueError, match=r"observation\.pose\.target.*frames with poses"):
+    with pytest.raises(ConfigError, match=r"observation\.pose\.target.*choose frames among"):
         make("frameminer_ma", frames=("base", "target"), features=no_target)
     with pytest.raises(ValueError, match="action groups"):
         make("frameminer_tg", action_groups={})

@@ -51,7 +51,7 @@ def test_frame_changes_what_the_policy_sees():
 def test_missing_feature_and_unknown_frame_errors():
     feats = {k: v for k, v in FEATURES.items() if k != "observation.pose.ee"}
     cfg = FMPointNetConfig(frame="ee", device="cpu", input_features=feats, output_features=dict(ACTION))
-    with pytest.raises(ValueError, match=r"observation\.pose\.ee"):
+    with pytest.raises(ConfigError, match=r"observation\.pose\.ee.*choose frames among"):
         FMPointNetPolicy(cfg)
     with pytest.raises(ConfigError, match="unknown frame 'elbow'"):
         FMPointNetConfig(frame="elbow", device="cpu")

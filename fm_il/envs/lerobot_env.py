@@ -98,3 +98,42 @@ class FrameMiningEnvConfig(EnvConfig):
         if self.camera_mount is not None:
             kwargs["camera_mount"] = self.camera_mount
         return kwargs
+
+
+# The shapes that tell one task's policy from another's (the frame poses differ only in which frames).
+SHAPE_KEYS = (OBS_STATE, POINT_CLOUD_KEY, ACTION)
+
+
+def policy_shapes(features: dict) -> list[tuple[int, ...] | None]:
+    """A policy config's state, point-cloud and action shapes (``features``: its input and output features,
+    as ``PolicyFeature`` objects or as config.json writes them)."""
+    shape = lambda f: tuple(f["shape"] if isinstance(f, dict) else f.shape)  # noqa: E731
+    return [shape(features[k]) if k in features else None for k in SHAPE_KEYS]
+
+
+def tasks_fitting(features: dict) -> list[str]:
+    """The tasks whose envs give a policy with these features the shapes it was trained on."""
+    from fm_il.tasks import TASKS
+
+    ours = policy_shapes(features)
+
+    def fits(name: str) -> bool:
+        env = FrameMiningEnvConfig(task=name)
+        shapes = {env.features_map[k]: tuple(f.shape) for k, f in env.features.items()}
+        return ours == [shapes.get(k) for k in SHAPE_KEYS]
+
+    return [t for t in TASKS if fits(t)]
+
+
+def check_policy_fits_task(policy_cfg, task: str) -> None:
+    """The policy's state, point cloud and action have the task's shapes; else an error naming the tasks
+    that the checkpoint does fit."""
+    features = {**(policy_cfg.input_features or {}), **(policy_cfg.output_features or {})}
+    tasks = tasks_fitting(features)
+    if task in tasks:
+        return
+    raise ConfigError(
+        f"the policy at {policy_cfg.pretrained_path} was trained for {' or '.join(tasks) or 'another task'}, not "
+        f"{task} (state / point cloud / action shapes {policy_shapes(features)}): pass --env.task="
+        f"{tasks[0] if tasks else '<its task>'} or a checkpoint trained on {task}"
+    )

@@ -45,7 +45,7 @@ from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
 from fm_il.atomic import write_json_atomic
-from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+from fm_il.envs.lerobot_env import FrameMiningEnvConfig, check_policy_fits_task
 from fm_il.errors import ConfigError
 from fm_il.rl.loop import RunConfig, run_training
 from fm_il.rl.ppo import (
@@ -119,30 +119,6 @@ class FinetuneConfig(RunConfig):
 
 
 # ---- the policy ---------------------------------------------------------------------------------------
-def check_policy_fits_task(policy_cfg: PreTrainedConfig, task: str) -> None:
-    """The policy's state, point cloud and action have the task's shapes; else an error naming the tasks
-    that the checkpoint does fit."""
-    from fm_il.tasks import TASKS
-
-    keys = ("observation.state", "observation.point_cloud", "action")
-    features = {**(policy_cfg.input_features or {}), **(policy_cfg.output_features or {})}
-    ours = [tuple(features[k].shape) if k in features else None for k in keys]
-
-    def fits(name: str) -> bool:
-        env = FrameMiningEnvConfig(task=name)
-        shapes = {env.features_map[k]: tuple(f.shape) for k, f in env.features.items()}
-        return ours == [shapes.get(k) for k in keys]
-
-    if fits(task):
-        return
-    tasks = [t for t in TASKS if fits(t)]
-    raise ConfigError(
-        f"the policy at {policy_cfg.pretrained_path} was trained for {' or '.join(tasks) or 'another task'}, not "
-        f"{task} (state / point cloud / action shapes {ours}): pass --env.task="
-        f"{tasks[0] if tasks else '<its task>'} or a checkpoint trained on {task}"
-    )
-
-
 def load_policy_for_rl(policy_cfg: PreTrainedConfig, weights: Path | str, device: torch.device):
     """The checkpoint's policy, ready for PPO, and its LeRobot pre/post-processors.
 

@@ -185,14 +185,15 @@ class PointCloudPolicyConfig(PreTrainedConfig):
             frames = sorted(
                 k.removeprefix("observation.pose.") for k in have if k.startswith("observation.pose.")
             )
-            raise ValueError(
+            raise ConfigError(
                 f"{self.type} (frames={self.policy_frames()}) needs the features {missing}, which the "
-                f"dataset/env does not provide (it has {sorted(have)}; frames with poses: {frames})"
+                f"dataset/env does not provide (it has {sorted(have)}): choose frames among {frames} "
+                "(--policy.frames=[...]) or a dataset of a task that has them"
             )
         if ACTION not in (self.output_features or {}):
-            raise ValueError(f"{self.type} needs an {ACTION!r} output feature")
+            raise ConfigError(f"{self.type} needs an {ACTION!r} output feature: the dataset has no actions")
         pc_shape = self.input_features[POINT_CLOUD_KEY].shape
         if len(pc_shape) != 2 or pc_shape[1] < 3:
-            raise ValueError(
+            raise ConfigError(
                 f"{POINT_CLOUD_KEY} must have shape (n_points, channels >= 3), got {tuple(pc_shape)}"
             )

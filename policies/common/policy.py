@@ -8,11 +8,31 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
+from fm_il.errors import ConfigError
 from lerobot_policy_fm_il.common.augment import augment_batch, augmentation_enabled
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
 from lerobot_policy_fm_il.common.ema import WeightEMA
 from lerobot_policy_fm_il.common.encoder import MultiFrameEncoder
 from lerobot_policy_fm_il.common.residual import ChunkExecutor, ResidualActor, residual_observation
+
+
+def _shape_mismatch(model_file: str, config: PointCloudPolicyConfig, error: str) -> str:
+    """What a size mismatch at loading means: the checkpoint (its own config.json says for which task) was
+    given another task's or dataset's features (``lerobot-eval`` sets them from the env)."""
+    import json
+    from pathlib import Path
+
+    from fm_il.envs.lerobot_env import policy_shapes, tasks_fitting
+
+    saved = Path(model_file).with_name("config.json")
+    trained = json.loads(saved.read_text()) if saved.exists() else {}
+    trained_features = {**trained.get("input_features", {}), **trained.get("output_features", {})}
+    tasks = tasks_fitting(trained_features) if trained_features else []
+    given = policy_shapes({**(config.input_features or {}), **(config.output_features or {})})
+    first = next((line.strip() for line in error.splitlines() if "size mismatch" in line), "")
+    return (f"the checkpoint {model_file} was trained for {' or '.join(tasks) or 'another task'} (state / point "
+            f"cloud / action shapes {policy_shapes(trained_features)}), and this run gives it {given} ({first}): "
+            f"evaluate or train it on {tasks[0] if tasks else 'its own task'} (--env.task=...)")  # fmt: skip
 
 
 class PointCloudPolicy(PreTrainedPolicy):
@@ -22,6 +42,24 @@ class PointCloudPolicy(PreTrainedPolicy):
 
     config_class = PointCloudPolicyConfig
     name = "fm_il_point_cloud"
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's loader, with a truncated or corrupt weights file named (safetensors' own error names
+        no file) and a checkpoint of another shape (another task) said to be one."""
+        from safetensors import SafetensorError
+
+        try:
+            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        except SafetensorError as exc:
+            raise ConfigError(
+                f"{model_file} is not a readable safetensors file ({exc}): the checkpoint is truncated or "
+                "corrupt; copy it again or train it again"
+            ) from None
+        except RuntimeError as exc:
+            if "size mismatch" not in str(exc):
+                raise
+            raise ConfigError(_shape_mismatch(model_file, model.config, str(exc))) from None
 
     def __init__(self, config: PointCloudPolicyConfig, **kwargs):
         super().__init__(config)
