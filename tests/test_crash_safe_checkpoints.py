@@ -62,7 +62,7 @@ def assert_same_run(out: Path, ref: Path) -> None:
     ]  # no half-written folder left
 
 
-@pytest.mark.parametrize("fraction", [0.05, 0.3, 0.55, 0.8, 0.97])
+@pytest.mark.parametrize("fraction", [0.3, 0.8])
 def test_a_kill_at_a_checkpoint_write_then_resume_ends_as_the_uninterrupted_run(straight, tmp_path, fraction):
     bc, ref, writes = straight
     out = tmp_path / "run"
@@ -81,3 +81,34 @@ def test_a_kill_at_every_checkpoint_write_then_resume_ends_as_the_uninterrupted_
         assert run_harness(bc, out, kill_at).returncode == -signal.SIGKILL
         assert run_harness(bc, out, 0).returncode == 0
         assert_same_run(out, ref)
+
+
+TRAIN_HARNESS = Path(__file__).with_name("crash_train.py")
+
+
+def train_harness(dataset: Path, out: Path, kill_at: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(TRAIN_HARNESS), str(dataset), str(out), str(kill_at)], env=ENV,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+def test_bc_training_killed_at_a_checkpoint_write_resumes_from_a_whole_checkpoint(tiny_dataset, tmp_path):
+    """`fm-il train` killed while writing its second checkpoint (inside LeRobot's save_checkpoint or at the
+    switch of `last`): `last` still names the first, whole checkpoint, and --resume=true finishes the run
+    with the weights of an uninterrupted one."""
+    ref = tmp_path / "straight"
+    run = train_harness(tiny_dataset, ref, 0)
+    assert run.returncode == 0, run.stderr[-3000:]
+    writes = int(run.stdout.split("WRITES")[-1])
+    per_checkpoint = writes // 3  # three checkpoints (steps 2, 4, 6), the same writes each
+    for k, kill_at in enumerate((per_checkpoint + per_checkpoint // 2, 2 * per_checkpoint)):
+        out = tmp_path / f"k{k}"
+        assert train_harness(tiny_dataset, out, kill_at).returncode == -signal.SIGKILL
+        assert (out / CHECKPOINTS / "last").resolve().name in ("000002", "000004")
+        for step in (
+            p for p in (out / CHECKPOINTS).iterdir() if p.name.isdigit()
+        ):  # every visible one is whole
+            assert (step / "pretrained_model" / "model.safetensors").exists(), step
+            assert (step / "training_state" / "training_step.json").exists(), step
+        assert train_harness(tiny_dataset, out, 0).returncode == 0
+        a, b = (d / CHECKPOINTS / "last" / "pretrained_model" / "model.safetensors" for d in (out, ref))
+        assert a.resolve().parent.parent.name == "000006" and a.read_bytes() == b.read_bytes()
