@@ -60,8 +60,10 @@ class Journal:
 
     def start(self, settings: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        for tmp in self.dir.glob(".*.tmp"):  # an atomic write the kill interrupted
-            tmp.unlink()
+        for tmp in self.dir.glob(
+            ".*.tmp"
+        ):  # an atomic write (a file or a snapshot folder) the kill interrupted
+            shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
         if not self.settings_path.exists():
             write_json_atomic(self.settings_path, settings)
 
