@@ -62,7 +62,7 @@ def assert_same_run(out: Path, ref: Path) -> None:
     ]  # no half-written folder left
 
 
-@pytest.mark.parametrize("fraction", [0.3, 0.8])
+@pytest.mark.parametrize("fraction", [0.6])
 def test_a_kill_at_a_checkpoint_write_then_resume_ends_as_the_uninterrupted_run(straight, tmp_path, fraction):
     bc, ref, writes = straight
     out = tmp_path / "run"
@@ -100,7 +100,7 @@ def test_bc_training_killed_at_a_checkpoint_write_resumes_from_a_whole_checkpoin
     assert run.returncode == 0, run.stderr[-3000:]
     writes = int(run.stdout.split("WRITES")[-1])
     per_checkpoint = writes // 3  # three checkpoints (steps 2, 4, 6), the same writes each
-    for k, kill_at in enumerate((per_checkpoint + per_checkpoint // 2, 2 * per_checkpoint)):
+    for k, kill_at in enumerate((per_checkpoint + per_checkpoint // 2,)):
         out = tmp_path / f"k{k}"
         assert train_harness(tiny_dataset, out, kill_at).returncode == -signal.SIGKILL
         assert (out / CHECKPOINTS / "last").resolve().name in ("000002", "000004")

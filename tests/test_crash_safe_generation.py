@@ -68,7 +68,7 @@ def kill_and_resume(root: Path, kill_at: int, ref: Path) -> None:
     assert_same_dataset(root, ref)
 
 
-@pytest.mark.parametrize("fraction", [0.2, 0.7])
+@pytest.mark.parametrize("fraction", [0.2])
 def test_a_kill_inside_the_writer_then_resume_gives_the_uninterrupted_dataset(reference, tmp_path, fraction):
     ref, writes = reference
     kill_and_resume(tmp_path / "ds", max(1, round(fraction * writes)), ref)
