@@ -14,6 +14,7 @@ features are not supported (fm-il datasets have none); they raise.
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,10 +25,31 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from fm_il.errors import ConfigError
 
 
+def _unreadable_parquet(root) -> Path | None:
+    """The first parquet file under a dataset ``root`` that pyarrow cannot open, if any."""
+    import pyarrow.parquet as pq
+
+    if root is None or not Path(root).exists():
+        return None
+    for path in sorted(Path(root).rglob("*.parquet")):
+        try:
+            pq.ParquetFile(path).metadata  # noqa: B018 (reading the footer is the check)
+        except Exception:
+            return path
+    return None
+
+
 class InMemoryLeRobotDataset(LeRobotDataset):
     def __init__(self, repo_id: str, *args: Any, delta_timestamps: dict | None = None, **kwargs: Any):
         # The parent reads items through its own reader; the windows are served here from memory.
-        super().__init__(repo_id, *args, **kwargs)
+        try:
+            super().__init__(repo_id, *args, **kwargs)
+        except Exception as exc:  # a damaged file ends in an Arrow error that names none: find and name it
+            broken = _unreadable_parquet(kwargs.get("root") or (args[0] if args else None))
+            if broken is None:
+                raise
+            raise ConfigError(f"{broken} is not a readable parquet file ({type(exc).__name__}): the dataset is "
+                              "truncated or corrupt; copy it again or regenerate it") from None  # fmt: skip
         if self.meta.video_keys:
             raise ValueError(f"InMemoryLeRobotDataset does not decode videos ({self.meta.video_keys})")
         arrays = self.hf_dataset.with_format("numpy")[:]

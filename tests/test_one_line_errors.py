@@ -93,3 +93,15 @@ def test_the_traceback_is_there_when_asked_for(tmp_path, monkeypatch):
     monkeypatch.setenv("FM_IL_TRACEBACK", "1")
     with pytest.raises(FileNotFoundError, match="no shards of"):
         fm_il_main(["merge-shards", "--root", str(tmp_path / "none")])
+
+
+def test_a_truncated_dataset_file_is_named(tiny_dataset, tmp_path):
+    from fm_il.errors import ConfigError
+    from fm_il.fast_dataset import InMemoryLeRobotDataset
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_dataset, broken)
+    data = sorted((broken / "data").rglob("*.parquet"))[0]
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    with pytest.raises(ConfigError, match=f"{data} is not a readable parquet file"):
+        InMemoryLeRobotDataset(f"fm_il/{PICK}", root=broken)
