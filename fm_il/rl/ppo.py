@@ -85,6 +85,11 @@ def open_run_dir(out: Path, resume: bool, resume_flag: str) -> Path | None:
         raise FileExistsError(
             f"{out} exists and is not empty: pass {resume_flag} to continue it, or another output dir"
         )
+    # Killed after a checkpoint appeared and before `last` moved to it: a visible checkpoint folder is whole
+    # (building_checkpoint renames it into place), so `last` goes to the newest.
+    whole = sorted(p for p in (out / CHECKPOINTS).glob("[0-9]*") if p.is_dir()) if resume else []
+    if resume and not last.exists() and whole:
+        link_last(whole[-1])
     if resume and not last.exists():
         leftovers = [p for p in out.rglob("*") if p.is_file()] if out.exists() else []
         if any(not any(part.startswith(".") for part in p.relative_to(out).parts) for p in leftovers):
