@@ -74,6 +74,7 @@ def test_a_kill_at_a_checkpoint_write_then_resume_ends_as_the_uninterrupted_run(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # a kill and a resume per write: 15-30 min on 2 cores
 def test_a_kill_at_every_checkpoint_write_then_resume_ends_as_the_uninterrupted_run(straight, tmp_path):
     bc, ref, writes = straight
     for kill_at in range(1, writes + 1):

@@ -100,6 +100,7 @@ def test_a_damaged_committed_file_is_refused_by_name(reference, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # a kill and a resume per write: 15-30 min on 2 cores
 def test_every_write_and_random_moments_then_resume_give_the_uninterrupted_dataset(reference, tmp_path):
     """The exhaustive version: a kill at every write of the run, and at 10 random moments in time."""
     ref, writes = reference
