@@ -174,14 +174,14 @@ def _check_resumable(root: Path, saved: dict, state: dict, n_episodes: int) -> d
     settings differ."""
     for k in ("task", "seed", "split", "n_points", "action_noise", "expert", "shard"):
         if saved[k] != state[k]:
-            raise ValueError(
+            raise ConfigError(
                 f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
             )
     if state["shard"] is not None and saved["n_episodes"] != n_episodes:
-        raise ValueError(f"cannot resume shard {root}: it is a shard of {saved['n_episodes']} episodes, "
+        raise ConfigError(f"cannot resume shard {root}: it is a shard of {saved['n_episodes']} episodes, "
                          f"not {n_episodes}")  # fmt: skip
     if saved.get("seeding") != SEEDING and saved["episodes"] < n_episodes:
-        raise ValueError(
+        raise ConfigError(
             f"cannot resume {root}: an older fm-il wrote it (attempt i used seed + i); it loads as it is, "
             "but to add episodes regenerate it with --overwrite"
         )
@@ -355,7 +355,7 @@ def shard_roots(root: str | Path) -> list[Path]:
         )
     counts = {int(p.name.rsplit("-of-", 1)[1]) for p in found}
     if len(counts) != 1:
-        raise ValueError(f"shards of {root} with different counts: {[p.name for p in found]}")
+        raise ConfigError(f"shards of {root} with different counts: {[p.name for p in found]}")
     count = counts.pop()
     roots = [Shard(i, count).root(root) for i in range(count)]
     missing = [p.name for p in roots if not p.exists()]
@@ -399,13 +399,13 @@ def merge_shards(root: str | Path, overwrite: bool = False) -> Path:
     for r, s in zip(roots, states, strict=True):
         expected = len(Shard(*s["shard"]).episodes(s["n_episodes"]))
         if s["episodes"] < expected:
-            raise ValueError(f"shard {r.name} has {s['episodes']} of its {expected} episodes: finish it with "
+            raise ConfigError(f"shard {r.name} has {s['episodes']} of its {expected} episodes: finish it with "
                              f"`fm-il generate ... --shard {s['shard'][0]}/{s['shard'][1]} --resume`")  # fmt: skip
     settings = ("task", "seed", "split", "n_points", "action_noise", "expert", "seeding", "n_episodes")
     for r, s in zip(roots[1:], states[1:], strict=True):
         for k in settings:
             if s[k] != states[0][k]:
-                raise ValueError(f"shard {r.name} has {k}={s[k]!r}, shard {roots[0].name} {states[0][k]!r}")
+                raise ConfigError(f"shard {r.name} has {k}={s[k]!r}, shard {roots[0].name} {states[0][k]!r}")
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} already exists; pass --overwrite to replace it")
     repo_id = states[0].get("repo_id") or f"fm_il/{states[0]['task']}"

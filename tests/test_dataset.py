@@ -40,7 +40,7 @@ def test_refuses_to_overwrite(tiny_dataset):
 def test_resume_appends_and_checks_settings(tmp_path):
     root = tmp_path / "ds"
     generate_dataset("PickObject-v0", root, n_episodes=1, seed=3, progress=False)
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(ConfigError, match="seed"):
         generate_dataset("PickObject-v0", root, n_episodes=2, seed=4, resume=True, progress=False)
     res = generate_dataset("PickObject-v0", root, n_episodes=2, seed=3, resume=True, progress=False)
     assert res.episodes == 2
@@ -59,7 +59,7 @@ def test_resume_keeps_the_expert_that_began_the_dataset_when_the_default_changes
     assert (
         res.episodes == 2 and json.loads((root / "meta" / PROGRESS_FILE).read_text())["expert"] == "scripted"
     )
-    with pytest.raises(ValueError, match="expert='scripted', not 'rl'"):  # naming another expert is refused
+    with pytest.raises(ConfigError, match="expert='scripted', not 'rl'"):  # naming another expert is refused
         generate_dataset(
             "PickObject-v0", root, n_episodes=3, seed=3, resume=True, progress=False, expert="rl"
         )
@@ -162,5 +162,5 @@ def test_action_noise_perturbs_what_runs_and_records_the_experts_action():
 def test_resume_refuses_another_action_noise(tmp_path):
     root = tmp_path / "noisy"
     generate_dataset("PickObject-v0", root, n_episodes=1, seed=0, progress=False, action_noise=0.05)
-    with pytest.raises(ValueError, match="action_noise"):
+    with pytest.raises(ConfigError, match="action_noise"):
         generate_dataset("PickObject-v0", root, n_episodes=2, seed=0, progress=False, resume=True)

@@ -96,9 +96,9 @@ def test_merge_refuses_missing_or_unfinished_shards(tmp_path, monkeypatch):
         gen.merge_shards(root)
     with pytest.raises(RuntimeError, match="only 1 successful episodes"):  # stopped short of its 2
         generate_dataset(TASK, root, n_episodes=4, shard=Shard(1, 2), max_attempts=1, progress=False)
-    with pytest.raises(ValueError, match=r"1 of its 2 episodes.*--shard 1/2 --resume"):
+    with pytest.raises(ConfigError, match=r"1 of its 2 episodes.*--shard 1/2 --resume"):
         gen.merge_shards(root)
-    with pytest.raises(ValueError, match="shard of 4 episodes, not 6"):
+    with pytest.raises(ConfigError, match="shard of 4 episodes, not 6"):
         generate_dataset(TASK, root, n_episodes=6, shard=Shard(1, 2), resume=True, progress=False)
     assert not root.exists()  # nothing was merged
 
@@ -111,5 +111,5 @@ def test_an_older_dataset_loads_and_resumes_when_complete_but_is_not_extended(tm
               if k in ("task", "seed", "split", "n_points", "action_noise", "attempts", "episodes")}  # fmt: skip
     progress.write_text(json.dumps(legacy))
     assert generate_dataset(TASK, root, n_episodes=1, resume=True, progress=False).episodes == 1
-    with pytest.raises(ValueError, match="older fm-il"):
+    with pytest.raises(ConfigError, match="older fm-il"):
         generate_dataset(TASK, root, n_episodes=2, resume=True, progress=False)
