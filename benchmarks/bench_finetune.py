@@ -76,7 +76,9 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_dense": ("--algo=residual_td3", "--td3.reward=dense"),
             # a 4x looser tether to the BC action (TD3+BC's alpha), and none (plain TD3 at the default actor lr)
             "residual_td3_bc10": ("--algo=residual_td3", "--td3.bc_alpha=10"),
-            "residual_td3_plain": ("--algo=residual_td3", "--td3.bc_alpha=null")}  # fmt: skip
+            "residual_td3_plain": ("--algo=residual_td3", "--td3.bc_alpha=null"),
+            # critics that also read the robot state, frame poses and goal (an asymmetric critic)
+            "residual_td3_dense_state": ("--algo=residual_td3", "--td3.reward=dense", "--td3.critic_state=true")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

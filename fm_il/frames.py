@@ -7,6 +7,10 @@ Every fm-il observation carries the pose of each candidate frame in the capture 
 
 from __future__ import annotations
 
+import numpy as np
+import torch
+
+from fm_il import se3
 from fm_il.errors import ConfigError
 
 CANDIDATE_FRAMES: tuple[str, ...] = ("world", "base", "ee", "ee_left", "ee_right", "target")
@@ -26,6 +30,25 @@ GOAL_KEY = "observation.goal_pos"
 
 def pose_key(frame: str) -> str:
     return f"observation.pose.{frame}"
+
+
+def base_frame_state(robot_state: se3.Array, poses: dict[str, se3.Array], goal: se3.Array,
+                     frames: tuple[str, ...]) -> se3.Array:  # fmt: skip
+    """The robot state, then each frame other than world and base (position, x and y axes), then the goal
+    position, all in the robot-base frame, so the numbers do not depend on where the robot stands. numpy or
+    torch, any leading batch shape. The first part of the state experts' privileged state
+    (``TaskSpec.privileged_layout``) and, computed from an observation's own keys, what the residual RL
+    critics read besides the policy's features (``fm_il.rl.residual_td3``)."""
+    to_base = se3.invert(se3.pose_to_matrix(poses["base"]))
+    parts = [robot_state]
+    for name in frames:
+        if name not in ("world", "base"):
+            rel = se3.compose(to_base, se3.pose_to_matrix(poses[name]))
+            parts += [rel[..., :3, 3], rel[..., :3, 0], rel[..., :3, 1]]
+    parts.append(se3.transform_points(to_base, goal[..., None, :])[..., 0, :])
+    if isinstance(robot_state, torch.Tensor):
+        return torch.cat([p.to(robot_state.dtype) for p in parts], dim=-1)
+    return np.concatenate([np.asarray(p, dtype=robot_state.dtype) for p in parts], axis=-1)
 
 
 def frame_cloud_key(frame: str) -> str:

@@ -79,6 +79,11 @@ class TaskSpec:
         return sum(n for _, n in self.privileged_layout)
 
     @property
+    def base_frame_state_dim(self) -> int:
+        """``fm_il.frames.base_frame_state``'s length: the privileged state without the task's extras."""
+        return self.privileged_dim - sum(n for _, n in self.privileged_extras)
+
+    @property
     def point_channels(self) -> int:
         """xyz, rgb and one channel per segmentation class."""
         return 6 + len(self.seg_classes)

@@ -25,6 +25,7 @@ from fm_il.rl.finetune import (
     PRETRAINED,
     REPLAY,
     TRAINING_STATE,
+    critic_state_of,
     load_residual_policy,
     main,
     observation_batcher,
@@ -33,6 +34,7 @@ from fm_il.rl.finetune import (
 from fm_il.rl.ppo import CHECKPOINTS
 from fm_il.rl.residual_td3 import FrozenBase, NStep, Replay, ResidualTD3Config, relabel_demos
 from fm_il.shipped import shipped_policy
+from fm_il.tasks import task_spec
 
 ENV_CFG = FrameMiningEnvConfig(task=TASK)
 
@@ -164,6 +166,29 @@ def test_demos_are_relabelled_as_residuals_of_the_base(tmp_path):
     assert [round(t.discount, 6) for t in dense] == [0.81, 0.0, 0.0]
 
 
+def test_the_critic_state_is_the_privileged_state_without_extras_online_and_in_the_demos(tmp_path):
+    """``--td3.critic_state``: what the critics read besides the features is the state experts' privileged
+    state (less the task's extras), computed from the observation's own keys, online and in the demos."""
+    env = gym.make("fm_il/PickObject-v0", render_mode=None, disable_env_checker=True)
+    obs, _ = env.reset(seed=3)
+    for _ in range(5):
+        obs, *_ = env.step(env.action_space.sample())
+    privileged = env.unwrapped.privileged_state()
+    env.close()
+    state = critic_state_of(TASK)({ENV_CFG.features_map[k]: torch.as_tensor(v)[None] for k, v in obs.items()})
+    n = task_spec(TASK).base_frame_state_dim
+    assert state.shape == (1, n) and n < len(privileged)
+    assert torch.allclose(state[0], torch.as_tensor(privileged[:n]), atol=1e-5)
+    _, policy, pre = bc_and_residual(tmp_path, chunk_size=4)
+    batch = {k: torch.as_tensor(v)[None].float() for k, v in obs.items()}
+    episode = {ENV_CFG.features_map[k]: v for k, v in batch.items()}
+    episode["action"], episode["next.success"] = torch.zeros(1, 4), torch.tensor([[True]])
+    (plain,) = relabel_demos(policy, pre, [dict(episode)], ResidualTD3Config())
+    (with_state,) = relabel_demos(policy, pre, [dict(episode)], ResidualTD3Config(), critic_state_of(TASK))
+    assert torch.equal(with_state.obs[: len(plain.obs)], plain.obs)
+    assert torch.allclose(with_state.obs[len(plain.obs) :], state[0])
+
+
 def finetune(out, ckpt, *extra):
     main([f"--policy.path={ckpt}", f"--env.task={TASK}", "--env.episode_length=8", f"--output_dir={out}",
           "--td3.num_envs=1", "--td3.learning_starts=4", "--td3.critic_warmup_updates=2", "--td3.batch_size=8",
@@ -171,13 +196,14 @@ def finetune(out, ckpt, *extra):
           "--eval_freq=8", "--policy.device=cpu", *extra])  # fmt: skip
 
 
-def test_resume_continues_bit_for_bit_and_only_the_newest_checkpoint_keeps_the_replay(tmp_path):
+@pytest.mark.parametrize("critic", [[], ["--td3.critic_state=true"]], ids=["features", "with_state"])
+def test_resume_continues_bit_for_bit_and_only_the_newest_checkpoint_keeps_the_replay(tmp_path, critic):
     ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4, temporal_ensemble_coeff=0.01)
-    finetune(tmp_path / "straight", ckpt, "--td3.total_env_steps=24")
-    finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=8")
+    finetune(tmp_path / "straight", ckpt, "--td3.total_env_steps=24", *critic)
+    finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=8", *critic)
     with pytest.raises(FileExistsError, match="--resume"):
-        finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=24")
-    finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=24", "--resume=true")
+        finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=24", *critic)
+    finetune(tmp_path / "resumed", ckpt, "--td3.total_env_steps=24", "--resume=true", *critic)
     a, b = (tmp_path / d / CHECKPOINTS / "last" for d in ("straight", "resumed"))
     assert a.resolve().name == b.resolve().name == "000000024"
     wa, wb = (get_policy_class("frameminer_ma").from_pretrained(d / PRETRAINED).state_dict() for d in (a, b))

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from fm_il import se3
+from fm_il.errors import ConfigError
 from fm_il.rl import expert as rl_expert
 from fm_il.rl.state_policy import StatePolicy
 from fm_il.tasks import TASKS, task_spec
@@ -114,7 +115,7 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     res = generate_dataset("PickObject-v0", root, n_episodes=1, expert="rl", progress=False)
     assert res.episodes == 1
     assert json.loads((root / "meta" / PROGRESS_FILE).read_text())["expert"] == "rl"
-    with pytest.raises(ValueError, match="expert='rl'"):
+    with pytest.raises(ConfigError, match="expert='rl'"):
         generate_dataset("PickObject-v0", root, n_episodes=2, expert="scripted", resume=True, progress=False)
 
 

@@ -81,3 +81,29 @@ def test_numpy_and_torch_agree():
 def test_yaw_quat():
     rot = se3.quat_to_matrix(se3.yaw_to_quat(np.pi / 2))
     np.testing.assert_allclose(rot @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_base_frame_state_is_invariant_to_rigid_motion_and_agrees_in_numpy_and_torch(seed):
+    """Move the robot base, every frame and the goal by one rigid motion: the base-frame state (what the
+    state experts and the residual critics read) does not change; numpy and torch (batched) agree."""
+    from fm_il.frames import base_frame_state
+
+    rng = np.random.default_rng(seed)
+    frames = ("world", "base", "ee", "target")
+    poses = dict(zip(frames, random_poses(rng, 4), strict=True))
+    robot, goal = rng.normal(size=5), rng.normal(size=3)
+    motion = se3.pose_to_matrix(random_poses(rng, 1))[0]
+    moved = {f: se3.matrix_to_pose(se3.compose(motion, se3.pose_to_matrix(p))) for f, p in poses.items()}
+    moved_goal = se3.transform_points(motion, goal[None])[0]
+    state = base_frame_state(robot, poses, goal, frames)
+    assert state.shape == (5 + 2 * 9 + 3,)
+    np.testing.assert_allclose(base_frame_state(robot, moved, moved_goal, frames), state, atol=1e-10)
+    # The robot's own state passes through; the end effector's position is its offset from the base.
+    np.testing.assert_allclose(state[:5], robot)
+    ee_in_base = se3.transform_points(se3.invert(se3.pose_to_matrix(poses["base"])), poses["ee"][None, :3])[0]
+    np.testing.assert_allclose(state[5:8], ee_in_base, atol=1e-12)
+    batched = base_frame_state(torch.as_tensor(np.stack([robot, robot])),
+                               {f: torch.as_tensor(np.stack([p, moved[f]])) for f, p in poses.items()},
+                               torch.as_tensor(np.stack([goal, moved_goal])), frames)  # fmt: skip
+    np.testing.assert_allclose(batched.numpy(), np.stack([state, state]), atol=1e-10)

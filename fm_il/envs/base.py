@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from fm_il import se3
+from fm_il.frames import base_frame_state
 from fm_il.pointcloud import (
     REMOVED,
     UNLABELLED,
@@ -304,15 +305,10 @@ class PointCloudTaskEnv(gym.Env):
         """Simulator truth for state-based RL experts, in the robot-base frame (so it does not depend on
         where the robot stands): ``TaskSpec.privileged_layout``."""
         poses = self.frame_poses()
+        state = base_frame_state(self.robot_state(), poses, self.goal_position(), self.frames)
         to_base = se3.invert(se3.pose_to_matrix(poses["base"]))
-        parts = [self.robot_state()]
-        for name in self.frames:
-            if name not in ("world", "base"):
-                rel = to_base @ se3.pose_to_matrix(poses[name])
-                parts += [rel[:3, 3], rel[:3, 0], rel[:3, 1]]
-        parts.append(se3.transform_points(to_base, self.goal_position()[None])[0])
-        parts.append(np.asarray(self.privileged_extras(to_base[:3, :3]), dtype=np.float64).reshape(-1))
-        return np.concatenate(parts).astype(np.float32)
+        extras = np.asarray(self.privileged_extras(to_base[:3, :3]), dtype=np.float64).reshape(-1)
+        return np.concatenate([state, extras]).astype(np.float32)
 
     def privileged_extras(self, world_to_base: np.ndarray) -> np.ndarray:
         """The task's ``TaskSpec.privileged_extras`` (``world_to_base`` rotates world vectors into the base

@@ -35,6 +35,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,6 +48,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from fm_il.atomic import write_json_atomic
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig, check_policy_fits_task
 from fm_il.errors import ConfigError
+from fm_il.frames import GOAL_KEY, STATE_KEY, base_frame_state, pose_key
 from fm_il.rl.loop import RunConfig, run_training
 from fm_il.rl.ppo import (
     CHECKPOINTS,
@@ -62,6 +64,7 @@ from fm_il.rl.ppo import (
     recent_episodes,
 )
 from fm_il.rl.residual_td3 import ResidualTD3Config
+from fm_il.tasks import task_spec
 from lerobot_policy_fm_il import POLICIES  # importing it registers the fm-il policy configs with LeRobot
 
 PRETRAINED = "pretrained_model"
@@ -154,6 +157,18 @@ def observation_batcher(env_cfg: FrameMiningEnvConfig, preprocessor):
         return preprocessor({keys[k]: v.float() for k, v in obs.items()})
 
     return to_batch
+
+
+def critic_state_of(task: str) -> Callable[[dict[str, torch.Tensor]], torch.Tensor]:
+    """A batch with LeRobot keys -> the residual critics' state (``ResidualTD3Config.critic_state``): the
+    robot state, the frames' poses and the goal in the robot-base frame, from the observation's own keys."""
+    frames = task_spec(task).frames
+
+    def state(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        poses = {f: batch[pose_key(f)].double() for f in frames}
+        return base_frame_state(batch[STATE_KEY].double(), poses, batch[GOAL_KEY].double(), frames).float()
+
+    return state
 
 
 # ---- checkpoints -------------------------------------------------------------------------------------------
@@ -344,13 +359,19 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         policy_cfg = dataclasses.replace(PreTrainedConfig.from_pretrained(weights), device=cfg.policy.device)
     policy, pre, post = load_residual_policy(policy_cfg, weights, td3, device)
     obs_dim, action_dim = policy.residual_obs_dim, policy.action_dim
-    algo = ResidualTD3(policy.residual, obs_dim, action_dim, td3, cfg.seed, device)
-    replay = Replay(td3.buffer_size, obs_dim, action_dim)
+    critic_state = critic_state_of(cfg.env.task) if td3.critic_state else None
+    state_dim = task_spec(cfg.env.task).base_frame_state_dim if td3.critic_state else 0
+    algo = ResidualTD3(policy.residual, obs_dim, action_dim, td3, cfg.seed, device, state_dim)
+    replay = Replay(td3.buffer_size, obs_dim + state_dim, action_dim)
     demos, root = None, demo_root(cfg)
     if root is not None:
-        transitions = relabel_demos(policy, pre, demo_episodes(root, cfg.env.task), td3)
-        demos = Replay(len(transitions), obs_dim, action_dim)
+        transitions = relabel_demos(policy, pre, demo_episodes(root, cfg.env.task), td3, critic_state)
+        demos = Replay(len(transitions), obs_dim + state_dim, action_dim)
         demos.add(transitions)
+        if state_dim:
+            algo.critics.set_state_normalisation(demos.obs[:, obs_dim:])
+    elif state_dim:
+        logging.warning("fm-il finetune: no demos, so the critics read their state unstandardised")
     progress = {"env_steps": 0, "segments": 0, "wall_s": 0.0, "curve": [], "train_episodes": [], "best": None,
                 "demos": None if root is None else {"root": str(root), "transitions": len(demos)}}  # fmt: skip
     if last:
@@ -408,7 +429,10 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
 
     envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
                            end_on_success=True)  # fmt: skip
-    base = FrozenBase(policy, observation_batcher(cfg.env, pre), td3.num_envs)
+    keys = cfg.env.features_map
+    env_critic_state = None if critic_state is None else (
+        lambda obs: critic_state({keys[k]: v for k, v in obs.items()}))  # fmt: skip
+    base = FrozenBase(policy, observation_batcher(cfg.env, pre), td3.num_envs, env_critic_state)
     segment = Segment(
         envs, base, algo, replay, demos, lambda a: post(a).cpu().numpy(), progress["train_episodes"]
     )

@@ -85,6 +85,11 @@ class ResidualTD3Config:
     # train_config.json if it is on disk, else online data only.
     demos: str | None = None
     demo_fraction: float = 0.5  # of every batch, when demos are loaded
+    # An asymmetric critic (Pinto et al. 2018): the critics also read the robot state, every frame's pose and
+    # the goal in the robot-base frame (``fm_il.frames.base_frame_state``, from the observation's own keys,
+    # standardised with the demos' statistics), numbers the frozen PointNet features hold only implicitly.
+    # Only training reads them: the actor, and so the saved policy, reads what the BC policy reads.
+    critic_state: bool = False
 
     def validate(self) -> None:
         for name in ("total_env_steps", "num_envs", "n_critics", "n_step", "batch_size", "policy_delay",
@@ -111,11 +116,20 @@ class ResidualTD3Config:
 # ---- networks -----------------------------------------------------------------------------------------
 class Critics(nn.Module):
     """``n`` independent Q-networks ``Q(obs, r)`` with LayerNorm after every hidden layer (the RLPD / ResFiT
-    critic: LayerNorm keeps Q bounded when the actor pushes its input where there is no data)."""
+    critic: LayerNorm keeps Q bounded when the actor pushes its input where there is no data).
+    ``state_dim``: the observation ends with that many critic-only state numbers, standardised with
+    ``set_state_normalisation``'s statistics (kept as buffers, so a checkpoint holds them)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], n: int):
+    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], n: int, state_dim: int = 0):
         super().__init__()
+        self.state_dim = state_dim
+        self.register_buffer("state_mean", torch.zeros(state_dim))
+        self.register_buffer("state_std", torch.ones(state_dim))
         self.nets = nn.ModuleList(self._net(obs_dim + action_dim, hidden) for _ in range(n))
+
+    def set_state_normalisation(self, states: Tensor) -> None:
+        self.state_mean.copy_(states.mean(0))
+        self.state_std.copy_(states.std(0).clamp_min(1e-3))
 
     @staticmethod
     def _net(in_dim: int, hidden: list[int]) -> nn.Sequential:
@@ -125,10 +139,20 @@ class Critics(nn.Module):
             in_dim = width
         return nn.Sequential(*layers, nn.Linear(in_dim, 1))
 
+    def _input(self, obs: Tensor, action: Tensor) -> Tensor:
+        if self.state_dim:
+            k = obs.shape[-1] - self.state_dim
+            obs = torch.cat([obs[..., :k], (obs[..., k:] - self.state_mean) / self.state_std], dim=-1)
+        return torch.cat([obs, action], dim=-1)
+
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
         """``(n, B)`` Q-values."""
-        x = torch.cat([obs, action], dim=-1)
+        x = self._input(obs, action)
         return torch.stack([net(x).squeeze(-1) for net in self.nets])
+
+    def first(self, obs: Tensor, action: Tensor) -> Tensor:
+        """``(B,)`` Q-values of the first critic alone (TD3's actor loss)."""
+        return self.nets[0](self._input(obs, action)).squeeze(-1)
 
 
 # ---- n-step transitions and the replay ----------------------------------------------------------------------
@@ -219,10 +243,13 @@ def concat_batches(a: dict[str, Tensor], b: dict[str, Tensor]) -> dict[str, Tens
 # ---- the frozen base -----------------------------------------------------------------------------------
 class FrozenBase:
     """The BC policy as it executes, one ``ChunkExecutor`` per env: observations -> (residual observation
-    ``(B, O)``, base action ``(B, A)``), the backbones run once per call for the whole batch."""
+    ``(B, O)``, base action ``(B, A)``), the backbones run once per call for the whole batch.
+    ``critic_state``: env observations -> the critic-only state appended to the residual observation
+    (``ResidualTD3Config.critic_state``), or None."""
 
-    def __init__(self, policy, to_batch: Callable[[dict[str, Tensor]], dict[str, Tensor]], n_envs: int):
-        self.policy, self.to_batch = policy, to_batch
+    def __init__(self, policy, to_batch: Callable[[dict[str, Tensor]], dict[str, Tensor]], n_envs: int,
+                 critic_state: Callable[[dict[str, Tensor]], Tensor] | None = None):  # fmt: skip
+        self.policy, self.to_batch, self.critic_state = policy, to_batch, critic_state
         self.executors = [policy.new_executor() for _ in range(n_envs)]
 
     def reset(self, rows) -> None:
@@ -236,16 +263,21 @@ class FrozenBase:
         features = self.policy.encoder(self.to_batch(obs))
         chunk = self.policy.chunk_from_features(features)
         base = torch.cat([self.executors[e].next(lambda k=k: chunk[k : k + 1]) for k, e in enumerate(rows)])
-        return residual_observation(features, base), base
+        r_obs = residual_observation(features, base)
+        if self.critic_state is not None:
+            r_obs = torch.cat([r_obs, self.critic_state(obs).to(r_obs)], dim=-1)
+        return r_obs, base
 
 
 # ---- demos relabelled as residuals --------------------------------------------------------------------------
-def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]],
-                  cfg: ResidualTD3Config) -> list[Transition]:  # fmt: skip
+def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]], cfg: ResidualTD3Config,
+                  critic_state: Callable[[dict[str, Tensor]], Tensor] | None = None) -> list[Transition]:  # fmt: skip
     """Each demo episode (LeRobot batch keys, frames in order, ``action`` in env units, ``next.reward`` and
     ``next.success``) through the frozen base as it would execute it: residual label
     ``clip((demo action - base action) / scale, -1, 1)`` in the normalised action space, reward
-    ``cfg.rl_reward``, the episode's last step a success (terminal) or a time-limit end (bootstrapped)."""
+    ``cfg.rl_reward``, the episode's last step a success (terminal) or a time-limit end (bootstrapped).
+    ``critic_state``: the episode's batch (LeRobot keys) -> the critic-only state, appended as
+    ``FrozenBase`` appends it online."""
     scale = cfg.scale
     transitions: list[Transition] = []
     executor: ChunkExecutor = base_policy.new_executor()
@@ -258,6 +290,8 @@ def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]],
         n = len(chunks)
         bases = torch.cat([executor.next(lambda t=t, c=chunks: c[t : t + 1]) for t in range(n)])
         obs = residual_observation(features, bases)
+        if critic_state is not None:
+            obs = torch.cat([obs, critic_state(ep).to(obs)], dim=-1)
         labels = ((batch["action"] - bases) / scale).clamp(-1.0, 1.0)
         success = ep["next.success"].reshape(-1).bool()
         env_reward = ep["next.reward"].reshape(-1) if "next.reward" in ep else torch.zeros(n)
@@ -277,10 +311,13 @@ class ResidualTD3:
     """TD3 (CleanRL's update) for the residual actor of a frozen policy."""
 
     def __init__(self, actor: nn.Module, obs_dim: int, action_dim: int, cfg: ResidualTD3Config, seed: int,
-                 device: torch.device | str = "cpu"):  # fmt: skip
-        self.actor, self.cfg, self.device = actor, cfg, torch.device(device)
+                 device: torch.device | str = "cpu", state_dim: int = 0):  # fmt: skip
+        """``obs_dim``: the actor's input; ``state_dim``: the critic-only numbers the replay's observations
+        carry after it (``ResidualTD3Config.critic_state``)."""
+        self.actor, self.cfg, self.device, self.obs_dim = actor, cfg, torch.device(device), obs_dim
         torch.manual_seed(seed)  # the critics' initialisation
-        self.critics = Critics(obs_dim, action_dim, list(cfg.critic_mlp), cfg.n_critics).to(self.device)
+        self.critics = Critics(obs_dim + state_dim, action_dim, list(cfg.critic_mlp), cfg.n_critics,
+                               state_dim).to(self.device)  # fmt: skip
         self.actor_target = copy.deepcopy(actor).requires_grad_(False)
         self.critics_target = copy.deepcopy(self.critics).requires_grad_(False)
         self.actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
@@ -293,9 +330,13 @@ class ResidualTD3:
         the run's own generator (the same numbers on every device), then moved to the networks' device."""
         return (torch.randn(shape, generator=self.generator) * (std / self.cfg.scale)).to(self.device)
 
+    def act(self, obs: Tensor, target: bool = False) -> Tensor:
+        """The residual for replay observations (the actor reads their first ``obs_dim`` numbers)."""
+        return (self.actor_target if target else self.actor)(obs[..., : self.obs_dim])
+
     @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
-        r = self.actor(obs)
+        r = self.act(obs)
         return (r + self.noise(r.shape, self.cfg.exploration_std)).clamp(-1.0, 1.0)
 
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
@@ -304,7 +345,7 @@ class ResidualTD3:
         with torch.no_grad():
             clip = cfg.target_noise_clip / cfg.scale
             smoothing = self.noise(action.shape, cfg.target_noise).clamp(-clip, clip)
-            next_action = (self.actor_target(batch["next_obs"]) + smoothing).clamp(-1.0, 1.0)
+            next_action = (self.act(batch["next_obs"], target=True) + smoothing).clamp(-1.0, 1.0)
             q_next = self.critics_target(batch["next_obs"], next_action).min(dim=0).values
             target = batch["ret"] + batch["discount"] * q_next
         q = self.critics(obs, action)
@@ -316,8 +357,8 @@ class ResidualTD3:
         self.updates += 1
         if self.updates > cfg.critic_warmup_updates and self.updates % cfg.policy_delay == 0:
             # The first critic only, as TD3 (the others add compute and no signal of their own).
-            residual = self.actor(obs)
-            q = self.critics.nets[0](torch.cat([obs, residual], dim=-1))
+            residual = self.act(obs)
+            q = self.critics.first(obs, residual)
             if cfg.bc_alpha is None:
                 actor_loss = -q.mean()
             else:
