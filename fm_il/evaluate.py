@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
+from fm_il.errors import ConfigError
 from fm_il.lerobot_cli import run_lerobot_main
 
 SUCCEEDED = "succeeded"
@@ -105,10 +106,28 @@ def with_task_defaults(argv: list[str]) -> list[str]:
     return [*extra, *args]
 
 
+COUNT_FLAGS = ("--eval.n_episodes", "--eval.batch_size")
+
+
+def check_counts(argv: list[str]) -> None:
+    """Zero or negative episode counts are an error (LeRobot would say only "`n_envs` must be at least 1",
+    after loading the policy)."""
+    for arg in argv:
+        flag, _, value = arg.partition("=")
+        if flag in COUNT_FLAGS:
+            try:
+                ok = int(value) >= 1
+            except ValueError:
+                ok = False
+            if not ok:
+                raise ConfigError(f"{flag} must be a whole number >= 1, got {value!r}")
+
+
 def main(argv: list[str]) -> int:
     from lerobot.scripts import lerobot_eval
 
     argv = with_task_defaults(argv)
+    check_counts(argv)
 
     # The seam: eval_main calls these module-level names. Nothing else of lerobot-eval changes.
     lerobot_eval.eval_policy_all = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
