@@ -78,7 +78,10 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_bc10": ("--algo=residual_td3", "--td3.bc_alpha=10"),
             "residual_td3_plain": ("--algo=residual_td3", "--td3.bc_alpha=null"),
             # critics that also read the robot state, frame poses and goal (an asymmetric critic)
-            "residual_td3_dense_state": ("--algo=residual_td3", "--td3.reward=dense", "--td3.critic_state=true")}  # fmt: skip
+            "residual_td3_dense_state": ("--algo=residual_td3", "--td3.reward=dense", "--td3.critic_state=true"),
+            # the same with a 10x larger actor step (the tether, TD3+BC's alpha 2.5, kept)
+            "residual_td3_dense_state_lr1e-4": ("--algo=residual_td3", "--td3.reward=dense", "--td3.critic_state=true",
+                                                "--td3.actor_lr=1e-4")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

@@ -33,9 +33,10 @@ def main() -> None:
     root, episodes, chunk, kill_at = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     count = kill_switch.install(kill_at, kill_switch.GENERATION_WRITES)
     from fm_il_data_gen.generate import generate_dataset
+    from fm_il_data_gen.journal import journal_dir
 
     generate_dataset(TASK, root, n_episodes=episodes, chunk_size=chunk, n_points=N_POINTS, expert="scripted",
-                     resume=root.exists() or root.with_name(f".{root.name}.fm_il_journal").exists(), progress=False)  # fmt: skip
+                     resume=root.exists() or journal_dir(root).exists(), progress=False)  # fmt: skip
     print(f"WRITES {count[0]}")
 
 

@@ -38,7 +38,7 @@ import torch
 from tqdm import tqdm
 
 from fm_il.errors import ConfigError
-from fm_il.rl.loop import RunConfig, run_training
+from fm_il.rl.loop import RunConfig, keep_if_best, run_training
 from fm_il.rl.ppo import (
     PPOConfig,
     Rollouts,
@@ -143,8 +143,8 @@ def save(out: Path, steps: int, actor: StateActor, critic: StateCritic, agent, p
     # A residual expert's start is the scripted expert itself (its correction is zero), not a learned
     # policy: it is evaluated as the baseline but never kept as best. A cloned start is kept (it was learned).
     learned = steps > 0 or progress.get("start", "clone") != "residual"
-    if learned and (progress["best"] is None or success > progress["best"]["train_success"]):
-        progress["best"] = {"env_steps": steps, "train_success": success}
+    if learned:
+        keep_if_best(progress, steps, success)
     with building_checkpoint(out, steps) as ckpt:
         actor.policy.save_pretrained(ckpt / POLICY)
         (ckpt / POLICY / "evaluation.json").write_text(json.dumps(point, indent=1))

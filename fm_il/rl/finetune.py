@@ -49,7 +49,7 @@ from fm_il.atomic import write_json_atomic
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig, check_policy_fits_task
 from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, STATE_KEY, base_frame_state, pose_key
-from fm_il.rl.loop import RunConfig, run_training
+from fm_il.rl.loop import RunConfig, keep_if_best, run_training
 from fm_il.rl.ppo import (
     CHECKPOINTS,
     PPOConfig,
@@ -393,12 +393,7 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
                  **recent_episodes(progress["train_episodes"]), "update": stats,
                  **{k: evaluate(policy, pre, post, env_cfg, cfg) for k, env_cfg in splits.items()}}  # fmt: skip
         progress["curve"].append(point)
-        best = progress["best"]
-        if best is None or point["eval_train"]["pc_success"] > best["train_success"]:
-            progress["best"] = {
-                "env_steps": progress["env_steps"],
-                "train_success": point["eval_train"]["pc_success"],
-            }
+        keep_if_best(progress, progress["env_steps"], point["eval_train"]["pc_success"])
         with building_checkpoint(out, progress["env_steps"]) as ckpt:
             model_dir = ckpt / PRETRAINED
             save_policy_folder(model_dir, policy, pre, post, cfg)

@@ -90,3 +90,11 @@ def run_training(
             checkpoint(stats)
     bar.close()
     return progress
+
+
+def keep_if_best(progress: dict, env_steps: int, train_success: float) -> None:
+    """The result a run keeps (``progress["best"]``, ``best/``) is the checkpoint with the highest success on
+    the training objects, the first of ties: never chosen on the held-out episodes that report it."""
+    best = progress["best"]
+    if best is None or train_success > best["train_success"]:
+        progress["best"] = {"env_steps": env_steps, "train_success": train_success}

@@ -22,6 +22,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK
 
 from fm_il.atomic import publish_folder, replace_symlink
 from fm_il.errors import ConfigError
@@ -73,14 +74,16 @@ class PPOConfig:
             raise ConfigError(f"ppo.critic_warmup_updates must be >= 0, got {self.critic_warmup_updates}")
 
 
-CHECKPOINTS = "checkpoints"
+# LeRobot's names for a run's checkpoint folder and the link to its newest checkpoint, so an fm-il RL run is
+# laid out as a lerobot-train run is.
+CHECKPOINTS, LAST = CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK
 
 
 def open_run_dir(out: Path, resume: bool, resume_flag: str) -> Path | None:
     """Create ``out`` for a new run (refusing one that holds a run) or check that a run to resume is there;
     returns ``checkpoints/last`` to resume from, or None for a new run. A run killed before its first
     checkpoint was whole left only hidden half-written folders: resuming it starts it anew (and says so)."""
-    last = out / CHECKPOINTS / "last"
+    last = out / CHECKPOINTS / LAST
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(
             f"{out} exists and is not empty: pass {resume_flag} to continue it, or another output dir"
@@ -108,7 +111,7 @@ def checkpoint_dir(out: Path, env_steps: int) -> Path:
 def link_last(ckpt: Path) -> None:
     """Point ``checkpoints/last`` at ``ckpt`` (a relative link, so the run directory can be moved), in one
     rename: a kill leaves it at the old checkpoint or the new one."""
-    replace_symlink(ckpt.parent / "last", ckpt.name)
+    replace_symlink(ckpt.parent / LAST, ckpt.name)
 
 
 @contextmanager
