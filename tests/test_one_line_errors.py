@@ -91,6 +91,18 @@ def test_a_frame_the_dataset_lacks_is_named_with_the_frames_it_has(tiny_dataset,
     )
 
 
+def test_a_policy_trained_on_another_tasks_dataset_names_the_task_its_run_learned(tiny_dataset, tmp_path):
+    """The door and the drawer have equal shapes; the checkpoint's train_config.json says which it learned."""
+    drawer = "OpenCabinetDrawer-v0"
+    out = run([_lerobot_script("fm-il"), "train", f"--policy.path={shipped_policy(drawer)}",
+               f"--dataset.repo_id=fm_il/{PICK}", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
+               "--policy.push_to_hub=false", "--steps=1", "--batch_size=2", f"--output_dir={tmp_path / 'r'}",
+               "--wandb.enable=false"])  # fmt: skip
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    last = out.stderr.strip().splitlines()[-1]
+    assert f"was trained for {drawer} (" in last and f"train it on a dataset of {drawer}" in last, last
+
+
 def test_the_traceback_is_there_when_asked_for(tmp_path, monkeypatch):
     monkeypatch.setenv("FM_IL_TRACEBACK", "1")
     with pytest.raises(FileNotFoundError, match="no shards of"):

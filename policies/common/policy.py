@@ -28,11 +28,28 @@ def _shape_mismatch(model_file: str, config: PointCloudPolicyConfig, error: str)
     trained = json.loads(saved.read_text()) if saved.exists() else {}
     trained_features = {**trained.get("input_features", {}), **trained.get("output_features", {})}
     tasks = tasks_fitting(trained_features) if trained_features else []
+    # Tasks of equal shapes (the door and the drawer): the run's own record names the one it learned.
+    named = _trained_task(Path(model_file).with_name("train_config.json"))
+    tasks = [named] if named in tasks else tasks
     given = policy_shapes({**(config.input_features or {}), **(config.output_features or {})})
     first = next((line.strip() for line in error.splitlines() if "size mismatch" in line), "")
+    task = tasks[0] if tasks else "its own task"
     return (f"the checkpoint {model_file} was trained for {' or '.join(tasks) or 'another task'} (state / point "
             f"cloud / action shapes {policy_shapes(trained_features)}), and this run gives it {given} ({first}): "
-            f"evaluate or train it on {tasks[0] if tasks else 'its own task'} (--env.task=...)")  # fmt: skip
+            f"evaluate it on {task} (--env.task={task}) or train it on a dataset of {task}")  # fmt: skip
+
+
+def _trained_task(train_config) -> str | None:
+    """The task a training run's ``train_config.json`` names (its env, else its dataset ``fm_il/<task>``)."""
+    import json
+
+    try:
+        run = json.loads(train_config.read_text())
+    except (OSError, ValueError):
+        return None
+    env = run.get("env") or {}
+    repo_id = (run.get("dataset") or {}).get("repo_id") or ""
+    return env.get("task") or (repo_id.split("/", 1)[1] if repo_id.startswith("fm_il/") else None)
 
 
 class PointCloudPolicy(PreTrainedPolicy):
