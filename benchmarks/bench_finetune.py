@@ -81,7 +81,13 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_dense_state": ("--algo=residual_td3", "--td3.reward=dense", "--td3.critic_state=true"),
             # the same with a 10x larger actor step (the tether, TD3+BC's alpha 2.5, kept)
             "residual_td3_dense_state_lr1e-4": ("--algo=residual_td3", "--td3.reward=dense", "--td3.critic_state=true",
-                                                "--td3.actor_lr=1e-4")}  # fmt: skip
+                                                "--td3.actor_lr=1e-4"),
+            # no tether (plain TD3, the actor follows the critic alone) with those critics
+            "residual_td3_plain_dense_state": ("--algo=residual_td3", "--td3.bc_alpha=null", "--td3.reward=dense",
+                                               "--td3.critic_state=true"),
+            # the actor regresses onto the residuals those critics prefer (CRR's binary filter), a BC-sized step
+            "residual_td3_crr_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense",
+                                             "--td3.critic_state=true", "--td3.actor_lr=1e-4")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

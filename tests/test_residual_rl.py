@@ -32,7 +32,7 @@ from fm_il.rl.finetune import (
     with_residual,
 )
 from fm_il.rl.ppo import CHECKPOINTS
-from fm_il.rl.residual_td3 import FrozenBase, NStep, Replay, ResidualTD3Config, relabel_demos
+from fm_il.rl.residual_td3 import FrozenBase, NStep, Replay, ResidualTD3, ResidualTD3Config, relabel_demos
 from fm_il.shipped import shipped_policy
 from fm_il.tasks import task_spec
 
@@ -189,6 +189,37 @@ def test_the_critic_state_is_the_privileged_state_without_extras_online_and_in_t
     assert torch.allclose(with_state.obs[len(plain.obs) :], state[0])
 
 
+def test_crr_moves_the_actor_only_toward_residuals_the_critics_prefer():
+    """``--td3.actor_loss=crr``: with critics that prefer residuals near ``best``, the actor regresses onto
+    the batch's residuals nearer ``best`` than its own, and a batch of worse residuals leaves it as it is."""
+    from lerobot_policy_fm_il.common.residual import ResidualActor
+
+    best = torch.tensor([0.5, -0.5])
+
+    class PreferBest(torch.nn.Module):
+        def forward(self, obs, action):
+            return -(action - best).pow(2).sum(-1).expand(2, -1)
+
+    cfg = ResidualTD3Config(actor_loss="crr", actor_lr=1e-2)
+    actor = ResidualActor(3, 2, [16])
+    algo = ResidualTD3(actor, 3, 2, cfg, seed=0)
+    algo.critics = PreferBest()
+    obs = torch.randn(64, 3, generator=torch.Generator().manual_seed(0))
+    worse = torch.tensor([-0.5, 0.5]).expand(64, 2)  # farther from best than the actor's zero residual
+    stats = {}
+    loss = algo.crr_loss(obs, worse, actor(obs), stats)
+    assert stats["crr_better"] == 0.0 and loss.item() == 0.0
+    for _ in range(200):
+        stats = {}
+        loss = algo.crr_loss(obs, best.expand(64, 2), actor(obs), stats)
+        algo.actor_opt.zero_grad()
+        loss.backward()
+        algo.actor_opt.step()
+    assert stats["crr_better"] == 1.0 and torch.allclose(actor(obs).mean(0), best, atol=0.05)
+    with pytest.raises(ConfigError, match="unknown td3.actor_loss 'awr'"):
+        ResidualTD3Config(actor_loss="awr").validate()
+
+
 def finetune(out, ckpt, *extra):
     main([f"--policy.path={ckpt}", f"--env.task={TASK}", "--env.episode_length=8", f"--output_dir={out}",
           "--td3.num_envs=1", "--td3.learning_starts=4", "--td3.critic_warmup_updates=2", "--td3.batch_size=8",
@@ -196,7 +227,9 @@ def finetune(out, ckpt, *extra):
           "--eval_freq=8", "--policy.device=cpu", *extra])  # fmt: skip
 
 
-@pytest.mark.parametrize("critic", [[], ["--td3.critic_state=true"]], ids=["features", "with_state"])
+@pytest.mark.parametrize(
+    "critic", [[], ["--td3.critic_state=true", "--td3.actor_loss=crr"]], ids=["td3_bc", "crr_with_state"]
+)
 def test_resume_continues_bit_for_bit_and_only_the_newest_checkpoint_keeps_the_replay(tmp_path, critic):
     ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4, temporal_ensemble_coeff=0.01)
     finetune(tmp_path / "straight", ckpt, "--td3.total_env_steps=24", *critic)

@@ -39,6 +39,7 @@ from fm_il.rl.loop import collection_threads, intra_op_threads
 from lerobot_policy_fm_il.common.residual import ChunkExecutor, residual_observation
 
 REWARDS = ("sparse", "dense")
+ACTOR_LOSSES = ("td3_bc", "crr")
 
 
 @dataclass
@@ -76,6 +77,12 @@ class ResidualTD3Config:
     # (None: plain TD3, -Q) the actor follows the critic's action-gradient noise to saturated, bang-bang
     # corrections: mean |r| 0.84 after 20 000 env steps in the run above.
     bc_alpha: float | None = 2.5
+    # "td3_bc": the actor ascends the critic's action gradient (TD3), tethered by ``bc_alpha``. "crr": Critic
+    # Regularized Regression's binary filter (Wang et al. 2020): the actor regresses onto the residuals in the
+    # batch (explored or the demos') that the critics value above its own, min over critics
+    # ``Q(s, a) > Q(s, actor(s))``; it never follows the critic's gradient out of the data, where a
+    # PickObject run's plain TD3 fell from 70 % to 5 % in 20 000 env steps (benchmarks/README.md, session 33).
+    actor_loss: str = "td3_bc"
     buffer_size: int = 200_000  # online transitions kept (the oldest are overwritten)
     # "sparse": 1 at the step that succeeds (the episode ends there), else 0. "dense": the task's staged
     # reward in [0, 1] at every step, and at the success the value of staying there (reward 1 for ever,
@@ -105,6 +112,8 @@ class ResidualTD3Config:
             raise ConfigError("need 0 < td3.gamma < 1, 0 <= td3.demo_fraction < 1 and 0 < td3.tau <= 1")
         if self.reward not in REWARDS:
             raise ConfigError(f"unknown td3.reward {self.reward!r}; choose one of {list(REWARDS)}")
+        if self.actor_loss not in ACTOR_LOSSES:
+            raise ConfigError(f"unknown td3.actor_loss {self.actor_loss!r}; choose one of {list(ACTOR_LOSSES)}")
 
     def rl_reward(self, env_reward: float, success: bool) -> float:
         """The reward TD3 learns from (``reward``) for one step: the env's, and whether it succeeded."""
@@ -356,12 +365,15 @@ class ResidualTD3:
         stats = {"critic_loss": float(critic_loss.detach()), "q_mean": float(q.detach().mean())}
         self.updates += 1
         if self.updates > cfg.critic_warmup_updates and self.updates % cfg.policy_delay == 0:
-            # The first critic only, as TD3 (the others add compute and no signal of their own).
             residual = self.act(obs)
-            q = self.critics.first(obs, residual)
-            if cfg.bc_alpha is None:
+            if cfg.actor_loss == "crr":
+                actor_loss = self.crr_loss(obs, action, residual, stats)
+            # TD3's losses read the first critic only (the others add compute and no signal of their own).
+            elif cfg.bc_alpha is None:
+                q = self.critics.first(obs, residual)
                 actor_loss = -q.mean()
             else:
+                q = self.critics.first(obs, residual)
                 lam = cfg.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
                 actor_loss = -lam * q.mean() + residual.pow(2).mean()
                 stats["residual_sq"] = float(residual.detach().pow(2).mean())
@@ -373,6 +385,15 @@ class ResidualTD3:
                 for net, target_net in ((self.actor, self.actor_target), (self.critics, self.critics_target)):
                     torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), cfg.tau)
         return stats
+
+    def crr_loss(self, obs: Tensor, action: Tensor, residual: Tensor, stats: dict) -> Tensor:
+        """Squared distance to the batch's residuals that the critics prefer to the actor's own (CRR, binary
+        filter), averaged over the whole batch, so the actor moves only toward actions it has data for."""
+        with torch.no_grad():
+            better = (self.critics(obs, action).min(0).values > self.critics(obs, residual).min(0).values).float()
+        stats["crr_better"] = float(better.mean())
+        stats["residual_sq"] = float(residual.detach().pow(2).mean())
+        return (better * (residual - action).pow(2).sum(-1)).mean()
 
     def state_dict(self) -> dict:
         return {"critics": self.critics.state_dict(), "critics_target": self.critics_target.state_dict(),
