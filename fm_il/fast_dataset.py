@@ -39,17 +39,26 @@ def _unreadable_parquet(root) -> Path | None:
     return None
 
 
+def damaged_dataset_message(root, exc: BaseException) -> str | None:
+    """What a failed dataset load means when a parquet file under ``root`` cannot be opened (the file named,
+    what to do); None when every file opens (the failure is something else)."""
+    broken = _unreadable_parquet(root)
+    if broken is None:
+        return None
+    return (f"{broken} is not a readable parquet file ({type(exc).__name__}): the dataset is truncated or "
+            "corrupt; copy it again or regenerate it")  # fmt: skip
+
+
 class InMemoryLeRobotDataset(LeRobotDataset):
     def __init__(self, repo_id: str, *args: Any, delta_timestamps: dict | None = None, **kwargs: Any):
         # The parent reads items through its own reader; the windows are served here from memory.
         try:
             super().__init__(repo_id, *args, **kwargs)
         except Exception as exc:  # a damaged file ends in an Arrow error that names none: find and name it
-            broken = _unreadable_parquet(kwargs.get("root") or (args[0] if args else None))
-            if broken is None:
+            message = damaged_dataset_message(kwargs.get("root") or (args[0] if args else None), exc)
+            if message is None:
                 raise
-            raise ConfigError(f"{broken} is not a readable parquet file ({type(exc).__name__}): the dataset is "
-                              "truncated or corrupt; copy it again or regenerate it") from None  # fmt: skip
+            raise ConfigError(message) from None
         if self.meta.video_keys:
             raise ValueError(f"InMemoryLeRobotDataset does not decode videos ({self.meta.video_keys})")
         arrays = self.hf_dataset.with_format("numpy")[:]

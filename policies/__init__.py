@@ -7,6 +7,7 @@ it registers the policy configs (``--policy.type=fm_pointnet``), the fm-il proce
 
 import fm_il  # noqa: F401  (registers the env config and gym envs)
 import fm_il.processors  # noqa: F401  (registers the processor steps)
+from fm_il.lerobot_cli import name_damaged_dataset_in_lerobot_train
 from lerobot_policy_fm_il.fm_pointnet.configuration_fm_pointnet import FMPointNetConfig
 from lerobot_policy_fm_il.fm_pointnet.modeling_fm_pointnet import FMPointNetPolicy
 from lerobot_policy_fm_il.fm_pointnet.processor_fm_pointnet import make_fm_pointnet_pre_post_processors
@@ -19,6 +20,8 @@ from lerobot_policy_fm_il.frameminer_ma.processor_frameminer_ma import make_fram
 from lerobot_policy_fm_il.frameminer_tg.configuration_frameminer_tg import FrameMinerTGConfig
 from lerobot_policy_fm_il.frameminer_tg.modeling_frameminer_tg import FrameMinerTGPolicy
 from lerobot_policy_fm_il.frameminer_tg.processor_frameminer_tg import make_frameminer_tg_pre_post_processors
+
+name_damaged_dataset_in_lerobot_train()
 
 # policy type -> (config, policy, processor factory), for fm-il's own tools and tests.
 POLICIES = {

@@ -119,3 +119,17 @@ def test_a_truncated_dataset_file_is_named(tiny_dataset, tmp_path):
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
     with pytest.raises(ConfigError, match=f"{data} is not a readable parquet file"):
         InMemoryLeRobotDataset(f"fm_il/{PICK}", root=broken)
+
+
+def test_lerobot_train_on_a_truncated_dataset_file_ends_naming_it(tiny_dataset, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_dataset, broken)
+    data = sorted((broken / "data").rglob("*.parquet"))[0]
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    out = run([_lerobot_script("lerobot-train"), "--policy.type=frameminer_ma", f"--dataset.repo_id=fm_il/{PICK}",
+               f"--dataset.root={broken}", "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=1",
+               "--batch_size=2", f"--output_dir={tmp_path / 'r'}", "--wandb.enable=false"])  # fmt: skip
+    last = out.stderr.strip().splitlines()[-1]
+    assert out.returncode != 0 and last.startswith(
+        f"lerobot-train: error: {data} is not a readable parquet file"
+    )

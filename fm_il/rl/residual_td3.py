@@ -113,7 +113,9 @@ class ResidualTD3Config:
         if self.reward not in REWARDS:
             raise ConfigError(f"unknown td3.reward {self.reward!r}; choose one of {list(REWARDS)}")
         if self.actor_loss not in ACTOR_LOSSES:
-            raise ConfigError(f"unknown td3.actor_loss {self.actor_loss!r}; choose one of {list(ACTOR_LOSSES)}")
+            raise ConfigError(
+                f"unknown td3.actor_loss {self.actor_loss!r}; choose one of {list(ACTOR_LOSSES)}"
+            )
 
     def rl_reward(self, env_reward: float, success: bool) -> float:
         """The reward TD3 learns from (``reward``) for one step: the env's, and whether it succeeded."""
@@ -390,7 +392,9 @@ class ResidualTD3:
         """Squared distance to the batch's residuals that the critics prefer to the actor's own (CRR, binary
         filter), averaged over the whole batch, so the actor moves only toward actions it has data for."""
         with torch.no_grad():
-            better = (self.critics(obs, action).min(0).values > self.critics(obs, residual).min(0).values).float()
+            better = (
+                self.critics(obs, action).min(0).values > self.critics(obs, residual).min(0).values
+            ).float()
         stats["crr_better"] = float(better.mean())
         stats["residual_sq"] = float(residual.detach().pow(2).mean())
         return (better * (residual - action).pow(2).sum(-1)).mean()
