@@ -1,6 +1,7 @@
 """RL checkpoints survive SIGKILL: a residual fine-tuning killed at a checkpoint write (tests/crash_finetune.py,
 inside LeRobot's save_pretrained, torch.save, a rename or a link switch), then resumed, ends bit for bit as the
-uninterrupted run; `last` and `best/` only ever name whole checkpoints."""
+uninterrupted run; `fm-il expert train` (tests/crash_expert.py) and `fm-il train` resume to whole checkpoints;
+`last` and `best/` only ever name whole checkpoints."""
 
 import json
 import os
@@ -113,3 +114,30 @@ def test_bc_training_killed_at_a_checkpoint_write_resumes_from_a_whole_checkpoin
         assert train_harness(tiny_dataset, out, 0).returncode == 0
         a, b = (d / CHECKPOINTS / "last" / "pretrained_model" / "model.safetensors" for d in (out, ref))
         assert a.resolve().parent.parent.name == "000006" and a.read_bytes() == b.read_bytes()
+
+
+EXPERT_HARNESS = Path(__file__).with_name("crash_expert.py")
+
+
+@pytest.mark.parametrize("fraction", [0.5])
+def test_expert_training_killed_at_a_checkpoint_write_resumes_to_whole_checkpoints(tmp_path, fraction):
+    """``fm-il expert train`` killed inside a checkpoint write, then resumed: it ends at the same checkpoints as
+    the uninterrupted run, ``last`` and ``best/`` name whole ones, no half-written folder is left."""
+    from crash_expert import TOTAL_ENV_STEPS as EXPERT_STEPS
+
+    def harness(out: Path, kill_at: int) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(EXPERT_HARNESS), str(out), str(kill_at)], env=ENV,
+                              capture_output=True, text=True, timeout=600)  # fmt: skip
+
+    ref = harness(tmp_path / "straight", 0)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    kill_at = max(1, int(fraction * int(ref.stdout.split("WRITES")[-1])))
+    killed = harness(tmp_path / "run", kill_at)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    resumed = harness(tmp_path / "run", 0)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    out, straight = tmp_path / "run", tmp_path / "straight"
+    names = [sorted(p.name for p in (d / CHECKPOINTS).iterdir()) for d in (out, straight)]
+    assert names[0] == names[1] and f"{EXPERT_STEPS:09d}" in names[0]  # no hidden leftover either
+    assert (out / CHECKPOINTS / "last").resolve().name == f"{EXPERT_STEPS:09d}"
+    assert (out / "best" / "config.json").exists() and (out / "best" / "model.safetensors").exists()
