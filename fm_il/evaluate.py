@@ -112,9 +112,11 @@ COUNT_FLAGS = ("--eval.n_episodes", "--eval.batch_size")
 def check_counts(argv: list[str]) -> None:
     """Zero or negative episode counts are an error (LeRobot would say only "`n_envs` must be at least 1",
     after loading the policy)."""
-    for arg in argv:
-        flag, _, value = arg.partition("=")
+    for i, arg in enumerate(argv):
+        flag, eq, value = arg.partition("=")
         if flag in COUNT_FLAGS:
+            if not eq:  # the flag and its value as two arguments, as argparse also takes them
+                value = argv[i + 1] if i + 1 < len(argv) else ""
             try:
                 ok = int(value) >= 1
             except ValueError:

@@ -39,7 +39,8 @@ def one_line(capsys, argv: list[str]) -> str:
      (["finetune", f"--env.task={PICK}", "--output_dir={tmp}/ft"], "needs a trained policy: --policy.path="),
      (["expert", "train", "--task=Nope-v0"], "unknown or missing --task 'Nope-v0'"),
      (["eval", "--task", PICK, "--eval.n_episodes=0"], "--eval.n_episodes must be a whole number >= 1, got '0'"),
-     (["eval", "--task", PICK, "--eval.batch_size=-3"], "--eval.batch_size must be a whole number >= 1, got '-3'")],
+     (["eval", "--task", PICK, "--eval.batch_size=-3"], "--eval.batch_size must be a whole number >= 1, got '-3'"),
+     (["eval", "--task", PICK, "--eval.n_episodes", "0"], "--eval.n_episodes must be a whole number >= 1, got '0'")],
 )  # fmt: skip
 def test_a_bad_value_or_path_ends_in_one_line_naming_it(tmp_path, capsys, argv, expected):
     err = one_line(capsys, [a.replace("{tmp}", str(tmp_path)) for a in argv])
