@@ -87,7 +87,16 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
                                                "--td3.critic_state=true"),
             # the actor regresses onto the residuals those critics prefer (CRR's binary filter), a BC-sized step
             "residual_td3_crr_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense",
-                                             "--td3.critic_state=true", "--td3.actor_lr=1e-4")}  # fmt: skip
+                                             "--td3.critic_state=true", "--td3.actor_lr=1e-4"),
+            # the same, regressing only onto its own explored residuals (not the demos': more BC on them)
+            "residual_td3_crr_online_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
+                                                    "--td3.reward=dense", "--td3.critic_state=true",
+                                                    "--td3.actor_lr=1e-4", "--td3.crr_demos=false"),
+            # and only onto those that every critic prefers (where they disagree, it is their error)
+            "residual_td3_crr_online_agree_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
+                                                          "--td3.reward=dense", "--td3.critic_state=true",
+                                                          "--td3.actor_lr=1e-4", "--td3.crr_demos=false",
+                                                          "--td3.crr_filter=agree")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

@@ -220,6 +220,39 @@ def test_crr_moves_the_actor_only_toward_residuals_the_critics_prefer():
         ResidualTD3Config(actor_loss="awr").validate()
 
 
+def test_crr_filters_by_agreeing_critics_and_can_leave_the_demos_out():
+    """``--td3.crr_filter=agree`` takes a residual as a target only where every critic prefers it;
+    ``--td3.crr_demos=false`` takes none of the demo rows (``batch["demo"]``) as targets."""
+    from lerobot_policy_fm_il.common.residual import ResidualActor
+
+    class Disagree(torch.nn.Module):  # critic 0 prefers larger first components, critic 1 (a little) smaller
+        def forward(self, obs, action):
+            return torch.stack([action[:, 0], 1.0 - 0.1 * action[:, 0]])
+
+    class PreferLarger(torch.nn.Module):
+        def forward(self, obs, action):
+            return action[:, 0].expand(2, -1)
+
+    obs, action = torch.randn(8, 3), torch.tensor([[0.5, 0.0]]).expand(8, 2)
+    demo = torch.tensor([0.0] * 4 + [1.0] * 4)
+    for crr_filter, critics, crr_demos, expected in [
+        ("min", PreferLarger(), True, 1.0),
+        ("agree", PreferLarger(), True, 1.0),
+        ("min", Disagree(), True, 1.0),  # min over critics: 0.5 at the batch's, 0 at the actor's own
+        ("agree", Disagree(), True, 0.0),  # critic 1 prefers the actor's own
+        ("min", PreferLarger(), False, 0.5),  # the four demo rows are left out
+    ]:
+        cfg = ResidualTD3Config(actor_loss="crr", crr_filter=crr_filter, crr_demos=crr_demos)
+        algo = ResidualTD3(ResidualActor(3, 2, [16]), 3, 2, cfg, seed=0)
+        algo.critics, stats = critics, {}
+        loss = algo.crr_loss(obs, action, algo.actor(obs), stats, demo)
+        assert stats["crr_better"] == expected, (crr_filter, crr_demos)
+        assert stats["crr_better_demo"] == (1.0 if expected else 0.0)  # the filter itself, before leaving out
+        assert (loss.item() > 0) == (expected > 0)
+    with pytest.raises(ConfigError, match="unknown td3.crr_filter 'max'"):
+        ResidualTD3Config(crr_filter="max").validate()
+
+
 def finetune(out, ckpt, *extra):
     main([f"--policy.path={ckpt}", f"--env.task={TASK}", "--env.episode_length=8", f"--output_dir={out}",
           "--td3.num_envs=1", "--td3.learning_starts=4", "--td3.critic_warmup_updates=2", "--td3.batch_size=8",

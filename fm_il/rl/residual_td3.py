@@ -40,6 +40,7 @@ from lerobot_policy_fm_il.common.residual import ChunkExecutor, residual_observa
 
 REWARDS = ("sparse", "dense")
 ACTOR_LOSSES = ("td3_bc", "crr")
+CRR_FILTERS = ("min", "agree")
 
 
 @dataclass
@@ -83,6 +84,16 @@ class ResidualTD3Config:
     # ``Q(s, a) > Q(s, actor(s))``; it never follows the critic's gradient out of the data, where a
     # PickObject run's plain TD3 fell from 70 % to 5 % in 20 000 env steps (benchmarks/README.md, session 33).
     actor_loss: str = "td3_bc"
+    # CRR's filter. "min": the batch residual ``a`` is preferred where min over critics Q(s, a) > min over
+    # critics Q(s, actor(s)). "agree": only where every critic prefers it, Q_i(s, a) > Q_i(s, actor(s)) for
+    # each i: where the critics disagree, the difference is their error, and regressing onto it moves the
+    # policy without improving it (session 33's run changed 10 of 50 held-out outcomes, 4 won, 6 lost).
+    crr_filter: str = "min"
+    # Whether CRR's targets include the demos' residuals. They are the BC policy's errors on the training
+    # objects' demos, so regressing onto them is more BC on those demos (session 33: training-object success
+    # 84 -> 90 %, held-out 78 -> 74 %); false: the actor regresses only onto its own explored residuals (the
+    # critics still learn from the demos).
+    crr_demos: bool = True
     buffer_size: int = 200_000  # online transitions kept (the oldest are overwritten)
     # "sparse": 1 at the step that succeeds (the episode ends there), else 0. "dense": the task's staged
     # reward in [0, 1] at every step, and at the success the value of staying there (reward 1 for ever,
@@ -115,6 +126,10 @@ class ResidualTD3Config:
         if self.actor_loss not in ACTOR_LOSSES:
             raise ConfigError(
                 f"unknown td3.actor_loss {self.actor_loss!r}; choose one of {list(ACTOR_LOSSES)}"
+            )
+        if self.crr_filter not in CRR_FILTERS:
+            raise ConfigError(
+                f"unknown td3.crr_filter {self.crr_filter!r}; choose one of {list(CRR_FILTERS)}"
             )
 
     def rl_reward(self, env_reward: float, success: bool) -> float:
@@ -369,7 +384,7 @@ class ResidualTD3:
         if self.updates > cfg.critic_warmup_updates and self.updates % cfg.policy_delay == 0:
             residual = self.act(obs)
             if cfg.actor_loss == "crr":
-                actor_loss = self.crr_loss(obs, action, residual, stats)
+                actor_loss = self.crr_loss(obs, action, residual, stats, batch.get("demo"))
             # TD3's losses read the first critic only (the others add compute and no signal of their own).
             elif cfg.bc_alpha is None:
                 q = self.critics.first(obs, residual)
@@ -388,13 +403,24 @@ class ResidualTD3:
                     torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), cfg.tau)
         return stats
 
-    def crr_loss(self, obs: Tensor, action: Tensor, residual: Tensor, stats: dict) -> Tensor:
+    def crr_loss(self, obs: Tensor, action: Tensor, residual: Tensor, stats: dict,
+                 demo: Tensor | None = None) -> Tensor:  # fmt: skip
         """Squared distance to the batch's residuals that the critics prefer to the actor's own (CRR, binary
-        filter), averaged over the whole batch, so the actor moves only toward actions it has data for."""
+        filter: ``crr_filter``), averaged over the whole batch, so the actor moves only toward actions it has
+        data for. ``demo``: 1 where a row is a demo's (none is a target unless ``crr_demos``)."""
         with torch.no_grad():
-            better = (
-                self.critics(obs, action).min(0).values > self.critics(obs, residual).min(0).values
-            ).float()
+            q_data, q_actor = self.critics(obs, action), self.critics(obs, residual)
+            if self.cfg.crr_filter == "agree":
+                better = (q_data > q_actor).all(0).float()
+            else:
+                better = (q_data.min(0).values > q_actor.min(0).values).float()
+            if demo is not None:
+                is_demo = demo.reshape(-1).bool()
+                for name, rows in (("crr_better_demo", is_demo), ("crr_better_online", ~is_demo)):
+                    if rows.any():
+                        stats[name] = float(better[rows].mean())
+                if not self.cfg.crr_demos:
+                    better = better * (~is_demo).float()
         stats["crr_better"] = float(better.mean())
         stats["residual_sq"] = float(residual.detach().pow(2).mean())
         return (better * (residual - action).pow(2).sum(-1)).mean()
@@ -436,7 +462,9 @@ class Segment:
         if self.demos is None or len(self.demos) == 0:
             return self.replay.sample(cfg.batch_size, g)
         n_demo = round(cfg.batch_size * cfg.demo_fraction)
-        return concat_batches(self.replay.sample(cfg.batch_size - n_demo, g), self.demos.sample(n_demo, g))
+        online, demos = self.replay.sample(cfg.batch_size - n_demo, g), self.demos.sample(n_demo, g)
+        online["demo"], demos["demo"] = torch.zeros(cfg.batch_size - n_demo), torch.ones(n_demo)
+        return concat_batches(online, demos)
 
     def _updates(self, n_env_steps: int) -> list[dict[str, float]]:
         cfg = self.algo.cfg
