@@ -38,9 +38,15 @@ from benchmarks.common import (
     torch_threads,
     write_result,
 )
-from fm_il.cli import _lerobot_script, eval_command, eval_summary, lerobot_train_command, policy_flags
 from fm_il.frames import check_frames
 from fm_il.tasks import task_spec
+from fm_il_apps.commands import (
+    console_script,
+    eval_command,
+    eval_summary,
+    lerobot_train_command,
+    policy_flags,
+)
 
 # (policy type, frames); "hands" stands for every end-effector frame of the task (``ee``, or ``ee_left``
 # and ``ee_right`` on the dual-arm robot): see ``variant_frames``.
@@ -226,7 +232,7 @@ def train(
                                         fast_data=True, save_freq=save_every)  # fmt: skip
         else:
             config = run / RUN_MODEL / "train_config.json"
-            cmd = [_lerobot_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
+            cmd = [console_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
         t0 = time.perf_counter()
         finished = run_until(cmd, run / "train.log", ENV, deadline)
         parts.append({"from_step": step or 0, "to_step": checkpoint_step(run) or 0,

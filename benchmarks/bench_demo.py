@@ -15,14 +15,14 @@ import time
 from pathlib import Path
 
 from benchmarks.common import write_result
-from fm_il.cli import eval_summary
+from fm_il_apps.commands import eval_summary
 
 
 def main() -> None:
     out = Path("outputs/bench_demo")
     t0 = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-m", "fm_il.cli", "demo", "--overwrite", f"--output-dir={out}"],
+        [sys.executable, "-m", "fm_il_apps.cli", "demo", "--overwrite", f"--output-dir={out}"],
         check=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True,
     )  # fmt: skip
     total = time.perf_counter() - t0

@@ -24,11 +24,11 @@ from pathlib import Path
 
 from benchmarks.bench_bc import ENV
 from benchmarks.common import RESULTS, can_resume, cpu_model, parse_deadline, run_until, write_result
-from fm_il.cli import _lerobot_script
-from fm_il.rl.expert import BEST, PROGRESS, install, policy_actor, run_episodes
-from fm_il.rl.ppo import CHECKPOINTS
-from fm_il.rl.state_policy import StatePolicy
+from fm_il.experts.state_policy import StatePolicy
 from fm_il.tasks import TASKS
+from fm_il_apps.commands import console_script
+from fm_il_apps.rl.expert import BEST, PROGRESS, install, policy_actor, run_episodes
+from fm_il_apps.rl.ppo import CHECKPOINTS
 
 SEED = 30_000  # the comparison's first episode seed (not the training's periodic-evaluation seeds)
 
@@ -53,7 +53,7 @@ def train(
     if last.exists() and json.loads((last / PROGRESS).read_text())["env_steps"] >= env_steps:
         return json.loads((last / PROGRESS).read_text())
     resume = can_resume(out)
-    cmd = [_lerobot_script("fm-il"), "expert", "train", f"--task={task}", f"--output_dir={out}",
+    cmd = [console_script("fm-il"), "expert", "train", f"--task={task}", f"--output_dir={out}",
            f"--ppo.total_env_steps={env_steps}", f"--start={start}", *extra, f"--resume={str(resume).lower()}"]  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, deadline):

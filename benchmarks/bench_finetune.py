@@ -56,13 +56,13 @@ from benchmarks.common import (  # noqa: E402
     run_until,
     write_result,
 )
-from fm_il.cli import _lerobot_script  # noqa: E402
 from fm_il.errors import ConfigError  # noqa: E402
-from fm_il.rl.finetune import CURVE, PRETRAINED  # noqa: E402
-from fm_il.rl.ppo import CHECKPOINTS  # noqa: E402
-from fm_il.shipped import provenance, shipped_policy  # noqa: E402
+from fm_il.experts import EXPERT_KINDS, default_expert  # noqa: E402
 from fm_il.tasks import TASKS  # noqa: E402
-from fm_il_data_gen.experts import EXPERT_KINDS, default_expert  # noqa: E402
+from fm_il_apps.commands import console_script  # noqa: E402
+from fm_il_apps.rl.finetune import CURVE, PRETRAINED  # noqa: E402
+from fm_il_apps.rl.ppo import CHECKPOINTS  # noqa: E402
+from fm_il_apps.shipped import provenance, shipped_policy  # noqa: E402
 
 BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
@@ -72,7 +72,7 @@ BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained an
 # never static at the goal while the hand jitters) and its first update wrecked the policy.
 SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", "--ppo.initial_log_std=-2.5"),
             "residual_td3": ("--algo=residual_td3",),
-            # the same on the task's dense reward (fm_il.rl.residual_td3.ResidualTD3Config.reward)
+            # the same on the task's dense reward (fm_il_apps.rl.residual_td3.ResidualTD3Config.reward)
             "residual_td3_dense": ("--algo=residual_td3", "--td3.reward=dense"),
             # a 4x looser tether to the BC action (TD3+BC's alpha), and none (plain TD3 at the default actor lr)
             "residual_td3_bc10": ("--algo=residual_td3", "--td3.bc_alpha=10"),
@@ -154,7 +154,7 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | No
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(args.output_dir / "bc"))  # fmt: skip
-    from fm_il_data_gen.generate import generate_dataset
+    from fm_il.generate import generate_dataset
 
     generate_dataset(args.task, dataset, n_episodes=recipe.demos, seed=0, expert=args.expert, resume=dataset.exists(),
                      progress=False)  # fmt: skip
@@ -202,7 +202,7 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
                   f"--eval_episodes={args.periodic_episodes}"]  # fmt: skip
     else:
         budget = [f"--ppo.total_env_steps={args.env_steps}", f"--eval_seed={seed + 1000}"]
-    cmd = [_lerobot_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
+    cmd = [console_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
            f"--output_dir={out}", f"--seed={seed}", *budget, f"--eval_freq={args.eval_freq}", "--policy.device=cpu",
            f"--resume={str(resume).lower()}", *SETTINGS[settings], *extra]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -260,10 +260,10 @@ def loop_speeds(
     from lerobot.configs.policies import PreTrainedConfig
 
     from fm_il.envs.lerobot_env import FrameMiningEnvConfig
-    from fm_il.rl.finetune import load_residual_policy, observation_batcher
-    from fm_il.rl.ppo import make_vector_env
-    from fm_il.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, ResidualTD3Config, Segment
     from fm_il.tasks import task_spec
+    from fm_il_apps.rl.finetune import load_residual_policy, observation_batcher
+    from fm_il_apps.rl.ppo import make_vector_env
+    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, ResidualTD3Config, Segment
 
     envs = make_vector_env(task_spec(task).gym_id, {"split": "train", "render_mode": None}, num_envs,
                            end_on_success=True)  # fmt: skip
@@ -300,8 +300,8 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
     policy and the run's ``best/`` on the same fresh held-out episodes."""
     import statistics
 
-    from fm_il.rl.finetune import BEST, run_summary
-    from fm_il_data_gen.generate import generate_dataset
+    from fm_il.generate import generate_dataset
+    from fm_il_apps.rl.finetune import BEST, run_summary
 
     model, prov = shipped_policy(args.task), provenance(args.task)
     out = args.output_dir / f"{settings}_seed{seed}"

@@ -20,8 +20,8 @@ import numpy as np
 from benchmarks.bench_recipe import bc_dataset
 from benchmarks.common import write_result
 from fm_il.envs import make_env
-from fm_il_data_gen.experts import EXPERT_KINDS, default_expert, make_expert
-from fm_il_data_gen.generate import generate_dataset
+from fm_il.experts import EXPERT_KINDS, default_expert, make_expert
+from fm_il.generate import generate_dataset
 
 
 def expert_success(task: str, split: str, episodes: int, seed: int, kind: str = "scripted") -> dict:

@@ -44,7 +44,7 @@ from benchmarks.common import (
     torch_threads,
     write_result,
 )
-from fm_il_data_gen.generate import generate_dataset
+from fm_il.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
 EMA = ("--policy.ema_decay=0.999",)

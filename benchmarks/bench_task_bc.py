@@ -59,9 +59,9 @@ from benchmarks.common import (
     torch_threads,
     write_result,
 )
+from fm_il.experts import EXPERT_KINDS, default_expert
+from fm_il.generate import GenerationResult, generate_dataset
 from fm_il.tasks import TASKS, task_spec
-from fm_il_data_gen.experts import EXPERT_KINDS, default_expert
-from fm_il_data_gen.generate import GenerationResult, generate_dataset
 
 
 def task_variants(task: str) -> list[str]:

@@ -111,8 +111,8 @@ def can_resume(out: Path) -> bool:
     """Whether the RL run folder ``out`` has a checkpoint to resume from (``checkpoints/last``). A folder
     without one is from a run stopped before its first checkpoint: it is removed, so the run starts afresh
     (the training commands refuse a fresh start into a folder that exists)."""
-    # imported here, not at the top: fm_il.rl.ppo loads torch, which most benchmarks (report.py) never need
-    from fm_il.rl.ppo import CHECKPOINTS
+    # imported here, not at the top: fm_il_apps.rl.ppo loads torch, which most benchmarks (report.py) never need
+    from fm_il_apps.rl.ppo import CHECKPOINTS
 
     if (out / CHECKPOINTS / "last").exists():
         return True

@@ -17,15 +17,15 @@ import tempfile
 from pathlib import Path
 
 from benchmarks.common import RESULTS, write_result
-from fm_il.cli import _lerobot_script, eval_command
-from fm_il.shipped import shipped_policy, shipped_tasks
 from fm_il.tasks import TASKS
+from fm_il_apps.commands import console_script, eval_command
+from fm_il_apps.shipped import shipped_policy, shipped_tasks
 
 
 def frames_figure(task: str, steps: int) -> Path:
     out = RESULTS / f"frames_{task}.png"
     subprocess.run(
-        [_lerobot_script("fm-il"), "show-frames", "--task", task, "--seed", "0",
+        [console_script("fm-il"), "show-frames", "--task", task, "--seed", "0",
          "--steps", str(steps), "--out", str(out)],
         check=True, capture_output=True,
     )  # fmt: skip
@@ -34,7 +34,7 @@ def frames_figure(task: str, steps: int) -> Path:
 
 def rollout_strip(task: str, seed: int) -> dict:
     """One held-out episode of the shipped policy (``fm-il eval``, episode seed ``seed``) as a strip."""
-    from fm_il.viz import video_frame_strip
+    from fm_il_apps.viz import video_frame_strip
 
     with tempfile.TemporaryDirectory() as tmp:
         cmd = eval_command(shipped_policy(task), task, 1, 1, Path(tmp) / "eval", extra=(f"--seed={seed}",))

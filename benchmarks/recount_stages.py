@@ -6,7 +6,7 @@ Before commit 4a95ee6 an episode that succeeded without ever passing an earlier 
 grasped away from its handle's centre, so ``reach`` never held) counted under that stage. A result keeps only
 the counts, but its run's ``eval/eval_info.json`` keeps every episode's stages: where that folder is still in
 ``outputs/`` and holds the same episodes (seeds and successes) as the record, the breakdown is computed again
-by ``fm_il.evaluate.stage_breakdown`` and the record says so (``stage_breakdown_recounted``). Records whose
+by ``fm_il_apps.evaluate.stage_breakdown`` and the record says so (``stage_breakdown_recounted``). Records whose
 folder is gone stay as they are; ``report`` marks their cells.
 """
 
@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from benchmarks.common import RESULTS, RUN_EVAL, locked
-from fm_il.evaluate import stage_breakdown
+from fm_il_apps.evaluate import stage_breakdown
 
 EVAL_INFO = RUN_EVAL / "eval_info.json"  # under a run's folder, where bench_bc.evaluate writes it
 

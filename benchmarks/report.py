@@ -284,7 +284,7 @@ def _shipped_expert_cell(task: str, rl: dict) -> str:
     """Whether the package ships this row's RL expert, and whether that makes it the task's default, with the
     comparison ``fm-il expert install`` measured (and the default is decided by)."""
     # Imported here: the experts package loads MuJoCo and the scripted experts, which no other table needs.
-    from fm_il_data_gen.experts.rl import rl_is_default, shipped_expert
+    from fm_il.experts.rl import rl_is_default, shipped_expert
 
     shipped = shipped_expert(task)
     if shipped is None:

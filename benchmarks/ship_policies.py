@@ -1,4 +1,4 @@
-"""Ship the best FM-MA checkpoint of each task with the package (fm_il/pretrained/<task>/).
+"""Ship the best FM-MA checkpoint of each task with the package (src/fm_il_apps/pretrained/<task>/).
 
     .venv/bin/python -m benchmarks.ship_policies [--tasks PickObject-v0 ...]
 
@@ -25,9 +25,9 @@ from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, recipe_row
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
-from fm_il.shipped import ship_checkpoint, shipped_policy, shipped_root, weights_digest, write_provenance
+from fm_il.experts import EXPERT_KINDS
 from fm_il.tasks import TASKS
-from fm_il_data_gen.experts import EXPERT_KINDS
+from fm_il_apps.shipped import ship_checkpoint, shipped_policy, weights_digest, write_provenance
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
 # First episode seed of the fresh evaluation: far from every seed that chose a policy (the BC tables' held-out
@@ -124,7 +124,11 @@ def main() -> None:
         record["fresh_eval"] = fresh_evaluation(task, args.fresh_episodes, record)
         write_provenance(out, record)
         size = sum(f.stat().st_size for f in out.iterdir())
-        shipped[task] = {**record, "bytes": size, "path": str(out.relative_to(shipped_root().parent.parent))}
+        shipped[task] = {
+            **record,
+            "bytes": size,
+            "path": str(out.resolve().relative_to(RESULTS.resolve().parents[1])),
+        }
         print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
               f"of {len(runs)}; {record['fresh_eval']['success_rate']:.0%} on {args.fresh_episodes} fresh episodes) "
               f"-> {out} ({size / 1e6:.1f} MB)")  # fmt: skip

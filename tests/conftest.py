@@ -8,7 +8,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """Two expert episodes of PickObject, written once per test session."""
-    from fm_il_data_gen.generate import generate_dataset
+    from fm_il.generate import generate_dataset
 
     root = tmp_path_factory.mktemp("data") / "pick_tiny"
     generate_dataset("PickObject-v0", root, n_episodes=2, seed=0, progress=False)

@@ -18,7 +18,7 @@ TOTAL_ENV_STEPS = 80
 def main() -> None:
     out, kill_at = Path(sys.argv[1]), int(sys.argv[2])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from fm_il.rl.expert import train_main
+    from fm_il_apps.rl.expert import train_main
 
     resume = out.exists()  # what a user does after a kill: the same command with --resume=true
     count = kill_switch.install(kill_at, kill_switch.checkpoint_writes())

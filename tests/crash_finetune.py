@@ -19,7 +19,7 @@ TOTAL_ENV_STEPS = 24
 def main() -> None:
     bc, out, kill_at = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from fm_il.rl.finetune import main as finetune_main
+    from fm_il_apps.rl.finetune import main as finetune_main
 
     resume = out.exists()  # what a user does after a kill: the same command with --resume=true
     count = kill_switch.install(kill_at, kill_switch.checkpoint_writes())

@@ -25,15 +25,15 @@ def main() -> None:
     if sys.argv[1] == "merge":
         root, kill_at = Path(sys.argv[2]), int(sys.argv[3])
         count = kill_switch.install(kill_at, kill_switch.GENERATION_WRITES)
-        from fm_il_data_gen.generate import merge_shards
+        from fm_il.generate import merge_shards
 
         merge_shards(root, overwrite=True)
         print(f"WRITES {count[0]}")
         return
     root, episodes, chunk, kill_at = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     count = kill_switch.install(kill_at, kill_switch.GENERATION_WRITES)
-    from fm_il_data_gen.generate import generate_dataset
-    from fm_il_data_gen.journal import journal_dir
+    from fm_il.generate import generate_dataset
+    from fm_il.journal import journal_dir
 
     generate_dataset(TASK, root, n_episodes=episodes, chunk_size=chunk, n_points=N_POINTS, expert="scripted",
                      resume=root.exists() or journal_dir(root).exists(), progress=False)  # fmt: skip

@@ -18,7 +18,7 @@ STEPS, SAVE_FREQ = 6, 2
 def main() -> None:
     dataset, out, kill_at = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from fm_il.train import main as train_main
+    from fm_il_apps.train import main as train_main
 
     last = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.exists():

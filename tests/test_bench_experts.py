@@ -92,7 +92,7 @@ def test_can_resume_keeps_a_checkpointed_run_and_clears_one_stopped_before_its_f
     """Both RL benchmarks resume a run folder with ``checkpoints/last``; a folder without one (stopped at the
     deadline before the first checkpoint) must go, or the fresh start would refuse the non-empty folder."""
     from benchmarks.common import can_resume
-    from fm_il.rl.ppo import CHECKPOINTS
+    from fm_il_apps.rl.ppo import CHECKPOINTS
 
     kept, cleared = tmp_path / "kept", tmp_path / "cleared"
     (kept / CHECKPOINTS / "last").mkdir(parents=True)

@@ -6,11 +6,11 @@ import json
 
 import pytest
 
-import fm_il_data_gen.generate
+import fm_il.generate
 from benchmarks import bench_finetune
 from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
 from benchmarks.common import RUN_MODEL, run_expert
-from fm_il.shipped import provenance, shipped_policy, shipped_tasks
+from fm_il_apps.shipped import provenance, shipped_policy, shipped_tasks
 
 
 @pytest.mark.parametrize("task", shipped_tasks())
@@ -58,7 +58,7 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
         raise AssertionError("trained the starting point again")
 
     monkeypatch.setattr(bench_finetune, "train", must_not_train)
-    monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: None)
+    monkeypatch.setattr(fm_il.generate, "generate_dataset", lambda *a, **k: None)
     run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
     run_dir.mkdir(parents=True)
     (run_dir / bench_finetune.BC_RESULT).write_text(
@@ -74,7 +74,7 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
 
 def test_a_bc_run_cut_short_is_trained_on_and_evaluated_only_once_trained(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(fm_il_data_gen.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
+    monkeypatch.setattr(fm_il.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
     monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: calls.append("train") or None)  # deadline
     assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242) is None and calls == ["generate", "train"]
     calls.clear()
@@ -106,7 +106,7 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
     """The reported before / after come from one episode set that chose nothing: not the BC table's episodes
     that chose the shipped policy, not the run's periodic ones, and after = the run's best/ (chosen on the
     training objects), not its last checkpoint."""
-    from fm_il.rl.finetune import BEST, RUN
+    from fm_il_apps.rl.finetune import BEST, RUN
 
     task, out = "PickObject-v0", tmp_path / "PickObject-v0"
     curve = [{"env_steps": 0, "wall_s": 0.0, "update": None},

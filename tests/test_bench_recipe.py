@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, recipe_row
 from benchmarks.common import task_dataset_root
-from fm_il_data_gen.experts import EXPERT_KINDS
+from fm_il.experts import EXPERT_KINDS
 
 
 @pytest.mark.parametrize("expert", EXPERT_KINDS)

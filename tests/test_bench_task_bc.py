@@ -16,7 +16,7 @@ from benchmarks.bench_bc import ENV, TRAIN_PARTS, expected_seconds, steps_traine
 from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.bench_task_bc import demo_set_record, pick_run, run_name, same_run, save_run
 from benchmarks.common import bc_datasets, fits, parse_deadline, task_dataset_root
-from fm_il.cli import lerobot_train_command
+from fm_il_apps.commands import lerobot_train_command
 
 TASK = "MoveBucket-v0"
 
@@ -210,7 +210,7 @@ def test_a_bc_run_stopped_at_the_deadline_before_its_first_checkpoint_starts_afr
 def test_the_demo_set_record_counts_the_whole_sets_frames_also_when_generation_resumed_a_finished_set(
     tiny_dataset, tmp_path
 ):
-    from fm_il_data_gen.generate import generate_dataset
+    from fm_il.generate import generate_dataset
 
     root = tmp_path / "demos"
     shutil.copytree(tiny_dataset, root)

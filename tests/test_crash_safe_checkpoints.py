@@ -16,8 +16,8 @@ from crash_finetune import TOTAL_ENV_STEPS
 from lerobot.policies.factory import get_policy_class
 from test_rl import write_checkpoint
 
-from fm_il.rl.finetune import BEST, CURVE, PRETRAINED, RUN, TRAINING_STATE
-from fm_il.rl.ppo import CHECKPOINTS
+from fm_il_apps.rl.finetune import BEST, CURVE, PRETRAINED, RUN, TRAINING_STATE
+from fm_il_apps.rl.ppo import CHECKPOINTS
 
 HARNESS = Path(__file__).with_name("crash_finetune.py")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}

@@ -16,8 +16,8 @@ import pytest
 from crash_generate import N_POINTS, TASK
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from fm_il_data_gen.generate import PROGRESS_FILE, generate_dataset
-from fm_il_data_gen.journal import journal_dir
+from fm_il.generate import PROGRESS_FILE, generate_dataset
+from fm_il.journal import journal_dir
 
 EPISODES, CHUNK = 5, 2
 HARNESS = Path(__file__).with_name("crash_generate.py")
@@ -120,7 +120,7 @@ def test_every_write_and_random_moments_then_resume_give_the_uninterrupted_datas
 
 @pytest.mark.parametrize("episodes", ["0", "-3"])
 def test_no_episodes_is_a_named_error_not_an_empty_dataset(tmp_path, capsys, episodes):
-    from fm_il.cli import main
+    from fm_il_apps.cli import main
 
     assert main(["generate", "--task", TASK, "--episodes", episodes, "--root", str(tmp_path / "ds")]) == 2
     err = capsys.readouterr().err
@@ -130,7 +130,7 @@ def test_no_episodes_is_a_named_error_not_an_empty_dataset(tmp_path, capsys, epi
 
 def test_merge_shards_killed_at_any_write_leaves_the_old_root_or_none_and_reruns_whole(tmp_path):
     """A kill inside LeRobot's aggregation never leaves a half-merged dataset at --root."""
-    from fm_il_data_gen.generate import Shard, merge_shards
+    from fm_il.generate import Shard, merge_shards
 
     root = tmp_path / "merged"
     for i in range(2):

@@ -10,7 +10,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from fm_il.errors import ConfigError
-from fm_il_data_gen.generate import PROGRESS_FILE, generate_dataset
+from fm_il.generate import PROGRESS_FILE, generate_dataset
 
 
 def test_dataset_loads_with_plain_lerobot_dataset(tiny_dataset):
@@ -50,7 +50,7 @@ def test_resume_appends_and_checks_settings(tmp_path):
 
 
 def test_resume_keeps_the_expert_that_began_the_dataset_when_the_default_changes(tmp_path, monkeypatch):
-    from fm_il_data_gen import generate as gen
+    from fm_il import generate as gen
 
     root = tmp_path / "ds"
     generate_dataset("PickObject-v0", root, n_episodes=1, seed=3, progress=False, expert="scripted")
@@ -70,7 +70,7 @@ def test_interrupt_then_resume_gives_a_valid_dataset(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "fm_il.cli",
+        "fm_il_apps.cli",
         "generate",
         "--episodes",
         "4",
@@ -104,7 +104,7 @@ def test_interrupt_then_resume_gives_a_valid_dataset(tmp_path):
 
 
 def test_a_run_without_any_success_leaves_nothing_behind(tmp_path, monkeypatch):
-    import fm_il_data_gen.generate as gen
+    import fm_il.generate as gen
 
     monkeypatch.setattr(gen, "_record_episode", lambda *a, **k: None)  # the expert fails every attempt
     root = tmp_path / "ds"
@@ -142,7 +142,7 @@ class _ConstantExpert:
 
 
 def test_action_noise_perturbs_what_runs_and_records_the_experts_action():
-    from fm_il_data_gen.generate import _record_episode
+    from fm_il.generate import _record_episode
 
     env, expert = _RecordingEnv(), _ConstantExpert()
     frames = _record_episode(env, expert, seed=3, task_text="t", action_noise=0.2)

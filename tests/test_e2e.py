@@ -7,15 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from fm_il.cli import _lerobot_script
 from fm_il.tasks import TASKS
+from fm_il_apps.commands import console_script
 
 
 def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     train_dir = tmp_path / "train"
     trained = subprocess.run(
-        [_lerobot_script("lerobot-train"), "--policy.type=fm_pointnet", "--policy.frame=ee",
+        [console_script("lerobot-train"), "--policy.type=fm_pointnet", "--policy.frame=ee",
          "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
          "--policy.push_to_hub=false", "--steps=4", "--batch_size=4", "--num_workers=0", "--save_freq=4",
          "--log_freq=2", f"--output_dir={train_dir}", "--wandb.enable=false"],
@@ -32,7 +32,7 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
                  "--env.episode_length=30", "--eval.n_episodes=3", "--eval.batch_size=2", "--policy.device=cpu",
                  "--seed=7"]  # fmt: skip
     eval_dir = tmp_path / "eval"
-    evaluated = subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={eval_dir}"],
+    evaluated = subprocess.run([console_script("lerobot-eval"), *eval_args, f"--output_dir={eval_dir}"],
                                check=True, env=env, capture_output=True)  # fmt: skip
     assert b"Traceback" not in evaluated.stderr
     info = json.loads(Path(eval_dir / "eval_info.json").read_text())
@@ -43,7 +43,7 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
 
     # fm-il eval: the same evaluation (same episodes, same outcome), plus where each episode stopped.
     stages_dir = tmp_path / "eval_stages"
-    subprocess.run([_lerobot_script("fm-il"), "eval", *eval_args, f"--output_dir={stages_dir}"],
+    subprocess.run([console_script("fm-il"), "eval", *eval_args, f"--output_dir={stages_dir}"],
                    check=True, env=env, capture_output=True)  # fmt: skip
     staged = json.loads(Path(stages_dir / "eval_info.json").read_text())
     assert staged["per_task"][0]["metrics"]["successes"] == info["per_task"][0]["metrics"]["successes"]
@@ -67,7 +67,7 @@ def test_mobile_task_through_generate_train_and_eval(tmp_path, task, policy, fra
     action groups from the dataset) -> fm-il eval through LeRobot's env factory, with a video and the
     task's stages."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    fm_il = _lerobot_script("fm-il")
+    fm_il = console_script("fm-il")
     data = tmp_path / "tiny"
     subprocess.run([fm_il, "generate", "--task", task, "--episodes", "2", "--root", str(data)],
                    check=True, env=env, capture_output=True)  # fmt: skip

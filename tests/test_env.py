@@ -5,7 +5,7 @@ import pytest
 from fm_il.envs import make_env
 from fm_il.envs.objects import FAMILIES, object_split
 from fm_il.errors import ConfigError
-from fm_il_data_gen.experts import PickObjectExpert
+from fm_il.experts import PickObjectExpert
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def test_expert_episode_passes_every_stage_in_order(env):
 
 
 def test_stage_breakdown_counts_the_first_missed_stage():
-    from fm_il.evaluate import first_missed_stage, stage_breakdown
+    from fm_il_apps.evaluate import first_missed_stage, stage_breakdown
 
     names = ["reach", "grasp", "hold"]
     # The fifth episode succeeded without ever passing the reach test: it counts as succeeded, not as a reach

@@ -9,8 +9,8 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
 from fm_il.actions import action_names, groups_from_action_names
-from fm_il.cli import _lerobot_script
 from fm_il.fast_dataset import InMemoryLeRobotDataset
+from fm_il_apps.commands import console_script
 
 REPO = "fm_il/PickObject-v0"
 
@@ -74,8 +74,8 @@ def test_fm_il_train_writes_the_same_policy_as_lerobot_train(tiny_dataset, tmp_p
             "--batch_size=4", "--num_workers=0", "--save_freq=3", "--log_freq=1", "--wandb.enable=false",
             "--seed=7"]  # fmt: skip
     runs = {
-        "lerobot": [_lerobot_script("lerobot-train"), *args, f"--output_dir={tmp_path / 'lerobot'}"],
-        "fm_il": [_lerobot_script("fm-il"), "train", *args, f"--output_dir={tmp_path / 'fm_il'}"],
+        "lerobot": [console_script("lerobot-train"), *args, f"--output_dir={tmp_path / 'lerobot'}"],
+        "fm_il": [console_script("fm-il"), "train", *args, f"--output_dir={tmp_path / 'fm_il'}"],
     }
     files = {}
     for name, cmd in runs.items():
@@ -91,7 +91,7 @@ def test_fm_il_train_writes_the_same_policy_as_lerobot_train(tiny_dataset, tmp_p
     saved = json.loads((tmp_path / "fm_il/checkpoints/last/pretrained_model/train_config.json").read_text())
     assert saved["optimizer"]["type"] == "fm_il_adam"
     resumed = subprocess.run(
-        [_lerobot_script("fm-il"), "train", f"--config_path={tmp_path / 'fm_il/checkpoints/last/pretrained_model/train_config.json'}",
+        [console_script("fm-il"), "train", f"--config_path={tmp_path / 'fm_il/checkpoints/last/pretrained_model/train_config.json'}",
          "--resume=true", "--steps=4"], env=env, capture_output=True, text=True,
     )  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr[-2000:]

@@ -9,8 +9,8 @@ from scene_checks import assert_clean_reset
 from fm_il.envs import make_env
 from fm_il.envs.buckets import BALL_RADIUS, SPLIT_SIZES, WALL, bucket_split
 from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
+from fm_il.experts import EXPERTS
 from fm_il.tasks import MOVE_BUCKET
-from fm_il_data_gen.experts import EXPERTS
 
 
 @pytest.fixture(scope="module")

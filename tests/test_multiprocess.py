@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from fm_il.cli import _lerobot_script
+from fm_il_apps.commands import console_script
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
 
@@ -30,7 +30,9 @@ def accelerate_cpu_launch(n_processes: int) -> list[str]:
 
 @pytest.mark.parametrize("entry", ["fm-il train", "lerobot-train"])
 def test_two_cpu_processes_train_one_policy(entry, tiny_dataset, tmp_path):
-    script = ["-m", "fm_il.cli", "train"] if entry == "fm-il train" else [_lerobot_script("lerobot-train")]
+    script = (
+        ["-m", "fm_il_apps.cli", "train"] if entry == "fm-il train" else [console_script("lerobot-train")]
+    )
     out = tmp_path / "run"
     try:
         run = subprocess.run(

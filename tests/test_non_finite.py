@@ -10,11 +10,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from fm_il.cli import _lerobot_script
 from fm_il.errors import ConfigError
 from fm_il.fast_dataset import InMemoryLeRobotDataset
 from fm_il.frames import POINT_CLOUD_KEY
-from fm_il_data_gen.generate import _record_episode
+from fm_il.generate import _record_episode
+from fm_il_apps.commands import console_script
 
 
 def with_nan(tiny_dataset, tmp_path, row: int):
@@ -39,7 +39,7 @@ def test_train_names_the_first_non_finite_value_at_load(tiny_dataset, tmp_path):
     ):
         InMemoryLeRobotDataset("fm_il/PickObject-v0", root=root)
     run = subprocess.run(
-        [_lerobot_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
+        [console_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
          "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={root}", "--policy.device=cpu",
          "--policy.push_to_hub=false", "--steps=1", "--batch_size=2", f"--output_dir={tmp_path / 'run'}",
          "--wandb.enable=false"],

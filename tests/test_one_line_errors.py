@@ -8,9 +8,9 @@ import subprocess
 
 import pytest
 
-from fm_il.cli import _lerobot_script
-from fm_il.cli import main as fm_il_main
-from fm_il.shipped import shipped_policy
+from fm_il_apps.cli import main as fm_il_main
+from fm_il_apps.commands import console_script
+from fm_il_apps.shipped import shipped_policy
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 PICK = "PickObject-v0"
@@ -52,7 +52,7 @@ def run(cmd: list[str]) -> subprocess.CompletedProcess:
 
 
 def eval_cmd(entry: str, policy, task: str, out) -> list[str]:
-    return [_lerobot_script(entry), *(["eval"] if entry == "fm-il" else []), f"--policy.path={policy}",
+    return [console_script(entry), *(["eval"] if entry == "fm-il" else []), f"--policy.path={policy}",
             "--env.type=frame_mining", f"--env.task={task}", "--eval.n_episodes=1", "--eval.batch_size=1",
             "--policy.device=cpu", f"--output_dir={out}"]  # fmt: skip
 
@@ -80,7 +80,7 @@ def test_a_truncated_checkpoint_is_named(tmp_path, entry):
 
 
 def test_a_frame_the_dataset_lacks_is_named_with_the_frames_it_has(tiny_dataset, tmp_path):
-    out = run([_lerobot_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee_left]",
+    out = run([console_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee_left]",
                f"--dataset.repo_id=fm_il/{PICK}", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
                "--policy.push_to_hub=false", "--steps=1", "--batch_size=2", f"--output_dir={tmp_path / 'r'}",
                "--wandb.enable=false"])  # fmt: skip
@@ -95,7 +95,7 @@ def test_a_frame_the_dataset_lacks_is_named_with_the_frames_it_has(tiny_dataset,
 def test_a_policy_trained_on_another_tasks_dataset_names_the_task_its_run_learned(tiny_dataset, tmp_path):
     """The door and the drawer have equal shapes; the checkpoint's train_config.json says which it learned."""
     drawer = "OpenCabinetDrawer-v0"
-    out = run([_lerobot_script("fm-il"), "train", f"--policy.path={shipped_policy(drawer)}",
+    out = run([console_script("fm-il"), "train", f"--policy.path={shipped_policy(drawer)}",
                f"--dataset.repo_id=fm_il/{PICK}", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
                "--policy.push_to_hub=false", "--steps=1", "--batch_size=2", f"--output_dir={tmp_path / 'r'}",
                "--wandb.enable=false"])  # fmt: skip
@@ -127,7 +127,7 @@ def test_lerobot_train_on_a_truncated_dataset_file_ends_naming_it(tiny_dataset, 
     shutil.copytree(tiny_dataset, broken)
     data = sorted((broken / "data").rglob("*.parquet"))[0]
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
-    out = run([_lerobot_script("lerobot-train"), "--policy.type=frameminer_ma", f"--dataset.repo_id=fm_il/{PICK}",
+    out = run([console_script("lerobot-train"), "--policy.type=frameminer_ma", f"--dataset.repo_id=fm_il/{PICK}",
                f"--dataset.root={broken}", "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=1",
                "--batch_size=2", f"--output_dir={tmp_path / 'r'}", "--wandb.enable=false"])  # fmt: skip
     last = out.stderr.strip().splitlines()[-1]

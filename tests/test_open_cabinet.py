@@ -69,7 +69,7 @@ def test_the_target_part_gets_its_own_classes(env):
 @pytest.mark.parametrize("name", ["OpenCabinetDoor-v0", "OpenCabinetDrawer-v0"])
 def test_expert_opens_the_target_on_registered_envs(name):
     from fm_il.envs import make_env
-    from fm_il_data_gen.experts import EXPERTS
+    from fm_il.experts import EXPERTS
 
     env = make_env(name, split="test", camera_height=8, camera_width=8, render_mode=None)  # few rays: fast
     try:

@@ -4,7 +4,7 @@ import torch
 
 from fm_il import se3
 from fm_il.errors import ConfigError
-from fm_il.processors import FrameTransformProcessorStep
+from lerobot_policy_fm_il.common.frame_transform import FrameTransformProcessorStep
 
 
 def make_obs(rng, b=3, n=50, c=9):

@@ -10,10 +10,10 @@ from pathlib import Path
 import hub_server
 import pytest
 
-from fm_il.cli import _lerobot_script
-from fm_il.cli import main as fm_il_main
-from fm_il.publish import POLICY_FILES, generation_command, publish_dataset, publish_policy
 from fm_il.tasks import task_spec
+from fm_il_apps.cli import main as fm_il_main
+from fm_il_apps.commands import console_script
+from fm_il_apps.publish import POLICY_FILES, generation_command, publish_dataset, publish_policy
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
@@ -24,7 +24,7 @@ def trained(tiny_dataset, tmp_path_factory):
     held-out evaluation of it (what the model card quotes)."""
     out = tmp_path_factory.mktemp("train")
     subprocess.run(
-        [_lerobot_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
+        [console_script("fm-il"), "train", "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
          "--dataset.repo_id=fm_il/PickObject-v0", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
          "--policy.push_to_hub=false", "--steps=2", "--batch_size=4", "--save_freq=2", "--log_freq=1",
          f"--output_dir={out / 'run'}", "--wandb.enable=false"],
@@ -149,7 +149,7 @@ def test_dataset_goes_up_with_its_card_and_comes_back_as_lerobot_loads_it(tiny_d
 
 
 def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained, fake_hub, tmp_path):
-    from fm_il.rl.finetune import main as finetune_main
+    from fm_il_apps.rl.finetune import main as finetune_main
 
     model, eval_info = trained
     repo = "test-user/pick-fm-ma"
@@ -160,7 +160,7 @@ def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained
     env = {**os.environ}  # the fixture points HF_ENDPOINT / HF_HOME at the stand-in and its cache
     eval_args = [f"--policy.path={repo}", "--env.type=frame_mining", "--env.task=PickObject-v0",
                  "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu"]  # fmt: skip
-    online = subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={tmp_path / 'e1'}"],
+    online = subprocess.run([console_script("lerobot-eval"), *eval_args, f"--output_dir={tmp_path / 'e1'}"],
                             env=env, capture_output=True, text=True)  # fmt: skip
     assert online.returncode == 0, online.stderr[-3000:]
 
@@ -171,7 +171,7 @@ def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained
     assert (tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model" / "config.json").exists()
 
     fake_hub.stop()  # the Hub is gone: the same command runs from the Hub cache, offline
-    offline = subprocess.run([_lerobot_script("lerobot-eval"), *eval_args, f"--output_dir={tmp_path / 'e2'}"],
+    offline = subprocess.run([console_script("lerobot-eval"), *eval_args, f"--output_dir={tmp_path / 'e2'}"],
                              env={**env, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True)  # fmt: skip
     assert offline.returncode == 0, offline.stderr[-3000:]
     first, again = (json.loads((tmp_path / d / "eval_info.json").read_text()) for d in ("e1", "e2"))
@@ -180,7 +180,7 @@ def test_policy_goes_up_and_lerobot_eval_and_finetune_load_it_by_repo_id(trained
 
 
 def test_a_fine_tuned_policy_publishes_with_its_fine_tuning_on_the_card(trained, tmp_path):
-    from fm_il.rl.finetune import main as finetune_main
+    from fm_il_apps.rl.finetune import main as finetune_main
 
     model, eval_info = trained
     finetune_main([f"--policy.path={model}", "--env.task=PickObject-v0", "--env.episode_length=6",
@@ -197,8 +197,8 @@ def test_a_fine_tuned_policy_publishes_with_its_fine_tuning_on_the_card(trained,
 
 
 def test_a_residual_fine_tuned_policy_publishes_with_its_base_method_and_numbers(trained, tmp_path):
-    from fm_il.rl.finetune import BEST
-    from fm_il.rl.finetune import main as finetune_main
+    from fm_il_apps.rl.finetune import BEST
+    from fm_il_apps.rl.finetune import main as finetune_main
 
     model, eval_info = trained
     finetune_main([f"--policy.path={model}", "--env.task=PickObject-v0", "--env.episode_length=6",
@@ -222,7 +222,7 @@ def test_a_shipped_policy_card_states_its_fresh_evaluation_and_only_for_its_own_
     episodes that chose nothing); a copy whose weights changed is measured again instead."""
     import shutil
 
-    from fm_il.shipped import provenance, shipped_policy
+    from fm_il_apps.shipped import provenance, shipped_policy
 
     fresh = provenance("PickObject-v0")["fresh_eval"]
     out = Path(
@@ -236,6 +236,6 @@ def test_a_shipped_policy_card_states_its_fresh_evaluation_and_only_for_its_own_
     shutil.copytree(shipped_policy("PickObject-v0"), changed)
     with open(changed / "model.safetensors", "ab") as f:
         f.write(b" ")  # other bytes, other weights digest
-    from fm_il.shipped import stated_fresh_eval
+    from fm_il_apps.shipped import stated_fresh_eval
 
     assert stated_fresh_eval(shipped_policy("PickObject-v0")) == fresh and stated_fresh_eval(changed) is None

@@ -9,8 +9,8 @@ from scene_checks import assert_clean_reset
 from fm_il.envs import make_env
 from fm_il.envs.chairs import SPLIT_SIZES, chair_split
 from fm_il.envs.push_chair import GOAL_RADIUS, PushChairEnv
+from fm_il.experts import EXPERTS
 from fm_il.tasks import PUSH_CHAIR
-from fm_il_data_gen.experts import EXPERTS
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ import sys
 
 import pytest
 
-from fm_il.cli import _lerobot_script
 from fm_il.video_backend import torchcodec_loads
+from fm_il_apps.commands import console_script
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 TRACEBACK_MARKERS = ("Traceback", "libtorchcodec", "FFmpeg version")
@@ -68,7 +68,7 @@ def test_config_errors_reach_the_user_through_the_clis(command, args, expected):
     import re
 
     program, *sub = command.split()
-    out = subprocess.run([_lerobot_script(program), *sub, *args], env=ENV, capture_output=True, text=True)
+    out = subprocess.run([console_script(program), *sub, *args], env=ENV, capture_output=True, text=True)
     assert out.returncode != 0
     assert re.search(expected, out.stderr), out.stderr[-3000:]
     assert "Couldn't instantiate" not in out.stderr

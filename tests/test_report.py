@@ -108,7 +108,7 @@ def test_task_bc_keeps_a_table_per_expert_the_latest_first(monkeypatch):
 def test_experts_table_says_whether_the_package_ships_the_rows_expert_and_if_it_is_the_default(
     tmp_path, monkeypatch
 ):
-    from fm_il_data_gen.experts import rl
+    from fm_il.experts import rl
 
     monkeypatch.setattr(rl, "WEIGHTS", tmp_path)
     row = {"run_dir": "outputs/bench_experts/PushChair-v0/residual"}

@@ -6,7 +6,7 @@ from benchmarks import report
 
 
 def test_rl_tables_render(tmp_path, monkeypatch):
-    from fm_il_data_gen.experts import rl
+    from fm_il.experts import rl
 
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     monkeypatch.setattr(rl, "WEIGHTS", tmp_path / "shipped")  # the package ships no expert here

@@ -16,10 +16,11 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.scripts.lerobot_eval import eval_policy_all
 from test_rl import TASK, write_checkpoint
 
-from fm_il.cli import _lerobot_script
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.errors import ConfigError
-from fm_il.rl.finetune import (
+from fm_il.tasks import task_spec
+from fm_il_apps.commands import console_script
+from fm_il_apps.rl.finetune import (
     BEST,
     CURVE,
     PRETRAINED,
@@ -31,10 +32,16 @@ from fm_il.rl.finetune import (
     observation_batcher,
     with_residual,
 )
-from fm_il.rl.ppo import CHECKPOINTS
-from fm_il.rl.residual_td3 import FrozenBase, NStep, Replay, ResidualTD3, ResidualTD3Config, relabel_demos
-from fm_il.shipped import shipped_policy
-from fm_il.tasks import task_spec
+from fm_il_apps.rl.ppo import CHECKPOINTS
+from fm_il_apps.rl.residual_td3 import (
+    FrozenBase,
+    NStep,
+    Replay,
+    ResidualTD3,
+    ResidualTD3Config,
+    relabel_demos,
+)
+from fm_il_apps.shipped import shipped_policy
 
 ENV_CFG = FrameMiningEnvConfig(task=TASK)
 
@@ -318,7 +325,7 @@ def test_a_fine_tuned_checkpoint_runs_in_lerobot_eval(tmp_path):
     finetune(tmp_path / "ft", ckpt, "--td3.total_env_steps=8")
     model = tmp_path / "ft" / BEST
     done = subprocess.run(
-        [_lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining", f"--env.task={TASK}",
+        [console_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining", f"--env.task={TASK}",
          "--env.episode_length=6", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
          f"--output_dir={tmp_path / 'eval'}"],
         env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
@@ -351,7 +358,7 @@ def test_with_residual_keeps_every_bc_weight(tmp_path):
 )  # fmt: skip
 def test_the_cli_ends_a_bad_finetune_in_one_line(tmp_path, args, expected):
     out = subprocess.run(
-        [_lerobot_script("fm-il"), "finetune", f"--policy.path={shipped_policy(TASK)}", f"--output_dir={tmp_path}/ft", *args],
+        [console_script("fm-il"), "finetune", f"--policy.path={shipped_policy(TASK)}", f"--output_dir={tmp_path}/ft", *args],
         env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
     )  # fmt: skip
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]

@@ -1,4 +1,4 @@
-"""PPO fine-tuning (fm_il.rl): the actor-critic's heads, the pieces of the loop written here, and short
+"""PPO fine-tuning (fm_il_apps.rl): the actor-critic's heads, the pieces of the loop written here, and short
 end-to-end runs of ``fm-il finetune`` whose checkpoints ``lerobot-eval`` loads."""
 
 import json
@@ -14,13 +14,13 @@ import torch
 from lerobot.envs.utils import env_to_policy_features
 from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
 
-from fm_il.cli import _lerobot_script
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.errors import ConfigError
-from fm_il.rl.actor_critic import INITIAL_LOG_STD, PointCloudActorCritic
-from fm_il.rl.finetune import CURVE, PRETRAINED, load_policy_for_rl, main, observation_batcher
-from fm_il.rl.ppo import CHECKPOINTS, flatten_observations, success_flags, terminal_observations
 from fm_il.tasks import task_spec
+from fm_il_apps.commands import console_script
+from fm_il_apps.rl.actor_critic import INITIAL_LOG_STD, PointCloudActorCritic
+from fm_il_apps.rl.finetune import CURVE, PRETRAINED, load_policy_for_rl, main, observation_batcher
+from fm_il_apps.rl.ppo import CHECKPOINTS, flatten_observations, success_flags, terminal_observations
 
 TASK = "PickObject-v0"
 POLICIES = {  # type -> config kwargs (frames)
@@ -214,7 +214,7 @@ def test_finetuned_checkpoint_loads_in_lerobot_eval_and_acts_deterministically(t
     rewards = []
     for run in ("a", "b"):
         subprocess.run(
-            [_lerobot_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
+            [console_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining",
              f"--env.task={TASK}", "--env.episode_length=8", "--eval.n_episodes=1", "--eval.batch_size=1",
              "--policy.device=cpu", "--seed=5", f"--output_dir={tmp_path / run}"],
             check=True, env=env, capture_output=True,

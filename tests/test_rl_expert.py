@@ -10,9 +10,9 @@ import torch
 
 from fm_il import se3
 from fm_il.errors import ConfigError
-from fm_il.rl import expert as rl_expert
-from fm_il.rl.state_policy import StatePolicy
+from fm_il.experts.state_policy import StatePolicy
 from fm_il.tasks import TASKS, task_spec
+from fm_il_apps.rl import expert as rl_expert
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
@@ -76,8 +76,8 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
     progress = rl_expert.train(train_args(out, **{"ppo.total_env_steps": 120, "resume": "true"}))
     assert [p["env_steps"] for p in progress["curve"]] == [0, 40, 80, 120]
 
-    from fm_il_data_gen.experts import default_expert, make_expert, rl
-    from fm_il_data_gen.generate import generate_dataset
+    from fm_il.experts import default_expert, make_expert, rl
+    from fm_il.generate import generate_dataset
 
     monkeypatch.setattr(rl, "WEIGHTS", tmp_path / "shipped")
     assert default_expert("PickObject-v0") == "scripted"  # nothing shipped
@@ -99,8 +99,8 @@ def test_expert_trains_resumes_installs_and_generates(tmp_path, monkeypatch):
         make_expert("PickObject-v0", "oracle", env.unwrapped)
     # Generation through the RL expert's path: its act() replaced by the scripted expert's (which succeeds)
     # so the episode is kept; the dataset records who demonstrated and refuses to resume with another.
-    from fm_il_data_gen.experts import EXPERTS
-    from fm_il_data_gen.generate import PROGRESS_FILE
+    from fm_il.experts import EXPERTS
+    from fm_il.generate import PROGRESS_FILE
 
     def scripted_act(self):
         if not hasattr(self, "_stand_in"):
@@ -123,7 +123,7 @@ def test_a_residual_expert_starts_as_the_scripted_expert_and_learns_corrections(
     """--start residual: with its correction at zero the expert acts exactly as the scripted one (same
     episodes, same returns), in training rollouts and as RLExpert at generation; a non-zero correction
     changes that (so the comparison can fail)."""
-    from fm_il_data_gen.experts import EXPERTS, rl
+    from fm_il.experts import EXPERTS, rl
 
     spec = task_spec("PickObject-v0")
     policy = StatePolicy(
@@ -182,12 +182,12 @@ class PointToGoal(gym.Env):
 
 
 def test_the_ppo_loop_learns_a_toy_task(tmp_path):
-    """fm_il.rl.ppo's loop around skrl's PPO (the pieces written here: vector-env stepping, terminal
+    """fm_il_apps.rl.ppo's loop around skrl's PPO (the pieces written here: vector-env stepping, terminal
     observations for the time-limit bootstrap, episode bookkeeping) improves a random policy's return."""
     from gymnasium.vector import AutoresetMode
 
-    from fm_il.rl.ppo import PPOConfig, Rollouts, build_agent
-    from fm_il.rl.state_policy import StateActor, StateCritic
+    from fm_il.experts.state_policy import StateActor, StateCritic
+    from fm_il_apps.rl.ppo import PPOConfig, Rollouts, build_agent
 
     torch.manual_seed(0)
     envs = gym.vector.SyncVectorEnv([PointToGoal] * 2, autoreset_mode=AutoresetMode.SAME_STEP)
@@ -225,8 +225,8 @@ def test_the_ppo_loop_learns_a_toy_task(tmp_path):
 def test_a_shipped_expert_acts_and_its_comparison_decides_the_default(task):
     """The experts in the package (fm-il expert install): they load with the package, act within the action
     bounds, and the default expert is the RL one exactly where its recorded comparison allows it."""
-    from fm_il_data_gen.experts import default_expert, make_expert
-    from fm_il_data_gen.experts.rl import shipped_expert
+    from fm_il.experts import default_expert, make_expert
+    from fm_il.experts.rl import shipped_expert
 
     shipped = shipped_expert(task)
     if shipped is None:
@@ -237,7 +237,7 @@ def test_a_shipped_expert_acts_and_its_comparison_decides_the_default(task):
     better = comparison["rl"]["success_rate"] >= comparison["scripted"]["success_rate"]
     assert default_expert(task) == ("rl" if better else "scripted")
     # its card is install's, from the same files, and says whether it is the default
-    from fm_il.rl.expert import expert_card
+    from fm_il_apps.rl.expert import expert_card
 
     card = (shipped / "README.md").read_text()
     assert card == expert_card(json.loads((shipped / "config.json").read_text()), comparison)
@@ -262,7 +262,7 @@ def test_a_shipped_expert_acts_and_its_comparison_decides_the_default(task):
 def test_expert_train_takes_draccus_flags_and_ends_bad_ones_in_one_line(tmp_path, capsys, args, expected):
     """`fm-il expert train` parses its flags as `fm-il finetune` does (one config system) and a bad value
     is one line naming it, before anything is written."""
-    from fm_il.cli import main
+    from fm_il_apps.cli import main
 
     assert main(["expert", "train", f"--output_dir={tmp_path / 'run'}", *args]) == 2
     err = capsys.readouterr().err

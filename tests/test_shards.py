@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-import fm_il_data_gen.generate as gen
-from fm_il.cli import main as fm_il_main
+import fm_il.generate as gen
 from fm_il.errors import ConfigError
-from fm_il_data_gen.generate import PROGRESS_FILE, RETRY_SEED_STRIDE, Shard, attempt_seed, generate_dataset
+from fm_il.generate import PROGRESS_FILE, RETRY_SEED_STRIDE, Shard, attempt_seed, generate_dataset
+from fm_il_apps.cli import main as fm_il_main
 
 TASK = "PickObject-v0"
 

@@ -11,11 +11,11 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class
 from test_rl import TASK, write_checkpoint
 
-import fm_il.shipped as shipped
-from fm_il.cli import _lerobot_script
+import fm_il_apps.shipped as shipped
 from fm_il.errors import ConfigError
-from fm_il.evaluate import with_task_defaults
 from fm_il.tasks import TASKS
+from fm_il_apps.commands import console_script
+from fm_il_apps.evaluate import with_task_defaults
 
 
 def test_every_shipped_policy_loads_and_says_where_it_came_from():
@@ -77,7 +77,7 @@ def test_no_shipped_policy_is_a_clear_error(tmp_path, monkeypatch):
 def test_fm_il_eval_with_only_a_task_evaluates_the_shipped_policy(tmp_path):
     out = tmp_path / "eval"
     run = subprocess.run(
-        [_lerobot_script("fm-il"), "eval", "--task", TASK, "--eval.n_episodes=1", "--eval.batch_size=1",
+        [console_script("fm-il"), "eval", "--task", TASK, "--eval.n_episodes=1", "--eval.batch_size=1",
          "--env.episode_length=20", "--policy.device=cpu", f"--output_dir={out}"],
         env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
     )  # fmt: skip

@@ -8,9 +8,9 @@ import pytest
 from fm_il.envs import make_env
 from fm_il.envs.lerobot_env import FrameMiningEnvConfig
 from fm_il.errors import ConfigError
+from fm_il.experts import EXPERTS
+from fm_il.generate import dataset_features
 from fm_il.tasks import TASKS, TaskSpec, task_spec
-from fm_il_data_gen.experts import EXPERTS
-from fm_il_data_gen.generate import dataset_features
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))

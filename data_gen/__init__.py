@@ -1,1 +1,0 @@
-"""Expert policies and LeRobotDataset v3 generation for the fm-il tasks."""

@@ -1,0 +1,73 @@
+"""Candidate coordinate frames and how observations name them.
+
+Every fm-il observation carries the pose of each candidate frame in the capture (world) frame as
+``observation.pose.<frame>`` = ``[x, y, z, qw, qx, qy, qz]``. Single-arm robots have one hand frame
+``ee``; dual-arm robots will have ``ee_left`` and ``ee_right``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from fm_il import se3
+from fm_il.errors import ConfigError
+
+CANDIDATE_FRAMES: tuple[str, ...] = ("world", "base", "ee", "ee_left", "ee_right", "target")
+FRAME_DESCRIPTIONS = {
+    "world": "fixed frame of the scene (the capture frame of the stored cloud)",
+    "base": "robot base: base xy position and yaw, z kept (egocentric)",
+    "ee": "end effector (tool centre point) of a single-arm robot",
+    "ee_left": "left end effector of a dual-arm robot",
+    "ee_right": "right end effector of a dual-arm robot",
+    "target": "the target part or object (ground-truth pose from the simulator)",
+}
+
+POINT_CLOUD_KEY = "observation.point_cloud"
+STATE_KEY = "observation.state"
+GOAL_KEY = "observation.goal_pos"
+
+
+def pose_key(frame: str) -> str:
+    return f"observation.pose.{frame}"
+
+
+def base_frame_state(robot_state: se3.Array, poses: dict[str, se3.Array], goal: se3.Array,
+                     frames: tuple[str, ...]) -> se3.Array:  # fmt: skip
+    """The robot state, then each frame other than world and base (position, x and y axes), then the goal
+    position, all in the robot-base frame, so the numbers do not depend on where the robot stands. numpy or
+    torch, any leading batch shape. The first part of the state experts' privileged state
+    (``TaskSpec.privileged_layout``) and, computed from an observation's own keys, what the residual RL
+    critics read besides the policy's features (``fm_il_apps.rl.residual_td3``)."""
+    to_base = se3.invert(se3.pose_to_matrix(poses["base"]))
+    parts = [robot_state]
+    for name in frames:
+        if name not in ("world", "base"):
+            rel = se3.compose(to_base, se3.pose_to_matrix(poses[name]))
+            parts += [rel[..., :3, 3], rel[..., :3, 0], rel[..., :3, 1]]
+    parts.append(se3.transform_points(to_base, goal[..., None, :])[..., 0, :])
+    if isinstance(robot_state, torch.Tensor):
+        return torch.cat([p.to(robot_state.dtype) for p in parts], dim=-1)
+    return np.concatenate([np.asarray(p, dtype=robot_state.dtype) for p in parts], axis=-1)
+
+
+def frame_cloud_key(frame: str) -> str:
+    """Key of the cloud re-expressed in ``frame`` by the processor."""
+    return f"{POINT_CLOUD_KEY}.{frame}"
+
+
+def frame_goal_key(frame: str) -> str:
+    return f"{GOAL_KEY}.{frame}"
+
+
+def check_frames(
+    frames: list[str] | tuple[str, ...], available: list[str] | tuple[str, ...] | None = None
+) -> None:
+    """Raise a ``ConfigError`` naming any frame that is unknown or absent from ``available``."""
+    if not frames:
+        raise ConfigError("at least one frame is needed")
+    for f in frames:
+        if f not in CANDIDATE_FRAMES:
+            raise ConfigError(f"unknown frame {f!r}; candidate frames are {list(CANDIDATE_FRAMES)}")
+        if available is not None and f not in available:
+            raise ConfigError(f"frame {f!r} is not provided by this task/dataset; it has {list(available)}")
