@@ -71,7 +71,9 @@ def task_digests(task: str, steps: int) -> dict[str, str]:
         if rl is not None:
             digest["rl_expert"].add(rl.act())
         obs, reward, terminated, truncated, info = env.step(expert.act())
-        digest["env"].add([obs, reward, terminated, truncated, {k: v for k, v in info.items() if k != "episode"}])
+        digest["env"].add(
+            [obs, reward, terminated, truncated, {k: v for k, v in info.items() if k != "episode"}]
+        )
         observations.append(obs)
     env.close()
 

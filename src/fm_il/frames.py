@@ -23,13 +23,34 @@ FRAME_DESCRIPTIONS = {
     "target": "the target part or object (ground-truth pose from the simulator)",
 }
 
+# Datasets and policies name the observation's parts by LeRobot's keys (``observation.*``); the env's own
+# observation (a gymnasium Dict) by the ENV_* keys. ``lerobot_keys`` maps one to the other; every other
+# module derives its keys from these.
 POINT_CLOUD_KEY = "observation.point_cloud"
 STATE_KEY = "observation.state"
 GOAL_KEY = "observation.goal_pos"
+POSE_PREFIX = "observation.pose."
+ENV_POINT_CLOUD_KEY, ENV_STATE_KEY, ENV_GOAL_KEY = "point_cloud", "agent_pos", "goal_pos"
 
 
 def pose_key(frame: str) -> str:
-    return f"observation.pose.{frame}"
+    return f"{POSE_PREFIX}{frame}"
+
+
+def env_pose_key(frame: str) -> str:
+    """The env observation's key of ``frame``'s pose."""
+    return f"pose.{frame}"
+
+
+def lerobot_keys(frames: list[str] | tuple[str, ...]) -> dict[str, str]:
+    """Env observation key -> LeRobot key, for an env whose observation has the poses of ``frames``."""
+    return {ENV_STATE_KEY: STATE_KEY, ENV_POINT_CLOUD_KEY: POINT_CLOUD_KEY, ENV_GOAL_KEY: GOAL_KEY,
+            **{env_pose_key(f): pose_key(f) for f in frames}}  # fmt: skip
+
+
+def posed_frames(keys) -> list[str]:
+    """The frames whose poses a collection of LeRobot keys holds, sorted (for error messages)."""
+    return sorted(k.removeprefix(POSE_PREFIX) for k in keys if k.startswith(POSE_PREFIX))
 
 
 def base_frame_state(robot_state: se3.Array, poses: dict[str, se3.Array], goal: se3.Array,

@@ -46,6 +46,7 @@ def cmd_merge_shards(args: argparse.Namespace) -> int:
 
 def cmd_show_frames(args: argparse.Namespace) -> int:
     from fm_il.envs import make_env
+    from fm_il.frames import ENV_GOAL_KEY, ENV_POINT_CLOUD_KEY, env_pose_key
     from fm_il_apps.viz import plot_frames
 
     env = make_env(args.task, split=args.split, render_mode=None)
@@ -57,8 +58,8 @@ def cmd_show_frames(args: argparse.Namespace) -> int:
         expert = EXPERTS[args.task](env.unwrapped)
         for _ in range(args.steps):
             obs, *_ = env.step(expert.act())
-    poses = {k.removeprefix("pose."): v for k, v in obs.items() if k.startswith("pose.")}
-    out = plot_frames(obs["point_cloud"], poses, env.unwrapped.seg_classes, args.out, goal=obs["goal_pos"],
+    poses = {f: obs[env_pose_key(f)] for f in env.unwrapped.frames}
+    out = plot_frames(obs[ENV_POINT_CLOUD_KEY], poses, env.unwrapped.seg_classes, args.out, goal=obs[ENV_GOAL_KEY],
                       title=f"{args.task}, seed {args.seed}, step {args.steps}")  # fmt: skip
     print(f"wrote {out}")
     return 0

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from fm_il import se3
-from fm_il.frames import base_frame_state
+from fm_il.frames import ENV_GOAL_KEY, ENV_POINT_CLOUD_KEY, ENV_STATE_KEY, base_frame_state, env_pose_key
 from fm_il.pointcloud import (
     REMOVED,
     UNLABELLED,
@@ -126,10 +126,13 @@ class PointCloudTaskEnv(gym.Env):
             n_feat = 6 + len(self.seg_classes)
             self.observation_space = gym.spaces.Dict(
                 {
-                    "point_cloud": gym.spaces.Box(-np.inf, np.inf, (n_points, n_feat), np.float32),
-                    "agent_pos": gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                    "goal_pos": gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
-                    **{f"pose.{f}": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32) for f in self.frames},
+                    ENV_POINT_CLOUD_KEY: gym.spaces.Box(-np.inf, np.inf, (n_points, n_feat), np.float32),
+                    ENV_STATE_KEY: gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
+                    ENV_GOAL_KEY: gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
+                    **{
+                        env_pose_key(f): gym.spaces.Box(-np.inf, np.inf, (7,), np.float32)
+                        for f in self.frames
+                    },
                 }
             )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.task_spec.action_dim,), np.float32)
@@ -293,12 +296,12 @@ class PointCloudTaskEnv(gym.Env):
         if self.observation == "state":
             return self.privileged_state()
         obs = {
-            "point_cloud": self.capture_point_cloud(),
-            "agent_pos": self.robot_state().astype(np.float32),
-            "goal_pos": self.goal_position().astype(np.float32),
+            ENV_POINT_CLOUD_KEY: self.capture_point_cloud(),
+            ENV_STATE_KEY: self.robot_state().astype(np.float32),
+            ENV_GOAL_KEY: self.goal_position().astype(np.float32),
         }
         for name, pose in self.frame_poses().items():
-            obs[f"pose.{name}"] = pose.astype(np.float32)
+            obs[env_pose_key(name)] = pose.astype(np.float32)
         return obs
 
     def privileged_state(self) -> np.ndarray:

@@ -11,7 +11,14 @@ from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.errors import ConfigError
-from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, pose_key
+from fm_il.frames import (
+    ENV_GOAL_KEY,
+    ENV_POINT_CLOUD_KEY,
+    ENV_STATE_KEY,
+    POINT_CLOUD_KEY,
+    env_pose_key,
+    lerobot_keys,
+)
 from fm_il.tasks import GOAL_DIM, SPLITS, task_spec
 
 
@@ -43,18 +50,14 @@ class FrameMiningEnvConfig(EnvConfig):
         frames = spec.frames
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(spec.action_dim,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(spec.state_dim,)),
-            "point_cloud": PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, spec.point_channels)),
-            "goal_pos": PolicyFeature(type=FeatureType.STATE, shape=(GOAL_DIM,)),
-            **{f"pose.{f}": PolicyFeature(type=FeatureType.STATE, shape=(7,)) for f in frames},
+            ENV_STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(spec.state_dim,)),
+            ENV_POINT_CLOUD_KEY: PolicyFeature(
+                type=FeatureType.STATE, shape=(self.n_points, spec.point_channels)
+            ),
+            ENV_GOAL_KEY: PolicyFeature(type=FeatureType.STATE, shape=(GOAL_DIM,)),
+            **{env_pose_key(f): PolicyFeature(type=FeatureType.STATE, shape=(7,)) for f in frames},
         }
-        self.features_map = {
-            ACTION: ACTION,
-            "agent_pos": OBS_STATE,
-            "point_cloud": POINT_CLOUD_KEY,
-            "goal_pos": GOAL_KEY,
-            **{f"pose.{f}": pose_key(f) for f in frames},
-        }
+        self.features_map = {ACTION: ACTION, **lerobot_keys(frames)}
 
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False

@@ -11,7 +11,7 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.errors import ConfigError
-from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key
+from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key, posed_frames
 from lerobot_policy_fm_il.backbones import BACKBONES
 from lerobot_policy_fm_il.backbones.pointnet import check_impl
 
@@ -182,9 +182,7 @@ class PointCloudPolicyConfig(PreTrainedConfig):
         have = set(self.input_features or {})
         missing = [k for k in self.required_inputs() if k not in have]
         if missing:
-            frames = sorted(
-                k.removeprefix("observation.pose.") for k in have if k.startswith("observation.pose.")
-            )
+            frames = posed_frames(have)
             raise ConfigError(
                 f"{self.type} (frames={self.policy_frames()}) needs the features {missing}, which the "
                 f"dataset/env does not provide (it has {sorted(have)}): choose frames among {frames} "

@@ -17,7 +17,15 @@ from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeatur
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
 from fm_il import se3
-from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, frame_cloud_key, frame_goal_key, pose_key
+from fm_il.frames import (
+    GOAL_KEY,
+    POINT_CLOUD_KEY,
+    check_frames,
+    frame_cloud_key,
+    frame_goal_key,
+    pose_key,
+    posed_frames,
+)
 
 
 def check_point_cloud(pc: Any, key: str = POINT_CLOUD_KEY) -> None:
@@ -61,11 +69,7 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
         for frame in self.frames:
             key = pose_key(frame)
             if key not in observation:
-                have = sorted(
-                    k.removeprefix("observation.pose.")
-                    for k in observation
-                    if k.startswith("observation.pose.")
-                )
+                have = posed_frames(observation)
                 raise KeyError(
                     f"frame {frame!r} needs {key!r}, which the observation lacks; it has poses for {have}"
                 )
