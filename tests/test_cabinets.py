@@ -4,13 +4,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from fm_il.envs.cabinets import PART_KINDS, SPLIT_SIZES, build_cabinet, cabinet_split
+from fm_il.envs.cabinets import PART_KINDS, build_cabinet, cabinet_split
+from fm_il.tasks import task_spec
 
 
 @pytest.mark.parametrize("kind", PART_KINDS)
 def test_split_is_fixed_disjoint_and_has_the_tasks_parts(kind):
     train, test = cabinet_split(kind, "train"), cabinet_split(kind, "test")
-    assert (len(train), len(test)) == (SPLIT_SIZES["train"], SPLIT_SIZES["test"]) == (40, 15)
+    assert (len(train), len(test)) == task_spec(f"OpenCabinet{kind.title()}-v0").objects
     assert cabinet_split(kind, "train") == train  # fixed by seed
     assert not {c.parts for c in train} & {c.parts for c in test}
     for cab in train + test:

@@ -7,7 +7,7 @@ from rollouts import expert_episode
 from scene_checks import assert_clean_reset
 
 from fm_il.envs import make_env
-from fm_il.envs.buckets import BALL_RADIUS, SPLIT_SIZES, WALL, bucket_split
+from fm_il.envs.buckets import BALL_RADIUS, WALL, bucket_split
 from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
 from fm_il.experts import EXPERTS
 from fm_il.tasks import MOVE_BUCKET
@@ -33,7 +33,7 @@ def _place_bucket(env, xy, z=0.0, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
 
 def test_split_is_fixed_disjoint_and_matches_the_spec():
     train, test = bucket_split("train"), bucket_split("test")
-    assert (len(train), len(test)) == MOVE_BUCKET.objects == (SPLIT_SIZES["train"], SPLIT_SIZES["test"])
+    assert (len(train), len(test)) == MOVE_BUCKET.objects
     assert bucket_split("train") == train
     assert not {(b.radius, b.height) for b in train} & {(b.radius, b.height) for b in test}
     assert all(b.radius > 2 * BALL_RADIUS for b in train + test)  # the ball fits

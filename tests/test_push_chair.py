@@ -7,7 +7,7 @@ from rollouts import expert_episode
 from scene_checks import assert_clean_reset
 
 from fm_il.envs import make_env
-from fm_il.envs.chairs import SPLIT_SIZES, chair_split
+from fm_il.envs.chairs import chair_split
 from fm_il.envs.push_chair import GOAL_RADIUS, PushChairEnv
 from fm_il.experts import EXPERTS
 from fm_il.tasks import PUSH_CHAIR
@@ -22,7 +22,7 @@ def env():
 
 def test_split_is_fixed_disjoint_and_matches_the_spec():
     train, test = chair_split("train"), chair_split("test")
-    assert (len(train), len(test)) == PUSH_CHAIR.objects == (SPLIT_SIZES["train"], SPLIT_SIZES["test"])
+    assert (len(train), len(test)) == PUSH_CHAIR.objects
     assert chair_split("train") == train  # fixed by seed
     assert not {c.name for c in train} & {c.name for c in test}
     assert not {(c.seat_height, c.leg_length) for c in train} & {(c.seat_height, c.leg_length) for c in test}

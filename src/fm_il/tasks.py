@@ -95,6 +95,11 @@ class TaskSpec:
     def load_env_class(self) -> type:
         return _load(self.env)
 
+    @property
+    def split_sizes(self) -> dict[str, int]:
+        """How many objects each split has (``objects`` by split name), for the object families."""
+        return dict(zip(SPLITS, self.objects, strict=True))
+
     def load_expert_class(self) -> type:
         return _load(self.expert)
 

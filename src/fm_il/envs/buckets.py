@@ -19,8 +19,8 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.procedural import random_rgba, seeded_split
+from fm_il.tasks import MOVE_BUCKET
 
-SPLIT_SIZES = {"train": 20, "test": 10}
 _SEEDS = {"train": 51001, "test": 51002}
 WALL = 0.008  # wall and bottom thickness
 HANDLE_RANGE = 0.5 * np.pi  # the handle turns +-90 degrees from upright, less 10 % at each end
@@ -66,8 +66,8 @@ def generate_bucket(rng: np.random.Generator, name: str) -> BucketSpec:
 
 
 def bucket_split(split: str) -> list[BucketSpec]:
-    """The fixed training (20) or held-out (10) buckets."""
-    return seeded_split(split, SPLIT_SIZES, _SEEDS.get(split), generate_bucket, "bucket")
+    """The fixed training or held-out buckets (as many as ``MOVE_BUCKET.objects`` says)."""
+    return seeded_split(split, MOVE_BUCKET.split_sizes, _SEEDS.get(split), generate_bucket, "bucket")
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.procedural import random_rgba, seeded_split
+from fm_il.tasks import OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER
 
 WALL = 0.018  # carcass wall and shelf thickness
 FRONT = 0.02  # door / drawer front panel thickness
@@ -29,7 +30,6 @@ HANDLE_KINDS = ("bar", "u_bar", "knob")
 # (closed round the ball the fingers slip off it as the door turns; the scripted expert failed on most).
 DOOR_HANDLE_KINDS = ("bar", "u_bar")
 PART_KINDS = ("door", "drawer")
-SPLIT_SIZES = {"train": 40, "test": 15}
 _SEEDS = {
     ("door", "train"): 31001,
     ("door", "test"): 31002,
@@ -137,10 +137,12 @@ def generate_cabinet(rng: np.random.Generator, kind: str, name: str) -> CabinetS
 
 
 def cabinet_split(kind: str, split: str) -> list[CabinetSpec]:
-    """The fixed training (40) or held-out (15) cabinets of a task kind ("door" or "drawer")."""
+    """The fixed training or held-out cabinets of a task kind ("door" or "drawer"), as many as its task's
+    ``objects`` says."""
     if kind not in PART_KINDS:
         raise ValueError(f"unknown cabinet kind {kind!r}; choose one of {PART_KINDS}")
-    return seeded_split(split, SPLIT_SIZES, _SEEDS.get((kind, split)),
+    sizes = (OPEN_CABINET_DOOR if kind == "door" else OPEN_CABINET_DRAWER).split_sizes
+    return seeded_split(split, sizes, _SEEDS.get((kind, split)),
                         lambda rng, name: generate_cabinet(rng, kind, name), kind)  # fmt: skip
 
 

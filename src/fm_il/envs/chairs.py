@@ -19,8 +19,8 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.procedural import random_rgba, seeded_split
+from fm_il.tasks import PUSH_CHAIR
 
-SPLIT_SIZES = {"train": 20, "test": 10}
 _SEEDS = {"train": 41001, "test": 41002}
 FORK_HEIGHT = 0.025  # from the wheel's top to the caster's swivel axis
 WHEEL_HALF_WIDTH = 0.012
@@ -82,8 +82,8 @@ def generate_chair(rng: np.random.Generator, name: str) -> ChairSpec:
 
 
 def chair_split(split: str) -> list[ChairSpec]:
-    """The fixed training (20) or held-out (10) chairs."""
-    return seeded_split(split, SPLIT_SIZES, _SEEDS.get(split), generate_chair, "chair")
+    """The fixed training or held-out chairs (as many as ``PUSH_CHAIR.objects`` says)."""
+    return seeded_split(split, PUSH_CHAIR.split_sizes, _SEEDS.get(split), generate_chair, "chair")
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------
