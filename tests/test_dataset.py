@@ -11,13 +11,14 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from fm_il.errors import ConfigError
 from fm_il.generate import PROGRESS_FILE, generate_dataset
+from fm_il.pointcloud import N_POINTS
 
 
 def test_dataset_loads_with_plain_lerobot_dataset(tiny_dataset):
     ds = LeRobotDataset("any/name", root=tiny_dataset)
     assert ds.num_episodes == 2
     item = ds[0]
-    assert tuple(item["observation.point_cloud"].shape) == (1200, 9)
+    assert tuple(item["observation.point_cloud"].shape) == (N_POINTS, 9)
     assert tuple(item["observation.state"].shape) == (21,)
     assert tuple(item["action"].shape) == (4,)
     for f in ("world", "base", "ee", "target"):

@@ -6,6 +6,7 @@ from fm_il.envs import make_env
 from fm_il.envs.objects import FAMILIES, object_split
 from fm_il.errors import ConfigError
 from fm_il.experts import PickObjectExpert
+from fm_il.pointcloud import N_POINTS
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +19,7 @@ def env():
 def test_reset_and_step_match_spaces(env):
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert obs["point_cloud"].shape == (1200, 9)
+    assert obs["point_cloud"].shape == (N_POINTS, 9)
     assert set(np.unique(obs["point_cloud"][:, 6:].sum(1))) <= {1.0}  # one class per point
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs)

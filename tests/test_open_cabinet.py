@@ -9,6 +9,7 @@ from scene_checks import assert_clean_reset
 
 from fm_il.envs.open_cabinet import ROBOT_DISTANCE, OpenCabinetDoorEnv, OpenCabinetDrawerEnv
 from fm_il.errors import ConfigError
+from fm_il.pointcloud import N_POINTS
 
 
 @pytest.fixture(scope="module", params=[OpenCabinetDoorEnv, OpenCabinetDrawerEnv], ids=["door", "drawer"])
@@ -22,7 +23,7 @@ def test_reset_and_step_match_the_spec(env):
     spec = env.task_spec
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert obs["point_cloud"].shape == (1200, spec.point_channels) and obs["agent_pos"].shape == (
+    assert obs["point_cloud"].shape == (N_POINTS, spec.point_channels) and obs["agent_pos"].shape == (
         spec.state_dim,
     )
     assert env.cabinet.parts[env.target].kind == env.part_kind and info["open_amount"] == 0.0

@@ -39,6 +39,7 @@ from fm_il.errors import ConfigError
 from fm_il.experts import default_expert, make_expert
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, lerobot_keys, pose_key
 from fm_il.journal import Journal, dataset_files, restore_commit
+from fm_il.pointcloud import N_POINTS
 from fm_il.tasks import GOAL_DIM, task_spec
 
 PROGRESS_FILE = "fm_il_generation.json"
@@ -196,7 +197,7 @@ def generate_dataset(
     seed: int = 0,
     repo_id: str | None = None,
     split: str = "train",
-    n_points: int = 1200,
+    n_points: int = N_POINTS,
     resume: bool = False,
     overwrite: bool = False,
     chunk_size: int = 10,

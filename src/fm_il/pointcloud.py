@@ -14,6 +14,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+N_POINTS = (
+    1200  # the paper's point budget: every observation's cloud has this many points unless chosen otherwise
+)
 UNLABELLED = -1  # a kept point that belongs to no segmentation class
 REMOVED = -2  # a point that is always dropped (e.g. the floor)
 

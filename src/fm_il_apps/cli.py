@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fm_il.pointcloud import N_POINTS
 from fm_il_apps.commands import eval_command, eval_summary, lerobot_train_command, policy_flags
 
 
@@ -96,7 +97,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
     dataset = out / "dataset"
     rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
-                                         repo_id=f"fm_il/{args.task}", split="train", n_points=1200,
+                                         repo_id=f"fm_il/{args.task}", split="train", n_points=N_POINTS,
                                          resume=False, overwrite=False, chunk_size=10, action_noise=0.0,
                                          expert=None, shard=None))  # fmt: skip
     if rc:
@@ -195,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--repo-id", default=None, help="dataset repo id (default fm_il/<task>)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--split", default="train", choices=SPLITS)
-    g.add_argument("--n-points", type=int, default=1200)
+    g.add_argument("--n-points", type=int, default=N_POINTS)
     g.add_argument("--chunk-size", type=int, default=10, help="episodes between on-disk commits")
     g.add_argument("--action-noise", type=float, default=0.0,
                    help="std of Gaussian noise added to the executed expert action (DART); the label stays "

@@ -20,6 +20,7 @@ import numpy as np
 from fm_il import se3
 from fm_il.frames import ENV_GOAL_KEY, ENV_POINT_CLOUD_KEY, ENV_STATE_KEY, base_frame_state, env_pose_key
 from fm_il.pointcloud import (
+    N_POINTS,
     REMOVED,
     UNLABELLED,
     GLDepthCamera,
@@ -82,7 +83,7 @@ class PointCloudTaskEnv(gym.Env):
 
     def __init__(
         self,
-        n_points: int = 1200,
+        n_points: int = N_POINTS,
         camera_backend: str = "ray",
         camera_height: int | None = None,
         camera_width: int | None = None,

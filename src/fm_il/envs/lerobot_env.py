@@ -19,6 +19,7 @@ from fm_il.frames import (
     env_pose_key,
     lerobot_keys,
 )
+from fm_il.pointcloud import N_POINTS
 from fm_il.tasks import GOAL_DIM, SPLITS, task_spec
 
 
@@ -31,7 +32,7 @@ class FrameMiningEnvConfig(EnvConfig):
     fps: int | None = None  # None: the task's (fm_il.tasks)
     episode_length: int | None = None  # None: the task's
     split: str = "test"
-    n_points: int = 1200
+    n_points: int = N_POINTS
     camera_backend: str = "ray"
     # Mobile-robot tasks: "head" (default) or "base" (the paper's ablation: the camera rig on the base).
     camera_mount: str | None = None
