@@ -60,6 +60,15 @@ class PointCloudTaskEnv(gym.Env):
     def seg_classes(self) -> tuple[str, ...]:
         return self.task_spec.seg_classes
 
+    def class_id(self, name: str) -> int:
+        """The segmentation channel of class ``name`` (its place in the spec's ``seg_classes``): envs name
+        their classes, so their ids cannot drift from the spec's order."""
+        if name not in self.seg_classes:
+            raise ValueError(
+                f"{self.task_spec.name} has no segmentation class {name!r}; it has {self.seg_classes}"
+            )
+        return self.seg_classes.index(name)
+
     @property
     def state_dim(self) -> int:
         return self.task_spec.state_dim
@@ -163,6 +172,12 @@ class PointCloudTaskEnv(gym.Env):
         success_now = bool(evaluation["success_now"])
         self._hold = self._hold + 1 if success_now else 0
         success = self._hold >= self.task_spec.hold_steps
+        if evaluation["stages"].keys() != set(self.task_spec.stages[:-1]):
+            raise ValueError(
+                f"{self.task_spec.name}'s evaluate() reports the stages {sorted(evaluation['stages'])}, its spec "
+                f"declares {list(self.task_spec.stages[:-1])} (and the last, {self.task_spec.stages[-1]!r}, is the "
+                "success): make them the same"
+            )
         self._record_stages({**evaluation["stages"], self.task_spec.stages[-1]: success})
         reward = self.compute_reward(evaluation, success)
         obs = self.get_obs()
@@ -277,7 +292,7 @@ class PointCloudTaskEnv(gym.Env):
         """Bounding spheres (centres, radii) of the ``fovea_class`` geoms, or None."""
         if self.fovea_class is None or self.camera_backend != "ray":
             return None
-        geoms = np.flatnonzero(self._geom_class == self.seg_classes.index(self.fovea_class))
+        geoms = np.flatnonzero(self._geom_class == self.class_id(self.fovea_class))
         if not len(geoms):
             return None
         return self.data.geom_xpos[geoms], self.model.geom_rbound[geoms]

@@ -78,18 +78,18 @@ class MoveBucketEnv(MobileTaskEnv):
         return root
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
-        """bucket (0), ball (1), platform (2), robot (3); the floor removed."""
+        """bucket, ball, platform, robot; the floor removed."""
         classes = np.full(model.ngeom, REMOVED, dtype=np.int64)
         for g in range(model.ngeom):
             geom, body = model.geom(g).name, model.body(model.geom_bodyid[g]).name
             if body.startswith("bucket/"):
-                classes[g] = 0
+                classes[g] = self.class_id("bucket")
             elif geom == "ball":
-                classes[g] = 1
+                classes[g] = self.class_id("ball")
             elif geom == "platform":
-                classes[g] = 2
+                classes[g] = self.class_id("platform")
             elif body.startswith("robot/"):
-                classes[g] = 3
+                classes[g] = self.class_id("robot")
         return classes
 
     def _load_bucket(self, bucket: BucketSpec) -> None:
@@ -101,7 +101,7 @@ class MoveBucketEnv(MobileTaskEnv):
         self._ball_qpos = m.jnt_qposadr[m.body_jntadr[m.body("ball").id]]
         self._shell = m.body("bucket/shell").id
         self._ball = m.body("ball").id
-        self._bucket_geoms = np.flatnonzero(self._geom_class == 0)
+        self._bucket_geoms = np.flatnonzero(self._geom_class == self.class_id("bucket"))
 
     # ---- episode ------------------------------------------------------------------------------------
     def initialize_episode(self, rng: np.random.Generator, options: dict) -> None:

@@ -72,19 +72,19 @@ class OpenCabinetEnv(MobileTaskEnv):
         return f"cabinet/{self.cabinet.parts[index].name(index)}"
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
-        """handle (0), target link (1), robot (2), other cabinet parts (3); the floor removed."""
-        classes = np.full(model.ngeom, 3, dtype=np.int64)
+        """handle, target link, robot, the other cabinet parts ("cabinet"); the floor removed."""
+        classes = np.full(model.ngeom, self.class_id("cabinet"), dtype=np.int64)
         target = self._part_prefix(self.target)
         for g in range(model.ngeom):
             geom, body = model.geom(g).name, model.body(model.geom_bodyid[g]).name
             if geom == "floor":
                 classes[g] = REMOVED
             elif body.startswith("robot/"):
-                classes[g] = 2
+                classes[g] = self.class_id("robot")
             elif geom.startswith(f"{target}_handle"):
-                classes[g] = 0
+                classes[g] = self.class_id("handle")
             elif body == target:
-                classes[g] = 1
+                classes[g] = self.class_id("target_link")
         return classes
 
     # ---- episode ------------------------------------------------------------------------------------
@@ -106,7 +106,7 @@ class OpenCabinetEnv(MobileTaskEnv):
         self._target_dof = m.jnt_dofadr[self._target_joint]
         self._target_body = m.body(self._part_prefix(self.target)).id
         self._handle_grip = m.geom(f"{self._part_prefix(self.target)}_handle_grip").id
-        self._handle_geoms = np.flatnonzero(self._geom_class == 0)
+        self._handle_geoms = np.flatnonzero(self._geom_class == self.class_id("handle"))
         m.dof_frictionloss[self._target_dof] = rng.uniform(*TARGET_FRICTION)
         m.dof_damping[self._target_dof] = rng.uniform(*TARGET_DAMPING)
         self._open_at = OPEN_FRACTION * m.jnt_range[self._target_joint, 1]

@@ -145,7 +145,11 @@ class PickObjectEnv(PointCloudTaskEnv):
                     self._finger_of_geom[g] = i
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
-        rules = [("object", 0), (HAND, 2), (ARM, 1)]
+        rules = [
+            ("object", self.class_id("object")),
+            (HAND, self.class_id("gripper")),
+            (ARM, self.class_id("arm")),
+        ]
         return classify_geoms_by_body(model, rules, removed=("floor", "table"))
 
     # ---- episode ------------------------------------------------------------------------------------

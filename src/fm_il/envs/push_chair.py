@@ -82,16 +82,16 @@ class PushChairEnv(MobileTaskEnv):
         return root
 
     def geom_class(self, model: mujoco.MjModel) -> np.ndarray:
-        """seat (0), chair base (1), robot (2); the floor and the goal marker removed."""
+        """seat, chair base, robot; the floor and the goal marker removed."""
         classes = np.full(model.ngeom, REMOVED, dtype=np.int64)
         for g in range(model.ngeom):
             body = model.body(model.geom_bodyid[g]).name
             if body == "chair/seat":
-                classes[g] = 0
+                classes[g] = self.class_id("seat")
             elif body.startswith("chair/"):
-                classes[g] = 1
+                classes[g] = self.class_id("chair_base")
             elif body.startswith("robot/"):
-                classes[g] = 2
+                classes[g] = self.class_id("robot")
         return classes
 
     def _load_chair(self, chair: ChairSpec) -> None:
@@ -108,7 +108,9 @@ class PushChairEnv(MobileTaskEnv):
         ]
         self._caster_qpos = [m.jnt_qposadr[m.joint(f"chair/caster_{k}").id] for k in range(chair.n_legs)]
         self._back = m.geom("chair/back_rest").id
-        self._chair_geoms = np.flatnonzero(self._geom_class <= 1)
+        self._chair_geoms = np.flatnonzero(
+            np.isin(self._geom_class, [self.class_id("seat"), self.class_id("chair_base")])
+        )
 
     # ---- episode ------------------------------------------------------------------------------------
     def initialize_episode(self, rng: np.random.Generator, options: dict) -> None:
