@@ -5,7 +5,8 @@ and the two JSON files must be equal (``--compare``).
 
 Per task, on fixed seeds: the observations (every key), rewards, stages and privileged state along the
 scripted expert's first ``--steps`` steps on a training object; the RL expert's actions from the same
-states (where one ships); the shipped policy's actions on those observations, through its own processors.
+states (where one ships); the shipped policy's actions on those observations, through its own processors,
+and its training loss and gradients on them with every point-cloud augmentation on (seeded).
 For PickObject also a generated one-episode dataset (every column of its parquet data). Digests are
 SHA-256 over the exact bytes (float64 where the env computes float64), so "equal" means bit for bit.
 """
@@ -64,13 +65,15 @@ def task_digests(task: str, steps: int) -> dict[str, str]:
     rl = RLExpert(raw) if shipped_expert(task) is not None else None
     if rl is not None:
         rl.reset()
-    observations, digest = [obs], {k: Digest() for k in ("env", "privileged_state", "rl_expert", "policy")}
+    observations, actions = [obs], []
+    digest = {k: Digest() for k in ("env", "privileged_state", "rl_expert", "policy", "training_step")}
     digest["env"].add(obs)
     for _ in range(steps):
         digest["privileged_state"].add(raw.privileged_state())
         if rl is not None:
             digest["rl_expert"].add(rl.act())
-        obs, reward, terminated, truncated, info = env.step(expert.act())
+        actions.append(expert.act())
+        obs, reward, terminated, truncated, info = env.step(actions[-1])
         digest["env"].add(
             [obs, reward, terminated, truncated, {k: v for k, v in info.items() if k != "episode"}]
         )
@@ -90,10 +93,41 @@ def task_digests(task: str, steps: int) -> dict[str, str]:
         for o in observations:
             batch = to_batch({k: torch.as_tensor(np.asarray(v))[None] for k, v in o.items()})
             digest["policy"].add(post(policy.select_action(batch)))
+    digest["training_step"].add(training_step(cfg, model, to_batch, observations, actions))
     out = {k: d.hexdigest() for k, d in digest.items()}
     if rl is None:
         del out["rl_expert"]
     return out
+
+
+def training_step(cfg, model: Path, to_batch, observations: list, actions: list) -> list:
+    """Loss and gradients of one training step of ``model``'s weights on the first observations (targets:
+    the expert's next actions as chunks), jitter, point dropout and frame perturbation all on."""
+    import dataclasses
+
+    from lerobot.policies.factory import get_policy_class
+
+    aug = {
+        "aug_jitter_std": 0.01,
+        "aug_point_dropout": 0.1,
+        "aug_frame_rotation_deg": 5.0,
+        "aug_frame_translation": 0.02,
+    }
+    cfg = dataclasses.replace(cfg, **aug)
+    policy = get_policy_class(cfg.type).from_pretrained(str(model), config=cfg)
+    policy.train()
+    n, chunk = 4, cfg.chunk_size
+    obs = {
+        k: torch.stack([torch.as_tensor(np.asarray(o[k])) for o in observations[:n]]) for k in observations[0]
+    }
+    target = torch.stack(
+        [torch.as_tensor(np.stack(actions[i : i + chunk]), dtype=torch.float32) for i in range(n)]
+    )
+    batch = to_batch(obs) | {"action": target}  # the loss's target need not be normalised to be compared
+    torch.manual_seed(0)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    return [loss.detach(), *(p.grad for p in policy.parameters() if p.grad is not None)]
 
 
 def dataset_digest(task: str) -> str:
