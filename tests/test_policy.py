@@ -3,6 +3,7 @@ import torch
 from policy_data import ACTION, FEATURES, STATS, make_batch
 
 from fm_il.errors import ConfigError
+from fm_il.frames import FRAME_CLOUDS_KEY
 from lerobot_policy_fm_il import FMPointNetConfig, FMPointNetPolicy, make_fm_pointnet_pre_post_processors
 
 
@@ -42,10 +43,10 @@ def test_frame_changes_what_the_policy_sees():
     pre_w, _ = make_fm_pointnet_pre_post_processors(cfg_w, dataset_stats=stats)
     pre_e, _ = make_fm_pointnet_pre_post_processors(cfg_e, dataset_stats=STATS)
     bw, be = pre_w(make_batch()), pre_e(make_batch())
-    assert "observation.point_cloud.world" in bw and "observation.point_cloud.ee" in be
+    assert bw[FRAME_CLOUDS_KEY].shape[1] == be[FRAME_CLOUDS_KEY].shape[1] == 1  # one frame each
     # no per-channel normalisation touches the cloud: in the world frame it is the raw stored cloud
-    torch.testing.assert_close(bw["observation.point_cloud.world"], make_batch()["observation.point_cloud"])
-    assert not torch.allclose(bw["observation.point_cloud.world"], be["observation.point_cloud.ee"])
+    torch.testing.assert_close(bw[FRAME_CLOUDS_KEY][:, 0], make_batch()["observation.point_cloud"])
+    assert not torch.allclose(bw[FRAME_CLOUDS_KEY], be[FRAME_CLOUDS_KEY])
 
 
 def test_missing_feature_and_unknown_frame_errors():

@@ -4,6 +4,7 @@ import torch
 
 from fm_il import se3
 from fm_il.errors import ConfigError
+from fm_il.frames import FRAME_CLOUDS_KEY, FRAME_GOALS_KEY
 from lerobot_policy_fm_il.common.frame_transform import FrameTransformProcessorStep
 
 
@@ -23,14 +24,14 @@ def test_only_xyz_moves_and_goal_follows_the_frame():
     rng = np.random.default_rng(0)
     obs = make_obs(rng)
     out = FrameTransformProcessorStep(frames=["ee", "world"]).observation(dict(obs))
-    pc, pc_ee = obs["observation.point_cloud"], out["observation.point_cloud.ee"]
+    pc, pc_ee = obs["observation.point_cloud"], out[FRAME_CLOUDS_KEY][:, 0]  # frames in the step's order
     torch.testing.assert_close(pc_ee[..., 3:], pc[..., 3:])
     expected = se3.points_to_frame(pc[..., :3].double().numpy(), obs["observation.pose.ee"].double().numpy())
     np.testing.assert_allclose(pc_ee[..., :3].numpy(), expected, atol=1e-5)
-    torch.testing.assert_close(out["observation.point_cloud.world"], pc)
+    torch.testing.assert_close(out[FRAME_CLOUDS_KEY][:, 1], pc)
     goal_ee = se3.points_to_frame(obs["observation.goal_pos"][:, None].double().numpy(),
                                   obs["observation.pose.ee"].double().numpy())[:, 0]  # fmt: skip
-    np.testing.assert_allclose(out["observation.goal_pos.ee"].numpy(), goal_ee, atol=1e-5)
+    np.testing.assert_allclose(out[FRAME_GOALS_KEY][:, 0].numpy(), goal_ee, atol=1e-5)
 
     # distances between points are preserved by a rigid change of frame
     def pairwise(x):
@@ -44,7 +45,7 @@ def test_rigid_motion_of_scene_and_frame_leaves_frame_cloud_unchanged():
     rng = np.random.default_rng(1)
     obs = make_obs(rng, b=1)
     step = FrameTransformProcessorStep(frames=["ee"])
-    before = step.observation(dict(obs))["observation.point_cloud.ee"]
+    before = step.observation(dict(obs))[FRAME_CLOUDS_KEY]
     motion = se3.pose_to_matrix(np.array([0.3, -0.2, 0.5, 0.9, 0.1, 0.3, -0.2]) / [1, 1, 1, 1, 1, 1, 1])
     motion[:3, :3] = se3.quat_to_matrix(se3.matrix_to_pose(motion)[3:])
     moved = dict(obs)
@@ -55,7 +56,7 @@ def test_rigid_motion_of_scene_and_frame_leaves_frame_cloud_unchanged():
     )
     frame = se3.pose_to_matrix(obs["observation.pose.ee"].double().numpy()[0])
     moved["observation.pose.ee"] = torch.tensor(se3.matrix_to_pose(motion @ frame)[None], dtype=torch.float32)
-    after = step.observation(moved)["observation.point_cloud.ee"]
+    after = step.observation(moved)[FRAME_CLOUDS_KEY]
     torch.testing.assert_close(after, before, atol=1e-4, rtol=1e-4)
 
 

@@ -8,7 +8,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from policy_data import ACTION, FEATURES, STATS, make_batch
 
 from fm_il.errors import ConfigError
-from fm_il.frames import frame_cloud_key, frame_goal_key
+from fm_il.frames import FRAME_CLOUDS_KEY, FRAME_GOALS_KEY
 from fm_il.se3 import axis_angle_to_matrix, quat_to_matrix
 from lerobot_policy_fm_il import POLICIES
 from lerobot_policy_fm_il.common.augment import augment_batch, drop_points
@@ -118,9 +118,9 @@ def test_frame_perturbation_is_rigid_and_moves_cloud_and_goal_together():
     batch = pre(make_batch(b=4))
     torch.manual_seed(0)
     out = augment_batch(batch, ["base", "ee"], cfg)
-    for frame in ("base", "ee"):
-        c0, c1 = batch[frame_cloud_key(frame)], out[frame_cloud_key(frame)]
-        g0, g1 = batch[frame_goal_key(frame)], out[frame_goal_key(frame)]
+    for i in range(2):  # base, ee
+        c0, c1 = batch[FRAME_CLOUDS_KEY][:, i], out[FRAME_CLOUDS_KEY][:, i]
+        g0, g1 = batch[FRAME_GOALS_KEY][:, i], out[FRAME_GOALS_KEY][:, i]
         assert not torch.allclose(c0[..., :3], c1[..., :3])
         torch.testing.assert_close(c1[..., 3:], c0[..., 3:])  # colour and segmentation untouched
         # distances between points and from each point to the goal are preserved
@@ -174,10 +174,9 @@ def test_geometry_scale_is_a_change_of_length_unit(backbone):
     plain.load_state_dict(scaled.state_dict())
     batch = pre(make_batch())
     in_decimetres = dict(batch)
-    for frame in ("base", "ee"):
-        cloud = batch[frame_cloud_key(frame)]
-        in_decimetres[frame_cloud_key(frame)] = torch.cat([cloud[..., :3] * 10.0, cloud[..., 3:]], dim=-1)
-        in_decimetres[frame_goal_key(frame)] = batch[frame_goal_key(frame)] * 10.0
+    clouds = batch[FRAME_CLOUDS_KEY]
+    in_decimetres[FRAME_CLOUDS_KEY] = torch.cat([clouds[..., :3] * 10.0, clouds[..., 3:]], dim=-1)
+    in_decimetres[FRAME_GOALS_KEY] = batch[FRAME_GOALS_KEY] * 10.0
     scaled.eval()
     plain.eval()
     a = scaled.select_action(batch)

@@ -72,13 +72,10 @@ def base_frame_state(robot_state: se3.Array, poses: dict[str, se3.Array], goal: 
     return np.concatenate([np.asarray(p, dtype=robot_state.dtype) for p in parts], axis=-1)
 
 
-def frame_cloud_key(frame: str) -> str:
-    """Key of the cloud re-expressed in ``frame`` by the processor."""
-    return f"{POINT_CLOUD_KEY}.{frame}"
-
-
-def frame_goal_key(frame: str) -> str:
-    return f"{GOAL_KEY}.{frame}"
+# What the frame-transform processor step adds for the policy: the cloud re-expressed in each of its frames,
+# ``(B, F, N, C)`` in the order of the step's (and the policy's) frames, and the goal in each, ``(B, F, 3)``.
+FRAME_CLOUDS_KEY = f"{POINT_CLOUD_KEY}.frames"
+FRAME_GOALS_KEY = f"{GOAL_KEY}.frames"
 
 
 def check_frames(

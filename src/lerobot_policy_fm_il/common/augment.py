@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor
 
-from fm_il.frames import frame_cloud_key, frame_goal_key
+from fm_il.frames import FRAME_CLOUDS_KEY, FRAME_GOALS_KEY
 from fm_il.se3 import axis_angle_to_matrix
 
 
@@ -39,25 +39,33 @@ def random_rigid(b: int, max_deg: float, max_translation: float, like: Tensor) -
 
 
 def augment_batch(batch: dict[str, Tensor], frames: list[str], config) -> dict[str, Tensor]:
-    """A copy of ``batch`` with each frame's cloud (and goal) augmented as ``config.aug_*`` say."""
+    """A copy of ``batch`` with each frame's cloud (and goal) augmented as ``config.aug_*`` say, frame by
+    frame (each its own draws, in the frames' order)."""
     out = dict(batch)
     rigid = config.aug_frame_rotation_deg > 0 or config.aug_frame_translation > 0
-    for frame in frames:
-        key, goal_key = frame_cloud_key(frame), frame_goal_key(frame)
-        cloud = out[key]
+    clouds, goals = batch[FRAME_CLOUDS_KEY], batch.get(FRAME_GOALS_KEY)
+    new_clouds, new_goals = [], []
+    for i in range(len(frames)):
+        cloud = clouds[:, i]
+        goal = None if goals is None else goals[:, i]
         xyz, rest = cloud[..., :3], cloud[..., 3:]
         if rigid:
             rot, shift = random_rigid(cloud.shape[0], config.aug_frame_rotation_deg,
                                       config.aug_frame_translation, cloud)  # fmt: skip
             xyz = xyz @ rot.mT + shift.unsqueeze(1)
-            if goal_key in out:
-                out[goal_key] = (out[goal_key].unsqueeze(1) @ rot.mT).squeeze(1) + shift
+            if goal is not None:
+                goal = (goal.unsqueeze(1) @ rot.mT).squeeze(1) + shift
         if config.aug_jitter_std > 0:
             xyz = xyz + config.aug_jitter_std * torch.randn_like(xyz)
         cloud = torch.cat([xyz, rest], dim=-1)
         if config.aug_point_dropout > 0:
             cloud = drop_points(cloud, config.aug_point_dropout)
-        out[key] = cloud
+        new_clouds.append(cloud)
+        new_goals.append(goal)
+    # (F, B, ...) in memory, seen batch first, as the processor lays it out
+    out[FRAME_CLOUDS_KEY] = torch.stack(new_clouds).transpose(0, 1)
+    if goals is not None:
+        out[FRAME_GOALS_KEY] = torch.stack(new_goals).transpose(0, 1)
     return out
 
 

@@ -6,10 +6,9 @@ import torch
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
-from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, frame_cloud_key, frame_goal_key
+from fm_il.frames import FRAME_CLOUDS_KEY, FRAME_GOALS_KEY, GOAL_KEY, POINT_CLOUD_KEY
 from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, MultiFrameSparseResNet
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
-from lerobot_policy_fm_il.common.frame_transform import check_point_cloud
 
 
 class MultiFrameEncoder(nn.Module):
@@ -35,36 +34,30 @@ class MultiFrameEncoder(nn.Module):
 
     def inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Clouds ``(F, B, N, C)`` and per-frame low-dim inputs ``(F, B, S)`` from a preprocessed batch
-        (xyz and goal multiplied by ``geometry_scale``)."""
-        clouds, states = [], []
-        for frame in self.frames:
-            key = frame_cloud_key(frame)
-            if key not in batch:
+        (xyz and goal multiplied by ``geometry_scale``). The preprocessor checked the cloud (finite, its
+        shape) before moving it into the frames."""
+        if FRAME_CLOUDS_KEY not in batch:
+            raise KeyError(
+                f"{FRAME_CLOUDS_KEY!r} is missing: run the policy's preprocessor (it moves {POINT_CLOUD_KEY} into "
+                f"the frames {self.frames}) before calling the policy"
+            )
+        clouds = batch[FRAME_CLOUDS_KEY]
+        if clouds.ndim != 4 or clouds.shape[1] != len(self.frames):
+            raise ValueError(
+                f"{FRAME_CLOUDS_KEY} must have shape (batch, {len(self.frames)} frames {self.frames}, points, "
+                f"channels), got {tuple(clouds.shape)}: preprocess with this policy's own processor"
+            )
+        clouds = clouds.transpose(0, 1)  # (F, B, N, C), as the processor laid it out in memory
+        state = batch[OBS_STATE].expand(len(self.frames), *batch[OBS_STATE].shape)
+        if self.use_goal:
+            if FRAME_GOALS_KEY not in batch:
                 raise KeyError(
-                    f"{key!r} is missing: run the policy's preprocessor (it moves {POINT_CLOUD_KEY} into "
-                    f"the frames {self.frames}) before calling the policy"
+                    f"{FRAME_GOALS_KEY!r} is missing: the batch has no {GOAL_KEY!r} to move into the frames"
                 )
-            if batch[key].ndim != 3:
-                check_point_cloud(batch[key], key)  # raises the shape error
-            clouds.append(batch[key])
-            state = [batch[OBS_STATE]]
-            if self.use_goal:
-                goal_key = frame_goal_key(frame)
-                if goal_key not in batch:
-                    raise KeyError(
-                        f"{goal_key!r} is missing: the batch has no {GOAL_KEY!r} to move into {frame!r}"
-                    )
-                state.append(batch[goal_key] * self.geometry_scale)
-            states.append(torch.cat(state, dim=-1))
-        try:
-            stacked = torch.stack(clouds)
-        except RuntimeError as exc:
-            shapes = {f: tuple(c.shape) for f, c in zip(self.frames, clouds, strict=True)}
-            raise ValueError(f"the frames' point clouds differ in shape: {shapes}") from exc
-        check_point_cloud(stacked.flatten(0, 1), "the frames' point clouds")  # one finiteness pass
+            state = torch.cat([state, batch[FRAME_GOALS_KEY].transpose(0, 1) * self.geometry_scale], dim=-1)
         if self.geometry_scale != 1.0:
-            stacked = torch.cat([stacked[..., :3] * self.geometry_scale, stacked[..., 3:]], dim=-1)
-        return stacked, torch.stack(states)
+            clouds = torch.cat([clouds[..., :3] * self.geometry_scale, clouds[..., 3:]], dim=-1)
+        return clouds, state
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         clouds, states = self.inputs(batch)

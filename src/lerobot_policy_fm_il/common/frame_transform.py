@@ -1,8 +1,9 @@
 """LeRobot processor steps that re-express the stored point cloud in candidate frames.
 
 The dataset stores one fused cloud in the capture (world) frame plus every candidate frame's pose.
-``FrameTransformProcessorStep`` adds, for each requested frame F, ``observation.point_cloud.F``
-(xyz moved into F, rgb and segmentation kept) and ``observation.goal_pos.F`` (the goal expressed in F).
+``FrameTransformProcessorStep`` adds the cloud in each requested frame, ``observation.point_cloud.frames``
+``(B, F, N, C)`` (xyz moved into the frame, rgb and segmentation kept), and the goal in each,
+``observation.goal_pos.frames`` ``(B, F, 3)``: the layout the policies' encoder reads as it is.
 It runs inside the policy's preprocessor, before any normalisation, so a per-channel normaliser never
 sees (or distorts) the frame-dependent coordinates.
 """
@@ -18,11 +19,11 @@ from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
 from fm_il import se3
 from fm_il.frames import (
+    FRAME_CLOUDS_KEY,
+    FRAME_GOALS_KEY,
     GOAL_KEY,
     POINT_CLOUD_KEY,
     check_frames,
-    frame_cloud_key,
-    frame_goal_key,
     pose_key,
     posed_frames,
 )
@@ -83,14 +84,12 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
         pose = torch.stack(poses).to(pc.dtype)
         rot = se3.quat_to_matrix(pose[..., 3:7])  # once per frame, for the cloud and the goal
         xyz = se3.points_to_frame(pc[..., :3], pose, rot)  # (F, B, N, 3)
-        rest = pc[..., 3:]
-        goals = None
+        rest = pc[..., 3:].expand(len(self.frames), *pc.shape[:-1], pc.shape[-1] - 3)
+        # (F, B, ...) in memory, seen batch first: the encoder's transpose back is free.
+        observation[FRAME_CLOUDS_KEY] = torch.cat([xyz, rest], dim=-1).transpose(0, 1)
         if goal is not None:
             goals = se3.points_to_frame(goal.to(pc.dtype).reshape(pc.shape[0], 1, 3), pose, rot)[:, :, 0]
-        for i, frame in enumerate(self.frames):
-            observation[frame_cloud_key(frame)] = torch.cat([xyz[i], rest], dim=-1)
-            if goals is not None:
-                observation[frame_goal_key(frame)] = goals[i]
+            observation[FRAME_GOALS_KEY] = goals.transpose(0, 1)
         return observation
 
     def get_config(self) -> dict[str, Any]:
@@ -101,10 +100,8 @@ class FrameTransformProcessorStep(ObservationProcessorStep):
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
         if self.point_cloud_key in obs:
-            for frame in self.frames:
-                obs[frame_cloud_key(frame)] = PolicyFeature(
-                    FeatureType.STATE, obs[self.point_cloud_key].shape
-                )
-                if self.goal_key in obs:
-                    obs[frame_goal_key(frame)] = PolicyFeature(FeatureType.STATE, (3,))
+            n = len(self.frames)
+            obs[FRAME_CLOUDS_KEY] = PolicyFeature(FeatureType.STATE, (n, *obs[self.point_cloud_key].shape))
+            if self.goal_key in obs:
+                obs[FRAME_GOALS_KEY] = PolicyFeature(FeatureType.STATE, (n, 3))
         return features
