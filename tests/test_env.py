@@ -4,6 +4,7 @@ import pytest
 
 from fm_il.envs import make_env
 from fm_il.envs.objects import FAMILIES, object_split
+from fm_il.envs.pick_object import PICK_OBJECT
 from fm_il.errors import ConfigError
 from fm_il.experts import PickObjectExpert
 from fm_il.pointcloud import N_POINTS
@@ -135,12 +136,15 @@ def test_bad_action_and_unknown_task():
 
 
 def test_object_split_is_fixed_and_disjoint():
-    train, test = object_split("train"), object_split("test")
+    train, test = (
+        object_split("train", PICK_OBJECT.split_sizes),
+        object_split("test", PICK_OBJECT.split_sizes),
+    )
     assert {o.family for o in train} == set(FAMILIES) == {o.family for o in test}
     assert not {o.parts for o in train} & {o.parts for o in test}
-    assert object_split("train") == train
+    assert object_split("train", PICK_OBJECT.split_sizes) == train
     with pytest.raises(ValueError, match="split"):
-        object_split("val")
+        object_split("val", PICK_OBJECT.split_sizes)
 
 
 def test_gl_and_ray_backends_see_the_same_cloud():

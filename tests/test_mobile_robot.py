@@ -12,8 +12,8 @@ from fm_il.envs.mobile_robot import (
     MobileRobot,
     MobileRobotLayout,
     build_mobile_robot,
+    mobile_state_layout,
 )
-from fm_il.tasks import mobile_state_layout
 
 
 def compile_robot(n_arms: int, camera_mount: str = "head"):

@@ -8,9 +8,8 @@ from scene_checks import assert_clean_reset
 
 from fm_il.envs import make_env
 from fm_il.envs.buckets import BALL_RADIUS, WALL, bucket_split
-from fm_il.envs.move_bucket import GOAL, MoveBucketEnv
+from fm_il.envs.move_bucket import GOAL, MOVE_BUCKET, MoveBucketEnv
 from fm_il.experts import EXPERTS
-from fm_il.tasks import MOVE_BUCKET
 
 
 @pytest.fixture(scope="module")
@@ -32,13 +31,16 @@ def _place_bucket(env, xy, z=0.0, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
 
 
 def test_split_is_fixed_disjoint_and_matches_the_spec():
-    train, test = bucket_split("train"), bucket_split("test")
+    train, test = (
+        bucket_split("train", MOVE_BUCKET.split_sizes),
+        bucket_split("test", MOVE_BUCKET.split_sizes),
+    )
     assert (len(train), len(test)) == MOVE_BUCKET.objects
-    assert bucket_split("train") == train
+    assert bucket_split("train", MOVE_BUCKET.split_sizes) == train
     assert not {(b.radius, b.height) for b in train} & {(b.radius, b.height) for b in test}
     assert all(b.radius > 2 * BALL_RADIUS for b in train + test)  # the ball fits
     with pytest.raises(ValueError, match="unknown split"):
-        bucket_split("val")
+        bucket_split("val", MOVE_BUCKET.split_sizes)
 
 
 def test_reset_and_step_match_the_spec(env):

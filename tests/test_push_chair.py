@@ -8,9 +8,8 @@ from scene_checks import assert_clean_reset
 
 from fm_il.envs import make_env
 from fm_il.envs.chairs import chair_split
-from fm_il.envs.push_chair import GOAL_RADIUS, PushChairEnv
+from fm_il.envs.push_chair import GOAL_RADIUS, PUSH_CHAIR, PushChairEnv
 from fm_il.experts import EXPERTS
-from fm_il.tasks import PUSH_CHAIR
 
 
 @pytest.fixture(scope="module")
@@ -21,14 +20,14 @@ def env():
 
 
 def test_split_is_fixed_disjoint_and_matches_the_spec():
-    train, test = chair_split("train"), chair_split("test")
+    train, test = chair_split("train", PUSH_CHAIR.split_sizes), chair_split("test", PUSH_CHAIR.split_sizes)
     assert (len(train), len(test)) == PUSH_CHAIR.objects
-    assert chair_split("train") == train  # fixed by seed
+    assert chair_split("train", PUSH_CHAIR.split_sizes) == train  # fixed by seed
     assert not {c.name for c in train} & {c.name for c in test}
     assert not {(c.seat_height, c.leg_length) for c in train} & {(c.seat_height, c.leg_length) for c in test}
     assert {c.n_legs for c in train} == {4, 5} and {c.arm_rests for c in train} == {True, False}
     with pytest.raises(ValueError, match="unknown split"):
-        chair_split("val")
+        chair_split("val", PUSH_CHAIR.split_sizes)
 
 
 def test_reset_and_step_match_the_spec(env):

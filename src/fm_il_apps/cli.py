@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from fm_il.pointcloud import N_POINTS
-from fm_il.tasks import PICK_OBJECT
 from fm_il_apps.commands import eval_command, eval_summary, lerobot_train_command, policy_flags
 
 
@@ -172,7 +171,7 @@ PASSTHROUGH = {
               "--dataset.repo_id=fm_il/PickObject-v0 --dataset.root=DATASET --policy.device=cpu --steps=2000"),
     "eval": (cmd_eval, "lerobot-eval (same arguments, same eval_info.json) plus where each episode stopped",
              "Runs LeRobot's evaluation unchanged and adds an fm_il_stages block to eval_info.json: per "
-             f"episode the first step of each task stage (PickObject's: {', '.join(PICK_OBJECT.stages)}) and the "
+             "episode the first step of each of the task's stages (its spec's, e.g. reach, grasp, ...) and the "
              "episodes counted by the first stage they missed. Every argument is lerobot-eval's, plus "
              "--task T: --env.type=frame_mining --env.task=T and, without --policy.path, the policy "
              "shipped for T (fm-il eval --task PickObject-v0 --eval.n_episodes=10)."),

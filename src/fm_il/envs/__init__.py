@@ -1,17 +1,21 @@
-"""fm-il tasks, registered with gymnasium under the ``fm_il/`` namespace (one entry per ``fm_il.tasks``
-spec)."""
+"""fm-il tasks, registered with gymnasium under the ``fm_il/`` namespace.
+
+Each task's module declares its spec and registers its env with ``@register_task`` (``fm_il.tasks``);
+importing this package imports every module in it, so a new task's module is found without a list to
+edit.
+"""
 
 from __future__ import annotations
+
+import importlib
+import pkgutil
 
 import gymnasium as gym
 
 from fm_il.tasks import TASKS, check_task, task_spec
 
-
-def _register() -> None:
-    for spec in TASKS.values():
-        if spec.gym_id not in gym.registry:
-            gym.register(id=spec.gym_id, entry_point=spec.env, max_episode_steps=spec.episode_steps)
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")
 
 
 def make_env(task: str, **kwargs) -> gym.Env:
@@ -20,5 +24,3 @@ def make_env(task: str, **kwargs) -> gym.Env:
 
 
 __all__ = ["TASKS", "check_task", "make_env", "task_spec"]
-
-_register()

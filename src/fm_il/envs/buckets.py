@@ -19,7 +19,6 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.procedural import random_rgba, seeded_split
-from fm_il.tasks import MOVE_BUCKET
 
 _SEEDS = {"train": 51001, "test": 51002}
 WALL = 0.008  # wall and bottom thickness
@@ -65,9 +64,9 @@ def generate_bucket(rng: np.random.Generator, name: str) -> BucketSpec:
     )  # fmt: skip
 
 
-def bucket_split(split: str) -> list[BucketSpec]:
-    """The fixed training or held-out buckets (as many as ``MOVE_BUCKET.objects`` says)."""
-    return seeded_split(split, MOVE_BUCKET.split_sizes, _SEEDS.get(split), generate_bucket, "bucket")
+def bucket_split(split: str, sizes: dict[str, int]) -> list[BucketSpec]:
+    """The fixed training or held-out buckets, ``sizes[split]`` of them (the task's ``split_sizes``)."""
+    return seeded_split(split, sizes, _SEEDS.get(split), generate_bucket, "bucket")
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------

@@ -20,7 +20,6 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.procedural import random_rgba, seeded_split
-from fm_il.tasks import OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER
 
 WALL = 0.018  # carcass wall and shelf thickness
 FRONT = 0.02  # door / drawer front panel thickness
@@ -136,12 +135,11 @@ def generate_cabinet(rng: np.random.Generator, kind: str, name: str) -> CabinetS
                        handle_rgba=random_rgba(rng, 0.55, 0.8))  # fmt: skip
 
 
-def cabinet_split(kind: str, split: str) -> list[CabinetSpec]:
-    """The fixed training or held-out cabinets of a task kind ("door" or "drawer"), as many as its task's
-    ``objects`` says."""
+def cabinet_split(kind: str, split: str, sizes: dict[str, int]) -> list[CabinetSpec]:
+    """The fixed training or held-out cabinets of a task kind ("door" or "drawer"), ``sizes[split]`` of
+    them (the task's ``split_sizes``)."""
     if kind not in PART_KINDS:
         raise ValueError(f"unknown cabinet kind {kind!r}; choose one of {PART_KINDS}")
-    sizes = (OPEN_CABINET_DOOR if kind == "door" else OPEN_CABINET_DRAWER).split_sizes
     return seeded_split(split, sizes, _SEEDS.get((kind, split)),
                         lambda rng, name: generate_cabinet(rng, kind, name), kind)  # fmt: skip
 

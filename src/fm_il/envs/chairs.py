@@ -19,7 +19,6 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.procedural import random_rgba, seeded_split
-from fm_il.tasks import PUSH_CHAIR
 
 _SEEDS = {"train": 41001, "test": 41002}
 FORK_HEIGHT = 0.025  # from the wheel's top to the caster's swivel axis
@@ -81,9 +80,9 @@ def generate_chair(rng: np.random.Generator, name: str) -> ChairSpec:
     )  # fmt: skip
 
 
-def chair_split(split: str) -> list[ChairSpec]:
-    """The fixed training or held-out chairs (as many as ``PUSH_CHAIR.objects`` says)."""
-    return seeded_split(split, PUSH_CHAIR.split_sizes, _SEEDS.get(split), generate_chair, "chair")
+def chair_split(split: str, sizes: dict[str, int]) -> list[ChairSpec]:
+    """The fixed training or held-out chairs, ``sizes[split]`` of them (the task's ``split_sizes``)."""
+    return seeded_split(split, sizes, _SEEDS.get(split), generate_chair, "chair")
 
 
 # ---- MJCF -------------------------------------------------------------------------------------------

@@ -37,13 +37,32 @@ from fm_il.envs.controllers import (
     JointVelocityController,
     joint_indices,
 )
-from fm_il.tasks import (
-    MOBILE_ARM_JOINTS,
-    MOBILE_ARM_SIDES,
-    MOBILE_FINGERS,
-    mobile_action_groups,
-    mobile_state_layout,
-)
+
+# The mobile robot's action and state layout (the tasks' specs read it; the robot below is built to match): one or
+# two Jaco arms of 6 joints and a 3-finger hand each; arm prefixes "" or "left_" / "right_".
+MOBILE_ARM_SIDES = {1: ("",), 2: ("left_", "right_")}
+MOBILE_ARM_JOINTS, MOBILE_FINGERS = 6, 3
+
+
+def mobile_action_groups(n_arms: int) -> dict[str, tuple[int, ...]]:
+    """base (forward, left, yaw rate, lift), then per arm its joint velocities and, last, its gripper
+    command: the paper's groups for FM-TG (base and one group per arm, the gripper with its arm)."""
+    groups: dict[str, tuple[int, ...]] = {"base": (0, 1, 2, 3)}
+    i = 4
+    for side in MOBILE_ARM_SIDES[n_arms]:
+        groups[f"{side}arm"] = tuple(range(i, i + MOBILE_ARM_JOINTS + 1))
+        i += MOBILE_ARM_JOINTS + 1
+    return groups
+
+
+def mobile_state_layout(n_arms: int) -> tuple[tuple[str, int], ...]:
+    """The mobile robot's state (``MobileRobot.state``): what, how many."""
+    layout = [("base velocity in the base frame (forward, left, yaw rate)", 3), ("lift height and speed", 2)]
+    for side in MOBILE_ARM_SIDES[n_arms]:
+        layout += [(f"{side}sin of the arm joints", MOBILE_ARM_JOINTS), (f"{side}cos of the arm joints", MOBILE_ARM_JOINTS),
+                   (f"{side}arm joint velocities", MOBILE_ARM_JOINTS), (f"{side}finger positions in [0, 1]", MOBILE_FINGERS)]  # fmt: skip
+    return tuple(layout)
+
 
 BASE_JOINTS = ("robot/root_x", "robot/root_y", "robot/root_yaw")
 LIFT_JOINT = "robot/lift"

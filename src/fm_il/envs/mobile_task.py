@@ -16,10 +16,26 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.base import PointCloudTaskEnv
-from fm_il.envs.mobile_robot import CAMERA_MOUNTS, MobileRobot, MobileRobotLayout, build_mobile_robot
-from fm_il.tasks import GOAL_IN_BASE_STATE
+from fm_il.envs.mobile_robot import (
+    CAMERA_MOUNTS,
+    MobileRobot,
+    MobileRobotLayout,
+    build_mobile_robot,
+    mobile_action_groups,
+    mobile_state_layout,
+)
 
 WORLD_POSE = np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64)
+
+# The dual-arm tasks' state ends with the goal relative to the base, as the paper's (MobileTaskEnv reads it).
+GOAL_IN_BASE_STATE = ("goal in the base frame (forward, left)", 2)
+DUAL_ARM_TASK = dict(  # the TaskSpec fields both dual-arm tasks share
+    robot_type="mobile_dual_jaco",
+    mobile=True,
+    action_groups=mobile_action_groups(2),
+    frames=("world", "base", "ee_left", "ee_right", "target"),
+    state_layout=mobile_state_layout(2) + (GOAL_IN_BASE_STATE,),
+)
 
 
 def mobile_room(name: str, floor_friction: float = 1.0) -> mjcf.RootElement:

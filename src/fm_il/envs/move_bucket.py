@@ -27,10 +27,10 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.buckets import BALL_DENSITY, BALL_RADIUS, WALL, BucketSpec, bucket_split, build_bucket
-from fm_il.envs.mobile_task import MobileTaskEnv, mobile_room
+from fm_il.envs.mobile_task import DUAL_ARM_TASK, MobileTaskEnv, mobile_room
 from fm_il.pointcloud import REMOVED
 from fm_il.se3 import yaw_to_quat
-from fm_il.tasks import MOVE_BUCKET, TaskSpec
+from fm_il.tasks import TaskSpec, register_task
 
 PLATFORM_HALF = np.array([0.3, 0.3, 0.1])
 GOAL = np.array([0.0, 0.0, 2 * PLATFORM_HALF[2]])  # the platform's top centre
@@ -46,15 +46,31 @@ ROBOT_BEARING = 0.25 * np.pi
 ROBOT_YAW_NOISE = 0.05 * np.pi
 
 
+MOVE_BUCKET = TaskSpec(
+    name="MoveBucket-v0",
+    expert="fm_il.experts.move_bucket:MoveBucketExpert",
+    description="Lift the bucket with the ball in it onto the platform.",
+    seg_classes=("bucket", "ball", "platform", "robot"),
+    stages=("reach", "lift", "on_platform", "placed", "hold"),
+    objects=(20, 10),
+    privileged_extras=(
+        ("ball relative to the bucket", 3),
+        ("bucket velocity (linear, angular)", 6),
+        ("ball in the bucket", 1),
+    ),  # fmt: skip
+    **DUAL_ARM_TASK,
+)
+
+
+@register_task(MOVE_BUCKET)
 class MoveBucketEnv(MobileTaskEnv):
-    task_spec: TaskSpec = MOVE_BUCKET
     camera_resolution = (48, 120)
     # A 10 cm ball 1 m from the head is 3-4 rays across at 48 x 120: a fovea over it.
     fovea_class = "ball"
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
         super().__init__(split=split, camera_mount=camera_mount, **kwargs)
-        self.buckets = bucket_split(split)
+        self.buckets = bucket_split(split, self.task_spec.split_sizes)
         self.bucket: BucketSpec | None = None
 
     # ---- scene ------------------------------------------------------------------------------------

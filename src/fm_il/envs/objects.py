@@ -11,10 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fm_il.tasks import PICK_OBJECT
-
 FAMILIES = ("box", "cylinder", "sphere", "capsule", "composite")
-N_TRAIN_OBJECTS, N_TEST_OBJECTS = PICK_OBJECT.objects
 _TRAIN_SEED, _TEST_SEED = 20221, 20222
 
 
@@ -101,10 +98,11 @@ def generate_objects(n: int, seed: int, prefix: str) -> list[ObjectSpec]:
     return objects
 
 
-def object_split(split: str) -> list[ObjectSpec]:
-    """The fixed object set for ``split`` (``train`` or ``test``, the held-out objects)."""
+def object_split(split: str, sizes: dict[str, int]) -> list[ObjectSpec]:
+    """The fixed object set for ``split`` (``train`` or ``test``, the held-out objects), ``sizes[split]``
+    objects (the task's ``TaskSpec.split_sizes``)."""
     if split == "train":
-        return generate_objects(N_TRAIN_OBJECTS, _TRAIN_SEED, "train")
+        return generate_objects(sizes["train"], _TRAIN_SEED, "train")
     if split == "test":
-        return generate_objects(N_TEST_OBJECTS, _TEST_SEED, "test")
+        return generate_objects(sizes["test"], _TEST_SEED, "test")
     raise ValueError(f"unknown object split {split!r}; use 'train' or 'test'")

@@ -26,9 +26,10 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.cabinets import CabinetSpec, build_cabinet, cabinet_split
+from fm_il.envs.mobile_robot import mobile_action_groups, mobile_state_layout
 from fm_il.envs.mobile_task import MobileTaskEnv, mobile_room
 from fm_il.pointcloud import REMOVED
-from fm_il.tasks import OPEN_CABINET_DOOR, OPEN_CABINET_DRAWER, TaskSpec
+from fm_il.tasks import TaskSpec, register_task
 
 OPEN_FRACTION = 0.9
 STATIC_LINEAR, STATIC_ANGULAR = 0.1, 1.0  # m/s, rad/s
@@ -50,7 +51,7 @@ class OpenCabinetEnv(MobileTaskEnv):
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
         super().__init__(split=split, camera_mount=camera_mount, **kwargs)
-        self.cabinets = cabinet_split(self.part_kind, split)
+        self.cabinets = cabinet_split(self.part_kind, split, self.task_spec.split_sizes)
         self.cabinet: CabinetSpec | None = None
         self.target = 0
 
@@ -180,14 +181,39 @@ class OpenCabinetEnv(MobileTaskEnv):
         return np.concatenate([d.geom_xpos[self._handle_grip], d.xquat[self._target_body]])
 
 
+_CABINET = dict(
+    robot_type="mobile_jaco",
+    mobile=True,
+    action_groups=mobile_action_groups(1),
+    frames=("world", "base", "ee", "target"),
+    seg_classes=("handle", "target_link", "robot", "cabinet"),
+    state_layout=mobile_state_layout(1),
+    stages=("reach", "grasp", "open_half", "open", "hold"),
+    objects=(40, 15),
+    privileged_extras=(("target joint: opening in [0, 1], velocity", 2), ("fingers on the handle / 3", 1)),
+)
+OPEN_CABINET_DOOR = TaskSpec(
+    name="OpenCabinetDoor-v0",
+    expert="fm_il.experts.open_cabinet:OpenCabinetExpert",
+    description="Open the cabinet door with the marked handle.",
+    **_CABINET,
+)
+OPEN_CABINET_DRAWER = TaskSpec(
+    name="OpenCabinetDrawer-v0",
+    expert="fm_il.experts.open_cabinet:OpenCabinetExpert",
+    description="Open the cabinet drawer with the marked handle.",
+    **_CABINET,
+)
+
+
+@register_task(OPEN_CABINET_DOOR)
 class OpenCabinetDoorEnv(OpenCabinetEnv):
-    task_spec: TaskSpec = OPEN_CABINET_DOOR
     part_kind = "door"
     fovea_rays = 40  # a door's handle is a thin vertical bar: 32 x 32 fovea rays leave some under 50 points
 
 
+@register_task(OPEN_CABINET_DRAWER)
 class OpenCabinetDrawerEnv(OpenCabinetEnv):
-    task_spec: TaskSpec = OPEN_CABINET_DRAWER
     part_kind = "drawer"
 
 

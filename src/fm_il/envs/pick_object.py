@@ -20,7 +20,7 @@ from fm_il import se3
 from fm_il.envs.base import PointCloudTaskEnv, classify_geoms_by_body
 from fm_il.envs.controllers import EndEffectorIK, GripperController, joint_indices
 from fm_il.envs.objects import ObjectSpec, object_split
-from fm_il.tasks import PICK_OBJECT
+from fm_il.tasks import TaskSpec, register_task
 
 TABLE_Z = 0.4  # height of the table top
 ARM_MOUNT = np.array([0.0, 0.4, TABLE_Z])
@@ -98,10 +98,30 @@ def compile_scene(obj: ObjectSpec) -> dm_mujoco.Physics:
     return dm_mujoco.Physics.from_xml_string(root.to_xml_string(), root.get_assets())
 
 
+PICK_OBJECT = TaskSpec(
+    name="PickObject-v0",
+    expert="fm_il.experts.pick_object:PickObjectExpert",
+    description="Pick up the object and hold it at the goal position.",
+    robot_type="kinova_jaco",
+    action_groups={"arm": (0, 1, 2), "gripper": (3,)},
+    frames=("world", "base", "ee", "target"),
+    seg_classes=("object", "arm", "gripper"),
+    state_layout=(
+        ("sin of the 6 arm joints", 6),
+        ("cos of the 6 arm joints", 6),
+        ("arm joint velocities", 6),
+        ("finger positions in [0, 1]", 3),
+    ),  # fmt: skip
+    stages=("reach", "grasp", "lift", "at_goal", "hold"),
+    objects=(50, 20),
+    privileged_extras=(("object velocity", 3), ("object grasped (two fingers on it)", 1)),
+)
+
+
+@register_task(PICK_OBJECT)
 class PickObjectEnv(PointCloudTaskEnv):
     """Fixed-base arm, third-view camera; frames world, base, ee and target (the object)."""
 
-    task_spec = PICK_OBJECT
     camera_names = ("third_view",)
     render_camera = "viewer"
     table_height = TABLE_Z
@@ -109,7 +129,7 @@ class PickObjectEnv(PointCloudTaskEnv):
     def __init__(self, split: str = "train", **kwargs):
         super().__init__(**kwargs)
         self.split = split
-        self.objects = object_split(split)
+        self.objects = object_split(split, self.task_spec.split_sizes)
         self._physics: dm_mujoco.Physics | None = None
         # One compiled model per object, per env instance (vector envs must not share MjData).
         self._physics_cache: dict[str, dm_mujoco.Physics] = {}

@@ -33,10 +33,10 @@ import numpy as np
 from dm_control import mjcf
 
 from fm_il.envs.chairs import ChairSpec, build_chair, chair_split
-from fm_il.envs.mobile_task import MobileTaskEnv, mobile_room
+from fm_il.envs.mobile_task import DUAL_ARM_TASK, MobileTaskEnv, mobile_room
 from fm_il.pointcloud import REMOVED
 from fm_il.se3 import yaw_to_quat
-from fm_il.tasks import PUSH_CHAIR, TaskSpec
+from fm_il.tasks import TaskSpec, register_task
 
 GOAL = np.zeros(3)
 GOAL_RADIUS = 0.15
@@ -59,8 +59,20 @@ def point_to_box_distance(point: np.ndarray, centre: np.ndarray, rot: np.ndarray
     return float(np.linalg.norm(np.maximum(np.abs(local) - half, 0.0)))
 
 
+PUSH_CHAIR = TaskSpec(
+    name="PushChair-v0",
+    expert="fm_il.experts.push_chair:PushChairExpert",
+    description="Push the swivel chair onto the marked spot on the floor.",
+    seg_classes=("seat", "chair_base", "robot"),
+    stages=("reach", "halfway", "at_goal", "hold"),
+    objects=(20, 10),
+    privileged_extras=(("seat velocity (linear, angular)", 6), ("seat tilt", 1)),
+    **DUAL_ARM_TASK,
+)
+
+
+@register_task(PUSH_CHAIR)
 class PushChairEnv(MobileTaskEnv):
-    task_spec: TaskSpec = PUSH_CHAIR
     camera_resolution = (48, 120)
     # Seen from the 2 m head the star base's legs are 1-2 rays thick at 48 x 120: a fovea over them.
     fovea_class = "chair_base"
@@ -68,7 +80,7 @@ class PushChairEnv(MobileTaskEnv):
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
         super().__init__(split=split, camera_mount=camera_mount, **kwargs)
-        self.chairs = chair_split(split)
+        self.chairs = chair_split(split, self.task_spec.split_sizes)
         self.chair: ChairSpec | None = None
 
     # ---- scene ------------------------------------------------------------------------------------
