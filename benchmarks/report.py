@@ -437,20 +437,10 @@ def _bc_table(name: str) -> list[str]:
     return lines + _table(header, rows) + _source(name, "bench_bc")
 
 
-# The paper's BC table (success %, mean ± std over 5 seeds, 100 demos per task), quoted for comparison from
-# the Frame Mining paper via ../shared/notes/frame-mining-reference.md: not fm-il measurements.
-PAPER_BC = {
-    "OpenCabinetDoor-v0": {"base": "50 ± 3", "ee": "85 ± 3", "fm_ma": "83 ± 4"},
-    "OpenCabinetDrawer-v0": {"base": "72 ± 4", "ee": "88 ± 2", "fm_ma": "88 ± 2"},
-    "PushChair-v0": {"base": "38 ± 3", "ee": "28 ± 2", "fm_ma": "42 ± 4"},
-    "MoveBucket-v0": {"base": "76 ± 4", "ee": "80 ± 2", "fm_ma": "91 ± 2"},
-}
-
-
-# The paper's online RL (PPO from scratch, 4-20 M env steps), FM-MA, success %: quoted for comparison from
-# the Frame Mining paper via ../shared/notes/frame-mining-reference.md, not fm-il measurements.
-PAPER_RL_FM_MA = {"OpenCabinetDoor-v0": "84 ± 2", "OpenCabinetDrawer-v0": "93 ± 1", "PushChair-v0": "36 ± 4",
-                  "MoveBucket-v0": "81 ± 3", "PickObject-v0": "94 ± 2"}  # fmt: skip
+# The paper's numbers, stored once as data (benchmarks/paper_results.json): quoted, not fm-il measurements.
+PAPER = json.loads((Path(__file__).resolve().parent / "paper_results.json").read_text())
+PAPER_BC = {task: row for task, row in PAPER["bc"].items() if task != "about"}
+PAPER_RL_FM_MA = {task: row["fm_ma"] for task, row in PAPER["rl"].items() if task != "about"}
 
 
 POLICY_NAMES = {"frameminer_ma": "FM-MA", "frameminer_fc": "FM-FC", "frameminer_tg": "FM-TG"}
