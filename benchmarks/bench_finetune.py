@@ -41,7 +41,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 
 from benchmarks.bench_bc import ENV, SAVE_EVERY, VARIANTS, evaluate, train, variant_frames  # noqa: E402
-from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, recipe_row  # noqa: E402
+from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, bc_results, is_recipe_run  # noqa: E402
 from benchmarks.common import (  # noqa: E402
     RESULTS,
     RUN_EVAL,
@@ -111,13 +111,13 @@ PERIODIC_EVAL_SEED = 50_000  # the residual runs' periodic evaluations (the lear
 def bc_run(task: str, variant: str, seed: int, expert: str | None = None) -> dict | None:
     """The recipe's BC run of (variant, seed) on ``expert``'s demos (by default the task's default expert's)
     from its results JSON, if there is one."""
-    pick = task == "PickObject-v0"
-    path = RESULTS / (f"bc_recipe_{task}.json" if pick else f"bc_{task}.json")
+    path = bc_results(task)
     if not path.exists():
         return None
     runs, expert = json.loads(path.read_text())["runs"], expert or default_expert(task)
-    match = (r for r in runs if (r["variant"], r["seed"]) == (variant, seed)
-             and (r["row"] == recipe_row(expert) if pick else run_expert(r) == expert))  # fmt: skip
+    match = (
+        r for r in runs if (r["variant"], r["seed"]) == (variant, seed) and is_recipe_run(task, r, expert)
+    )
     return next(match, None)
 
 
@@ -129,7 +129,7 @@ def shipped_copy(task: str, run: dict) -> Path | None:
         prov = provenance(task)
     except ConfigError:
         return None
-    source = f"bc_recipe_{task}.json" if task == "PickObject-v0" else f"bc_{task}.json"
+    source = bc_results(task).name
     same = (Path(prov["source"]).name, prov["variant"], prov["seed"], prov["train_flags"], run_expert(prov))
     ours = (source, run["variant"], run["seed"], run.get("train_flags"), run_expert(run))
     return shipped_policy(task) if same == ours else None

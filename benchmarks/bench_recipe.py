@@ -40,10 +40,13 @@ from benchmarks.common import (
     expert_suffix,
     fits,
     parse_deadline,
+    run_expert,
     task_dataset_root,
     torch_threads,
     write_result,
 )
+from fm_il.envs.pick_object import PICK_OBJECT
+from fm_il.experts import EXPERT_KINDS
 from fm_il.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
@@ -84,15 +87,24 @@ def recipe_row(expert: str) -> str:
 def bc_dataset(task: str, expert: str, demos: int = 100) -> Path:
     """The demos the BC tables train on: PickObject's are its recipe row's for that expert (``recipe_row``),
     every other task's ``task_dataset_root``."""
-    if task == "PickObject-v0" and demos == ROWS[RECIPE].demos:
+    if task == RECIPE_TASK and demos == ROWS[RECIPE].demos:
         return Path(ROWS[recipe_row(expert)].dataset)
     return task_dataset_root(task, demos, expert)
 
 
 def bc_results(task: str) -> Path:
-    """The results file of the task's BC table: PickObject's recipe runs are this benchmark's (row
-    ``RECIPE``), every other task's ``bench_task_bc``'s (which runs the recipe only)."""
-    return RESULTS / (f"{NAME}.json" if task == "PickObject-v0" else f"bc_{task}.json")
+    """The results file of the task's BC table: the recipe task's (PickObject's) are this benchmark's recipe
+    runs (row ``RECIPE``), every other task's ``bench_task_bc``'s (which runs the recipe only)."""
+    return RESULTS / (f"{NAME}.json" if task == RECIPE_TASK else f"bc_{task}.json")
+
+
+def is_recipe_run(task: str, run: dict, expert: str | None = None) -> bool:
+    """Whether a run of ``bc_results(task)`` trained the recipe (on ``expert``'s demos, if given): in the recipe
+    task's file only the recipe rows did; every run of the other tasks' files did."""
+    if task != RECIPE_TASK:
+        return expert is None or run_expert(run) == expert
+    experts = EXPERT_KINDS if expert is None else (expert,)
+    return run.get("row") in {recipe_row(e) for e in experts}
 
 
 LEVER_STEPS = 15_000
@@ -148,7 +160,8 @@ ROWS: dict[str, Row] = {
         builds_on="chunk_scale",
     ),
 }
-NAME = "bc_recipe_PickObject-v0"
+RECIPE_TASK = PICK_OBJECT.name  # the task the BC recipe was chosen on (its lever rows are this benchmark's)
+NAME = f"bc_recipe_{RECIPE_TASK}"
 RECIPE = (
     "chunk_scale"  # the row whose flags are the recommended recipe (configs/pick_object_bc_recipe_*.json)
 )
@@ -192,7 +205,7 @@ def run_dir(args: argparse.Namespace, row: str, variant: str, seed: int) -> Path
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--task", default=RECIPE_TASK)
     p.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     p.add_argument("--variants", nargs="+", default=["fm_ma"], choices=["base", "ee", "fm_ma"])
     p.add_argument("--seeds", nargs="+", type=int, default=[1000])

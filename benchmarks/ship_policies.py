@@ -23,9 +23,8 @@ import argparse
 import json
 from pathlib import Path
 
-from benchmarks.bench_recipe import bc_results, recipe_row
+from benchmarks.bench_recipe import bc_results, is_recipe_run
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
-from fm_il.experts import EXPERT_KINDS
 from fm_il.tasks import TASKS
 from fm_il_apps.shipped import ship_checkpoint, shipped_policy, weights_digest, write_provenance
 
@@ -55,13 +54,12 @@ def fresh_evaluation(task: str, episodes: int, record: dict) -> dict:
 def candidates(task: str) -> tuple[str, list[dict]]:
     """(results file, its FM-MA runs with the BC recipe and a held-out success)."""
     path = bc_results(task)
-    name = path.name
-    recipe_rows = {recipe_row(expert) for expert in EXPERT_KINDS}
-    keep = (lambda r: r.get("row") in recipe_rows) if task == "PickObject-v0" else (lambda r: True)
     if not path.exists():
-        return name, []
+        return path.name, []
     runs = json.loads(path.read_text())["runs"]
-    return name, [r for r in runs if r["variant"] in FM_MA_VARIANTS and keep(r) and "success_rate" in r]
+    return path.name, [
+        r for r in runs if r["variant"] in FM_MA_VARIANTS and is_recipe_run(task, r) and "success_rate" in r
+    ]
 
 
 def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
