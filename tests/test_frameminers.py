@@ -208,20 +208,56 @@ def test_single_frame_policy_is_still_the_fm_pointnet_plugin():
     assert isinstance(make("frameminer_ma")[1], FrameMinerMAPolicy)
 
 
-@pytest.mark.parametrize("policy_type", ["fm_pointnet", "frameminer_ma"])
-def test_learned_se3_and_sparse_conv_are_selectable(policy_type):
+def test_learned_se3_moves_the_cloud_rigidly_and_learns_from_the_loss():
+    """``--policy.learned_se3``: at its start the backbone sees the cloud as given; once its transform is not
+    the identity it sees a rigid motion of it (distances kept, colour and segmentation untouched), and the
+    policy's loss reaches the SE(3) network's weights."""
+    _, policy, pre, _ = make("frameminer_ma", learned_se3=True)
+    clouds, _ = policy.encoder.inputs(pre(make_batch()))
+    se3 = policy.encoder.se3
+    torch.testing.assert_close(se3(clouds), clouds)  # the identity at initialisation
+    with torch.no_grad():
+        for lin in se3.head:
+            lin.bias.add_(torch.tensor([0.0, 0.3, 0.0, -0.3, 0.0, 0.0, 0.1, -0.2, 0.05]))
+    moved = se3(clouds)
+    assert not torch.allclose(moved[..., :3], clouds[..., :3], atol=1e-3)
+    torch.testing.assert_close(moved[..., 3:], clouds[..., 3:])
+    exact = "donot_use_mm_for_euclid_dist"
+    torch.testing.assert_close(torch.cdist(moved[..., :3], moved[..., :3], compute_mode=exact),
+                               torch.cdist(clouds[..., :3], clouds[..., :3], compute_mode=exact), atol=1e-5, rtol=0)  # fmt: skip
+    loss, _ = policy.forward(pre(make_batch()))
+    loss.backward()
+    assert all(lin.weight.grad is not None and lin.weight.grad.abs().sum() > 0 for lin in se3.head)
+
+
+def test_sparse_conv_backbone_is_its_own_and_ignores_point_order():
+    """``--policy.backbone=sparse_conv``: features unlike PointNet's from the same batch, the same features
+    whatever the order of the points, and gradients into its convolutions."""
     n = torch.get_num_threads()
     try:
-        for kw in ({"learned_se3": True}, {"backbone": "sparse_conv", "sparse_channels": [8, 16, 16, 16]}):
-            _, policy, pre, _ = make(policy_type, **kw)
-            loss, _ = policy.forward(pre(make_batch()))
-            loss.backward()
-            assert torch.isfinite(loss)
+        _, sparse, pre, _ = make("frameminer_ma", backbone="sparse_conv", sparse_channels=[8, 16, 16, 16])
+        _, pointnet, _, _ = make("frameminer_ma")
+        batch = pre(make_batch())
+        clouds, _ = sparse.encoder.inputs(batch)
+        features = sparse.encoder.backbone(clouds)
+        assert features.shape[:2] == clouds.shape[:2]
+        order = torch.randperm(clouds.shape[2], generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(
+            sparse.encoder.backbone(clouds[:, :, order]), features, atol=1e-5, rtol=1e-5
+        )
+        other = pointnet.encoder.backbone(clouds)
+        assert features.shape != other.shape or not torch.allclose(features, other)
+        loss, _ = sparse.forward(batch)
+        loss.backward()
+        grads = [p.grad for p in sparse.encoder.backbone.parameters()]
+        assert grads and all(g is not None for g in grads) and any(g.abs().sum() > 0 for g in grads)
     finally:
         torch.set_num_threads(n)
 
 
-def test_weight_plot_writes_a_png(tmp_path):
+def test_weight_plot_draws_each_groups_mean_weight_per_frame_and_the_stages(tmp_path):
+    import matplotlib.pyplot as plt
+
     from benchmarks.plot_fm_weights import plot
 
     w = torch.softmax(torch.randn(30, 2, 4), dim=1)
@@ -229,4 +265,15 @@ def test_weight_plot_writes_a_png(tmp_path):
               "stages": {"reach": 4, "grasp": 9, "lift": None}}  # fmt: skip
     out = tmp_path / "w.png"
     plot(record, GROUPS, out)
-    assert out.stat().st_size > 1000 and out.read_bytes()[:4] == b"\x89PNG"
+    fig = plt.gcf()
+    assert out.exists() and [ax.get_title().split(" ")[0] for ax in fig.axes] == list(GROUPS)
+    for ax, idx in zip(fig.axes, GROUPS.values(), strict=True):
+        curves = [line for line in ax.get_lines() if line.get_label() in record["frames"]]
+        for f, line in enumerate(curves):  # one curve per frame: the group's mean weight at every step
+            torch.testing.assert_close(torch.as_tensor(line.get_ydata()).float(), w[:, f, idx].mean(dim=1))
+        stage_x = sorted(line.get_xdata()[0] for line in ax.get_lines() if line.get_linestyle() == "--")
+        assert len(curves) == 2 and stage_x == [
+            3,
+            8,
+        ]  # reach at step 4, grasp at 9 (x counts from 0); lift never
+    plt.close(fig)
