@@ -73,31 +73,36 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
 
 
 def test_a_bc_run_cut_short_is_trained_on_and_evaluated_only_once_trained(tmp_path, monkeypatch):
-    calls = []
-    monkeypatch.setattr(fm_il.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
-    monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: calls.append("train") or None)  # deadline
-    assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242) is None and calls == ["generate", "train"]
-    calls.clear()
+    """A BC starting point that the deadline stopped has no result (nothing evaluated a half-trained policy);
+    the call that finishes it evaluates its own checkpoint once and keeps the result; later calls reuse it."""
+    monkeypatch.setattr(fm_il.generate, "generate_dataset", lambda *a, **k: None)
+    run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
 
-    # resumable, bounded by the deadline: bench_bc.train continues the run folder from its last checkpoint
-    def train(*args, save_every, deadline):
-        calls.append("train")
-        assert save_every == bench_finetune.SAVE_EVERY and deadline is None
-        return {"run_dir": "r"}
+    def must_not_evaluate(*a, **k):
+        raise AssertionError("evaluated a policy that is not (or no longer needs to be) evaluated")
 
+    monkeypatch.setattr(bench_finetune, "evaluate", must_not_evaluate)
+    monkeypatch.setattr(bench_finetune, "train", lambda *a, **k: None)  # the deadline stopped it
+    assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242) is None
+    assert not (run_dir / bench_finetune.BC_RESULT).exists()
+
+    def train(variant, rargs, seed, flags, where, save_every, deadline):  # resumable, bounded by the deadline
+        assert where == run_dir and save_every == bench_finetune.SAVE_EVERY and deadline is None
+        where.mkdir(parents=True)  # as bench_bc.train's run folder
+        return {"run_dir": str(where)}
+
+    evaluated = []
     monkeypatch.setattr(bench_finetune, "train", train)
     monkeypatch.setattr(
-        bench_finetune, "evaluate", lambda *a, **k: calls.append("eval") or {"success_rate": 0.5}
+        bench_finetune, "evaluate", lambda model, *a, **k: evaluated.append(model) or {"success_rate": 0.5}
     )
-    run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
-    run_dir.mkdir(parents=True)
-    (run_dir / "train.log").write_text("step:100 loss:0.5\n")  # an attempt a deadline or crash cut short
-    _, info = bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)
-    assert calls == ["generate", "train", "eval"]
-    assert info == {"run_dir": "r", "success_rate": 0.5}
-    # finished now: the next call takes it as it is
-    assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)[1] == info
-    assert calls == ["generate", "train", "eval"]
+    model, info = bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242)
+    assert model == run_dir / RUN_MODEL and evaluated == [model]  # its own checkpoint, once
+    assert info == {"run_dir": str(run_dir), "success_rate": 0.5}
+    assert json.loads((run_dir / bench_finetune.BC_RESULT).read_text()) == info
+    monkeypatch.setattr(bench_finetune, "train", must_not_evaluate)
+    monkeypatch.setattr(bench_finetune, "evaluate", must_not_evaluate)
+    assert bench_finetune.bc_checkpoint(_bc_args(tmp_path), 4242) == (model, info)  # finished: taken as it is
 
 
 def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh_episodes(

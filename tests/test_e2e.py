@@ -38,7 +38,8 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
     info = json.loads(Path(eval_dir / "eval_info.json").read_text())
     overall = info.get("overall", info)
     assert overall["n_episodes"] == 3
-    assert 0.0 <= overall["pc_success"] <= 100.0
+    successes = info["per_task"][0]["metrics"]["successes"]
+    assert len(successes) == 3 and overall["pc_success"] == 100.0 * sum(successes) / 3  # the episodes' own
     assert list((eval_dir / "videos").rglob("*.mp4"))
 
     # fm-il eval: the same evaluation (same episodes, same outcome), plus where each episode stopped.
@@ -49,7 +50,7 @@ def test_train_then_eval_with_lerobot_clis(tiny_dataset, tmp_path):
     assert staged["per_task"][0]["metrics"]["successes"] == info["per_task"][0]["metrics"]["successes"]
     assert staged["per_task"][0]["metrics"]["sum_rewards"] == info["per_task"][0]["metrics"]["sum_rewards"]
     block = staged["fm_il_stages"]
-    assert block["stages"] == ["reach", "grasp", "lift", "at_goal", "hold"]
+    assert block["stages"] == list(TASKS["PickObject-v0"].stages)
     assert [e["seed"] for e in block["per_episode"]] == [7, 8, 9]  # the second rollout batch is cut to 1
     for e in block["per_episode"]:
         assert e["success"] == (e["stages"]["hold"] is not None)

@@ -69,3 +69,27 @@ def test_specs_check_themselves():
         spec.action_groups["base"] = (4,)  # read-only
     with pytest.raises(ConfigError, match="unknown task .*PickObject-v0"):
         task_spec("PickCube-v9")
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_the_dense_reward_rises_stage_by_stage_along_the_experts_episode(name):
+    """The scripted expert succeeds on a training episode; the reward's mean over each stretch between
+    stages (start -> first stage -> ... -> success) rises from stretch to stretch, and it is 1 at success."""
+    env = make_env(name, render_mode=None)
+    try:
+        env.reset(seed=3)
+        raw = env.unwrapped
+        expert = EXPERTS[name](raw)
+        expert.reset()
+        rewards, terminated = [], False
+        while not terminated and len(rewards) < raw.task_spec.episode_steps:
+            _, reward, terminated, _, _ = env.step(expert.act())
+            rewards.append(reward)
+        stages = raw.episode_stages()
+        assert terminated and all(step is not None for step in stages.values()), stages
+        bounds = [0, *stages.values()]
+        means = [np.mean(rewards[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+        assert len(means) >= 3 and all(a < b for a, b in zip(means[:-1], means[1:], strict=False)), means
+        assert rewards[-1] == 1.0
+    finally:
+        env.close()
