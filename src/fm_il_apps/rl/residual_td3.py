@@ -65,7 +65,7 @@ class ResidualTD3Config:
     batch_size: int = 256
     updates_per_env_step: float = 0.5  # gradient steps per env step (UTD)
     # The actor learns slowly on purpose: at 1e-4 a PickObject run's critic-driven corrections took the
-    # policy from 70 % to 25 % held-out success within 20 000 env steps (benchmarks/README.md, session 31).
+    # policy from 70 % to 25 % held-out success within 20 000 env steps (benchmarks/NOTEBOOK.md, session 31).
     # ResFiT uses 1e-6 with 4 actor updates per env step; 1e-5 at a quarter of an actor update per env
     # step moves the residual about as far per env step.
     actor_lr: float = 1e-5
@@ -82,7 +82,7 @@ class ResidualTD3Config:
     # Regularized Regression's binary filter (Wang et al. 2020): the actor regresses onto the residuals in the
     # batch (explored or the demos') that the critics value above its own, min over critics
     # ``Q(s, a) > Q(s, actor(s))``; it never follows the critic's gradient out of the data, where a
-    # PickObject run's plain TD3 fell from 70 % to 5 % in 20 000 env steps (benchmarks/README.md, session 33).
+    # PickObject run's plain TD3 fell from 70 % to 5 % in 20 000 env steps (benchmarks/NOTEBOOK.md, session 33).
     actor_loss: str = "td3_bc"
     # CRR's filter. "min": the batch residual ``a`` is preferred where min over critics Q(s, a) > min over
     # critics Q(s, actor(s)). "agree": only where every critic prefers it, Q_i(s, a) > Q_i(s, actor(s)) for
