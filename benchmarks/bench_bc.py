@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from benchmarks.common import (
+    RECIPE_TASK,
     RESULTS,
     RUN_CHECKPOINT,
     RUN_EVAL,
@@ -39,7 +40,7 @@ from benchmarks.common import (
     write_result,
 )
 from fm_il.frames import check_frames
-from fm_il.tasks import task_spec
+from fm_il.tasks import TASKS, task_spec
 from fm_il_apps.commands import (
     console_script,
     eval_command,
@@ -299,7 +300,7 @@ def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[di
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--task", default=RECIPE_TASK, choices=sorted(TASKS))
     p.add_argument("--dataset", default="outputs/datasets/pick_object_100")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002], help="for base, ee, fm_ma")

@@ -22,6 +22,7 @@ from benchmarks.common import write_result
 from fm_il.envs import make_env
 from fm_il.experts import EXPERT_KINDS, default_expert, make_expert
 from fm_il.generate import generate_dataset
+from fm_il.tasks import TASKS
 
 
 def expert_success(task: str, split: str, episodes: int, seed: int, kind: str = "scripted") -> dict:
@@ -44,7 +45,7 @@ def expert_success(task: str, split: str, episodes: int, seed: int, kind: str = 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument(
         "--root", default=None, help="dataset folder (default: the one the BC benchmarks train on)"

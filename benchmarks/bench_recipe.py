@@ -33,6 +33,7 @@ from pathlib import Path
 
 from benchmarks.bench_bc import VARIANTS, evaluate, expected_seconds, train, variant_frames
 from benchmarks.common import (
+    RECIPE_TASK,
     RESULTS,
     RUN_EVAL,
     RUN_MODEL,
@@ -45,7 +46,6 @@ from benchmarks.common import (
     torch_threads,
     write_result,
 )
-from fm_il.envs.pick_object import PICK_OBJECT
 from fm_il.experts import EXPERT_KINDS
 from fm_il.generate import generate_dataset
 
@@ -160,7 +160,6 @@ ROWS: dict[str, Row] = {
         builds_on="chunk_scale",
     ),
 }
-RECIPE_TASK = PICK_OBJECT.name  # the task the BC recipe was chosen on (its lever rows are this benchmark's)
 NAME = f"bc_recipe_{RECIPE_TASK}"
 RECIPE = (
     "chunk_scale"  # the row whose flags are the recommended recipe (configs/pick_object_bc_recipe_*.json)

@@ -16,6 +16,9 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# The task the BC recipe was chosen on (the paper's recipe study, bench_bc, and the recipe's lever rows,
+# bench_recipe, are its); every other benchmark takes the task from the command line.
+RECIPE_TASK = "PickObject-v0"
 # A benchmark run's folder (bench_bc.train / evaluate): lerobot-train's output, its last checkpoint and the
 # held-out evaluation; every benchmark that reads a run folder takes these.
 RUN_TRAIN = Path("train")

@@ -25,7 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks.common import RESULTS, write_result  # noqa: E402
+from benchmarks.common import RECIPE_TASK, RESULTS, write_result  # noqa: E402
+from fm_il.tasks import TASKS  # noqa: E402
 
 
 def record_episode(policy_path: str, task: str, seed: int, split: str) -> dict:
@@ -103,7 +104,7 @@ def plot(record: dict, groups: dict[str, list[int]], out: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy-path", required=True)
-    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--seed", type=int, default=1000, help="the first episode seed to try")
     p.add_argument("--tries", type=int, default=10, help="episodes to try until one succeeds")
     p.add_argument("--split", default="test")
@@ -112,7 +113,7 @@ def main() -> None:
     from fm_il.tasks import task_spec
 
     if args.out is None:
-        name = "fm_ma_weights" if args.task == "PickObject-v0" else f"fm_ma_weights_{args.task}"
+        name = "fm_ma_weights" if args.task == RECIPE_TASK else f"fm_ma_weights_{args.task}"
         args.out = str(RESULTS / f"{name}.png")
     for seed in range(args.seed, args.seed + args.tries):
         record = record_episode(args.policy_path, args.task, seed, args.split)
