@@ -31,6 +31,7 @@ STATE_KEY = "observation.state"
 GOAL_KEY = "observation.goal_pos"
 POSE_PREFIX = "observation.pose."
 ENV_POINT_CLOUD_KEY, ENV_STATE_KEY, ENV_GOAL_KEY = "point_cloud", "agent_pos", "goal_pos"
+ENV_POSE_PREFIX = "pose."
 
 
 def pose_key(frame: str) -> str:
@@ -39,13 +40,19 @@ def pose_key(frame: str) -> str:
 
 def env_pose_key(frame: str) -> str:
     """The env observation's key of ``frame``'s pose."""
-    return f"pose.{frame}"
+    return f"{ENV_POSE_PREFIX}{frame}"
 
 
 def lerobot_keys(frames: list[str] | tuple[str, ...]) -> dict[str, str]:
     """Env observation key -> LeRobot key, for an env whose observation has the poses of ``frames``."""
     return {ENV_STATE_KEY: STATE_KEY, ENV_POINT_CLOUD_KEY: POINT_CLOUD_KEY, ENV_GOAL_KEY: GOAL_KEY,
             **{env_pose_key(f): pose_key(f) for f in frames}}  # fmt: skip
+
+
+def lerobot_observation(obs: dict) -> dict:
+    """An env observation under LeRobot's keys, in its own order (the frames are those it has poses of)."""
+    keys = lerobot_keys([k.removeprefix(ENV_POSE_PREFIX) for k in obs if k.startswith(ENV_POSE_PREFIX)])
+    return {keys[k]: v for k, v in obs.items()}
 
 
 def posed_frames(keys) -> list[str]:

@@ -37,7 +37,7 @@ from fm_il.atomic import publish_folder, write_json_atomic
 from fm_il.envs import make_env
 from fm_il.errors import ConfigError
 from fm_il.experts import default_expert, make_expert
-from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, lerobot_keys, pose_key
+from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, lerobot_observation, pose_key
 from fm_il.journal import Journal, dataset_files, restore_commit
 from fm_il.pointcloud import N_POINTS
 from fm_il.tasks import GOAL_DIM, task_spec
@@ -110,7 +110,7 @@ def _record_episode(env, expert, seed: int, task_text: str, action_noise: float 
     frames = []
     while True:
         action = expert.act()
-        frame = {key: obs[env_key] for env_key, key in lerobot_keys(env.unwrapped.frames).items()}
+        frame = lerobot_observation(obs)
         executed = action
         if action_noise > 0:
             noise = noise_rng.normal(0.0, action_noise, size=action.shape)
