@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from benchmarks.common import (
+    RECIPE_TASK,
     RESULTS,
     RUN_CHECKPOINT,
     RUN_EVAL,
@@ -38,9 +39,15 @@ from benchmarks.common import (
     torch_threads,
     write_result,
 )
-from fm_il.cli import _lerobot_script, eval_command, eval_summary, lerobot_train_command, policy_flags
 from fm_il.frames import check_frames
-from fm_il.tasks import task_spec
+from fm_il.tasks import TASKS, task_spec
+from fm_il_apps.commands import (
+    console_script,
+    eval_command,
+    eval_summary,
+    lerobot_train_command,
+    policy_flags,
+)
 
 # (policy type, frames); "hands" stands for every end-effector frame of the task (``ee``, or ``ee_left``
 # and ``ee_right`` on the dual-arm robot): see ``variant_frames``.
@@ -226,7 +233,7 @@ def train(
                                         fast_data=True, save_freq=save_every)  # fmt: skip
         else:
             config = run / RUN_MODEL / "train_config.json"
-            cmd = [_lerobot_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
+            cmd = [console_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
         t0 = time.perf_counter()
         finished = run_until(cmd, run / "train.log", ENV, deadline)
         parts.append({"from_step": step or 0, "to_step": checkpoint_step(run) or 0,
@@ -293,7 +300,7 @@ def run_variant(variant: str, args: argparse.Namespace, seed: int, runs: list[di
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="PickObject-v0")
+    p.add_argument("--task", default=RECIPE_TASK, choices=sorted(TASKS))
     p.add_argument("--dataset", default="outputs/datasets/pick_object_100")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002], help="for base, ee, fm_ma")

@@ -16,6 +16,9 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# The task the BC recipe was chosen on (the paper's recipe study, bench_bc, and the recipe's lever rows,
+# bench_recipe, are its); every other benchmark takes the task from the command line.
+RECIPE_TASK = "PickObject-v0"
 # A benchmark run's folder (bench_bc.train / evaluate): lerobot-train's output, its last checkpoint and the
 # held-out evaluation; every benchmark that reads a run folder takes these.
 RUN_TRAIN = Path("train")
@@ -111,8 +114,8 @@ def can_resume(out: Path) -> bool:
     """Whether the RL run folder ``out`` has a checkpoint to resume from (``checkpoints/last``). A folder
     without one is from a run stopped before its first checkpoint: it is removed, so the run starts afresh
     (the training commands refuse a fresh start into a folder that exists)."""
-    # imported here, not at the top: fm_il.rl.ppo loads torch, which most benchmarks (report.py) never need
-    from fm_il.rl.ppo import CHECKPOINTS
+    # imported here, not at the top: fm_il_apps.rl.ppo loads torch, which most benchmarks (report.py) never need
+    from fm_il_apps.rl.ppo import CHECKPOINTS
 
     if (out / CHECKPOINTS / "last").exists():
         return True

@@ -4,8 +4,10 @@ import pytest
 
 from fm_il.envs import make_env
 from fm_il.envs.objects import FAMILIES, object_split
+from fm_il.envs.pick_object import PICK_OBJECT
 from fm_il.errors import ConfigError
-from fm_il_data_gen.experts import PickObjectExpert
+from fm_il.experts import PickObjectExpert
+from fm_il.pointcloud import N_POINTS
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +20,7 @@ def env():
 def test_reset_and_step_match_spaces(env):
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
-    assert obs["point_cloud"].shape == (1200, 9)
+    assert obs["point_cloud"].shape == (N_POINTS, 9)
     assert set(np.unique(obs["point_cloud"][:, 6:].sum(1))) <= {1.0}  # one class per point
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs)
@@ -98,7 +100,7 @@ def test_expert_episode_passes_every_stage_in_order(env):
 
 
 def test_stage_breakdown_counts_the_first_missed_stage():
-    from fm_il.evaluate import first_missed_stage, stage_breakdown
+    from fm_il_apps.evaluate import first_missed_stage, stage_breakdown
 
     names = ["reach", "grasp", "hold"]
     # The fifth episode succeeded without ever passing the reach test: it counts as succeeded, not as a reach
@@ -134,12 +136,15 @@ def test_bad_action_and_unknown_task():
 
 
 def test_object_split_is_fixed_and_disjoint():
-    train, test = object_split("train"), object_split("test")
+    train, test = (
+        object_split("train", PICK_OBJECT.split_sizes),
+        object_split("test", PICK_OBJECT.split_sizes),
+    )
     assert {o.family for o in train} == set(FAMILIES) == {o.family for o in test}
     assert not {o.parts for o in train} & {o.parts for o in test}
-    assert object_split("train") == train
+    assert object_split("train", PICK_OBJECT.split_sizes) == train
     with pytest.raises(ValueError, match="split"):
-        object_split("val")
+        object_split("val", PICK_OBJECT.split_sizes)
 
 
 def test_gl_and_ray_backends_see_the_same_cloud():
