@@ -93,3 +93,12 @@ def test_the_dense_reward_rises_stage_by_stage_along_the_experts_episode(name):
         assert rewards[-1] == 1.0
     finally:
         env.close()
+
+
+def test_a_dataset_repo_id_names_its_task_only_in_fm_ils_namespace():
+    from fm_il.tasks import task_of_repo_id
+
+    for name, spec in TASKS.items():
+        assert task_of_repo_id(spec.repo_id) == name and spec.repo_id.endswith(f"/{name}")
+    assert task_of_repo_id("someone/PickObject-v0") is None and task_of_repo_id("fm_il/PickCube-v0") is None
+    assert task_of_repo_id("") is None

@@ -214,7 +214,7 @@ def generate_dataset(
     episode that was being recorded."""
     spec = task_spec(task)
     root = Path(root) if shard is None else shard.root(Path(root))
-    repo_id = repo_id or f"fm_il/{task}"
+    repo_id = repo_id or task_spec(task).repo_id
     progress_path = root / "meta" / PROGRESS_FILE
     journal = Journal(root)
     if n_episodes < 1 or chunk_size < 1:
@@ -408,7 +408,7 @@ def merge_shards(root: str | Path, overwrite: bool = False) -> Path:
                 raise ConfigError(f"shard {r.name} has {k}={s[k]!r}, shard {roots[0].name} {states[0][k]!r}")
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} already exists; pass --overwrite to replace it")
-    repo_id = states[0].get("repo_id") or f"fm_il/{states[0]['task']}"
+    repo_id = states[0].get("repo_id") or task_spec(states[0]["task"]).repo_id
     # Merged into a hidden folder that becomes `root` in one rename: a kill leaves no half-merged dataset
     # where a later command would take it for a whole one (the next merge starts the hidden folder anew).
     building = root.with_name(f".{root.name}.merging")

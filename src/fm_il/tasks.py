@@ -19,6 +19,7 @@ from fm_il.actions import action_names, check_action_groups
 from fm_il.errors import ConfigError
 from fm_il.frames import check_frames
 
+NAMESPACE = "fm_il"  # the gymnasium namespace of the tasks and the owner of their default dataset repo ids
 SPLITS = ("train", "test")  # every task's object split: training objects, held-out objects
 GOAL_DIM = 3  # every task's goal is a 3-D position (PickObject: the object's target; cabinets: the handle's)
 
@@ -55,7 +56,12 @@ class TaskSpec:
 
     @property
     def gym_id(self) -> str:
-        return f"fm_il/{self.name}"
+        return f"{NAMESPACE}/{self.name}"
+
+    @property
+    def repo_id(self) -> str:
+        """The default LeRobotDataset repo id of the task's datasets (``fm-il generate``)."""
+        return f"{NAMESPACE}/{self.name}"
 
     @property
     def action_dim(self) -> int:
@@ -129,6 +135,12 @@ def register_task(spec: TaskSpec):
         return cls
 
     return register
+
+
+def task_of_repo_id(repo_id: str) -> str | None:
+    """The task whose default dataset repo id ``repo_id`` is (``TaskSpec.repo_id``), else None."""
+    owner, _, name = repo_id.partition("/")
+    return name if owner == NAMESPACE and name in TASKS else None
 
 
 def check_task(task: str) -> None:

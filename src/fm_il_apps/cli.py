@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from fm_il.pointcloud import N_POINTS
+from fm_il.tasks import task_spec
 from fm_il_apps.commands import eval_command, eval_summary, lerobot_train_command, policy_flags
 
 
@@ -97,7 +98,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
     dataset = out / "dataset"
     rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
-                                         repo_id=f"fm_il/{args.task}", split="train", n_points=N_POINTS,
+                                         repo_id=task_spec(args.task).repo_id, split="train", n_points=N_POINTS,
                                          resume=False, overwrite=False, chunk_size=10, action_noise=0.0,
                                          expert=None, shard=None))  # fmt: skip
     if rc:

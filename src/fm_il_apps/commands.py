@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from fm_il.tasks import task_spec
+
 
 def console_script(name: str) -> str:
     """The ``lerobot-*`` console script next to this interpreter (the venv's), else from PATH."""
@@ -25,7 +27,7 @@ def lerobot_train_command(
     head = [console_script("fm-il"), "train"] if fast_data else [console_script("lerobot-train")]
     return [
         *head, *policy,
-        f"--dataset.repo_id=fm_il/{task}", f"--dataset.root={dataset}", "--policy.device=cpu",
+        f"--dataset.repo_id={task_spec(task).repo_id}", f"--dataset.root={dataset}", "--policy.device=cpu",
         "--policy.push_to_hub=false", f"--steps={steps}", f"--batch_size={batch_size}",
         f"--num_workers={num_workers}", f"--save_freq={save_freq or steps}", f"--log_freq={log_freq}",
         f"--output_dir={output_dir}", "--wandb.enable=false", *extra,

@@ -202,7 +202,9 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
     config = json.loads((model / "config.json").read_text())
     kind, training = _training_of(model)
     train_config = training if kind == "bc" else _bc_source_config(training)
-    dataset = dataset_repo_id or (train_config["dataset"]["repo_id"] if train_config else f"fm_il/{task}")
+    dataset = dataset_repo_id or (
+        train_config["dataset"]["repo_id"] if train_config else task_spec(task).repo_id
+    )
     frames = config.get("frames") or [config.get("frame")]
     spec = task_spec(task)
     data = ModelCardData(license="apache-2.0", library_name="lerobot", pipeline_tag="robotics", datasets=[dataset],

@@ -317,7 +317,7 @@ def demo_episodes(root: str | Path, task: str) -> list[dict[str, torch.Tensor]]:
     """A demo dataset's episodes (LeRobot keys; ``action`` in env units), read with LeRobot's dataset."""
     from fm_il.fast_dataset import InMemoryLeRobotDataset
 
-    ds = InMemoryLeRobotDataset(f"fm_il/{task}", root=root)
+    ds = InMemoryLeRobotDataset(task_spec(task).repo_id, root=root)
     cols, episodes = ds._columns, []
     keys = [k for k in cols if k.startswith("observation.")] + ["action", "next.reward", "next.success"]
     for ep in ds.meta.episodes:

@@ -40,16 +40,17 @@ def _shape_mismatch(model_file: str, config: PointCloudPolicyConfig, error: str)
 
 
 def _trained_task(train_config) -> str | None:
-    """The task a training run's ``train_config.json`` names (its env, else its dataset ``fm_il/<task>``)."""
+    """The task a training run's ``train_config.json`` names (its env, else its dataset's default repo id)."""
     import json
 
     try:
         run = json.loads(train_config.read_text())
     except (OSError, ValueError):
         return None
+    from fm_il.tasks import task_of_repo_id
+
     env = run.get("env") or {}
-    repo_id = (run.get("dataset") or {}).get("repo_id") or ""
-    return env.get("task") or (repo_id.split("/", 1)[1] if repo_id.startswith("fm_il/") else None)
+    return env.get("task") or task_of_repo_id((run.get("dataset") or {}).get("repo_id") or "")
 
 
 class PointCloudPolicy(PreTrainedPolicy):
