@@ -65,6 +65,8 @@ def test_specs_check_themselves():
         TaskSpec(**{**fields, "action_groups": {"arm": (0, 1, 2), "gripper": (2,)}})
     with pytest.raises(ConfigError, match="frame"):
         TaskSpec(**{**fields, "frames": ("world", "hand")})
+    with pytest.raises(ConfigError, match="robot_classes"):
+        TaskSpec(**{**fields, "robot_classes": ("robot",)})  # PickObject's robot is "arm" and "gripper"
     with pytest.raises(TypeError):
         spec.action_groups["base"] = (4,)  # read-only
     with pytest.raises(ConfigError, match="unknown task .*PickObject-v0"):

@@ -165,14 +165,30 @@ def attempt_seed(seed: int, episode: int, retry: int) -> int:
     return seed + retry * RETRY_SEED_STRIDE + episode
 
 
-# What datasets written before these options existed had: no noise, the scripted expert and no shards.
-LEGACY_PROGRESS = {"action_noise": 0.0, "expert": "scripted", "shard": None, "first_episode": 0}
+# What datasets written before these options existed had: no noise, the scripted expert, no shards, the
+# head cameras and the robot's points.
+LEGACY_PROGRESS = {"action_noise": 0.0, "expert": "scripted", "shard": None, "first_episode": 0,
+                   "camera_mount": None, "robot_points": True}  # fmt: skip
+
+
+def observation_options(task: str, camera_mount: str | None, robot_points: bool) -> dict:
+    """The env's observation options a dataset records (``camera_mount`` None: the task's own rig)."""
+    if camera_mount is not None and not task_spec(task).mobile:
+        raise ConfigError(f"--camera-mount is an option of the mobile-robot tasks, not of {task}")
+    return {"camera_mount": camera_mount, "robot_points": bool(robot_points)}
+
+
+def env_kwargs(options: dict) -> dict:
+    """``observation_options`` as env constructor keywords (the defaults left out)."""
+    kwargs = {} if options.get("camera_mount") is None else {"camera_mount": options["camera_mount"]}
+    return kwargs | ({} if options.get("robot_points", True) else {"robot_points": False})
 
 
 def _check_resumable(root: Path, saved: dict, state: dict, n_episodes: int) -> dict:
     """The saved progress (``LEGACY_PROGRESS`` filled in) to continue from, or a clear error where the
     settings differ."""
-    for k in ("task", "seed", "split", "n_points", "action_noise", "expert", "shard"):
+    for k in ("task", "seed", "split", "n_points", "action_noise", "expert", "shard", "camera_mount",
+              "robot_points"):  # fmt: skip
         if saved[k] != state[k]:
             raise ConfigError(
                 f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
@@ -206,13 +222,18 @@ def generate_dataset(
     action_noise: float = 0.0,
     expert: str | None = None,
     shard: Shard | None = None,
+    camera_mount: str | None = None,
+    robot_points: bool = True,
 ) -> GenerationResult:
     """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``, or when resuming the
     expert that began the dataset). ``shard``: record only that shard's block of the ``n_episodes`` episodes,
     into ``shard.root(root)`` (``merge_shards`` joins the shards into ``root``). Crash-safe at every moment
     (``fm_il.journal``): ``resume`` continues a run killed even by SIGKILL, losing at most the
-    episode that was being recorded."""
+    episode that was being recorded. ``camera_mount`` (mobile tasks; None: the head) and ``robot_points``
+    are the env's observation options (the paper's ablations); a dataset records them, and a resume must
+    use the same."""
     spec = task_spec(task)
+    env_options = observation_options(task, camera_mount, robot_points)
     root = Path(root) if shard is None else shard.root(Path(root))
     repo_id = repo_id or task_spec(task).repo_id
     progress_path = root / "meta" / PROGRESS_FILE
@@ -244,7 +265,7 @@ def generate_dataset(
         raise ConfigError(f"--action-noise must be >= 0, got {action_noise}")
     block = range(n_episodes) if shard is None else shard.episodes(n_episodes)
     state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "action_noise": action_noise,
-             "expert": expert, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
+             "expert": expert, **env_options, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
              "n_episodes": n_episodes, "first_episode": block.start, "attempts": 0, "episodes": 0, "retry": 0,
              "episode_seeds": [], "repo_id": repo_id}  # fmt: skip
     if saved is not None:
@@ -264,7 +285,7 @@ def generate_dataset(
         print(f"fm-il generate: {len(pending)} episode(s) recovered from the journal {journal.dir}")
     target = len(block) if shard is not None else n_episodes
 
-    env = make_env(task, split=split, n_points=n_points, render_mode=None)
+    env = make_env(task, split=split, n_points=n_points, render_mode=None, **env_kwargs(env_options))
     actor = make_expert(task, expert, env.unwrapped)
     task_text = spec.description
     max_attempts = max_attempts or 5 * target

@@ -40,6 +40,9 @@ class TaskSpec:
     # Evaluation stages in order (``fm-il eval`` reports the first missed one); the last is the success.
     stages: tuple[str, ...]
     objects: tuple[int, int]  # procedurally generated (training, held-out) objects, fixed by seed
+    # The classes that are the robot's own points (dropped with the env's ``robot_points=False``, the
+    # paper's "no robot points" ablation).
+    robot_classes: tuple[str, ...] = ("robot",)
     # What a state-based RL expert reads beyond the robot state, frame poses and goal (the env's
     # ``privileged_extras``), all in the robot-base frame: (what, how many numbers).
     privileged_extras: tuple[tuple[str, int], ...] = ()
@@ -51,6 +54,10 @@ class TaskSpec:
 
     def __post_init__(self):
         check_frames(self.frames)
+        if not self.robot_classes or set(self.robot_classes) - set(self.seg_classes):
+            raise ConfigError(
+                f"{self.name}: robot_classes {self.robot_classes} must name some of seg_classes {self.seg_classes}"
+            )
         check_action_groups(self.action_groups, self.action_dim)
         object.__setattr__(self, "action_groups", MappingProxyType(dict(self.action_groups)))
 

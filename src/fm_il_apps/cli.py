@@ -24,7 +24,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     res = generate_dataset(
         args.task, args.root, n_episodes=args.episodes, seed=args.seed, repo_id=args.repo_id, split=args.split,
         n_points=args.n_points, resume=args.resume, overwrite=args.overwrite, chunk_size=args.chunk_size,
-        action_noise=args.action_noise, expert=args.expert, shard=shard,
+        action_noise=args.action_noise, expert=args.expert, shard=shard, camera_mount=args.camera_mount,
+        robot_points=args.robot_points,
     )  # fmt: skip
     state = "interrupted" if res.interrupted else "done"
     print(f"{state}: {res.episodes} episodes ({res.attempts} attempts, expert success "
@@ -100,7 +101,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rc = cmd_generate(argparse.Namespace(task=args.task, root=dataset, episodes=args.episodes, seed=0,
                                          repo_id=task_spec(args.task).repo_id, split="train", n_points=N_POINTS,
                                          resume=False, overwrite=False, chunk_size=10, action_noise=0.0,
-                                         expert=None, shard=None))  # fmt: skip
+                                         expert=None, shard=None, camera_mount=None,
+                                         robot_points=True))  # fmt: skip
     if rc:
         return rc
     train_dir = out / "train"
@@ -183,6 +185,13 @@ PASSTHROUGH = {
 }  # fmt: skip
 
 
+def parse_bool(text: str) -> bool:
+    """``true`` / ``false`` (as LeRobot's draccus flags take them) for an argparse option."""
+    if text.lower() not in ("true", "false"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() == "true"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fm_il.envs import TASKS
     from fm_il.tasks import SPLITS
@@ -211,6 +220,21 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--shard", default=None, metavar="I/N",
                    help="record only shard I of N (a block of the episodes) into <root>-shard-I-of-N; run "
                         "each shard anywhere, then `fm-il merge-shards --root <root>`")  # fmt: skip
+    from fm_il.envs.mobile_robot import CAMERA_MOUNTS
+
+    g.add_argument(
+        "--camera-mount",
+        default=None,
+        choices=sorted(CAMERA_MOUNTS),
+        help="mobile tasks: where the camera rig sits (default head; base: the paper's ablation)",
+    )
+    g.add_argument(
+        "--robot-points",
+        default=True,
+        type=parse_bool,
+        metavar="{true,false}",
+        help="false: leave the robot's points out of the cloud (the paper's ablation)",
+    )
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")
     g.add_argument("--overwrite", action="store_true", help="delete an existing dataset first")
     g.set_defaults(fn=cmd_generate)

@@ -101,6 +101,7 @@ class PointCloudTaskEnv(gym.Env):
         render_width: int = 320,
         observation: str = "point_cloud",
         end_on_success: bool = True,
+        robot_points: bool = True,
     ):
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {observation!r}; use one of {OBSERVATIONS}")
@@ -110,6 +111,10 @@ class PointCloudTaskEnv(gym.Env):
             raise ValueError(f"n_points must be positive, got {n_points}")
         self.n_points = n_points
         self.observation = observation
+        # False: the paper's ablation without robot points. The robot's geoms still occlude what is behind
+        # them (a camera cannot see through the arm); the points they return are dropped before sampling,
+        # so the other classes share the point budget, and the robot's channels stay (all zero).
+        self.robot_points = robot_points
         # False: an episode runs to its time limit even after success, which keeps paying the full reward
         # while it holds. RL training wants that (ManiSkill's "ignore terminations"): ended at success, an
         # episode forfeits the dense reward it would still have earned, so the return would favour never
@@ -261,7 +266,7 @@ class PointCloudTaskEnv(gym.Env):
             return
         self._close_cameras()
         self.model, self.data = model, data
-        self._geom_class = self.geom_class(model)
+        self._geom_class = self._observed_classes(model)
         self._geom_rgb = geom_colours(model)
         h, w = self.camera_size
         if self.camera_backend == "ray":
@@ -273,10 +278,18 @@ class PointCloudTaskEnv(gym.Env):
     def relabel_geoms(self) -> None:
         """Recompute the geom classes (tasks whose classes change per episode, e.g. which part is the
         target, call it after choosing). The removed geoms must stay the same: the cameras skip them."""
-        classes = self.geom_class(self.model)
+        classes = self._observed_classes(self.model)
         if not np.array_equal(classes == REMOVED, self._geom_class == REMOVED):
             raise ValueError("relabel_geoms may not change which geoms are removed")
         self._geom_class = classes
+
+    def _observed_classes(self, model: mujoco.MjModel) -> np.ndarray:
+        """``geom_class``, with the robot's classes ``REMOVED`` when the cloud leaves out robot points."""
+        classes = self.geom_class(model)
+        if not self.robot_points:
+            classes = np.where(np.isin(classes, [self.class_id(c) for c in self.task_spec.robot_classes]),
+                               REMOVED, classes)  # fmt: skip
+        return classes
 
     def _close_cameras(self) -> None:
         for cam in self._cameras:
@@ -297,16 +310,19 @@ class PointCloudTaskEnv(gym.Env):
             return None
         return self.data.geom_xpos[geoms], self.model.geom_rbound[geoms]
 
-    def capture_point_cloud(self) -> np.ndarray:
+    def fused_point_cloud(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every camera's points now, fused: ``(features, class ids)`` before sampling."""
         fovea = self.fovea_spheres()
         if fovea is None:
             captures = [cam.capture(self.data) for cam in self._cameras]
         else:
             captures = [cam.capture(self.data, fovea, self.fovea_rays) for cam in self._cameras]
-        feats, classes = fuse_captures(
+        return fuse_captures(
             captures, self._geom_class, self._geom_rgb, len(self.seg_classes), min_z=self.table_height + 1e-3
         )
-        return sample_point_cloud(feats, classes, self.n_points, self._np_random_pc)
+
+    def capture_point_cloud(self) -> np.ndarray:
+        return sample_point_cloud(*self.fused_point_cloud(), self.n_points, self._np_random_pc)
 
     def get_obs(self) -> dict[str, np.ndarray] | np.ndarray:
         if self.observation == "state":

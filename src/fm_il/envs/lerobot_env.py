@@ -36,6 +36,8 @@ class FrameMiningEnvConfig(EnvConfig):
     camera_backend: str = "ray"
     # Mobile-robot tasks: "head" (default) or "base" (the paper's ablation: the camera rig on the base).
     camera_mount: str | None = None
+    # False: the robot's points are left out of the cloud (the paper's ablation; fm_il.envs.base).
+    robot_points: bool = True
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -101,6 +103,8 @@ class FrameMiningEnvConfig(EnvConfig):
         }
         if self.camera_mount is not None:
             kwargs["camera_mount"] = self.camera_mount
+        if not self.robot_points:
+            kwargs["robot_points"] = False
         return kwargs
 
 

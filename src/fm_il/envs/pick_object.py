@@ -106,6 +106,7 @@ PICK_OBJECT = TaskSpec(
     action_groups={"arm": (0, 1, 2), "gripper": (3,)},
     frames=("world", "base", "ee", "target"),
     seg_classes=("object", "arm", "gripper"),
+    robot_classes=("arm", "gripper"),
     state_layout=(
         ("sin of the 6 arm joints", 6),
         ("cos of the 6 arm joints", 6),
