@@ -63,6 +63,7 @@ def render() -> str:
     lines += _recipe_headline()
     for task in BC_TASK_ORDER:
         lines += _task_bc_table(task)
+    lines += _findings_table()
     for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
         lines += _weights_block(name)
     lines += _experts_table()
@@ -84,6 +85,36 @@ def render_details() -> str:
 
 
 BC_TASK_ORDER = ("OpenCabinetDoor-v0", "OpenCabinetDrawer-v0", "PushChair-v0", "MoveBucket-v0")
+
+
+def _findings_table() -> list[str]:
+    findings = _load("findings")
+    if not findings:
+        return []
+
+    def side(arm: dict | None) -> str:
+        if arm is None:
+            return "not measured"
+        return f"{arm['label']} {100 * arm['mean']:.0f} % ({len(arm['rates'])} × {arm['n']})"
+
+    rows = []
+    for f in findings["findings"].values():
+        for i, c in enumerate(f["comparisons"]):
+            diff = "" if "diff" not in c else f"{100 * c['diff']:+.0f} ± {100 * c['se']:.0f}"
+            first = f"{f['claim']}: **{f['verdict']}**" if i == 0 else ""
+            ours = c.get("text") or ("not measured" if "a" not in c else f"{side(c['a'])} vs {side(c['b'])}")
+            rows.append([first, f"`{c['task']}`", ours, diff, c["verdict"], c["paper"]])
+    notes = [f"- {f['claim']}: {f['note']}" for f in findings["findings"].values() if f["note"]]
+    missing = sorted({f["measure"] for f in findings["findings"].values() if "not measured" in f["verdict"]
+                      or any(c["verdict"] == "not measured" for c in f["comparisons"])})  # fmt: skip
+    return (["### Do the paper's findings hold here?", ""]
+            + _table(["finding (the paper's)", "task", "ours: success % (seeds × held-out episodes)",
+                      "difference ± SE (points)", "on this task", "paper"], rows)
+            + ["", "A difference counts when it exceeds twice its standard error (the larger of the seeds' spread "
+               "and the episodes' binomial error); \"on par\" holds unless the first is worse by that much. BC on "
+               "each task's default expert's demos.", *notes]
+            + (["", "Rows not measured yet: " + "; ".join(f"`{m}`" for m in missing) + "."] if missing else [])
+            + _source("findings", "findings"))  # fmt: skip
 
 
 def _shipped_table() -> list[str]:
