@@ -51,10 +51,10 @@ def scalars(d: dict) -> dict[str, float]:
     return {k: float(v) for k, v in d.items() if isinstance(v, (int, float, bool, np.floating, np.bool_))}
 
 
-def trace_episode(
-    policy, pre, post, task: str, seed: int, split: str, expert_kind: str, render: bool
-) -> dict:
-    """One episode of the policy with the expert shadowing it: per-step records and the rendered frames."""
+def trace_episode(policy, pre, post, task: str, seed: int, split: str, expert_kind: str, render: bool,
+                  max_steps: int | None = None) -> dict:  # fmt: skip
+    """One episode of the policy with the expert shadowing it: per-step records and the rendered frames
+    (``max_steps``: cut it short, e.g. in a test)."""
     import torch
 
     from fm_il.envs import make_env
@@ -63,7 +63,8 @@ def trace_episode(
     from fm_il_apps.rl.finetune import observation_batcher
 
     spec = task_spec(task)
-    env = make_env(task, split=split, render_mode="rgb_array" if render else None)
+    limit = {} if max_steps is None else {"max_episode_steps": max_steps}
+    env = make_env(task, split=split, render_mode="rgb_array" if render else None, **limit)
     raw = env.unwrapped
     to_batch = observation_batcher(FrameMiningEnvConfig(task=task, split=split), pre)
     expert = make_expert(task, expert_kind, raw)
