@@ -14,7 +14,9 @@ def test_a_trace_records_the_policy_and_the_expert_in_the_same_states():
                        max_steps=6)  # fmt: skip
     assert ep["n_steps"] == 6 and len(ep["frames"]) == 6 and ep["frames"][0].ndim == 3
     step = ep["steps"][0]
-    assert set(step["stages"]) == {"reach", "grasp", "lift", "at_goal"} and "tcp_to_object" in step["measures"]
+    assert (
+        set(step["stages"]) == {"reach", "grasp", "lift", "at_goal"} and "tcp_to_object" in step["measures"]
+    )
     assert sum(step["points"].values()) > 0 and len(step["action"]) == len(step["expert_action"]) == 4
     # the policy acts, the expert only shadows it: their actions differ somewhere
     assert not np.allclose([s["action"] for s in ep["steps"]], [s["expert_action"] for s in ep["steps"]])

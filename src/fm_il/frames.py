@@ -81,6 +81,25 @@ def base_frame_state(robot_state: se3.Array, poses: dict[str, se3.Array], goal: 
 
 # What the frame-transform processor step adds for the policy: the cloud re-expressed in each of its frames,
 # ``(B, F, N, C)`` in the order of the step's (and the policy's) frames, and the goal in each, ``(B, F, 3)``.
+# An RGB-D observation (``fm-il generate --observation rgbd``; LeRobot's camera key names): per camera its
+# RGB image, its depth map (``<camera>_depth``, as LeRobot's depth cameras name it) and, for a camera that
+# moves with the robot, its optical frame's world pose (computed from the robot's kinematics).
+IMAGE_PREFIX = "observation.images."
+CAMERA_POSE_PREFIX = "observation.camera_pose."
+
+
+def image_key(camera: str) -> str:
+    return f"{IMAGE_PREFIX}{camera}"
+
+
+def depth_key(camera: str) -> str:
+    return f"{IMAGE_PREFIX}{camera}_depth"
+
+
+def camera_pose_key(camera: str) -> str:
+    return f"{CAMERA_POSE_PREFIX}{camera}"
+
+
 FRAME_CLOUDS_KEY = f"{POINT_CLOUD_KEY}.frames"
 FRAME_GOALS_KEY = f"{GOAL_KEY}.frames"
 
