@@ -19,6 +19,7 @@ import numpy as np
 
 from fm_il import se3
 from fm_il.frames import ENV_GOAL_KEY, ENV_POINT_CLOUD_KEY, ENV_STATE_KEY, base_frame_state, env_pose_key
+from fm_il.kinematics import RobotKinematics
 from fm_il.pointcloud import (
     N_POINTS,
     REMOVED,
@@ -253,6 +254,32 @@ class PointCloudTaskEnv(gym.Env):
 
     def robot_state(self) -> np.ndarray:
         raise NotImplementedError
+
+    def robot_kinematics(self) -> RobotKinematics:
+        """The robot's forward kinematics from its own MJCF (``fm_il.kinematics``; built once per env)."""
+        raise NotImplementedError
+
+    def kinematics(self) -> RobotKinematics:
+        if getattr(self, "_kinematics", None) is None:
+            self._kinematics = self.robot_kinematics()
+        return self._kinematics
+
+    def refresh_kinematics(self) -> None:
+        """Place bodies, sites and cameras at the current joint positions. After ``mj_step`` they still
+        stand where the last physics substep began (it computes them, then integrates): the point-cloud
+        observations have always been taken so, one substep (2 ms) behind ``qpos``. An observation that
+        reports the joints beside images (RGB-D) calls this first, so both describe the same instant; the
+        simulation itself is unchanged (the next ``mj_step`` recomputes everything)."""
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+
+    def joint_positions(self) -> np.ndarray:
+        """What the robot reports of itself: the positions of ``kinematics().joints`` (the mobile base's
+        planar joints are its odometry)."""
+        model = self.model
+        adr = [model.jnt_qposadr[model.joint(j).id] for j in self.kinematics().joints]
+        return self.data.qpos[adr].copy()
 
     def goal_position(self) -> np.ndarray:
         raise NotImplementedError

@@ -17,13 +17,16 @@ from dm_control import mjcf
 
 from fm_il.envs.base import PointCloudTaskEnv
 from fm_il.envs.mobile_robot import (
+    BASE_JOINTS,
     CAMERA_MOUNTS,
+    LIFT_JOINT,
     MobileRobot,
     MobileRobotLayout,
     build_mobile_robot,
     mobile_action_groups,
     mobile_state_layout,
 )
+from fm_il.kinematics import RobotKinematics, compile_alone
 
 WORLD_POSE = np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64)
 
@@ -74,14 +77,34 @@ class MobileTaskEnv(PointCloudTaskEnv):
     def camera_names(self) -> tuple[str, ...]:
         return self.layout.camera_names
 
+    def build_robot(self) -> mjcf.RootElement:
+        head = self.head_height if self.camera_mount == "head" else None
+        return build_mobile_robot(self.n_arms, self.camera_mount, head_height=head)
+
+    def robot_kinematics(self) -> RobotKinematics:
+        """Odometry (the base's planar joints), the lift, each arm's joints and fingers -> the base, the
+        hands and the head cameras."""
+        model = compile_alone(self.build_robot())
+        robot, layout = MobileRobot(model, self.layout), self.layout
+        joints = (*BASE_JOINTS, LIFT_JOINT, *(j for side in layout.sides for j in layout.arm_joints(side)),
+                  *(j for side in layout.sides for j in layout.finger_joints(side)))  # fmt: skip
+
+        def frames(model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
+            hands = {
+                ("ee" if not side else f"ee_{side.rstrip('_')}"): robot.ee_pose(data, side)
+                for side in layout.sides
+            }
+            return {"base": robot.base_pose(data), **hands}
+
+        return RobotKinematics(model, joints, frames, cameras=self.camera_names)
+
     def load_scene(self, key: str, build: Callable[[], mjcf.RootElement]) -> bool:
         """Switch to the compiled scene ``key``: on first use ``build()`` gives the room with the task's
         object (``mobile_room`` + object + viewer camera) and the robot is attached to it. Returns whether
         the model changed (the task then re-reads its ids)."""
         if key not in self._models:
             root = build()
-            head = self.head_height if self.camera_mount == "head" else None
-            root.worldbody.attach(build_mobile_robot(self.n_arms, self.camera_mount, head_height=head))
+            root.worldbody.attach(self.build_robot())
             model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
             self._models[key] = (model, mujoco.MjData(model))
         model, data = self._models[key]

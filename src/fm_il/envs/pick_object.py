@@ -20,6 +20,7 @@ from fm_il import se3
 from fm_il.envs.base import PointCloudTaskEnv, classify_geoms_by_body
 from fm_il.envs.controllers import EndEffectorIK, GripperController, joint_indices
 from fm_il.envs.objects import ObjectSpec, object_split
+from fm_il.kinematics import RobotKinematics, compile_alone
 from fm_il.tasks import TaskSpec, register_task
 
 TABLE_Z = 0.4  # height of the table top
@@ -45,6 +46,16 @@ FINGER_JOINTS = tuple(f"{HAND}finger_{i}" for i in range(1, 4))
 TCP_SITE = f"{HAND}pinchsite"
 
 
+# Fixed base: xy of the arm mount and its yaw (0); z kept at 0, as in the reference implementation.
+BASE_POSE = np.array([ARM_MOUNT[0], ARM_MOUNT[1], 0, 1, 0, 0, 0], dtype=np.float64)
+
+
+def site_pose(data: mujoco.MjData, site: int) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, data.site_xmat[site])
+    return np.concatenate([data.site_xpos[site], quat])
+
+
 def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> list[float]:
     """MuJoCo camera ``xyaxes`` for a camera at ``pos`` looking at ``target`` (cameras look along -z)."""
     fwd = (target - pos) / np.linalg.norm(target - pos)
@@ -52,6 +63,13 @@ def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> list[float]:
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
     return [*right, *up]
+
+
+def build_arm() -> mjcf.RootElement:
+    """The Jaco arm with its hand (the pinch site as the tool centre point), to attach at ``ARM_MOUNT``."""
+    arm, hand = JacoArm(), JacoHand(use_pinch_site_as_tcp=True)
+    arm.attach(hand, arm.wrist_site)
+    return arm.mjcf_model
 
 
 def build_scene(obj: ObjectSpec) -> mjcf.RootElement:
@@ -67,9 +85,7 @@ def build_scene(obj: ObjectSpec) -> mjcf.RootElement:
         table.add("geom", name=f"table_leg_{i}", type="box", size=[0.03, 0.03, (TABLE_Z - 0.04) / 2],
                   pos=[x, y, -(TABLE_Z - 0.04) / 2 - 0.02], rgba=[0.4, 0.3, 0.2, 1])  # fmt: skip
 
-    arm, hand = JacoArm(), JacoHand(use_pinch_site_as_tcp=True)
-    arm.attach(hand, arm.wrist_site)
-    root.worldbody.add("site", name="arm_mount", pos=ARM_MOUNT.tolist()).attach(arm.mjcf_model)
+    root.worldbody.add("site", name="arm_mount", pos=ARM_MOUNT.tolist()).attach(build_arm())
 
     body = root.worldbody.add("body", name="object", pos=[0, 0, TABLE_Z + obj.half_height])
     body.add("freejoint", name="object_joint")
@@ -291,14 +307,22 @@ class PickObjectEnv(PointCloudTaskEnv):
         velocity = world_to_base @ self.data.qvel[self._obj_dof : self._obj_dof + 3]
         return np.concatenate([velocity, [float(self.is_grasped())]])
 
+    def robot_kinematics(self) -> RobotKinematics:
+        """The arm's joints and fingers -> the base (fixed) and the hand; the third-view camera stands in the
+        world, so its pose is a fixed calibration, not kinematics."""
+        model = compile_alone(build_arm(), tuple(ARM_MOUNT))
+        tcp = model.site(TCP_SITE).id
+
+        def frames(model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
+            return {"base": BASE_POSE.copy(), "ee": site_pose(data, tcp)}
+
+        return RobotKinematics(model, ARM_JOINTS + FINGER_JOINTS, frames)
+
     def frame_poses(self) -> dict[str, np.ndarray]:
         d = self.data
-        tcp_quat = np.zeros(4)
-        mujoco.mju_mat2Quat(tcp_quat, d.site_xmat[self._tcp])
         return {
             "world": np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64),
-            # Fixed base: xy of the arm mount and its yaw (0); z kept, as in the reference implementation.
-            "base": np.array([ARM_MOUNT[0], ARM_MOUNT[1], 0, 1, 0, 0, 0], dtype=np.float64),
-            "ee": np.concatenate([d.site_xpos[self._tcp], tcp_quat]),
+            "base": BASE_POSE.copy(),
+            "ee": site_pose(d, self._tcp),
             "target": np.concatenate([d.xpos[self._obj_body], d.xquat[self._obj_body]]),
         }

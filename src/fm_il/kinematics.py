@@ -1,0 +1,69 @@
+"""Forward kinematics of fm-il's robots from what a real robot reports: its joint positions (and, for the
+mobile base, its odometry: the planar joints ``root_x``, ``root_y``, ``root_yaw``).
+
+The model is the robot's own MJCF compiled alone (nothing of the scene, so nothing a real robot could not
+know); MuJoCo's ``mj_kinematics`` places every body, site and camera, and the robot's own pose functions
+(the same ones the simulator's observations use) read the frames off it. A task's env builds its robot's
+``RobotKinematics`` (``PointCloudTaskEnv.kinematics``) and reports the joint positions in its order
+(``PointCloudTaskEnv.joint_positions``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from fm_il.rgbd import optical_pose
+
+
+def compile_alone(
+    robot: mjcf.RootElement, mount_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> mujoco.MjModel:
+    """The robot's MJCF attached to an empty world at ``mount_pos`` (as the task's scene attaches it, so the
+    compiled names match the scene's), compiled."""
+    world = mjcf.RootElement(model="robot_alone")
+    world.compiler.angle = "radian"
+    world.worldbody.add("site", name="mount", pos=list(mount_pos)).attach(robot)
+    return mujoco.MjModel.from_xml_string(world.to_xml_string(), world.get_assets())
+
+
+@dataclass
+class RobotKinematics:
+    """``joints``: the reported joint positions' names, in order (one number each: slides and hinges);
+    ``frames(model, data)``: the robot's frame poses ``(7,)`` by name once the model is placed; ``cameras``:
+    the cameras the robot carries (their optical frames' poses are returned too)."""
+
+    model: mujoco.MjModel
+    joints: tuple[str, ...]
+    frames: Callable[[mujoco.MjModel, mujoco.MjData], dict[str, np.ndarray]]
+    cameras: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.data = mujoco.MjData(self.model)
+        ids = [self.model.joint(j).id for j in self.joints]
+        one_number = (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE))
+        if any(int(self.model.jnt_type[i]) not in one_number for i in ids):
+            raise ValueError("RobotKinematics reads one number per joint: slides and hinges only")
+        self._qpos = self.model.jnt_qposadr[ids]
+        self._cam_ids = [self.model.camera(c).id for c in self.cameras]
+
+    def poses(self, joint_positions: np.ndarray) -> dict[str, np.ndarray]:
+        """The world poses of the robot's frames and of its cameras' optical frames."""
+        q = np.asarray(joint_positions, dtype=np.float64)
+        if q.shape != (len(self.joints),) or not np.isfinite(q).all():
+            raise ValueError(f"expected {len(self.joints)} finite joint positions ({', '.join(self.joints)}), "
+                             f"got shape {q.shape}")  # fmt: skip
+        self.data.qpos[self._qpos] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)  # the cameras' poses
+        poses = {
+            name: np.asarray(p, dtype=np.float64) for name, p in self.frames(self.model, self.data).items()
+        }
+        return poses | {
+            c: optical_pose(self.data, i) for c, i in zip(self.cameras, self._cam_ids, strict=True)
+        }
