@@ -1,5 +1,6 @@
 """Forward kinematics from the robot's reported joints equals the simulator's frame and camera poses."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -27,14 +28,20 @@ def test_frames_from_the_reported_joints_are_the_simulators(task):
         kin = raw.kinematics()
         for step in range(40):  # along the expert's episode: the base drives, the lift and the arms move
             if step % 10 == 0:
-                raw.refresh_kinematics()  # the simulator's poses lag its joints by one substep after a step
-                poses = kin.poses(raw.joint_positions())
-                truth = raw.frame_poses()
-                for frame in poses.keys() & truth.keys():
+                # the joints reported with the observation place the hands and cameras where it shows them
+                poses, truth = kin.poses(raw.joint_positions()), raw.frame_poses()
+                for frame in poses.keys() & truth.keys() - {"base"}:
                     assert_same_pose(poses[frame], truth[frame], f"{task} step {step}: {frame}")
-                assert {f for f in truth if f not in ("world", "target")} <= poses.keys()  # every robot frame
                 for cam in kin.cameras:
                     assert_same_pose(poses[cam], optical_pose(raw.data, raw.model.camera(cam).id), cam)
+                # (the simulator's base pose reads qpos itself, one substep on: the model matches it at the
+                # current joints, once the scene is placed there)
+                mujoco.mj_forward(raw.model, raw.data)
+                adr = [raw.model.jnt_qposadr[raw.model.joint(j).id] for j in kin.joints]
+                poses, truth = kin.poses(raw.data.qpos[adr]), raw.frame_poses()
+                assert {f for f in truth if f not in ("world", "target")} <= poses.keys()  # every robot frame
+                for frame in poses.keys() & truth.keys():
+                    assert_same_pose(poses[frame], truth[frame], f"{task} step {step}, placed: {frame}")
             env.step(expert.act())
         assert len(kin.cameras) == (3 if task_spec_mobile(task) else 0)  # the head rig; PickObject's is fixed
         with pytest.raises(ValueError, match="finite joint positions"):

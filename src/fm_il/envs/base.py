@@ -160,6 +160,7 @@ class PointCloudTaskEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.initialize_episode(self.np_random, options or {})
+        self._observed_qpos = None  # the episode's start is placed at its own qpos (mj_forward)
         self.elapsed_steps = 0
         self._hold = 0
         self._stages = dict.fromkeys(self.task_spec.stages)
@@ -171,6 +172,10 @@ class PointCloudTaskEnv(gym.Env):
         for k in range(self.n_substeps):
             if k % self.control_every == 0:
                 self.update_controls()
+            if k == self.n_substeps - 1:
+                # mj_step computes the kinematics, then integrates: after it, bodies, sites and cameras (all
+                # the observation reads) stand where qpos was here, one 2 ms substep back
+                self._observed_qpos = self.data.qpos.copy()
             mujoco.mj_step(self.model, self.data)
         self.elapsed_steps += 1
 
@@ -264,22 +269,13 @@ class PointCloudTaskEnv(gym.Env):
             self._kinematics = self.robot_kinematics()
         return self._kinematics
 
-    def refresh_kinematics(self) -> None:
-        """Place bodies, sites and cameras at the current joint positions. After ``mj_step`` they still
-        stand where the last physics substep began (it computes them, then integrates): the point-cloud
-        observations have always been taken so, one substep (2 ms) behind ``qpos``. An observation that
-        reports the joints beside images (RGB-D) calls this first, so both describe the same instant; the
-        simulation itself is unchanged (the next ``mj_step`` recomputes everything)."""
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_comPos(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
-
     def joint_positions(self) -> np.ndarray:
-        """What the robot reports of itself: the positions of ``kinematics().joints`` (the mobile base's
-        planar joints are its odometry)."""
+        """What the robot reports of itself, at the instant the observation shows: the positions of
+        ``kinematics().joints`` (the mobile base's planar joints are its odometry). After a step that is
+        the qpos before the last physics substep, where the bodies, sites and cameras stand."""
         model = self.model
-        adr = [model.jnt_qposadr[model.joint(j).id] for j in self.kinematics().joints]
-        return self.data.qpos[adr].copy()
+        qpos = self.data.qpos if getattr(self, "_observed_qpos", None) is None else self._observed_qpos
+        return qpos[[model.jnt_qposadr[model.joint(j).id] for j in self.kinematics().joints]].copy()
 
     def goal_position(self) -> np.ndarray:
         raise NotImplementedError
