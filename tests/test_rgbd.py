@@ -58,7 +58,9 @@ def test_the_depth_cloud_is_the_simulators_cloud(task):
         raw.fovea_class = None  # a real camera has no fovea: compare with the plain rays
         sim, _ = raw.fused_point_cloud()
         obs, cameras = rgbd_observation(raw, raw.camera_size)
-        step = DepthToCloudProcessorStep(cameras=cameras, n_points=500, min_z=raw.table_height + 1e-3)
+        step = DepthToCloudProcessorStep(
+            cameras=cameras, n_points=500, min_z=raw.table_height + 1e-3, depth_unit="m"
+        )
         points, keep = step.fused(obs)
         ours = points[0][keep[0]].numpy()
         assert len(ours) == len(sim)  # the same rays hit the same geoms
@@ -84,15 +86,17 @@ def test_bad_calibration_and_depth_give_named_errors():
     obs = {depth_key("cam"): torch.ones(1, 1, 6, 8), image_key("cam"): torch.zeros(1, 3, 6, 8)}
     with pytest.raises(KeyError, match="no fixed pose .*observation.camera_pose.cam"):
         step.observation(dict(obs))
-    step = DepthToCloudProcessorStep(cameras={"cam": good}, n_points=4)
+    step = DepthToCloudProcessorStep(cameras={"cam": good}, n_points=4, depth_unit="m")
     with pytest.raises(ValueError, match="a 5 x 8 depth image does not fit"):
         step.observation({**obs, depth_key("cam"): torch.ones(1, 1, 5, 8)})
     # millimetres given as metres: everything beyond max_depth, nothing left
-    with pytest.raises(ValueError, match="depth unit"):
+    with pytest.raises(ValueError, match="check depth_unit"):
         step.observation({**obs, depth_key("cam"): torch.full((1, 1, 6, 8), 800.0)})
     with pytest.raises(KeyError, match="observation.images.cam_depth"):
         step.observation({image_key("cam"): torch.zeros(1, 3, 6, 8)})
     # a camera looking down from 1 m at the floor 1 m away: every point is on the ground and removed
     down = {"intrinsics": good["intrinsics"], "pose": [0, 0, 1, 0, 1, 0, 0]}  # optical z pointing down
     with pytest.raises(ValueError, match="no point above the ground"):
-        DepthToCloudProcessorStep(cameras={"cam": down}, n_points=4).observation(dict(obs))
+        DepthToCloudProcessorStep(cameras={"cam": down}, n_points=4, depth_unit="m").observation(dict(obs))
+    with pytest.raises(ConfigError, match="unknown depth_unit 'cm'"):
+        DepthToCloudProcessorStep(cameras={"cam": good}, depth_unit="cm")

@@ -50,9 +50,19 @@ def lerobot_keys(frames: list[str] | tuple[str, ...]) -> dict[str, str]:
 
 
 def lerobot_observation(obs: dict) -> dict:
-    """An env observation under LeRobot's keys, in its own order (the frames are those it has poses of)."""
+    """An env observation under LeRobot's keys, in its own order (the frames are those it has poses of; an
+    RGB-D observation's images, depth maps and joints under LeRobot's camera and fm-il's joint keys)."""
     keys = lerobot_keys([k.removeprefix(ENV_POSE_PREFIX) for k in obs if k.startswith(ENV_POSE_PREFIX)])
-    return {keys[k]: v for k, v in obs.items()}
+    keys[ENV_JOINTS_KEY] = JOINTS_KEY
+    out = {}
+    for k, v in obs.items():
+        if k == ENV_PIXELS_KEY:
+            out |= {image_key(cam): img for cam, img in v.items()}
+        elif k.startswith("images.") and k.endswith("_depth"):
+            out[depth_key(k.removeprefix("images.").removesuffix("_depth"))] = v
+        else:
+            out[keys[k]] = v
+    return out
 
 
 def posed_frames(keys) -> list[str]:
@@ -86,6 +96,22 @@ def base_frame_state(robot_state: se3.Array, poses: dict[str, se3.Array], goal: 
 # moves with the robot, its optical frame's world pose (computed from the robot's kinematics).
 IMAGE_PREFIX = "observation.images."
 CAMERA_POSE_PREFIX = "observation.camera_pose."
+
+
+JOINTS_KEY = "observation.joints"  # the robot's reported joint positions (fm_il.kinematics' order)
+# the env's own keys of an RGB-D observation (LeRobot's preprocess_observation maps "pixels" to images and
+# passes the others through under "observation.")
+ENV_PIXELS_KEY, ENV_JOINTS_KEY = "pixels", "joints"
+
+
+def env_depth_key(camera: str) -> str:
+    return f"images.{camera}_depth"
+
+
+def camera_key_name(camera: str) -> str:
+    """A camera's name in observation keys: the simulator's name without its attachment prefix (feature
+    names may not contain "/")."""
+    return camera.rsplit("/", 1)[-1]
 
 
 def image_key(camera: str) -> str:

@@ -37,9 +37,20 @@ from fm_il.atomic import publish_folder, write_json_atomic
 from fm_il.envs import make_env
 from fm_il.errors import ConfigError
 from fm_il.experts import default_expert, make_expert
-from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, STATE_KEY, lerobot_observation, pose_key
+from fm_il.frames import (
+    GOAL_KEY,
+    JOINTS_KEY,
+    POINT_CLOUD_KEY,
+    STATE_KEY,
+    camera_key_name,
+    depth_key,
+    image_key,
+    lerobot_observation,
+    pose_key,
+)
 from fm_il.journal import Journal, dataset_files, restore_commit
 from fm_il.pointcloud import N_POINTS
+from fm_il.rgbd import Intrinsics, optical_pose
 from fm_il.tasks import GOAL_DIM, task_spec
 
 PROGRESS_FILE = "fm_il_generation.json"
@@ -62,6 +73,46 @@ def dataset_features(task: str, n_points: int) -> dict:
     for f in spec.frames:
         feats[pose_key(f)] = {"dtype": "float32", "shape": (7,), "names": POSE_NAMES}
     return feats
+
+
+OBSERVATIONS = ("point_cloud", "rgbd")  # what a dataset records (``--observation``)
+
+
+def rgbd_dataset_features(task: str, env) -> dict:
+    """An RGB-D dataset's features (``--observation rgbd``): per camera its RGB image and depth map
+    (LeRobot's image features; the depth map flagged ``is_depth_map``, in metres), the robot state, the
+    goal, the robot's joint positions (``fm_il.kinematics``' order; the mobile base's odometry first), action,
+    reward and success; no point cloud, segmentation or frame pose. A camera's calibration is in its depth
+    map's ``info``, where LeRobot keeps a feature's static metadata: its intrinsics (``[fx, fy, cx, cy, width,
+    height]``, OpenCV's convention) and its extrinsics: a fixed world pose of its optical frame for a camera
+    that stands in the world, or ``"kinematics"`` for one the robot carries, whose pose changes every step
+    and is computed from ``observation.joints`` by the robot's forward kinematics."""
+    spec, raw = task_spec(task), env.unwrapped
+    kin = raw.kinematics()
+    h, w = raw.camera_size
+    feats = {}
+    for cam in raw.camera_names:
+        name = camera_key_name(cam)
+        extrinsics = (
+            "kinematics" if cam in kin.cameras else optical_pose(raw.data, raw.model.camera(cam).id).tolist()
+        )
+        intrinsics = Intrinsics.of_mujoco_camera(raw.model, cam, h, w).as_list()
+        feats[image_key(name)] = {
+            "dtype": "image",
+            "shape": (h, w, 3),
+            "names": ["height", "width", "channels"],
+        }
+        feats[depth_key(name)] = {"dtype": "image", "shape": (h, w, 1), "names": ["height", "width", "channels"],
+                                  "info": {"is_depth_map": True, "depth_unit": "m", "intrinsics": intrinsics,
+                                           "extrinsics": extrinsics}}  # fmt: skip
+    return feats | {
+        STATE_KEY: {"dtype": "float32", "shape": (spec.state_dim,), "names": None},
+        GOAL_KEY: {"dtype": "float32", "shape": (GOAL_DIM,), "names": ["x", "y", "z"]},
+        JOINTS_KEY: {"dtype": "float32", "shape": (len(kin.joints),), "names": list(kin.joints)},
+        "action": {"dtype": "float32", "shape": (spec.action_dim,), "names": spec.action_names},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    }
 
 
 @dataclass
@@ -168,7 +219,7 @@ def attempt_seed(seed: int, episode: int, retry: int) -> int:
 # What datasets written before these options existed had: no noise, the scripted expert, no shards, the
 # head cameras and the robot's points.
 LEGACY_PROGRESS = {"action_noise": 0.0, "expert": "scripted", "shard": None, "first_episode": 0,
-                   "camera_mount": None, "robot_points": True}  # fmt: skip
+                   "camera_mount": None, "robot_points": True, "observation": "point_cloud"}  # fmt: skip
 
 
 def observation_options(task: str, camera_mount: str | None, robot_points: bool) -> dict:
@@ -188,7 +239,7 @@ def _check_resumable(root: Path, saved: dict, state: dict, n_episodes: int) -> d
     """The saved progress (``LEGACY_PROGRESS`` filled in) to continue from, or a clear error where the
     settings differ."""
     for k in ("task", "seed", "split", "n_points", "action_noise", "expert", "shard", "camera_mount",
-              "robot_points"):  # fmt: skip
+              "robot_points", "observation"):  # fmt: skip
         if saved[k] != state[k]:
             raise ConfigError(
                 f"cannot resume {root}: it was generated with {k}={saved[k]!r}, not {state[k]!r}"
@@ -224,6 +275,7 @@ def generate_dataset(
     shard: Shard | None = None,
     camera_mount: str | None = None,
     robot_points: bool = True,
+    observation: str = "point_cloud",
 ) -> GenerationResult:
     """``expert``: ``scripted`` or ``rl`` (None: the task's default, ``default_expert``, or when resuming the
     expert that began the dataset). ``shard``: record only that shard's block of the ``n_episodes`` episodes,
@@ -231,9 +283,12 @@ def generate_dataset(
     (``fm_il.journal``): ``resume`` continues a run killed even by SIGKILL, losing at most the
     episode that was being recorded. ``camera_mount`` (mobile tasks; None: the head) and ``robot_points``
     are the env's observation options (the paper's ablations); a dataset records them, and a resume must
-    use the same."""
+    use the same. ``observation``: ``point_cloud`` (the fused, segmented cloud and every frame's pose) or
+    ``rgbd`` (what a real robot records: ``rgbd_dataset_features``)."""
     spec = task_spec(task)
     env_options = observation_options(task, camera_mount, robot_points)
+    if observation not in OBSERVATIONS:
+        raise ConfigError(f"unknown --observation {observation!r}; choose one of {list(OBSERVATIONS)}")
     root = Path(root) if shard is None else shard.root(Path(root))
     repo_id = repo_id or task_spec(task).repo_id
     progress_path = root / "meta" / PROGRESS_FILE
@@ -265,7 +320,7 @@ def generate_dataset(
         raise ConfigError(f"--action-noise must be >= 0, got {action_noise}")
     block = range(n_episodes) if shard is None else shard.episodes(n_episodes)
     state = {"task": task, "seed": seed, "split": split, "n_points": n_points, "action_noise": action_noise,
-             "expert": expert, **env_options, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
+             "expert": expert, **env_options, "observation": observation, "seeding": SEEDING, "shard": None if shard is None else [shard.index, shard.count],
              "n_episodes": n_episodes, "first_episode": block.start, "attempts": 0, "episodes": 0, "retry": 0,
              "episode_seeds": [], "repo_id": repo_id}  # fmt: skip
     if saved is not None:
@@ -285,7 +340,13 @@ def generate_dataset(
         print(f"fm-il generate: {len(pending)} episode(s) recovered from the journal {journal.dir}")
     target = len(block) if shard is not None else n_episodes
 
-    env = make_env(task, split=split, n_points=n_points, render_mode=None, **env_kwargs(env_options))
+    kinds = {} if observation == "point_cloud" else {"observation": observation}
+    env = make_env(task, split=split, n_points=n_points, render_mode=None, **env_kwargs(env_options), **kinds)
+    if observation == "rgbd":
+        env.reset(seed=seed)  # the cameras' calibration is read off the compiled scene
+        features = rgbd_dataset_features(task, env)
+    else:
+        features = dataset_features(task, n_points)
     actor = make_expert(task, expert, env.unwrapped)
     task_text = spec.description
     max_attempts = max_attempts or 5 * target
@@ -298,7 +359,7 @@ def generate_dataset(
                 ds = LeRobotDataset.resume(repo_id, root=root)
             else:
                 ds = LeRobotDataset.create(repo_id, fps=spec.fps, root=root, robot_type=spec.robot_type,
-                                           features=dataset_features(task, n_points), use_videos=False)  # fmt: skip
+                                           features=features, use_videos=False)  # fmt: skip
             try:
                 in_chunk = 0
                 while (

@@ -67,3 +67,16 @@ class RobotKinematics:
         return poses | {
             c: optical_pose(self.data, i) for c, i in zip(self.cameras, self._cam_ids, strict=True)
         }
+
+
+def task_kinematics(task: str, camera_mount: str | None = None) -> RobotKinematics:
+    """The forward kinematics of ``task``'s robot (its env class builds it; nothing of a scene is compiled)."""
+    from fm_il.tasks import task_spec
+
+    spec = task_spec(task)
+    env_cls = spec.load_env_class()
+    env = env_cls(render_mode=None, **({} if camera_mount is None else {"camera_mount": camera_mount}))
+    try:
+        return env.kinematics()
+    finally:
+        env.close()

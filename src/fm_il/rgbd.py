@@ -113,3 +113,25 @@ class RGBDCamera:
         rgb = np.zeros((h * w, 3), dtype=np.uint8)
         rgb[hit] = np.round(np.clip(geom_rgb[self._geom_ids[hit]], 0, 1) * 255).astype(np.uint8)
         return rgb.reshape(h, w, 3), depth.reshape(h, w)
+
+
+def calibration_from_features(features: dict) -> dict[str, dict]:
+    """The cameras' calibration an RGB-D dataset records (``fm_il.generate.rgbd_dataset_features``), as the
+    depth-to-cloud step takes it: per camera ``{"intrinsics": [...], "pose": [7] or None}`` (None: the pose
+    comes per step from the robot's kinematics). A depth map without its calibration is a named error."""
+    from fm_il.frames import IMAGE_PREFIX
+
+    cameras = {}
+    for key, ft in features.items():
+        info = (ft.get("info") if isinstance(ft, dict) else None) or {}
+        if not info.get("is_depth_map"):
+            continue
+        name = key.removeprefix(IMAGE_PREFIX).removesuffix("_depth")
+        missing = [k for k in ("intrinsics", "extrinsics") if k not in info]
+        if missing:
+            raise ValueError(f"the depth map {key} has no {' or '.join(missing)} in its feature info: record the "
+                             "camera's calibration (intrinsics [fx, fy, cx, cy, width, height]; extrinsics: its "
+                             "optical frame's world pose, or \"kinematics\" for a camera the robot carries)")  # fmt: skip
+        pose = None if info["extrinsics"] == "kinematics" else list(info["extrinsics"])
+        cameras[name] = {"intrinsics": list(info["intrinsics"]), "pose": pose}
+    return cameras

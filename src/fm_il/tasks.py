@@ -113,6 +113,9 @@ class TaskSpec:
     def load_expert_class(self) -> type:
         return _load(self.expert)
 
+    def load_env_class(self) -> type:
+        return _load(self.env)
+
 
 def _load(target: str) -> Any:
     module, _, attr = target.partition(":")

@@ -25,7 +25,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         args.task, args.root, n_episodes=args.episodes, seed=args.seed, repo_id=args.repo_id, split=args.split,
         n_points=args.n_points, resume=args.resume, overwrite=args.overwrite, chunk_size=args.chunk_size,
         action_noise=args.action_noise, expert=args.expert, shard=shard, camera_mount=args.camera_mount,
-        robot_points=args.robot_points,
+        robot_points=args.robot_points, observation=args.observation,
     )  # fmt: skip
     state = "interrupted" if res.interrupted else "done"
     print(f"{state}: {res.episodes} episodes ({res.attempts} attempts, expert success "
@@ -102,7 +102,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                          repo_id=task_spec(args.task).repo_id, split="train", n_points=N_POINTS,
                                          resume=False, overwrite=False, chunk_size=10, action_noise=0.0,
                                          expert=None, shard=None, camera_mount=None,
-                                         robot_points=True))  # fmt: skip
+                                         robot_points=True, observation="point_cloud"))  # fmt: skip
     if rc:
         return rc
     train_dir = out / "train"
@@ -235,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="{true,false}",
         help="false: leave the robot's points out of the cloud (the paper's ablation)",
     )
+    g.add_argument("--observation", default="point_cloud", choices=["point_cloud", "rgbd"],
+                   help="rgbd: record what a real robot would (each camera's RGB and depth, the joints), no "
+                        "point cloud, segmentation or frame poses")  # fmt: skip
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")
     g.add_argument("--overwrite", action="store_true", help="delete an existing dataset first")
     g.set_defaults(fn=cmd_generate)

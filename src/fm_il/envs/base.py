@@ -18,7 +18,17 @@ import mujoco
 import numpy as np
 
 from fm_il import se3
-from fm_il.frames import ENV_GOAL_KEY, ENV_POINT_CLOUD_KEY, ENV_STATE_KEY, base_frame_state, env_pose_key
+from fm_il.frames import (
+    ENV_GOAL_KEY,
+    ENV_JOINTS_KEY,
+    ENV_PIXELS_KEY,
+    ENV_POINT_CLOUD_KEY,
+    ENV_STATE_KEY,
+    base_frame_state,
+    camera_key_name,
+    env_depth_key,
+    env_pose_key,
+)
 from fm_il.kinematics import RobotKinematics
 from fm_il.pointcloud import (
     N_POINTS,
@@ -30,12 +40,13 @@ from fm_il.pointcloud import (
     geom_colours,
     sample_point_cloud,
 )
+from fm_il.rgbd import RGBDCamera
 from fm_il.tasks import GOAL_DIM, TaskSpec
 
 CAMERA_BACKENDS = ("ray", "gl")
 # What an observation holds: the point-cloud observation of the policies (point cloud, robot state, goal,
 # frame poses), or only the privileged state that state-based RL experts read (no camera is rendered).
-OBSERVATIONS = ("point_cloud", "state")
+OBSERVATIONS = ("point_cloud", "state", "rgbd")
 
 
 class PointCloudTaskEnv(gym.Env):
@@ -138,6 +149,8 @@ class PointCloudTaskEnv(gym.Env):
         if observation == "state":
             dim = self.task_spec.privileged_dim
             self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        elif observation == "rgbd":
+            self.observation_space = self.rgbd_space()
         else:
             n_feat = 6 + len(self.seg_classes)
             self.observation_space = gym.spaces.Dict(
@@ -292,7 +305,9 @@ class PointCloudTaskEnv(gym.Env):
         self._geom_class = self._observed_classes(model)
         self._geom_rgb = geom_colours(model)
         h, w = self.camera_size
-        if self.camera_backend == "ray":
+        if self.observation == "rgbd":  # every pixel's depth, as a depth camera gives it (no culling)
+            self._cameras = [RGBDCamera(model, name, h, w) for name in self.camera_names]
+        elif self.camera_backend == "ray":
             skip = self._geom_class == REMOVED  # rays that can only end on removed geoms are not cast
             self._cameras = [RayCastCamera(model, name, h, w, skip_geoms=skip) for name in self.camera_names]
         else:
@@ -347,9 +362,34 @@ class PointCloudTaskEnv(gym.Env):
     def capture_point_cloud(self) -> np.ndarray:
         return sample_point_cloud(*self.fused_point_cloud(), self.n_points, self._np_random_pc)
 
+    def rgbd_space(self) -> gym.spaces.Dict:
+        """An RGB-D observation: per camera its RGB image and depth map (metres, 0: no return), the robot
+        state, the goal and the robot's joint positions; nothing only a simulator knows."""
+        h, w = self.camera_size
+        names = [camera_key_name(c) for c in self.camera_names]
+        return gym.spaces.Dict({
+            ENV_PIXELS_KEY: gym.spaces.Dict({n: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for n in names}),
+            **{env_depth_key(n): gym.spaces.Box(0.0, np.inf, (h, w, 1), np.float32) for n in names},
+            ENV_STATE_KEY: gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
+            ENV_GOAL_KEY: gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
+            ENV_JOINTS_KEY: gym.spaces.Box(-np.inf, np.inf, (len(self.kinematics().joints),), np.float32),
+        })  # fmt: skip
+
+    def rgbd_observation(self) -> dict:
+        pixels, obs = {}, {}
+        for cam in self._cameras:
+            rgb, depth = cam.capture(self.data, self._geom_rgb)
+            pixels[camera_key_name(cam.camera)] = rgb
+            obs[env_depth_key(camera_key_name(cam.camera))] = depth[..., None]
+        return {ENV_PIXELS_KEY: pixels, **obs, ENV_STATE_KEY: self.robot_state().astype(np.float32),
+                ENV_GOAL_KEY: self.goal_position().astype(np.float32),
+                ENV_JOINTS_KEY: self.joint_positions().astype(np.float32)}  # fmt: skip
+
     def get_obs(self) -> dict[str, np.ndarray] | np.ndarray:
         if self.observation == "state":
             return self.privileged_state()
+        if self.observation == "rgbd":
+            return self.rgbd_observation()
         obs = {
             ENV_POINT_CLOUD_KEY: self.capture_point_cloud(),
             ENV_STATE_KEY: self.robot_state().astype(np.float32),

@@ -63,10 +63,12 @@ class MobileTaskEnv(PointCloudTaskEnv):
     head_height: float = CAMERA_MOUNTS["head"]  # the head rig's height (PushChair: 2 m, as ManiSkill 1)
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
+        self.camera_mount = (
+            camera_mount  # before the base's __init__: an RGB-D space reads the robot's joints
+        )
+        self.layout = MobileRobotLayout(n_arms=self.n_arms, camera_mount=camera_mount)
         super().__init__(**kwargs)
         self.split = split
-        self.camera_mount = camera_mount
-        self.layout = MobileRobotLayout(n_arms=self.n_arms, camera_mount=camera_mount)
         self._models: dict[str, tuple[mujoco.MjModel, mujoco.MjData]] = {}
 
     @property

@@ -25,6 +25,9 @@ from fm_il.pointcloud import N_POINTS
 from fm_il.rgbd import Intrinsics, depth_to_points
 
 SAMPLINGS = ("random",)
+# Depth units and their size in metres. LeRobot's datasets hand depth maps out in millimetres unless told
+# otherwise (``depth_output_unit``, default "mm"), as a RealSense reports them.
+DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
 
 
 def _depth_batch(depth: torch.Tensor, camera: str) -> torch.Tensor:
@@ -64,6 +67,7 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
     max_depth: float = 5.0
     sampling: str = "random"
     seed: int = 0
+    depth_unit: str = "mm"
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -72,6 +76,9 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
             )
         if self.sampling not in SAMPLINGS:
             raise ConfigError(f"unknown sampling {self.sampling!r}; choose one of {list(SAMPLINGS)}")
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ConfigError(f"unknown depth_unit {self.depth_unit!r}; choose one of {list(DEPTH_UNITS)} (the unit the "
+                              "depth maps arrive in: LeRobot's datasets give mm unless depth_output_unit says otherwise)")  # fmt: skip
         if self.n_points < 1:
             raise ConfigError(f"n_points must be >= 1, got {self.n_points}")
         self._intrinsics = {}
@@ -110,7 +117,7 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
             for key in (depth_key(name), image_key(name)):
                 if key not in observation:
                     raise KeyError(f"camera {name!r} needs {key!r}, which the observation lacks")
-            depth = _depth_batch(observation[depth_key(name)], name).float()
+            depth = _depth_batch(observation[depth_key(name)], name).float() * DEPTH_UNITS[self.depth_unit]
             pose = self._camera_pose(observation, name, depth.shape[0], depth)
             xyz, valid = depth_to_points(depth, intr, pose)
             rgb = _rgb_batch(observation[image_key(name)].to(depth), name, xyz.shape[1])
@@ -127,7 +134,7 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
             idx = keep[b].nonzero().flatten()
             if len(idx) == 0:
                 raise ValueError("the depth maps hold no point above the ground within max_depth (batch row "
-                                 f"{b}): check the depth unit (metres) and the cameras' calibration")  # fmt: skip
+                                 f"{b}): check depth_unit ({self.depth_unit!r}) and the cameras' calibration")  # fmt: skip
             # Drawn on the CPU from the step's own generator (the same points on every device), then moved.
             if len(idx) >= self.n_points:
                 pick = torch.randperm(len(idx), generator=self._generator)[: self.n_points]
@@ -140,7 +147,8 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
 
     def get_config(self) -> dict[str, Any]:
         return {"cameras": self.cameras, "n_points": self.n_points, "min_z": self.min_z,
-                "max_depth": self.max_depth, "sampling": self.sampling, "seed": self.seed}  # fmt: skip
+                "max_depth": self.max_depth, "sampling": self.sampling, "seed": self.seed,
+                "depth_unit": self.depth_unit}  # fmt: skip
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
