@@ -33,7 +33,7 @@ def test_an_rgbd_dataset_holds_what_a_robot_records(datasets):
     assert POINT_CLOUD_KEY not in features and not any(k.startswith("observation.pose.") for k in features)
     assert ds.meta.depth_keys == [depth_key("third_view")]
     info = features[depth_key("third_view")]["info"]
-    assert info["depth_unit"] == "m" and len(info["intrinsics"]) == 6 and len(info["extrinsics"]) == 7
+    assert info["depth_unit"] == "mm" and len(info["intrinsics"]) == 6 and len(info["extrinsics"]) == 7
     assert features[JOINTS_KEY]["names"][0] == "jaco_arm/joint_1"
     item = ds[3]
     assert item[image_key("third_view")].shape == (3, 64, 80) and item[depth_key("third_view")].shape == (
@@ -66,6 +66,70 @@ def test_its_cloud_is_the_point_cloud_datasets(datasets):
         # every point the simulator sampled is one of ours (the same rays), with its colour
         d = torch.cdist(sim[:, :3].double(), ours[:, :3].double())
         nearest = d.argmin(1)
-        assert d.min(1).values.max() < 1e-4
+        # within the depth's millimetre rounding (uint16 mm, as a RealSense reports it), far below the rays' spacing
+        assert d.min(1).values.max() < 1e-3
         torch.testing.assert_close(ours[nearest, 3:6], sim[:, 3:6], atol=1 / 255 + 1e-6, rtol=0)
         assert to_cloud.observation(obs)[POINT_CLOUD_KEY].shape == (1, 256, 6)
+
+
+def test_lerobot_train_and_eval_build_the_cloud_from_rgbd(datasets, tmp_path):
+    """The user's path: `lerobot-train` on the RGB-D dataset (the policy's preprocessor gets the kinematics
+    and depth-to-cloud steps from the dataset's features), then `lerobot-eval` on the env's RGB-D observation."""
+    import os
+    import subprocess
+
+    from fm_il_apps.commands import console_script
+
+    rgbd, _ = datasets
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    train_dir = tmp_path / "train"
+    subprocess.run(
+        [console_script("lerobot-train"), "--policy.type=frameminer_ma", "--policy.frames=[base,ee]",
+         f"--dataset.repo_id=fm_il/{TASK}", f"--dataset.root={rgbd}", "--policy.device=cpu", "--policy.rgbd_points=128",
+         "--policy.push_to_hub=false", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
+         f"--output_dir={train_dir}", "--wandb.enable=false"],
+        check=True, env=env, capture_output=True,
+    )  # fmt: skip
+    model = train_dir / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((model / "config.json").read_text())
+    assert config["rgbd"]["kinematics"]["task"] == TASK and list(config["rgbd"]["cameras"]) == ["third_view"]
+    assert config["input_features"][POINT_CLOUD_KEY]["shape"] == [128, 6]
+    steps = [
+        s.get("registry_name") for s in json.loads((model / "policy_preprocessor.json").read_text())["steps"]
+    ]
+    assert (
+        steps.index("fm_il_kinematics")
+        < steps.index("fm_il_depth_to_cloud")
+        < steps.index("fm_il_frame_transform")
+    )
+
+    args = [console_script("lerobot-eval"), f"--policy.path={model}", "--env.type=frame_mining", f"--env.task={TASK}",
+            "--env.episode_length=4", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", "--seed=7"]  # fmt: skip
+    subprocess.run([*args, "--env.observation=rgbd", f"--output_dir={tmp_path / 'eval'}"], check=True, env=env,
+                   capture_output=True)  # fmt: skip
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    wrong = subprocess.run(
+        [*args, f"--output_dir={tmp_path / 'eval_pc'}"], env=env, capture_output=True, text=True
+    )
+    assert wrong.returncode != 0 and "--env.observation=rgbd" in wrong.stderr
+
+
+def test_a_dataset_without_calibration_or_robot_model_gives_a_named_error(datasets):
+    from lerobot_policy_fm_il.frameminer_ma.configuration_frameminer_ma import FrameMinerMAConfig
+
+    rgbd, _ = datasets
+    features = json.loads((rgbd / "meta" / "info.json").read_text())["features"]
+    no_extrinsics = json.loads(json.dumps(features))
+    del no_extrinsics[depth_key("third_view")]["info"]["extrinsics"]
+    with pytest.raises(
+        ConfigError, match=r"observation.images.third_view_depth has no extrinsics .*optical frame"
+    ):
+        FrameMinerMAConfig(device="cpu").set_dataset_feature_metadata(no_extrinsics)
+    no_model = json.loads(json.dumps(features))
+    del no_model[JOINTS_KEY]["info"]
+    with pytest.raises(ConfigError, match=r"observation.joints with its robot model"):
+        FrameMinerMAConfig(device="cpu").set_dataset_feature_metadata(no_model)
+    cfg = FrameMinerMAConfig(device="cpu")
+    cfg.set_dataset_feature_metadata(features)
+    assert cfg.rgbd["cameras"]["third_view"]["pose"] is not None  # the third-view camera stands in the world

@@ -80,13 +80,15 @@ OBSERVATIONS = ("point_cloud", "rgbd")  # what a dataset records (``--observatio
 
 def rgbd_dataset_features(task: str, env) -> dict:
     """An RGB-D dataset's features (``--observation rgbd``): per camera its RGB image and depth map
-    (LeRobot's image features; the depth map flagged ``is_depth_map``, in metres), the robot state, the
+    (LeRobot's image features; the depth map flagged ``is_depth_map``, uint16 millimetres as a RealSense
+    records them), the robot state, the
     goal, the robot's joint positions (``fm_il.kinematics``' order; the mobile base's odometry first), action,
     reward and success; no point cloud, segmentation or frame pose. A camera's calibration is in its depth
     map's ``info``, where LeRobot keeps a feature's static metadata: its intrinsics (``[fx, fy, cx, cy, width,
     height]``, OpenCV's convention) and its extrinsics: a fixed world pose of its optical frame for a camera
     that stands in the world, or ``"kinematics"`` for one the robot carries, whose pose changes every step
-    and is computed from ``observation.joints`` by the robot's forward kinematics."""
+    and is computed from ``observation.joints`` by the robot's forward kinematics (the joints' ``info`` names
+    the robot model), and ``ground_z``, the height of the floor or table top whose points are removed."""
     spec, raw = task_spec(task), env.unwrapped
     kin = raw.kinematics()
     h, w = raw.camera_size
@@ -103,12 +105,18 @@ def rgbd_dataset_features(task: str, env) -> dict:
             "names": ["height", "width", "channels"],
         }
         feats[depth_key(name)] = {"dtype": "image", "shape": (h, w, 1), "names": ["height", "width", "channels"],
-                                  "info": {"is_depth_map": True, "depth_unit": "m", "intrinsics": intrinsics,
-                                           "extrinsics": extrinsics}}  # fmt: skip
+                                  "info": {"is_depth_map": True, "depth_unit": "mm", "intrinsics": intrinsics,
+                                           "extrinsics": extrinsics, "ground_z": float(raw.table_height)}}  # fmt: skip
     return feats | {
         STATE_KEY: {"dtype": "float32", "shape": (spec.state_dim,), "names": None},
         GOAL_KEY: {"dtype": "float32", "shape": (GOAL_DIM,), "names": ["x", "y", "z"]},
-        JOINTS_KEY: {"dtype": "float32", "shape": (len(kin.joints),), "names": list(kin.joints)},
+        # which robot model's forward kinematics turns these joints into frame and camera poses
+        JOINTS_KEY: {
+            "dtype": "float32",
+            "shape": (len(kin.joints),),
+            "names": list(kin.joints),
+            "info": {"kinematics": {"task": task, "camera_mount": getattr(raw, "camera_mount", None)}},
+        },
         "action": {"dtype": "float32", "shape": (spec.action_dim,), "names": spec.action_names},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},

@@ -115,6 +115,14 @@ class RGBDCamera:
         return rgb.reshape(h, w, 3), depth.reshape(h, w)
 
 
+DEPTH_MM_MAX = 65535  # uint16 millimetres: a depth camera's raw unit (LeRobot's RealSense ``read_depth``)
+
+
+def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint16 millimetres, as a depth camera reports them (0 stays "no return")."""
+    return np.round(np.clip(depth_m, 0.0, DEPTH_MM_MAX / 1000.0) * 1000.0).astype(np.uint16)
+
+
 def calibration_from_features(features: dict) -> dict[str, dict]:
     """The cameras' calibration an RGB-D dataset records (``fm_il.generate.rgbd_dataset_features``), as the
     depth-to-cloud step takes it: per camera ``{"intrinsics": [...], "pose": [7] or None}`` (None: the pose
@@ -135,3 +143,23 @@ def calibration_from_features(features: dict) -> dict[str, dict]:
         pose = None if info["extrinsics"] == "kinematics" else list(info["extrinsics"])
         cameras[name] = {"intrinsics": list(info["intrinsics"]), "pose": pose}
     return cameras
+
+
+def rgbd_settings_from_features(features: dict) -> dict | None:
+    """What a policy needs to build its clouds from an RGB-D dataset's observations (None for a point-cloud
+    dataset): the cameras' calibration, the robot model whose kinematics places the frames and the cameras
+    (from ``observation.joints``' info), and the ground height."""
+    from fm_il.frames import JOINTS_KEY
+
+    cameras = calibration_from_features(features)
+    if not cameras:
+        return None
+    joints = features.get(JOINTS_KEY)
+    kinematics = ((joints.get("info") if isinstance(joints, dict) else None) or {}).get("kinematics")
+    if kinematics is None:
+        raise ValueError(f"an RGB-D dataset needs {JOINTS_KEY} with its robot model in the feature info "
+                         "({'kinematics': {'task': ..., 'camera_mount': ...}}): record the joints with `fm-il generate "
+                         "--observation rgbd`")  # fmt: skip
+    ground = [float(ft["info"].get("ground_z", 0.0)) for ft in features.values()
+              if isinstance(ft, dict) and (ft.get("info") or {}).get("is_depth_map")]  # fmt: skip
+    return {"cameras": cameras, "kinematics": dict(kinematics), "ground_z": max(ground)}

@@ -40,7 +40,7 @@ from fm_il.pointcloud import (
     geom_colours,
     sample_point_cloud,
 )
-from fm_il.rgbd import RGBDCamera
+from fm_il.rgbd import DEPTH_MM_MAX, RGBDCamera, depth_to_millimetres
 from fm_il.tasks import GOAL_DIM, TaskSpec
 
 CAMERA_BACKENDS = ("ray", "gl")
@@ -363,13 +363,14 @@ class PointCloudTaskEnv(gym.Env):
         return sample_point_cloud(*self.fused_point_cloud(), self.n_points, self._np_random_pc)
 
     def rgbd_space(self) -> gym.spaces.Dict:
-        """An RGB-D observation: per camera its RGB image and depth map (metres, 0: no return), the robot
-        state, the goal and the robot's joint positions; nothing only a simulator knows."""
+        """An RGB-D observation: per camera its RGB image and depth map, the robot state, the goal and the
+        robot's joint positions; nothing only a simulator knows. Depth is what a RealSense gives through
+        LeRobot's camera (``read_depth``): uint16 millimetres, 0 where nothing returns."""
         h, w = self.camera_size
         names = [camera_key_name(c) for c in self.camera_names]
         return gym.spaces.Dict({
             ENV_PIXELS_KEY: gym.spaces.Dict({n: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for n in names}),
-            **{env_depth_key(n): gym.spaces.Box(0.0, np.inf, (h, w, 1), np.float32) for n in names},
+            **{env_depth_key(n): gym.spaces.Box(0, DEPTH_MM_MAX, (h, w, 1), np.uint16) for n in names},
             ENV_STATE_KEY: gym.spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
             ENV_GOAL_KEY: gym.spaces.Box(-np.inf, np.inf, (GOAL_DIM,), np.float32),
             ENV_JOINTS_KEY: gym.spaces.Box(-np.inf, np.inf, (len(self.kinematics().joints),), np.float32),
@@ -380,7 +381,7 @@ class PointCloudTaskEnv(gym.Env):
         for cam in self._cameras:
             rgb, depth = cam.capture(self.data, self._geom_rgb)
             pixels[camera_key_name(cam.camera)] = rgb
-            obs[env_depth_key(camera_key_name(cam.camera))] = depth[..., None]
+            obs[env_depth_key(camera_key_name(cam.camera))] = depth_to_millimetres(depth)[..., None]
         return {ENV_PIXELS_KEY: pixels, **obs, ENV_STATE_KEY: self.robot_state().astype(np.float32),
                 ENV_GOAL_KEY: self.goal_position().astype(np.float32),
                 ENV_JOINTS_KEY: self.joint_positions().astype(np.float32)}  # fmt: skip

@@ -13,10 +13,14 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from fm_il.errors import ConfigError
 from fm_il.frames import (
     ENV_GOAL_KEY,
+    ENV_JOINTS_KEY,
+    ENV_PIXELS_KEY,
     ENV_POINT_CLOUD_KEY,
     ENV_STATE_KEY,
+    JOINTS_KEY,
     POINT_CLOUD_KEY,
     env_pose_key,
+    image_key,
     lerobot_keys,
 )
 from fm_il.pointcloud import N_POINTS
@@ -38,6 +42,10 @@ class FrameMiningEnvConfig(EnvConfig):
     camera_mount: str | None = None
     # False: the robot's points are left out of the cloud (the paper's ablation; fm_il.envs.base).
     robot_points: bool = True
+    # "rgbd": what a robot's cameras and encoders give (per camera RGB and depth, joints; no cloud, no
+    # frame poses), for a policy trained on an RGB-D dataset (fm-il generate --observation rgbd), whose
+    # preprocessor builds the cloud and the frames itself.
+    observation: str = "point_cloud"
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -48,8 +56,15 @@ class FrameMiningEnvConfig(EnvConfig):
             raise ConfigError(f"unknown split {self.split!r}; choose one of {list(SPLITS)}")
         if self.camera_mount is not None and not spec.mobile:
             raise ConfigError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
+        if self.observation not in ENV_OBSERVATIONS:
+            raise ConfigError(
+                f"unknown observation {self.observation!r}; choose one of {list(ENV_OBSERVATIONS)}"
+            )
         self.fps = spec.fps if self.fps is None else self.fps
         self.episode_length = spec.episode_steps if self.episode_length is None else self.episode_length
+        if self.observation == "rgbd":
+            self.features, self.features_map = self._rgbd_features()
+            return
         frames = spec.frames
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(spec.action_dim,)),
@@ -61,6 +76,34 @@ class FrameMiningEnvConfig(EnvConfig):
             **{env_pose_key(f): PolicyFeature(type=FeatureType.STATE, shape=(7,)) for f in frames},
         }
         self.features_map = {ACTION: ACTION, **lerobot_keys(frames)}
+
+    def _rgbd_features(self) -> tuple[dict[str, PolicyFeature], dict[str, str]]:
+        """The RGB-D observation's features, read off the env's own observation space (its cameras, image
+        size and joints are the env's facts), under LeRobot's keys (``preprocess_observation``: images as
+        ``pixels/<camera>``, the rest passed through under ``observation.``)."""
+        spec = task_spec(self.task)
+        env = spec.load_env_class()(render_mode=None, observation="rgbd", **self._scene_kwargs())
+        try:
+            space = env.observation_space
+        finally:
+            env.close()
+        features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(spec.action_dim,))}
+        features_map = {ACTION: ACTION}
+        for cam, box in space[ENV_PIXELS_KEY].items():
+            features[f"{ENV_PIXELS_KEY}/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=box.shape)
+            features_map[f"{ENV_PIXELS_KEY}/{cam}"] = image_key(cam)
+        for key, box in space.items():
+            if key == ENV_PIXELS_KEY:
+                continue
+            features[key] = PolicyFeature(type=FeatureType.STATE, shape=box.shape)
+            features_map[key] = {ENV_STATE_KEY: OBS_STATE, ENV_JOINTS_KEY: JOINTS_KEY}.get(
+                key, f"observation.{key}"
+            )
+        return features, features_map
+
+    def _scene_kwargs(self) -> dict:
+        kwargs = {} if self.camera_mount is None else {"camera_mount": self.camera_mount}
+        return kwargs | ({} if self.robot_points else {"robot_points": False})
 
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False
@@ -101,34 +144,43 @@ class FrameMiningEnvConfig(EnvConfig):
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,
         }
-        if self.camera_mount is not None:
-            kwargs["camera_mount"] = self.camera_mount
-        if not self.robot_points:
-            kwargs["robot_points"] = False
-        return kwargs
+        if self.observation != "point_cloud":
+            kwargs["observation"] = self.observation
+        return kwargs | self._scene_kwargs()
 
+
+ENV_OBSERVATIONS = ("point_cloud", "rgbd")  # what an evaluation env observes (--env.observation)
 
 # The shapes that tell one task's policy from another's (the frame poses differ only in which frames).
 SHAPE_KEYS = (OBS_STATE, POINT_CLOUD_KEY, ACTION)
 
 
+# An RGB-D policy's cloud is its own (built from depth): its joints tell the robot instead.
+RGBD_SHAPE_KEYS = (OBS_STATE, JOINTS_KEY, ACTION)
+
+
+def shape_keys(features: dict) -> tuple[str, ...]:
+    return RGBD_SHAPE_KEYS if JOINTS_KEY in features else SHAPE_KEYS
+
+
 def policy_shapes(features: dict) -> list[tuple[int, ...] | None]:
-    """A policy config's state, point-cloud and action shapes (``features``: its input and output features,
-    as ``PolicyFeature`` objects or as config.json writes them)."""
+    """A policy config's state, point-cloud (an RGB-D policy's: joint) and action shapes (``features``: its
+    input and output features, as ``PolicyFeature`` objects or as config.json writes them)."""
     shape = lambda f: tuple(f["shape"] if isinstance(f, dict) else f.shape)  # noqa: E731
-    return [shape(features[k]) if k in features else None for k in SHAPE_KEYS]
+    return [shape(features[k]) if k in features else None for k in shape_keys(features)]
 
 
 def tasks_fitting(features: dict) -> list[str]:
     """The tasks whose envs give a policy with these features the shapes it was trained on."""
     from fm_il.tasks import TASKS
 
-    ours = policy_shapes(features)
+    ours, keys = policy_shapes(features), shape_keys(features)
+    observation = "rgbd" if keys == RGBD_SHAPE_KEYS else "point_cloud"
 
     def fits(name: str) -> bool:
-        env = FrameMiningEnvConfig(task=name)
+        env = FrameMiningEnvConfig(task=name, observation=observation)
         shapes = {env.features_map[k]: tuple(f.shape) for k, f in env.features.items()}
-        return ours == [shapes.get(k) for k in SHAPE_KEYS]
+        return ours == [shapes.get(k) for k in keys]
 
     return [t for t in TASKS if fits(t)]
 

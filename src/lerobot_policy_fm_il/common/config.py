@@ -6,12 +6,14 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from fm_il.errors import ConfigError
 from fm_il.frames import GOAL_KEY, POINT_CLOUD_KEY, check_frames, pose_key, posed_frames
+from fm_il.pointcloud import N_POINTS
 from lerobot_policy_fm_il.backbones import BACKBONES
 from lerobot_policy_fm_il.backbones.pointnet import check_impl
 
@@ -95,6 +97,11 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     # added to the BC action. None: a BC policy (no residual).
     residual_mlp: list[int] | None = None
     residual_scale: float = 0.1
+    # Set from an RGB-D dataset (``set_dataset_feature_metadata``; fm-il generate --observation rgbd): the
+    # cameras' calibration, the robot model and the ground height; the preprocessor then builds the cloud
+    # (kinematics step, depth-to-cloud step) before the frame transform. None: the data has the cloud.
+    rgbd: dict | None = None
+    rgbd_points: int = N_POINTS  # the cloud's size when the preprocessor builds it from depth
     # Only the frame-independent robot state and the action are normalised. The cloud and the goal
     # are frame-dependent: per-channel stats computed in the capture frame would be wrong after the
     # frame transform, so they are passed through as they are (see the processor).
@@ -172,6 +179,25 @@ class PointCloudPolicyConfig(PreTrainedConfig):
         if self.lr_schedule == "constant":
             return None
         return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.lr_warmup_steps)
+
+    def set_dataset_feature_metadata(self, features: dict) -> None:
+        """LeRobot's hook (``make_policy``) with the dataset's features: from an RGB-D dataset, what building
+        the cloud needs (``rgbd``), and the inputs the preprocessor derives (the cloud, the robot's frames)."""
+        from fm_il.rgbd import rgbd_settings_from_features
+
+        try:
+            settings = rgbd_settings_from_features(features)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        if settings is None:
+            return
+        self.rgbd = settings
+        from lerobot_policy_fm_il.common.kinematics_step import KinematicsProcessorStep
+
+        kinematics = KinematicsProcessorStep(**settings["kinematics"])
+        derived = {POINT_CLOUD_KEY: PolicyFeature(FeatureType.STATE, (self.rgbd_points, 6))}
+        derived |= {k: PolicyFeature(FeatureType.STATE, (7,)) for k in kinematics.pose_keys()}
+        self.input_features = {**(self.input_features or {}), **derived}
 
     def required_inputs(self) -> list[str]:
         keys = [POINT_CLOUD_KEY, OBS_STATE] + [pose_key(f) for f in self.policy_frames()]

@@ -43,11 +43,16 @@ class KinematicsProcessorStep(ObservationProcessorStep):
         }
         return frames | {cam: camera_pose_key(camera_key_name(cam)) for cam in kin.cameras}
 
+    def pose_keys(self) -> list[str]:
+        """Every pose key the step writes (the robot's frames, ``world``, the cameras)."""
+        return [*self.keys().values(), pose_key("world")]
+
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         kin = self._kinematics
         if JOINTS_KEY not in observation:
             raise KeyError(f"the observation has no {JOINTS_KEY!r} (the robot's joint positions: "
-                           f"{', '.join(kin.joints)}); the kinematics step computes the frames from it")  # fmt: skip
+                           f"{', '.join(kin.joints)}); the kinematics step computes the frames from it: record the joints, or "
+                           "evaluate a policy trained on RGB-D data with --env.observation=rgbd")  # fmt: skip
         joints = observation[JOINTS_KEY]
         batch = joints.reshape(1, -1) if joints.ndim == 1 else joints
         if batch.shape[-1] != len(kin.joints):
@@ -68,6 +73,6 @@ class KinematicsProcessorStep(ObservationProcessorStep):
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
-        for key in [*self.keys().values(), pose_key("world")]:
+        for key in self.pose_keys():
             obs[key] = PolicyFeature(FeatureType.STATE, (7,))
         return features

@@ -8,9 +8,25 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
+from lerobot_policy_fm_il.common.depth_to_cloud import DepthToCloudProcessorStep
 from lerobot_policy_fm_il.common.frame_transform import FrameTransformProcessorStep
+from lerobot_policy_fm_il.common.kinematics_step import KinematicsProcessorStep
 
 NORMALISED_KEYS = (OBS_STATE, ACTION)
+
+
+def cloud_from_rgbd_steps(config: PointCloudPolicyConfig) -> list:
+    """For a policy trained on RGB-D data (``config.rgbd``): the robot's frames and cameras from its joints,
+    then the cloud from the depth maps; none for point-cloud data."""
+    if config.rgbd is None:
+        return []
+    settings = config.rgbd
+    return [
+        KinematicsProcessorStep(**settings["kinematics"]),
+        DepthToCloudProcessorStep(
+            cameras=settings["cameras"], n_points=config.rgbd_points, min_z=settings["ground_z"] + 1e-3
+        ),  # fmt: skip
+    ]
 
 
 def make_point_cloud_processors(
@@ -28,6 +44,7 @@ def make_point_cloud_processors(
             steps.rename_observations,
             steps.add_batch_dim,
             steps.to_device,
+            *cloud_from_rgbd_steps(config),
             FrameTransformProcessorStep(frames=list(config.policy_frames())),
             normalize,
         ],

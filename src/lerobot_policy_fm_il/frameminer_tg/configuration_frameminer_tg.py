@@ -40,7 +40,8 @@ class FrameMinerTGConfig(FrameMinerConfig):
 
     def set_dataset_feature_metadata(self, features: dict[str, Any]) -> None:
         """Called by LeRobot's ``make_policy`` with the dataset's features: take the groups from the
-        action names unless they were given explicitly."""
+        action names unless they were given explicitly (and, from an RGB-D dataset, what the base needs)."""
+        super().set_dataset_feature_metadata(features)
         if not self.action_groups:
             names = (features.get(ACTION) or {}).get("names")
             if names:
