@@ -100,3 +100,30 @@ def test_bad_calibration_and_depth_give_named_errors():
         DepthToCloudProcessorStep(cameras={"cam": down}, n_points=4, depth_unit="m").observation(dict(obs))
     with pytest.raises(ConfigError, match="unknown depth_unit 'cm'"):
         DepthToCloudProcessorStep(cameras={"cam": good}, depth_unit="cm")
+
+
+@pytest.mark.parametrize("sampling", ["random", "fps", "voxel"])
+def test_every_sampler_gives_the_budget_reproducibly_and_pads_a_small_cloud(sampling):
+    rng = np.random.default_rng(0)
+    xyz = torch.as_tensor(rng.uniform(-1, 1, (5000, 3)), dtype=torch.float32)
+    make = lambda n: DepthToCloudProcessorStep(cameras={"c": {"intrinsics": [1, 1, 0, 0, 1, 1]}}, n_points=n,  # noqa: E731
+                                               sampling=sampling, voxel_size=0.2, seed=3)  # fmt: skip
+    idx = make(300)._sample(xyz)
+    assert idx.shape == (300,) and len(idx.unique()) == 300 and int(idx.max()) < 5000
+    assert torch.equal(idx, make(300)._sample(xyz))  # the step's own generator: the same points every run
+    small = make(300)._sample(xyz[:100])  # fewer points than the budget: all of them, then repeats
+    assert small.shape == (300,) and set(small.tolist()) <= set(range(100))
+    if (
+        sampling != "voxel"
+    ):  # (voxel: one point per voxel first, so two points of one voxel may not both be in)
+        assert set(small.tolist()) == set(range(100))
+    if sampling == "voxel":  # one point per occupied 0.2 m voxel, so no two share a voxel
+        cells = torch.floor(xyz[idx] / 0.2).to(torch.int64)
+        assert len(cells.unique(dim=0)) == 300
+    if sampling == "fps":  # farthest-point: the sample covers the cube better than a random one of its size
+        far = torch.cdist(xyz, xyz[idx]).min(1).values.max()
+        random = DepthToCloudProcessorStep(cameras={"c": {"intrinsics": [1, 1, 0, 0, 1, 1]}}, n_points=300)
+        rand = torch.cdist(xyz, xyz[random._sample(xyz)]).min(1).values.max()
+        assert far < 0.75 * rand
+    with pytest.raises(ConfigError, match="unknown sampling 'grid'"):
+        DepthToCloudProcessorStep(cameras={"c": {"intrinsics": [1, 1, 0, 0, 1, 1]}}, sampling="grid")

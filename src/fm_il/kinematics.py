@@ -17,7 +17,8 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from fm_il.rgbd import optical_pose
+from fm_il import se3
+from fm_il.rgbd import Intrinsics, optical_pose
 
 
 def compile_alone(
@@ -67,6 +68,25 @@ class RobotKinematics:
         return poses | {
             c: optical_pose(self.data, i) for c, i in zip(self.cameras, self._cam_ids, strict=True)
         }
+
+    def robot_depth(self, joint_positions: np.ndarray, camera_pose: np.ndarray, intrinsics: Intrinsics,
+                    max_depth: float = 5.0) -> np.ndarray:  # fmt: skip
+        """What a depth camera at ``camera_pose`` (its optical frame, ``(7,)``) would see of the robot alone at
+        these joints: depth ``(H*W,)`` along the optical axis, 0 where no ray meets the robot. A pixel whose
+        observed depth is this one's is on the robot (a self-filter, as ROS's robot_self_filter does with
+        the URDF): what a real robot knows of its own body, no segmentation needed."""
+        self.poses(joint_positions)
+        h, w = intrinsics.height, intrinsics.width
+        v, u = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+        # unit depth along the optical axis: mj_multiRay's distance is then the depth itself
+        dirs = np.stack([(u.ravel() - intrinsics.cx) / intrinsics.fx, (v.ravel() - intrinsics.cy) / intrinsics.fy,
+                         np.ones(h * w)], axis=-1)  # fmt: skip
+        mat = se3.pose_to_matrix(np.asarray(camera_pose, dtype=np.float64))
+        world = np.ascontiguousarray(dirs @ mat[:3, :3].T)
+        geom, dist = np.zeros(h * w, dtype=np.int32), np.zeros(h * w)
+        mujoco.mj_multiRay(self.model, self.data, mat[:3, 3].copy(), world.reshape(-1), None, 1, -1, geom, dist,
+                           None, h * w, max_depth)  # fmt: skip
+        return np.where(geom >= 0, dist, 0.0)
 
 
 def task_kinematics(task: str, camera_mount: str | None = None) -> RobotKinematics:

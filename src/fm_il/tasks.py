@@ -18,6 +18,7 @@ from typing import Any
 from fm_il.actions import action_names, check_action_groups
 from fm_il.errors import ConfigError
 from fm_il.frames import check_frames
+from fm_il.target_estimate import TargetEstimate
 
 NAMESPACE = "fm_il"  # the gymnasium namespace of the tasks and the owner of their default dataset repo ids
 SPLITS = ("train", "test")  # every task's object split: training objects, held-out objects
@@ -51,6 +52,9 @@ class TaskSpec:
     fps: int = 20
     hold_steps: int = 10  # consecutive steps the success condition must hold (0.5 s at 20 Hz)
     env: str = ""  # "module:Class" of the env: set by ``register_task`` on the env class
+    # How the target frame is estimated from the points where no simulator gives its pose (the RGB-D path,
+    # ``fm_il.target_estimate``); None: not estimated for this task.
+    target_estimate: TargetEstimate | None = None
 
     def __post_init__(self):
         check_frames(self.frames)

@@ -7,8 +7,10 @@ it registers the policy configs (``--policy.type=fm_pointnet``), the fm-il proce
 
 import fm_il  # noqa: F401  (registers the env config and gym envs)
 import lerobot_policy_fm_il.common.depth_to_cloud  # noqa: F401  (registers the processor steps)
+import lerobot_policy_fm_il.common.ee_pose_step  # noqa: F401
 import lerobot_policy_fm_il.common.frame_transform  # noqa: F401
 import lerobot_policy_fm_il.common.kinematics_step  # noqa: F401
+import lerobot_policy_fm_il.common.target_step  # noqa: F401
 from lerobot_policy_fm_il.fm_pointnet.configuration_fm_pointnet import FMPointNetConfig
 from lerobot_policy_fm_il.fm_pointnet.modeling_fm_pointnet import FMPointNetPolicy
 from lerobot_policy_fm_il.fm_pointnet.processor_fm_pointnet import make_fm_pointnet_pre_post_processors

@@ -30,6 +30,7 @@ from fm_il.envs.buckets import BALL_DENSITY, BALL_RADIUS, WALL, BucketSpec, buck
 from fm_il.envs.mobile_task import DUAL_ARM_TASK, MobileTaskEnv, mobile_room
 from fm_il.pointcloud import REMOVED
 from fm_il.se3 import yaw_to_quat
+from fm_il.target_estimate import TargetEstimate
 from fm_il.tasks import TaskSpec, register_task
 
 PLATFORM_HALF = np.array([0.3, 0.3, 0.1])
@@ -58,6 +59,8 @@ MOVE_BUCKET = TaskSpec(
         ("bucket velocity (linear, angular)", 6),
         ("ball in the bucket", 1),
     ),  # fmt: skip
+    # the bucket stands between the robot and the platform: the scene point nearest the base is on it
+    target_estimate=TargetEstimate(reference="base", radius=0.3, orient="toward", centre="circle"),
     **DUAL_ARM_TASK,
 )
 

@@ -29,6 +29,7 @@ from fm_il.envs.cabinets import CabinetSpec, build_cabinet, cabinet_split
 from fm_il.envs.mobile_robot import mobile_action_groups, mobile_state_layout
 from fm_il.envs.mobile_task import MobileTaskEnv, mobile_room
 from fm_il.pointcloud import REMOVED
+from fm_il.target_estimate import TargetEstimate
 from fm_il.tasks import TaskSpec, register_task
 
 OPEN_FRACTION = 0.9
@@ -202,6 +203,9 @@ OPEN_CABINET_DRAWER = TaskSpec(
     name="OpenCabinetDrawer-v0",
     expert="fm_il.experts.open_cabinet:OpenCabinetExpert",
     description="Open the cabinet drawer with the marked handle.",
+    # the goal is where the target handle will be when open: the scene point nearest it is on that handle
+    # (not so for a door: its goal lies on the swing's arc, nearer the hinge edge than the closed handle)
+    target_estimate=TargetEstimate(reference="goal", radius=0.05, orient="face"),
     **_CABINET,
 )
 

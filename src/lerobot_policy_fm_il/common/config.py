@@ -102,6 +102,7 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     # (kinematics step, depth-to-cloud step) before the frame transform. None: the data has the cloud.
     rgbd: dict | None = None
     rgbd_points: int = N_POINTS  # the cloud's size when the preprocessor builds it from depth
+    rgbd_sampling: str = "random"  # how it is cut to that size (fm_il_depth_to_cloud's SAMPLINGS)
     # Only the frame-independent robot state and the action are normalised. The cloud and the goal
     # are frame-dependent: per-channel stats computed in the capture frame would be wrong after the
     # frame transform, so they are passed through as they are (see the processor).
@@ -125,6 +126,12 @@ class PointCloudPolicyConfig(PreTrainedConfig):
             raise ConfigError(f"unknown backbone {self.backbone!r}; choose one of {list(BACKBONES)}")
         self._adopt_legacy_impl_fields()
         check_impl(self.pointnet_impl)
+        from lerobot_policy_fm_il.common.depth_to_cloud import SAMPLINGS
+
+        if self.rgbd_sampling not in SAMPLINGS:
+            raise ConfigError(
+                f"unknown rgbd_sampling {self.rgbd_sampling!r}; choose one of {list(SAMPLINGS)}"
+            )
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose one of {list(LR_SCHEDULES)}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
@@ -197,6 +204,15 @@ class PointCloudPolicyConfig(PreTrainedConfig):
         kinematics = KinematicsProcessorStep(**settings["kinematics"])
         derived = {POINT_CLOUD_KEY: PolicyFeature(FeatureType.STATE, (self.rgbd_points, 6))}
         derived |= {k: PolicyFeature(FeatureType.STATE, (7,)) for k in kinematics.pose_keys()}
+        if "target" in self.policy_frames():  # estimated from the points (fm_il_estimated_target)
+            from fm_il.tasks import task_spec
+
+            task = settings["kinematics"]["task"]
+            if task_spec(task).target_estimate is None:
+                raise ConfigError(f"an RGB-D dataset has no target pose and {task} has no rule to estimate it "
+                                  "(TaskSpec.target_estimate): train with the frames the robot gives (world, base, "
+                                  "its hands)")  # fmt: skip
+            derived[pose_key("target")] = PolicyFeature(FeatureType.STATE, (7,))
         self.input_features = {**(self.input_features or {}), **derived}
 
     def required_inputs(self) -> list[str]:

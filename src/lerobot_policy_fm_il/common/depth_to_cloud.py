@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
@@ -24,7 +25,11 @@ from fm_il.frames import POINT_CLOUD_KEY, camera_pose_key, depth_key, image_key
 from fm_il.pointcloud import N_POINTS
 from fm_il.rgbd import Intrinsics, depth_to_points
 
-SAMPLINGS = ("random",)
+# How the fused points are cut to the policy's budget (benchmarks/bench_sampling.py measures them): uniformly
+# at random (large surfaces get most points), farthest-point sampling (fpsample's bucket FPS: even coverage,
+# so small parts such as a handle keep their points, as the simulator's class-balanced sampler does with
+# segmentation), or one random point per voxel of ``voxel_size`` metres (then random among voxels).
+SAMPLINGS = ("random", "fps", "voxel")
 # Depth units and their size in metres. LeRobot's datasets hand depth maps out in millimetres unless told
 # otherwise (``depth_output_unit``, default "mm"), as a RealSense reports them.
 DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
@@ -68,6 +73,7 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
     sampling: str = "random"
     seed: int = 0
     depth_unit: str = "mm"
+    voxel_size: float = 0.01
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -79,6 +85,8 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
         if self.depth_unit not in DEPTH_UNITS:
             raise ConfigError(f"unknown depth_unit {self.depth_unit!r}; choose one of {list(DEPTH_UNITS)} (the unit the "
                               "depth maps arrive in: LeRobot's datasets give mm unless depth_output_unit says otherwise)")  # fmt: skip
+        if self.sampling == "voxel" and not self.voxel_size > 0:
+            raise ConfigError(f"voxel_size must be > 0 metres, got {self.voxel_size}")
         if self.n_points < 1:
             raise ConfigError(f"n_points must be >= 1, got {self.n_points}")
         self._intrinsics = {}
@@ -135,20 +143,45 @@ class DepthToCloudProcessorStep(ObservationProcessorStep):
             if len(idx) == 0:
                 raise ValueError("the depth maps hold no point above the ground within max_depth (batch row "
                                  f"{b}): check depth_unit ({self.depth_unit!r}) and the cameras' calibration")  # fmt: skip
-            # Drawn on the CPU from the step's own generator (the same points on every device), then moved.
-            if len(idx) >= self.n_points:
-                pick = torch.randperm(len(idx), generator=self._generator)[: self.n_points]
-            else:  # too few: all of them, then repeats (as the simulator's sampler pads a small class)
-                extra = torch.randint(len(idx), (self.n_points - len(idx),), generator=self._generator)
-                pick = torch.cat([torch.arange(len(idx)), extra])
+            pick = self._sample(points[b, idx, :3])
             clouds.append(points[b, idx[pick.to(idx.device)]])
         observation[POINT_CLOUD_KEY] = torch.stack(clouds)
         return observation
 
+    def _sample(self, xyz: torch.Tensor) -> torch.Tensor:
+        """``n_points`` indices into ``xyz`` ``(M, 3)``, on the CPU. Every random draw comes from the step's own
+        CPU generator, so a device gives the same points; fpsample is a CPU (numpy) library, so the points go
+        to the CPU for it, and only the indices come back."""
+        m, n = len(xyz), self.n_points
+        if self.sampling == "fps" and m > n:
+            import fpsample
+
+            start = int(torch.randint(m, (1,), generator=self._generator))
+            cloud = xyz.detach().to("cpu", torch.float32).numpy()
+            return torch.from_numpy(
+                fpsample.bucket_fps_kdline_sampling(cloud, n, h=7, start_idx=start).astype(np.int64)
+            )
+        pool = torch.arange(m)
+        if self.sampling == "voxel":
+            pool = self._voxel_representatives(xyz.detach().to("cpu", torch.float32))
+        if len(pool) >= n:
+            return pool[torch.randperm(len(pool), generator=self._generator)[:n]]
+        # too few: all of them, then repeats of any point (as the simulator's sampler pads a small class)
+        return torch.cat([pool, torch.randint(m, (n - len(pool),), generator=self._generator)])
+
+    def _voxel_representatives(self, xyz: torch.Tensor) -> torch.Tensor:
+        """One random point per occupied voxel: shuffled first, so the first point seen of a voxel is random."""
+        order = torch.randperm(len(xyz), generator=self._generator)
+        cells = torch.floor(xyz[order] / self.voxel_size).to(torch.int64)
+        _, inverse = torch.unique(cells, dim=0, return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1,), len(xyz), dtype=torch.int64)
+        first.scatter_reduce_(0, inverse, torch.arange(len(xyz)), reduce="amin")
+        return order[first]
+
     def get_config(self) -> dict[str, Any]:
         return {"cameras": self.cameras, "n_points": self.n_points, "min_z": self.min_z,
                 "max_depth": self.max_depth, "sampling": self.sampling, "seed": self.seed,
-                "depth_unit": self.depth_unit}  # fmt: skip
+                "depth_unit": self.depth_unit, "voxel_size": self.voxel_size}  # fmt: skip
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]

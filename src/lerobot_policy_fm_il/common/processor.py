@@ -11,22 +11,32 @@ from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
 from lerobot_policy_fm_il.common.depth_to_cloud import DepthToCloudProcessorStep
 from lerobot_policy_fm_il.common.frame_transform import FrameTransformProcessorStep
 from lerobot_policy_fm_il.common.kinematics_step import KinematicsProcessorStep
+from lerobot_policy_fm_il.common.target_step import EstimatedTargetProcessorStep
 
 NORMALISED_KEYS = (OBS_STATE, ACTION)
 
 
 def cloud_from_rgbd_steps(config: PointCloudPolicyConfig) -> list:
     """For a policy trained on RGB-D data (``config.rgbd``): the robot's frames and cameras from its joints,
-    then the cloud from the depth maps; none for point-cloud data."""
+    the cloud from the depth maps and, for a policy with the target frame, that frame estimated from the
+    points; none for point-cloud data."""
     if config.rgbd is None:
         return []
-    settings = config.rgbd
-    return [
+    settings, min_z = config.rgbd, config.rgbd["ground_z"] + 1e-3
+    steps = [
         KinematicsProcessorStep(**settings["kinematics"]),
         DepthToCloudProcessorStep(
-            cameras=settings["cameras"], n_points=config.rgbd_points, min_z=settings["ground_z"] + 1e-3
-        ),  # fmt: skip
+            cameras=settings["cameras"],
+            n_points=config.rgbd_points,
+            min_z=min_z,
+            sampling=config.rgbd_sampling,
+        ),
     ]
+    if "target" in config.policy_frames():  # no simulator pose: estimated from the points
+        steps.append(
+            EstimatedTargetProcessorStep(**settings["kinematics"], cameras=settings["cameras"], min_z=min_z)
+        )
+    return steps
 
 
 def make_point_cloud_processors(
