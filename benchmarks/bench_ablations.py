@@ -53,6 +53,9 @@ class Ablation:
     train_flags: tuple[str, ...] = ()  # more lerobot-train flags than the recipe's
     eval_flags: tuple[str, ...] = ()  # an evaluation-only ablation: these flags beside a plain evaluation
     default_seeds: tuple[int, ...] = (1000, 1001, 1002)
+    # False: train with lerobot-train on LeRobotDataset (an RGB-D dataset: fm-il train's in-memory loader
+    # reads point-cloud datasets only)
+    fast_data: bool = True
 
 
 ABLATIONS: dict[str, Ablation] = {
@@ -89,17 +92,21 @@ ABLATIONS: dict[str, Ablation] = {
 
 
 def env_flags(observation: dict) -> tuple[str, ...]:
-    """``fm-il eval`` flags that give the env these observation options."""
+    """``fm-il eval`` flags that give the env these observation options (and the observation kind)."""
     value = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731
-    return tuple(f"--env.{k}={value(v)}" for k, v in env_kwargs(observation).items())
+    scene = {k: v for k, v in observation.items() if k != "observation"}
+    kind = (f"--env.observation={observation['observation']}",) if "observation" in observation else ()
+    return tuple(f"--env.{k}={value(v)}" for k, v in env_kwargs(scene).items()) + kind
 
 
 def dataset_root(task: str, ablation: Ablation, demos: int, expert: str) -> Path:
     """The BC table's demos, or for an observation ablation its own, named for its options."""
     root = task_dataset_root(task, demos, expert)
-    options = env_kwargs(observation_options(task, **{"camera_mount": None, "robot_points": True,
-                                                        **ablation.observation}))  # fmt: skip
+    scene = {k: v for k, v in ablation.observation.items() if k != "observation"}
+    options = env_kwargs(observation_options(task, **{"camera_mount": None, "robot_points": True, **scene}))
     suffix = "".join(f"_{k}-{str(v).lower()}" for k, v in sorted(options.items()))
+    if ablation.observation.get("observation", "point_cloud") != "point_cloud":
+        suffix += f"_{ablation.observation['observation']}"
     return root.with_name(root.name + suffix)
 
 
@@ -108,21 +115,22 @@ def same(record: dict, name: str, task: str, variant: str, seed: int, expert: st
     return key == (name, task, variant, seed, expert)
 
 
-def save(run: dict) -> None:
+def save(run: dict, table: dict[str, Ablation] = ABLATIONS, name: str = NAME) -> None:
     """Add ``run`` to the results as they are on disk (another queue may have added runs meanwhile)."""
-    path = common.RESULTS / f"{NAME}.json"
+    path = common.RESULTS / f"{name}.json"
     with locked(path):
         runs = json.loads(path.read_text())["runs"] if path.exists() else []
         key = (run["ablation"], run["task"], run["variant"], run["seed"], run["expert"])
         runs = [r for r in runs if not same(r, *key)] + [run]
         runs.sort(key=lambda r: (r["ablation"], r["task"], r["variant"], r["seed"]))
-        about = {name: a.about for name, a in ABLATIONS.items()}
-        write_result(NAME, {"recipe": RECIPE, "eval_split": "test", "ablations": about, "runs": runs})
+        about = {row: a.about for row, a in table.items()}
+        write_result(name, {"recipe": RECIPE, "eval_split": "test", "ablations": about, "runs": runs})
 
 
-def run_one(name: str, task: str, variant: str, seed: int, args: argparse.Namespace) -> dict | None:
+def run_one(name: str, task: str, variant: str, seed: int, args: argparse.Namespace,
+            table: dict[str, Ablation] = ABLATIONS) -> dict | None:  # fmt: skip
     """Train (resumable) and evaluate one ablation run; None when ``--deadline`` stopped its training."""
-    ablation, recipe, expert = ABLATIONS[name], ROWS[RECIPE], args.expert or default_expert(task)
+    ablation, recipe, expert = table[name], ROWS[RECIPE], args.expert or default_expert(task)
     dataset = dataset_root(task, ablation, args.demos, expert)
     with locked(dataset):
         generate_dataset(task, dataset, n_episodes=args.demos, seed=0, expert=expert, resume=dataset.exists(),
@@ -132,7 +140,7 @@ def run_one(name: str, task: str, variant: str, seed: int, args: argparse.Namesp
                                eval_batch_size=args.eval_batch_size, output_dir=str(args.output_dir))  # fmt: skip
     run_dir = args.output_dir / task / f"{name}_{variant}_seed{seed}_{expert}"
     info = train(variant, rargs, seed, (*recipe.flags, *ablation.train_flags), run_dir, save_every=SAVE_EVERY,
-                 deadline=args.deadline)  # fmt: skip
+                 deadline=args.deadline, fast_data=ablation.fast_data)  # fmt: skip
     if info is None:
         return None
     observed = env_flags(ablation.observation)
@@ -147,9 +155,10 @@ def run_one(name: str, task: str, variant: str, seed: int, args: argparse.Namesp
     return record | result | {"cpu": cpu_model()}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ablations", nargs="+", default=list(ABLATIONS), choices=list(ABLATIONS))
+def main(table: dict[str, Ablation] = ABLATIONS, name: str = NAME, doc: str = __doc__) -> None:
+    """The queue of ``table``'s rows (``bench_rgbd`` runs its own table through it), results in ``<name>.json``."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ablations", nargs="+", default=list(table), choices=list(table))
     p.add_argument("--tasks", nargs="+", default=None, choices=sorted(TASKS), help="default: each ablation's")
     p.add_argument(
         "--variants", nargs="+", default=None, choices=sorted(VARIANTS), help="default: each ablation's"
@@ -160,30 +169,30 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-batch-size", type=int, default=5)
-    p.add_argument("--output-dir", type=Path, default=Path("outputs/bench_ablations"))
+    p.add_argument("--output-dir", type=Path, default=Path(f"outputs/bench_{name}"))
     p.add_argument("--force", action="store_true", help="rerun runs that are already in the results")
     p.add_argument("--deadline", default=None, help="UTC HH:MM or ISO time: stop training then (resumable)")
     args = p.parse_args()
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
-    path = common.RESULTS / f"{NAME}.json"
+    path = common.RESULTS / f"{name}.json"
     # one seed of every row first, so a queue cut short still fills each row
-    order = [(seed, name, task, variant) for name in args.ablations
-             for seed in (args.seeds or ABLATIONS[name].default_seeds)
-             for task, variants in ABLATIONS[name].runs.items() if args.tasks is None or task in args.tasks
+    order = [(seed, row, task, variant) for row in args.ablations
+             for seed in (args.seeds or table[row].default_seeds)
+             for task, variants in table[row].runs.items() if args.tasks is None or task in args.tasks
              for variant in variants if args.variants is None or variant in args.variants]  # fmt: skip
     order.sort(key=lambda k: (k[0], args.ablations.index(k[1])))
-    for seed, name, task, variant in order:
+    for seed, row, task, variant in order:
         expert = args.expert or default_expert(task)
         done = json.loads(path.read_text())["runs"] if path.exists() else []
-        if not args.force and any(same(r, name, task, variant, seed, expert) for r in done):
+        if not args.force and any(same(r, row, task, variant, seed, expert) for r in done):
             continue
-        record = run_one(name, task, variant, seed, args)
+        record = run_one(row, task, variant, seed, args, table)
         if record is None:
             print(
-                f"{name} {task} {variant} seed {seed}: stopped at the deadline; the same command continues it"
+                f"{row} {task} {variant} seed {seed}: stopped at the deadline; the same command continues it"
             )
             return
-        save(record)
+        save(record, table, name)
         print(
             json.dumps({k: record[k] for k in ("ablation", "task", "variant", "seed", "success_rate")}),
             flush=True,

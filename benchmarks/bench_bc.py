@@ -204,9 +204,10 @@ def keep_last_checkpoint(run: Path) -> None:
 
 def train(
     variant: str, args: argparse.Namespace, seed: int, extra: tuple[str, ...] = (), run: Path | None = None,
-    save_every: int | None = None, deadline: dt.datetime | None = None,
+    save_every: int | None = None, deadline: dt.datetime | None = None, fast_data: bool = True,
 ) -> dict | None:  # fmt: skip
-    """``fm-il train`` of one variant and seed (``extra``: more lerobot-train flags, e.g. a recipe's).
+    """``fm-il train`` of one variant and seed (``extra``: more lerobot-train flags, e.g. a recipe's;
+    ``fast_data=False``: ``lerobot-train`` on LeRobotDataset, for a dataset fm-il's loader does not read).
 
     With ``save_every`` the run is resumable: it checkpoints every ``save_every`` steps, stops at ``deadline``
     (returning None), and the next call on the same run folder continues it from its last checkpoint with
@@ -230,10 +231,11 @@ def train(
         if step is None:
             cmd = lerobot_train_command(args.task, args.dataset, flags, args.steps, args.batch_size, num_workers=0,
                                         output_dir=run / RUN_TRAIN, log_freq=100, extra=(f"--seed={seed}",),
-                                        fast_data=True, save_freq=save_every)  # fmt: skip
+                                        fast_data=fast_data, save_freq=save_every)  # fmt: skip
         else:
             config = run / RUN_MODEL / "train_config.json"
-            cmd = [console_script("fm-il"), "train", "--resume=true", f"--config_path={config}"]
+            head = [console_script("fm-il"), "train"] if fast_data else [console_script("lerobot-train")]
+            cmd = [*head, "--resume=true", f"--config_path={config}"]
         t0 = time.perf_counter()
         finished = run_until(cmd, run / "train.log", ENV, deadline)
         parts.append({"from_step": step or 0, "to_step": checkpoint_step(run) or 0,

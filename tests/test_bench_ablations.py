@@ -23,6 +23,19 @@ def test_observation_options_become_eval_flags_and_their_own_dataset():
     )
 
 
+def test_the_rgbd_rows_have_their_own_demos_loader_and_eval_observation():
+    from benchmarks.bench_rgbd import ROWS
+
+    plain = common.task_dataset_root(TASK, 100, "rl")
+    assert dataset_root(TASK, ROWS["rgbd"], 100, "rl").name == plain.name + "_rgbd"
+    assert env_flags(ROWS["rgbd"].observation) == ("--env.observation=rgbd",)
+    assert not ROWS["rgbd"].fast_data and ROWS["no_segmentation"].fast_data  # LeRobotDataset reads images
+    assert (
+        dataset_root(TASK, ROWS["no_segmentation"], 100, "rl") == plain
+    )  # the table's demos, fewer channels
+    assert "--policy.segmentation=false" in ROWS["no_segmentation"].train_flags
+
+
 def test_runs_are_recorded_and_not_rerun(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(common, "RESULTS", tmp_path / "results")

@@ -277,3 +277,26 @@ def test_weight_plot_draws_each_groups_mean_weight_per_frame_and_the_stages(tmp_
             8,
         ]  # reach at step 4, grasp at 9 (x counts from 0); lift never
     plt.close(fig)
+
+
+def test_without_segmentation_the_backbone_never_sees_the_class_channels():
+    from fm_il.frames import FRAME_CLOUDS_KEY
+
+    _, policy, pre, _ = make("frameminer_ma", segmentation=False)
+    assert FEATURES["observation.point_cloud"].shape[-1] > 6 and policy.encoder.channels == 6
+    perturb(policy)
+    policy.eval()
+    batch = pre(make_batch())
+    changed = dict(batch)
+    clouds = batch[FRAME_CLOUDS_KEY].clone()
+    clouds[..., 6:] = torch.randn_like(clouds[..., 6:])
+    changed[FRAME_CLOUDS_KEY] = clouds
+    with torch.no_grad():
+        torch.testing.assert_close(policy.predict_action_chunk(batch), policy.predict_action_chunk(changed))
+        _, with_seg, _, _ = make("frameminer_ma")  # the same change moves a policy that reads them
+        perturb(with_seg)
+        with_seg.eval()
+        assert with_seg.encoder.channels == FEATURES["observation.point_cloud"].shape[-1]
+        assert not torch.allclose(
+            with_seg.predict_action_chunk(batch), with_seg.predict_action_chunk(changed)
+        )

@@ -103,6 +103,9 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     rgbd: dict | None = None
     rgbd_points: int = N_POINTS  # the cloud's size when the preprocessor builds it from depth
     rgbd_sampling: str = "random"  # how it is cut to that size (fm_il_depth_to_cloud's SAMPLINGS)
+    # False: the backbone sees xyz and rgb only, not the cloud's segmentation channels (what losing the
+    # segmentation alone costs; an RGB-D cloud has none to lose).
+    segmentation: bool = True
     # Only the frame-independent robot state and the action are normalised. The cloud and the goal
     # are frame-dependent: per-channel stats computed in the capture frame would be wrong after the
     # frame transform, so they are passed through as they are (see the processor).

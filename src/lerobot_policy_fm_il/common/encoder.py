@@ -10,6 +10,8 @@ from fm_il.frames import FRAME_CLOUDS_KEY, FRAME_GOALS_KEY, GOAL_KEY, POINT_CLOU
 from lerobot_policy_fm_il.backbones import LearnedSE3, MultiFramePointNet, MultiFrameSparseResNet
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
 
+XYZ_RGB = 6  # a cloud's channels before its segmentation ones
+
 
 class MultiFrameEncoder(nn.Module):
     """``batch`` -> ``(B, F, feature_dim)``: per frame, backbone(cloud in that frame) ++ state ++ goal in
@@ -21,6 +23,9 @@ class MultiFrameEncoder(nn.Module):
         self.use_goal = config.use_goal
         self.geometry_scale = config.geometry_scale
         n_frames, n_ch = len(self.frames), config.input_features[POINT_CLOUD_KEY].shape[-1]
+        # without segmentation the backbone reads xyz and rgb (the first 6 channels) only
+        self.channels = n_ch if config.segmentation else min(n_ch, XYZ_RGB)
+        n_ch = self.channels
         impl = config.pointnet_impl
         self.se3 = LearnedSE3(n_frames, n_ch, impl=impl) if config.learned_se3 else None
         if config.backbone == "pointnet":
@@ -48,6 +53,8 @@ class MultiFrameEncoder(nn.Module):
                 f"channels), got {tuple(clouds.shape)}: preprocess with this policy's own processor"
             )
         clouds = clouds.transpose(0, 1)  # (F, B, N, C), as the processor laid it out in memory
+        if clouds.shape[-1] > self.channels:  # segmentation=False
+            clouds = clouds[..., : self.channels].contiguous()
         state = batch[OBS_STATE].expand(len(self.frames), *batch[OBS_STATE].shape)
         if self.use_goal:
             if FRAME_GOALS_KEY not in batch:
