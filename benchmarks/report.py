@@ -80,8 +80,41 @@ def render_details() -> str:
     lines = _recipe_tables()
     for name in ("bc_PickObject-v0", "bc_PickObject-v0_steps6000"):
         lines += _bc_table(name)
-    lines += _speed_tables()
+    lines += _speed_tables() + _sampling_table() + _preprocess_table()
     return "\n".join(lines)
+
+
+def _sampling_table() -> list[str]:
+    """How the RGB-D path's samplers cut the fused depth points to the budget (``bench_sampling``)."""
+    res = _load("sampling")
+    if res is None:
+        return []
+    rows = []
+    for key, t in res["tasks"].items():
+        for name, r in t["samplers"].items():
+            small = min(r["class_share"], key=lambda c: t["samplers"]["class_balanced_sim"]["class_share"][c])
+            rows.append([f"`{key}`", f"{int(sum(t['fused_points']) / len(t['fused_points']))}", f"`{name}`",
+                         f"{r['ms_per_cloud_median']:.2f}", f"{r['coverage_mean_mm']:.1f}", f"{r['coverage_p95_mm']:.1f}",
+                         f"{small} {100 * r['class_share'][small]:.1f} %"])  # fmt: skip
+    return _table(["task x camera resolution", "fused points (mean)", "sampler", "ms per cloud (median)",
+                   "coverage, mean (mm)", "coverage, 95th pct (mm)", "smallest class's share"], rows) + [
+        "", f"{res['tasks'][next(iter(res['tasks']))]['n_points']} points per cloud, {res['args']['states']} scenes per "
+        "task along the scripted expert's episodes; coverage: how far the cloud's points lie from the nearest sampled "
+        "point (lower is better); `class_balanced_sim` is the simulator's sampler, which needs the segmentation. "
+        "Below the budget every sampler keeps all points." + _measured_on([res]),
+        *_source("sampling", "bench_sampling")]  # fmt: skip
+
+
+def _preprocess_table() -> list[str]:
+    """A FrameMiner's preprocessing per sample on the point-cloud and the RGB-D path (``bench_rgbd --preprocess``)."""
+    res = _load("rgbd_preprocess")
+    if res is None:
+        return []
+    rows = [[f"`{task}`", f"{t['point_cloud']['ms_per_sample_median']:.2f}", f"{t['rgbd']['ms_per_sample_median']:.2f}"]
+            for task, t in res["tasks"].items()]  # fmt: skip
+    return _table(["task", "point-cloud path: ms per sample", "RGB-D path: ms per sample"], rows) + [
+        "", "FM-MA (base + ee) preprocessor, one sample at a time, one thread (median)." + _measured_on([res]),
+        "", "Source: `benchmarks/results/rgbd_preprocess.json` (`python -m benchmarks.bench_rgbd --preprocess`).", ""]  # fmt: skip
 
 
 BC_TASK_ORDER = ("OpenCabinetDoor-v0", "OpenCabinetDrawer-v0", "PushChair-v0", "MoveBucket-v0")
