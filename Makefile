@@ -29,4 +29,4 @@ lint: $(STAMP)
 	$(VENV)/bin/lint-imports
 
 test: lint
-	$(PY) -m pytest -q -n auto --durations=25
+	$(PY) -m pytest -q -n auto --dist worksteal --durations=25

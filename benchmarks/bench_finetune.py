@@ -92,6 +92,12 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_crr_online_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
                                                     "--td3.reward=dense", "--td3.critic_state=true",
                                                     "--td3.actor_lr=1e-4", "--td3.crr_demos=false"),
+            # the same, the actor rolled back to the kept checkpoint when the training objects' success falls
+            # more than 5 points below it (the first actor updates' dip)
+            "residual_td3_crr_online_rollback_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
+                                                             "--td3.reward=dense", "--td3.critic_state=true",
+                                                             "--td3.actor_lr=1e-4", "--td3.crr_demos=false",
+                                                             "--td3.rollback_drop=5"),
             # and only onto those that every critic prefers (where they disagree, it is their error)
             "residual_td3_crr_online_agree_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
                                                           "--td3.reward=dense", "--td3.critic_state=true",

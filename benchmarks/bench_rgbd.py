@@ -50,37 +50,47 @@ ROWS: dict[str, Ablation] = {
 
 
 def preprocess_cost(tasks: list[str], samples: int = 30) -> dict:
-    """Median ms per sample of a FrameMiner's preprocessor on each path: LeRobotDataset items of a one-episode
-    dataset of each kind through ``make_pre_post_processors`` (the RGB-D path's kinematics, depth-to-cloud and
-    estimated-target steps included), one sample at a time as a control loop runs it."""
+    """Median ms per sample of FM-MA's preprocessor (base + hands; also with the estimated target where the task
+    has a rule for it) on each path: LeRobotDataset items of a one-episode dataset of each kind through ``make_pre_post_processors`` (the RGB-D path's kinematics, depth-to-cloud and
+    estimated-target steps included), one sample at a time as a control loop runs it (a batch of one, as
+    ``lerobot-eval``'s env and LeRobot's DataLoader hand it over)."""
     import tempfile
     from pathlib import Path
 
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from torch.utils.data import default_collate
 
+    from benchmarks.bench_bc import variant_frames
     from fm_il.generate import generate_dataset
+    from fm_il.tasks import TASKS
     from lerobot_policy_fm_il.frameminer_ma.configuration_frameminer_ma import FrameMinerMAConfig
 
     torch.set_num_threads(1)
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for task in tasks:
-            for kind in ("point_cloud", "rgbd"):
+            # the estimated target's cost (its robot-alone ray cast) where the task has a rule for it
+            fm_ma = variant_frames("fm_ma", task)
+            kinds = [("point_cloud", fm_ma), ("rgbd", fm_ma)]
+            if TASKS[task].target_estimate is not None:
+                kinds.append(("rgbd", variant_frames("fm_ma_target", task)))
+            for kind, frames in kinds:
                 root = Path(tmp) / f"{task}_{kind}"
-                generate_dataset(task, root, n_episodes=1, seed=0, progress=False, observation=kind)
+                if not root.exists():
+                    generate_dataset(task, root, n_episodes=1, seed=0, progress=False, observation=kind)
                 ds = LeRobotDataset(f"fm_il/{task}", root=root)
-                cfg = FrameMinerMAConfig(device="cpu", frames=["base", "ee"])
+                cfg = FrameMinerMAConfig(device="cpu", frames=frames)
                 make_policy(cfg, ds_meta=ds.meta)
                 pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
                 ms = []
                 for t in range(min(samples, ds.num_frames)):
-                    item = ds[t]
+                    item = default_collate([ds[t]])
                     t0 = time.perf_counter()
                     pre(item)
                     ms.append((time.perf_counter() - t0) * 1000)
-                out.setdefault(task, {})[kind] = {
+                out.setdefault(task, {})[kind if "target" not in frames else "rgbd_estimated_target"] = {
                     "ms_per_sample_median": statistics.median(ms[1:]),
                     "samples": len(ms) - 1,
                 }
@@ -92,6 +102,7 @@ def main() -> None:
         tasks = [a for a in sys.argv[1:] if not a.startswith("--")] or [
             "PickObject-v0",
             "OpenCabinetDrawer-v0",
+            "MoveBucket-v0",
         ]
         write_result("rgbd_preprocess", {"tasks": preprocess_cost(tasks)})
         return

@@ -110,10 +110,12 @@ def _preprocess_table() -> list[str]:
     res = _load("rgbd_preprocess")
     if res is None:
         return []
-    rows = [[f"`{task}`", f"{t['point_cloud']['ms_per_sample_median']:.2f}", f"{t['rgbd']['ms_per_sample_median']:.2f}"]
+    kinds = ("point_cloud", "rgbd", "rgbd_estimated_target")
+    rows = [[f"`{task}`", *(f"{t[k]['ms_per_sample_median']:.2f}" if k in t else "no rule" for k in kinds)]
             for task, t in res["tasks"].items()]  # fmt: skip
-    return _table(["task", "point-cloud path: ms per sample", "RGB-D path: ms per sample"], rows) + [
-        "", "FM-MA (base + ee) preprocessor, one sample at a time, one thread (median)." + _measured_on([res]),
+    return _table(["task", "point-cloud path: ms per sample", "RGB-D path", "RGB-D path + estimated target"], rows) + [
+        "", "FM-MA's preprocessor (base + hands; + target where the task has an estimation rule), one sample at a "
+        "time, one thread (median)." + _measured_on([res]),
         "", "Source: `benchmarks/results/rgbd_preprocess.json` (`python -m benchmarks.bench_rgbd --preprocess`).", ""]  # fmt: skip
 
 

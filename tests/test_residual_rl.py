@@ -295,6 +295,55 @@ def test_resume_continues_bit_for_bit_and_only_the_newest_checkpoint_keeps_the_r
     assert (tmp_path / "straight" / BEST / "config.json").exists()
 
 
+def test_a_drop_on_the_training_objects_rolls_the_actor_back_to_the_kept_checkpoint(tmp_path, monkeypatch):
+    """Training-object success 50, 80, 0 at 0, 8 and 16 env steps (scripted): at 16 the actor goes back to
+    the 8-step checkpoint's, the critics keep learning, and the held-out number of the actor let go is kept."""
+    import fm_il_apps.rl.finetune as ft
+
+    real, train_success = ft.evaluate, iter([50.0, 80.0, 0.0])
+
+    def scripted(policy, pre, post, env_cfg, cfg):
+        result = real(policy, pre, post, env_cfg, cfg)
+        if env_cfg.split == "train" and (nxt := next(train_success, None)) is not None:
+            result["pc_success"] = nxt
+        return result
+
+    monkeypatch.setattr(ft, "evaluate", scripted)
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4)
+    out = tmp_path / "ft"
+    finetune(
+        out,
+        ckpt,
+        "--td3.total_env_steps=16",
+        "--td3.rollback_drop=5",
+        "--td3.critic_warmup_updates=0",
+        "--td3.policy_delay=1",
+    )  # the actor learns from the first update
+    curve = json.loads((out / CURVE).read_text())
+    assert [p.get("rolled_back_to") for p in curve] == [None, None, 8]
+    assert curve[2]["eval_train_rolled_back"]["pc_success"] == 0.0 and "eval_rolled_back" in curve[2]
+    weights = {
+        n: get_policy_class("frameminer_ma")
+        .from_pretrained(out / CHECKPOINTS / f"{n:09d}" / PRETRAINED)
+        .state_dict()
+        for n in (0, 8, 16)
+    }
+    residual = [k for k in weights[0] if k.startswith("residual.")]
+    assert any(not torch.equal(weights[0][k], weights[8][k]) for k in residual)  # the actor learned by 8
+    assert all(torch.equal(weights[8][k], weights[16][k]) for k in residual)  # and went back to it at 16
+    states = [
+        torch.load(out / CHECKPOINTS / f"{n:09d}" / TRAINING_STATE, weights_only=False)["algo"]
+        for n in (8, 16)
+    ]
+    assert states[1]["updates"] > states[0]["updates"]  # the critics went on
+    assert any(
+        not torch.equal(states[0]["critics"][k], states[1]["critics"][k]) for k in states[0]["critics"]
+    )
+    assert json.loads((out / "run.json").read_text())["best"]["env_steps"] == 8
+    with pytest.raises(ConfigError, match="rollback_drop"):
+        ResidualTD3Config(rollback_drop=-1).validate()
+
+
 def test_the_start_is_the_bc_policy_episode_for_episode(tmp_path):
     """The shipped BC policy and the fine-tuning's zero-residual policy, saved and loaded as lerobot-eval
     loads them, on the same held-out episodes: identical outcomes, episode for episode."""

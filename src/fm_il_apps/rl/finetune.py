@@ -392,6 +392,19 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         point = {"env_steps": progress["env_steps"], "wall_s": progress["wall_s"], "updates": algo.updates,
                  **recent_episodes(progress["train_episodes"]), "update": stats,
                  **{k: evaluate(policy, pre, post, env_cfg, cfg) for k, env_cfg in splits.items()}}  # fmt: skip
+        kept = progress["best"]
+        if (
+            kept is not None
+            and td3.rollback_drop is not None
+            and (point["eval_train"]["pc_success"] < kept["train_success"] - td3.rollback_drop)
+        ):
+            # decided on the training objects alone; the held-out number of the actor let go stays on record
+            state = torch.load(checkpoint_dir(out, kept["env_steps"]) / TRAINING_STATE, map_location="cpu",
+                               weights_only=False)  # fmt: skip
+            algo.restore_actor(state["algo"])
+            point |= {"rolled_back_to": kept["env_steps"], "eval_rolled_back": point["eval"],
+                      "eval_train_rolled_back": point["eval_train"],
+                      **{k: evaluate(policy, pre, post, env_cfg, cfg) for k, env_cfg in splits.items()}}  # fmt: skip
         progress["curve"].append(point)
         keep_if_best(progress, progress["env_steps"], point["eval_train"]["pc_success"])
         with building_checkpoint(out, progress["env_steps"]) as ckpt:

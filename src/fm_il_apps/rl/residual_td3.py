@@ -108,6 +108,13 @@ class ResidualTD3Config:
     # standardised with the demos' statistics), numbers the frozen PointNet features hold only implicitly.
     # Only training reads them: the actor, and so the saved policy, reads what the BC policy reads.
     critic_state: bool = False
+    # A guard on the running policy: when a periodic evaluation on the training objects falls more than this
+    # many points of success below the kept checkpoint's (``best/``, chosen on those objects), the actor (and
+    # its target and optimiser) go back to that checkpoint's before training goes on; the critics keep what
+    # they learned. The first actor updates after the critics' warm-up cost 10 points at 20k env steps on
+    # PickObject and on the drawer (benchmarks/NOTEBOOK.md, sessions 33-36), and the held-out episodes, which
+    # must never choose anything, cannot be the ones to catch it. None: never roll back.
+    rollback_drop: float | None = None
 
     def validate(self) -> None:
         for name in ("total_env_steps", "num_envs", "n_critics", "n_step", "batch_size", "policy_delay",
@@ -126,6 +133,10 @@ class ResidualTD3Config:
         if self.actor_loss not in ACTOR_LOSSES:
             raise ConfigError(
                 f"unknown td3.actor_loss {self.actor_loss!r}; choose one of {list(ACTOR_LOSSES)}"
+            )
+        if self.rollback_drop is not None and not 0 <= self.rollback_drop < 100:
+            raise ConfigError(
+                f"td3.rollback_drop is in points of success, 0 <= it < 100 (or null), got {self.rollback_drop}"
             )
         if self.crr_filter not in CRR_FILTERS:
             raise ConfigError(
@@ -426,7 +437,8 @@ class ResidualTD3:
         return (better * (residual - action).pow(2).sum(-1)).mean()
 
     def state_dict(self) -> dict:
-        return {"critics": self.critics.state_dict(), "critics_target": self.critics_target.state_dict(),
+        return {"actor": self.actor.state_dict(),
+                "critics": self.critics.state_dict(), "critics_target": self.critics_target.state_dict(),
                 "actor_target": self.actor_target.state_dict(), "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(), "generator": self.generator.get_state(),
                 "updates": self.updates}  # fmt: skip
@@ -439,6 +451,16 @@ class ResidualTD3:
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.generator.set_state(state["generator"])
         self.updates = state["updates"]
+
+    def restore_actor(self, state: dict) -> None:
+        """The actor, its target and its optimiser as ``state`` (an earlier ``state_dict()``) holds them; the
+        critics, the noise generator and the update count stay as they are (``rollback_drop``)."""
+        if "actor" not in state:
+            raise ConfigError("this checkpoint's training state predates td3.rollback_drop (it holds no actor); "
+                              "start the run again without --resume, or with --td3.rollback_drop=null")  # fmt: skip
+        self.actor.load_state_dict(state["actor"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
 
 
 # ---- collection ---------------------------------------------------------------------------------------------
