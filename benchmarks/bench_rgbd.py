@@ -51,9 +51,10 @@ ROWS: dict[str, Ablation] = {
 
 def preprocess_cost(tasks: list[str], samples: int = 30) -> dict:
     """Median ms per sample of FM-MA's preprocessor (base + hands; also with the estimated target where the task
-    has a rule for it) on each path: LeRobotDataset items of a one-episode dataset of each kind through ``make_pre_post_processors`` (the RGB-D path's kinematics, depth-to-cloud and
-    estimated-target steps included), one sample at a time as a control loop runs it (a batch of one, as
-    ``lerobot-eval``'s env and LeRobot's DataLoader hand it over)."""
+    has a rule for it) on each path: LeRobotDataset items of a one-episode dataset of each kind through
+    ``make_pre_post_processors`` (the RGB-D path's kinematics, depth-to-cloud and estimated-target steps
+    included), one sample at a time as a control loop runs it (a batch of one, as ``lerobot-eval``'s env and
+    LeRobot's DataLoader hand it over)."""
     import tempfile
     from pathlib import Path
 
@@ -73,10 +74,10 @@ def preprocess_cost(tasks: list[str], samples: int = 30) -> dict:
         for task in tasks:
             # the estimated target's cost (its robot-alone ray cast) where the task has a rule for it
             fm_ma = variant_frames("fm_ma", task)
-            kinds = [("point_cloud", fm_ma), ("rgbd", fm_ma)]
+            rows = [("point_cloud", "point_cloud", fm_ma), ("rgbd", "rgbd", fm_ma)]
             if TASKS[task].target_estimate is not None:
-                kinds.append(("rgbd", variant_frames("fm_ma_target", task)))
-            for kind, frames in kinds:
+                rows.append(("rgbd_estimated_target", "rgbd", variant_frames("fm_ma_target", task)))
+            for label, kind, frames in rows:
                 root = Path(tmp) / f"{task}_{kind}"
                 if not root.exists():
                     generate_dataset(task, root, n_episodes=1, seed=0, progress=False, observation=kind)
@@ -90,7 +91,7 @@ def preprocess_cost(tasks: list[str], samples: int = 30) -> dict:
                     t0 = time.perf_counter()
                     pre(item)
                     ms.append((time.perf_counter() - t0) * 1000)
-                out.setdefault(task, {})[kind if "target" not in frames else "rgbd_estimated_target"] = {
+                out.setdefault(task, {})[label] = {
                     "ms_per_sample_median": statistics.median(ms[1:]),
                     "samples": len(ms) - 1,
                 }
