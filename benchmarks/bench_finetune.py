@@ -3,6 +3,7 @@
     .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --seeds 1000 1001
     .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001 --env-steps 200000
     .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --settings gentle paper   # PPO rows
+    .venv/bin/python -m benchmarks.bench_finetune --speeds   # env steps/s alone and with the policy in the loop
 
 ``--settings residual_td3`` (the default, ``fm-il finetune``'s default method): every seed fine-tunes the
 package's shipped BC policy of the task (the seed is the fine-tuning's), ``--env-steps`` env steps; then
@@ -102,7 +103,18 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_crr_online_agree_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
                                                           "--td3.reward=dense", "--td3.critic_state=true",
                                                           "--td3.actor_lr=1e-4", "--td3.crr_demos=false",
-                                                          "--td3.crr_filter=agree")}  # fmt: skip
+                                                          "--td3.crr_filter=agree"),
+            # CRR online as above, the actor and critics reading the robot state and goals instead of every
+            # frame's point features (the held-out/training gap of the row above)
+            "residual_td3_crr_online_stateinput_dense_state": ("--algo=residual_td3", "--td3.actor_loss=crr",
+                                                               "--td3.reward=dense", "--td3.critic_state=true",
+                                                               "--td3.actor_lr=1e-4", "--td3.crr_demos=false",
+                                                               "--td3.actor_input=state"),
+            # the actor reading the state as above, the critics every frame's features (as the first CRR online row)
+            "residual_td3_crr_online_stateactor_dense_state": (
+                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.actor_input=state",
+                "--td3.critic_input=features")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 
@@ -256,8 +268,9 @@ def loop_speeds(
     task: str, model: Path, num_envs: int, steps: int = 300, repeats: int = 3
 ) -> dict[str, float]:
     """Env steps/s of the training vector env alone (random actions) and with the policy in the loop (the
-    frozen base + the residual actor choosing every action, as fine-tuning collects, no updates): medians
-    of ``repeats``, measured back to back in this process."""
+    frozen base + the residual actor choosing every action, as fine-tuning collects, no updates), the envs
+    in one vector env and in ``ResidualTD3Config.env_groups`` groups stepped in turn (what training uses):
+    medians of ``repeats``, measured back to back in this process."""
     import statistics
     import time
 
@@ -268,11 +281,11 @@ def loop_speeds(
     from fm_il.envs.lerobot_env import FrameMiningEnvConfig
     from fm_il.tasks import task_spec
     from fm_il_apps.rl.finetune import load_residual_policy, observation_batcher
-    from fm_il_apps.rl.ppo import make_vector_env
+    from fm_il_apps.rl.ppo import make_env_groups
     from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, ResidualTD3Config, Segment
 
-    envs = make_vector_env(task_spec(task).gym_id, {"split": "train", "render_mode": None}, num_envs,
-                           end_on_success=True)  # fmt: skip
+    gym_id, kwargs = task_spec(task).gym_id, {"split": "train", "render_mode": None}
+    (envs,) = make_env_groups(gym_id, kwargs, num_envs, 1, end_on_success=True)
     envs.reset(seed=0)
     rng, alone = np.random.default_rng(0), []
     for _ in range(repeats):
@@ -282,22 +295,30 @@ def loop_speeds(
         alone.append(steps * num_envs / (time.perf_counter() - t0))
     cfg = PreTrainedConfig.from_pretrained(model)
     cfg.pretrained_path = model
-    td3 = ResidualTD3Config(learning_starts=10**12)  # collection only
+    td3 = ResidualTD3Config(learning_starts=10**12, num_envs=num_envs)  # collection only
     policy, pre, post = load_residual_policy(cfg, model, td3, torch.device("cpu"))
     algo = ResidualTD3(policy.residual, policy.residual_obs_dim, policy.action_dim, td3, 0)
-    segment = Segment(envs, FrozenBase(policy, observation_batcher(FrameMiningEnvConfig(task=task), pre), num_envs),
-                      algo, Replay(steps * num_envs, policy.residual_obs_dim, policy.action_dim), None,
-                      lambda a: post(a).numpy(), [])  # fmt: skip
-    in_loop = []
-    for r in range(repeats):
-        segment.replay.size = segment.replay.cursor = 0
-        t0 = time.perf_counter()
-        segment.run(steps, seed=r)
-        in_loop.append(steps * num_envs / (time.perf_counter() - t0))
-    envs.close()
+    batcher = observation_batcher(FrameMiningEnvConfig(task=task), pre)
+    speeds = {}
+    for name, groups in (("one_group", [envs]),
+                         ("groups", make_env_groups(gym_id, kwargs, num_envs, td3.groups, end_on_success=True))):  # fmt: skip
+        segment = Segment(groups, FrozenBase(policy, batcher, num_envs), algo,
+                          Replay(steps * num_envs, policy.residual_obs_dim, policy.action_dim), None,
+                          lambda a: post(a).numpy(), [])  # fmt: skip
+        in_loop = []
+        for r in range(repeats):
+            segment.replay.size = segment.replay.cursor = 0
+            t0 = time.perf_counter()
+            segment.run(steps, seed=r)
+            in_loop.append(steps * num_envs / (time.perf_counter() - t0))
+        speeds[name] = statistics.median(in_loop)
+        for g in groups:
+            g.close()
     return {
         "env_only_steps_per_s": statistics.median(alone),
-        "policy_in_loop_steps_per_s": statistics.median(in_loop),
+        "policy_in_loop_one_group_steps_per_s": speeds["one_group"],
+        "policy_in_loop_steps_per_s": speeds["groups"],
+        "env_groups": td3.groups,
     }
 
 
@@ -337,9 +358,22 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
+def speeds_main(tasks: list[str], num_envs: int = 2) -> None:
+    """``--speeds``: every task's env alone and with its shipped policy in the loop, one run, one JSON."""
+    rows = []
+    for task in tasks:
+        row = {"task": task, "num_envs": num_envs, **loop_speeds(task, shipped_policy(task), num_envs)}
+        row["in_loop_over_env"] = row["policy_in_loop_steps_per_s"] / row["env_only_steps_per_s"]
+        rows.append(row)
+        print(json.dumps(row))
+    write_result("finetune_speeds", {"rows": rows, "cpu": cpu_model(), "cpu_features": cpu_features()})
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True, choices=sorted(TASKS))
+    p.add_argument("--task", default=None, choices=sorted(TASKS))
+    p.add_argument("--speeds", action="store_true",
+                   help="only measure env steps/s alone and with the shipped policy in the loop (--task, or every task)")  # fmt: skip
     p.add_argument("--variant", default="fm_ma", choices=sorted(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001])
     p.add_argument("--settings", nargs="+", default=[RESIDUAL], choices=sorted(SETTINGS))
@@ -359,6 +393,10 @@ def main() -> None:
         help="UTC HH:MM or ISO time: stop training (BC or fine-tuning) then (the same command resumes)",
     )
     args = p.parse_args()
+    if args.speeds:
+        return speeds_main([args.task] if args.task else sorted(TASKS))
+    if args.task is None:
+        p.error("--task is required (except with --speeds)")
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
     args.expert = args.expert or study_expert(args.task)

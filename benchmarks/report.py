@@ -67,8 +67,9 @@ def render() -> str:
     for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
         lines += _weights_block(name)
     lines += _experts_table()
-    for name in sorted(p.stem for p in RESULTS.glob("finetune_*.json")):
+    for name in sorted(p.stem for p in RESULTS.glob("finetune_*-v0.json")):
         lines += _finetune_table(name)
+    lines += _loop_speed_table()
     lines += _generation_table() + _env_table() + _speed_summary() + _demo_line()
     lines += ["Every other table (the BC recipe's levers, the earlier BC budgets, policy compute, the data "
               "path) and how each run was made: [benchmarks/README.md](benchmarks/README.md)."]  # fmt: skip
@@ -381,6 +382,23 @@ def _finetune_table(name: str) -> list[str]:
         + ["", f"![fine-tuning curves, {ft['task']}](benchmarks/results/{name}.png)"]
         + _source(name, "bench_finetune")
     )
+
+
+def _loop_speed_table() -> list[str]:
+    """Fine-tuning's collection speed beside the env's own, per task, one run (``bench_finetune --speeds``)."""
+    res = _load("finetune_speeds")
+    if res is None:
+        return []
+    rows = [[f"`{r['task']}`", f"{r['env_only_steps_per_s']:.0f}", f"{r['policy_in_loop_one_group_steps_per_s']:.0f}",
+             f"{r['policy_in_loop_steps_per_s']:.0f}", f"{100 * r['in_loop_over_env']:.0f} %"] for r in res["rows"]]  # fmt: skip
+    groups = res["rows"][0]["env_groups"]
+    return ["Collection speed of residual fine-tuning with 2 envs: the env alone (random actions) and with the "
+            "shipped policy in the loop (its frozen backbones once per env step, batched, and the residual actor; "
+            f"no updates), the envs as one vector env and as {groups} groups stepped in turn (the default: one group "
+            "simulates while the policy computes the other's actions), medians of 3." + _measured_on([res]), "",
+            *_table(["task", "env steps/s, env alone", "policy in the loop, one vector env",
+                     f"policy in the loop, {groups} groups (training's)", "policy in the loop / env alone"], rows),
+            *_source("finetune_speeds", "bench_finetune --speeds")]  # fmt: skip
 
 
 def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:

@@ -32,13 +32,14 @@ from fm_il_apps.rl.finetune import (
     observation_batcher,
     with_residual,
 )
-from fm_il_apps.rl.ppo import CHECKPOINTS
+from fm_il_apps.rl.ppo import CHECKPOINTS, make_env_groups
 from fm_il_apps.rl.residual_td3 import (
     FrozenBase,
     NStep,
     Replay,
     ResidualTD3,
     ResidualTD3Config,
+    Segment,
     relabel_demos,
 )
 from fm_il_apps.shipped import shipped_policy
@@ -103,6 +104,71 @@ def test_the_frozen_base_keeps_one_executor_per_env(tmp_path):
     _, base_action = base.observe(steps[0])
     first = policy.predict(pre({ENV_CFG.features_map[k]: v for k, v in steps[0].items()}))[:, 0]
     assert torch.equal(base_action[1], first[1]) and not torch.equal(base_action[0], first[0])
+
+
+def test_a_state_input_residual_reads_the_state_and_goals_but_no_point_feature(tmp_path):
+    ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4)
+    cfg = PreTrainedConfig.from_pretrained(ckpt)
+    cfg.pretrained_path = ckpt
+    td3 = ResidualTD3Config(actor_input="state")
+    policy, pre, _ = load_residual_policy(cfg, ckpt, td3, torch.device("cpu"))
+    batch = pre({ENV_CFG.features_map[k]: v for k, v in observations(steps=2).items()})
+    features = policy.encoder(batch)
+    base = torch.randn(2, policy.action_dim)
+    obs = policy.residual_observation(features, base)
+    enc = policy.encoder
+    assert obs.shape == (2, policy.residual_obs_dim)
+    assert (
+        policy.residual_obs_dim
+        == enc.state_dim + (len(enc.frames) - 1) * (enc.state_dim - enc.robot_state_dim) + policy.action_dim
+    )
+    moved = features.clone()
+    moved[..., : enc.backbone.out_dim] += 1.0  # another cloud, the same state and goals
+    assert torch.equal(policy.residual_observation(moved, base), obs)
+    assert torch.equal(
+        obs[:, : enc.robot_state_dim], features[:, 0, enc.backbone.out_dim :][:, : enc.robot_state_dim]
+    )
+    assert torch.equal(obs[:, -policy.action_dim :], base)
+    # every frame's goal is there (each frame sees the goal elsewhere)
+    goals = features[:, :, enc.backbone.out_dim + enc.robot_state_dim :].flatten(1)
+    assert torch.equal(obs[:, enc.robot_state_dim : -policy.action_dim], goals)
+    # critics that read every feature, from the same replay: the actor's input is a part of theirs
+    full = policy.residual_observation(features, base, "features")
+    assert full.shape == (2, policy.residual_observation_dim("features"))
+    assert torch.equal(full[..., policy.residual_input_index("features")], obs)
+    assert policy.residual_input_index("state") is None
+    with pytest.raises(ConfigError, match="critic_input"):
+        ResidualTD3Config(actor_input="features", critic_input="state").validate()
+    # a checkpoint whose residual reads the state cannot be continued as one that reads every feature
+    policy.save_pretrained(tmp_path / "tuned")
+    cfg2 = PreTrainedConfig.from_pretrained(tmp_path / "tuned")
+    assert cfg2.residual_input == "state"
+    with pytest.raises(ConfigError, match="--td3.actor_input=state"):
+        load_residual_policy(cfg2, tmp_path / "tuned", ResidualTD3Config(), torch.device("cpu"))
+
+
+def test_two_env_groups_collect_what_one_vector_env_collects(tmp_path):
+    """Stepping the envs as two groups in turn (one simulates while the other's actions are computed) gives
+    the same episodes, actions and transitions, in the same order, as one vector env of both."""
+    bc, policy, pre = bc_and_residual(tmp_path, chunk_size=4, temporal_ensemble_coeff=0.01)
+    with torch.no_grad():  # a residual that acts, so the actions depend on the observations it is given
+        policy.residual.mlp.out.weight.normal_(0.0, 0.1)
+    td3 = ResidualTD3Config(learning_starts=10**9, num_envs=2, n_step=2)
+    replays, episodes = [], []
+    for groups in (1, 2):
+        envs = make_env_groups(task_spec(TASK).gym_id, {"render_mode": None}, 2, groups, end_on_success=True)
+        algo = ResidualTD3(policy.residual, policy.residual_obs_dim, policy.action_dim, td3, seed=3)
+        replay, done = Replay(64, policy.residual_obs_dim, policy.action_dim), []
+        Segment(envs, FrozenBase(policy, observation_batcher(ENV_CFG, pre), 2), algo, replay, None,
+                lambda a: a.numpy(), done).run(12, seed=5)  # fmt: skip
+        for e in envs:
+            e.close()
+        replays.append(replay.state_dict()), episodes.append(done)
+    a, b = replays
+    assert a["size"] == b["size"] == 24 and episodes[0] == episodes[1]
+    # equal up to float rounding: a batch of one and a batch of two take different matmul kernels (1e-6)
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in Replay.FIELDS)
+    assert not torch.allclose(a["obs"][:2], a["obs"][2:4], atol=1e-3)  # the steps differ from each other
 
 
 def test_n_step_returns_by_hand():
@@ -268,7 +334,13 @@ def finetune(out, ckpt, *extra):
 
 
 @pytest.mark.parametrize(
-    "critic", [[], ["--td3.critic_state=true", "--td3.actor_loss=crr"]], ids=["td3_bc", "crr_with_state"]
+    "critic",
+    [
+        [],
+        ["--td3.critic_state=true", "--td3.actor_loss=crr"],
+        ["--td3.actor_input=state", "--td3.critic_input=features"],
+    ],
+    ids=["td3_bc", "crr_with_state", "state_actor_feature_critics"],
 )
 def test_resume_continues_bit_for_bit_and_only_the_newest_checkpoint_keeps_the_replay(tmp_path, critic):
     ckpt = write_checkpoint(tmp_path / "bc", "frameminer_ma", chunk_size=4, temporal_ensemble_coeff=0.01)

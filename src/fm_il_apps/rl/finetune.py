@@ -59,6 +59,7 @@ from fm_il_apps.rl.ppo import (
     building_checkpoint,
     checkpoint_dir,
     link_best,
+    make_env_groups,
     make_vector_env,
     open_run_dir,
     ppo_unit,
@@ -284,10 +285,11 @@ def finetune_ppo(cfg: FinetuneConfig) -> dict:
 
 
 # ---- residual TD3 (--algo residual_td3) ------------------------------------------------------------------
-def with_residual(policy, hidden: list[int], scale: float):
+def with_residual(policy, hidden: list[int], scale: float, residual_input: str = "features"):
     """The same policy with an (untrained, zero) residual actor: every BC weight copied, the new config
     naming the residual so the saved checkpoint rebuilds it."""
-    new = type(policy)(dataclasses.replace(policy.config, residual_mlp=list(hidden), residual_scale=scale))
+    new = type(policy)(dataclasses.replace(policy.config, residual_mlp=list(hidden), residual_scale=scale,
+                                           residual_input=residual_input))  # fmt: skip
     result = new.load_state_dict(policy.state_dict(), strict=False)
     foreign = [k for k in result.missing_keys if not k.startswith("residual.")] + list(result.unexpected_keys)
     if foreign:
@@ -305,7 +307,12 @@ def load_residual_policy(policy_cfg: PreTrainedConfig, weights: Path | str, td3:
 
     policy = policy_with_ema_adopted(policy_cfg, weights, device=str(device), pretrained_path=None)
     if policy.residual is None:
-        policy = with_residual(policy, td3.actor_mlp, td3.scale)
+        policy = with_residual(policy, td3.actor_mlp, td3.scale, td3.actor_input)
+    elif policy.config.residual_input != td3.actor_input:
+        raise ConfigError(
+            f"{weights} holds a residual that reads {policy.config.residual_input!r}, not --td3.actor_input="
+            f"{td3.actor_input}: pass --td3.actor_input={policy.config.residual_input} to go on with it"
+        )
     policy.to(device).eval().requires_grad_(False)
     policy.residual.requires_grad_(True)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(weights),
@@ -358,10 +365,11 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         weights = last / PRETRAINED
         policy_cfg = dataclasses.replace(PreTrainedConfig.from_pretrained(weights), device=cfg.policy.device)
     policy, pre, post = load_residual_policy(policy_cfg, weights, td3, device)
-    obs_dim, action_dim = policy.residual_obs_dim, policy.action_dim
+    obs_dim, action_dim = policy.residual_observation_dim(td3.critic_layout), policy.action_dim
     critic_state = critic_state_of(cfg.env.task) if td3.critic_state else None
     state_dim = task_spec(cfg.env.task).base_frame_state_dim if td3.critic_state else 0
-    algo = ResidualTD3(policy.residual, obs_dim, action_dim, td3, cfg.seed, device, state_dim)
+    algo = ResidualTD3(policy.residual, obs_dim, action_dim, td3, cfg.seed, device, state_dim,
+                       policy.residual_input_index(td3.critic_layout))  # fmt: skip
     replay = Replay(td3.buffer_size, obs_dim + state_dim, action_dim)
     demos, root = None, demo_root(cfg)
     if root is not None:
@@ -435,14 +443,16 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
     if last:
         write_run_files()
 
-    envs = make_vector_env(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
-                           end_on_success=True)  # fmt: skip
+    groups = make_env_groups(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
+                             td3.groups, end_on_success=True)  # fmt: skip
     keys = cfg.env.features_map
     env_critic_state = None if critic_state is None else (
         lambda obs: critic_state({keys[k]: v for k, v in obs.items()}))  # fmt: skip
-    base = FrozenBase(policy, observation_batcher(cfg.env, pre), td3.num_envs, env_critic_state)
+    base = FrozenBase(
+        policy, observation_batcher(cfg.env, pre), td3.num_envs, env_critic_state, td3.critic_layout
+    )
     segment = Segment(
-        envs, base, algo, replay, demos, lambda a: post(a).cpu().numpy(), progress["train_episodes"]
+        groups, base, algo, replay, demos, lambda a: post(a).cpu().numpy(), progress["train_episodes"]
     )
 
     def unit(on_step) -> tuple[int, dict]:
@@ -455,7 +465,8 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         return steps * td3.num_envs, stats
 
     run_training(progress, td3.total_env_steps, cfg.eval_freq, unit, evaluate_and_save, "residual TD3")
-    envs.close()
+    for envs in groups:
+        envs.close()
     return {"curve": progress["curve"], "env_steps": progress["env_steps"], "wall_s": progress["wall_s"],
             "best": progress["best"]}  # fmt: skip
 

@@ -141,12 +141,13 @@ def make_vector_env(
     num_envs: int,
     wrapper: type[gym.Wrapper] | None = None,
     end_on_success: bool = False,
+    processes: bool | None = None,
 ) -> gym.vector.VectorEnv:
-    """Auto-resetting vector env for training, one process per env (one: in this process). Episodes run
-    to their time limit even after success unless ``end_on_success`` (see the env). ``SAME_STEP``: the
-    observation returned with a finished episode is the next episode's first, the finished one's is in
-    ``info["final_obs"]`` (no step of the vector env is a reset step that ignores the action).
-    ``wrapper`` (a class, so it reaches the env processes) wraps each env."""
+    """Auto-resetting vector env for training, one process per env (one: in this process, unless
+    ``processes``). Episodes run to their time limit even after success unless ``end_on_success`` (see the
+    env). ``SAME_STEP``: the observation returned with a finished episode is the next episode's first, the
+    finished one's is in ``info["final_obs"]`` (no step of the vector env is a reset step that ignores the
+    action). ``wrapper`` (a class, so it reaches the env processes) wraps each env."""
     from gymnasium.vector import AutoresetMode
 
     def make_one() -> gym.Env:
@@ -156,9 +157,20 @@ def make_vector_env(
         return wrapper(env) if wrapper is not None else env
 
     fns = [make_one] * num_envs
-    if num_envs == 1:
+    if not (num_envs > 1 if processes is None else processes):
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
     return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")
+
+
+def make_env_groups(gym_id: str, kwargs: dict, num_envs: int, groups: int, end_on_success: bool = False
+                    ) -> list[gym.vector.VectorEnv]:  # fmt: skip
+    """``num_envs`` envs as ``groups`` vector envs of ``num_envs // groups`` each, every env in its own
+    process when there is more than one group (the point of groups: one simulates while this process
+    computes the other's actions, see ``residual_td3.Segment``)."""
+    if groups < 1 or num_envs % groups:
+        raise ConfigError(f"{num_envs} envs do not split into {groups} equal groups")
+    return [make_vector_env(gym_id, kwargs, num_envs // groups, end_on_success=end_on_success,
+                            processes=groups > 1 or None) for _ in range(groups)]  # fmt: skip
 
 
 def flatten_observations(space: gym.Space, obs: Any, device) -> torch.Tensor:

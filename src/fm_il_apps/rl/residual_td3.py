@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from fm_il.errors import ConfigError
 from fm_il_apps.rl.loop import collection_threads, intra_op_threads
-from lerobot_policy_fm_il.common.residual import ChunkExecutor, residual_observation
+from lerobot_policy_fm_il.common.residual import RESIDUAL_INPUTS, ChunkExecutor
 
 REWARDS = ("sparse", "dense")
 ACTOR_LOSSES = ("td3_bc", "crr")
@@ -51,7 +51,21 @@ class ResidualTD3Config:
 
     total_env_steps: int = 200_000  # summed over the envs
     num_envs: int = 2  # env processes
+    # The envs stepped as this many vector envs in turn (``Segment``): one simulates while this process
+    # computes the other's actions. At most num_envs (fewer envs: one group each), and it must divide it.
+    env_groups: int = 2
     actor_mlp: list[int] = field(default_factory=lambda: [256, 256])
+    # What the residual actor and the critics read besides the base action (policy.residual_input,
+    # ``lerobot_policy_fm_il.common.residual.RESIDUAL_INPUTS``): "features", every frame's frozen features
+    # (ResFiT's choice: the base policy's own encoding); "state", the robot state and the goal only (Policy
+    # Decorator's residual reads the state): no point-cloud feature to key a correction on the training
+    # objects by, and an update costs a tenth (the first layer reads ~100 numbers instead of ~1000).
+    actor_input: str = "features"
+    # What the critics read besides the base action (and ``critic_state``): None, what the actor reads;
+    # "features" beside ``actor_input=state``: critics that see the objects, for an actor that does not (with
+    # the state alone the drawer's critics fit the return three times worse and the policy fell to 45 % on the
+    # training objects; benchmarks/NOTEBOOK.md, session 38).
+    critic_input: str | None = None
     critic_mlp: list[int] = field(default_factory=lambda: [256, 256])
     n_critics: int = 2
     scale: float = 0.1  # the largest correction per normalised action dimension (policy.residual_scale)
@@ -121,6 +135,9 @@ class ResidualTD3Config:
                      "buffer_size"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ConfigError(f"td3.{name} must be >= 1, got {getattr(self, name)}")
+        if self.env_groups < 1 or self.num_envs % self.groups:
+            raise ConfigError(f"td3.env_groups={self.env_groups} must be >= 1 and split td3.num_envs={self.num_envs} "
+                              "into equal groups")  # fmt: skip
         if self.n_critics < 2:
             raise ConfigError(f"td3.n_critics must be >= 2 (clipped double Q), got {self.n_critics}")
         for name in ("scale", "updates_per_env_step"):
@@ -138,10 +155,31 @@ class ResidualTD3Config:
             raise ConfigError(
                 f"td3.rollback_drop is in points of success, 0 <= it < 100 (or null), got {self.rollback_drop}"
             )
+        if self.actor_input not in RESIDUAL_INPUTS:
+            raise ConfigError(
+                f"unknown td3.actor_input {self.actor_input!r}; choose one of {list(RESIDUAL_INPUTS)}"
+            )
+        if self.critic_input is not None and self.critic_input not in RESIDUAL_INPUTS:
+            raise ConfigError(
+                f"unknown td3.critic_input {self.critic_input!r}; choose one of {list(RESIDUAL_INPUTS)} or null"
+            )
+        if self.critic_layout == "state" and self.actor_input == "features":
+            raise ConfigError("td3.critic_input=state cannot serve td3.actor_input=features (the critics' input "
+                              "must hold the actor's): use td3.critic_input=features or null")  # fmt: skip
         if self.crr_filter not in CRR_FILTERS:
             raise ConfigError(
                 f"unknown td3.crr_filter {self.crr_filter!r}; choose one of {list(CRR_FILTERS)}"
             )
+
+    @property
+    def critic_layout(self) -> str:
+        """What the replay's observations hold (the critics' input): ``critic_input``, else ``actor_input``."""
+        return self.critic_input or self.actor_input
+
+    @property
+    def groups(self) -> int:
+        """The env groups a run steps: ``env_groups``, at most one per env."""
+        return max(1, min(self.env_groups, self.num_envs))
 
     def rl_reward(self, env_reward: float, success: bool) -> float:
         """The reward TD3 learns from (``reward``) for one step: the env's, and whether it succeeded."""
@@ -285,8 +323,10 @@ class FrozenBase:
     (``ResidualTD3Config.critic_state``), or None."""
 
     def __init__(self, policy, to_batch: Callable[[dict[str, Tensor]], dict[str, Tensor]], n_envs: int,
-                 critic_state: Callable[[dict[str, Tensor]], Tensor] | None = None):  # fmt: skip
-        self.policy, self.to_batch, self.critic_state = policy, to_batch, critic_state
+                 critic_state: Callable[[dict[str, Tensor]], Tensor] | None = None,
+                 layout: str | None = None):  # fmt: skip
+        """``layout``: the residual observation's (``ResidualTD3Config.critic_layout``; default the actor's)."""
+        self.policy, self.to_batch, self.critic_state, self.layout = policy, to_batch, critic_state, layout
         self.executors = [policy.new_executor() for _ in range(n_envs)]
 
     def reset(self, rows) -> None:
@@ -300,7 +340,7 @@ class FrozenBase:
         features = self.policy.encoder(self.to_batch(obs))
         chunk = self.policy.chunk_from_features(features)
         base = torch.cat([self.executors[e].next(lambda k=k: chunk[k : k + 1]) for k, e in enumerate(rows)])
-        r_obs = residual_observation(features, base)
+        r_obs = self.policy.residual_observation(features, base, self.layout)
         if self.critic_state is not None:
             r_obs = torch.cat([r_obs, self.critic_state(obs).to(r_obs)], dim=-1)
         return r_obs, base
@@ -326,7 +366,7 @@ def relabel_demos(base_policy, preprocessor, episodes: list[dict[str, Tensor]], 
             chunks = base_policy.chunk_from_features(features)
         n = len(chunks)
         bases = torch.cat([executor.next(lambda t=t, c=chunks: c[t : t + 1]) for t in range(n)])
-        obs = residual_observation(features, bases)
+        obs = base_policy.residual_observation(features, bases, cfg.critic_layout)
         if critic_state is not None:
             obs = torch.cat([obs, critic_state(ep).to(obs)], dim=-1)
         labels = ((batch["action"] - bases) / scale).clamp(-1.0, 1.0)
@@ -348,10 +388,13 @@ class ResidualTD3:
     """TD3 (CleanRL's update) for the residual actor of a frozen policy."""
 
     def __init__(self, actor: nn.Module, obs_dim: int, action_dim: int, cfg: ResidualTD3Config, seed: int,
-                 device: torch.device | str = "cpu", state_dim: int = 0):  # fmt: skip
-        """``obs_dim``: the actor's input; ``state_dim``: the critic-only numbers the replay's observations
-        carry after it (``ResidualTD3Config.critic_state``)."""
+                 device: torch.device | str = "cpu", state_dim: int = 0,
+                 actor_index: Tensor | None = None):  # fmt: skip
+        """``obs_dim``: the replay's residual observations (``cfg.critic_layout``); ``state_dim``: the
+        critic-only numbers they carry after it (``ResidualTD3Config.critic_state``); ``actor_index``: where
+        the actor's input sits in them (None: their first ``obs_dim`` numbers are all of it)."""
         self.actor, self.cfg, self.device, self.obs_dim = actor, cfg, torch.device(device), obs_dim
+        self.actor_index = None if actor_index is None else actor_index.to(self.device)
         torch.manual_seed(seed)  # the critics' initialisation
         self.critics = Critics(obs_dim + state_dim, action_dim, list(cfg.critic_mlp), cfg.n_critics,
                                state_dim).to(self.device)  # fmt: skip
@@ -368,8 +411,10 @@ class ResidualTD3:
         return (torch.randn(shape, generator=self.generator) * (std / self.cfg.scale)).to(self.device)
 
     def act(self, obs: Tensor, target: bool = False) -> Tensor:
-        """The residual for replay observations (the actor reads their first ``obs_dim`` numbers)."""
-        return (self.actor_target if target else self.actor)(obs[..., : self.obs_dim])
+        """The residual for replay observations (the actor reads ``actor_index`` of them, or their first
+        ``obs_dim`` numbers)."""
+        x = obs[..., : self.obs_dim] if self.actor_index is None else obs[..., self.actor_index]
+        return (self.actor_target if target else self.actor)(x)
 
     @torch.no_grad()
     def explore(self, obs: Tensor) -> Tensor:
@@ -471,12 +516,24 @@ def _rows(d: dict, rows: np.ndarray) -> dict:
 class Segment:
     """One segment of training: ``steps`` vector-env steps from fresh episodes, the residual exploring,
     transitions into ``replay``, ``updates_per_env_step`` updates per env step once the replay is large
-    enough. Finished episodes are appended to ``episodes`` as (return, success)."""
+    enough. Finished episodes are appended to ``episodes`` as (return, success).
 
-    def __init__(self, envs: gym.vector.VectorEnv, base: FrozenBase, algo: ResidualTD3, replay: Replay,
-                 demos: Replay | None, to_env_action: Callable[[Tensor], np.ndarray], episodes: list):  # fmt: skip
-        self.envs, self.base, self.algo, self.replay, self.demos = envs, base, algo, replay, demos
+    ``groups``: the envs as one or more vector envs (``ppo.make_env_groups``), stepped in turn, each while
+    this process works on the others: Sample Factory's double-buffered sampling. With one group this process
+    waits for the simulation before it can compute the next action; with two, the frozen base's forward pass
+    for one group runs while the other's processes simulate (with the shipped policies in the loop, 2 envs on 2
+    cores: 8-24 % more env steps/s than one group, e.g. the door 48 -> 60, PickObject 83 -> 93;
+    ``benchmarks.bench_finetune --speeds``, benchmarks/NOTEBOOK.md, session 38). Updates
+    run while a group simulates. A group's envs are rows ``offset .. offset + n`` of the frozen base's
+    executors, and its episodes are seeded as one vector env of all of them would seed them."""
+
+    def __init__(self, groups: gym.vector.VectorEnv | list[gym.vector.VectorEnv], base: FrozenBase,
+                 algo: ResidualTD3, replay: Replay, demos: Replay | None,
+                 to_env_action: Callable[[Tensor], np.ndarray], episodes: list):  # fmt: skip
+        self.groups = list(groups) if isinstance(groups, list | tuple) else [groups]
+        self.base, self.algo, self.replay, self.demos = base, algo, replay, demos
         self.to_env_action, self.episodes = to_env_action, episodes
+        self.num_envs = sum(g.num_envs for g in self.groups)
         self.update_credit = 0.0
 
     def sample(self) -> dict[str, Tensor]:
@@ -500,56 +557,85 @@ class Segment:
         return stats
 
     def run(self, steps: int, seed: int, on_step: Callable[[int], None] = lambda n: None) -> dict:
-        with intra_op_threads(collection_threads(self.envs.num_envs)):
+        with intra_op_threads(collection_threads(self.num_envs)):
             return self._run(steps, seed, on_step)
 
+    def _send(self, group: _Group) -> None:
+        """The group's next actions (the residual exploring), to its env processes."""
+        group.residual = self.algo.explore(group.r_obs)
+        action = self.to_env_action(self.base.policy.corrected(group.base_action, group.residual))
+        if hasattr(group.envs, "step_async"):
+            group.envs.step_async(action)
+        else:  # a SyncVectorEnv steps when it is waited for
+            group.pending = action
+
     def _run(self, steps: int, seed: int, on_step: Callable[[int], None]) -> dict:
-        envs, base, algo, cfg = self.envs, self.base, self.algo, self.algo.cfg
-        n = envs.num_envs
         self.update_credit = 0.0  # a segment owes no fraction of an update to the last (a resume starts here)
-        obs, _ = envs.reset(seed=seed)
-        base.reset(range(n))
-        acc = [NStep(cfg.n_step, cfg.gamma) for _ in range(n)]
-        returns, stats = np.zeros(n), []
-        r_obs, base_action = base.observe(_rows(obs, np.arange(n)))
-        policy = base.policy
-        step_async = hasattr(envs, "step_async")
+        groups, offset = [], 0
+        for envs in self.groups:
+            rows = list(range(offset, offset + envs.num_envs))
+            obs, _ = envs.reset(seed=seed + offset)
+            self.base.reset(rows)
+            r_obs, base_action = self.base.observe(_rows(obs, np.arange(envs.num_envs)), rows=rows)
+            groups.append(_Group(envs, rows, r_obs, base_action, self.algo.cfg))
+            offset += envs.num_envs
+        for group in groups:
+            self._send(group)
+        stats: list[dict[str, float]] = []
         for step in range(steps):
-            residual = algo.explore(r_obs)
-            action = self.to_env_action(policy.corrected(base_action, residual))
-            if step_async:  # the updates run while the env processes simulate
-                envs.step_async(action)
-                stats += self._updates(n)
-                next_obs, env_reward, terminated, truncated, info = envs.step_wait()
-            else:
-                next_obs, env_reward, terminated, truncated, info = envs.step(action)
-                stats += self._updates(n)
-            success = terminated  # the training envs end an episode at its success and only then
-            last = truncated | (step == steps - 1)  # the segment's end cuts the episodes in flight
-            ended = terminated | last
-            # Bootstrap observation of the episodes cut short: their own last observation, through
-            # their executors before those are reset.
-            cut = np.flatnonzero(last & ~terminated)
-            final = dict.fromkeys(range(n))
-            if len(cut):
-                finals = info.get("final_obs")
-                cut_obs = {k: torch.stack([torch.as_tensor(np.asarray(
-                    finals[i][k] if truncated[i] else next_obs[k][i])) for i in cut]) for k in next_obs}  # fmt: skip
-                cut_r_obs, _ = base.observe(cut_obs, rows=list(cut))
-                final.update({int(i): cut_r_obs[k] for k, i in enumerate(cut)})
-            base.reset(np.flatnonzero(ended))
-            next_r_obs, next_base = base.observe(_rows(next_obs, np.arange(n)))
-            for i in range(n):
-                nxt = final[i] if final[i] is not None else next_r_obs[i]
-                reward = cfg.rl_reward(float(env_reward[i]), bool(success[i]))
-                self.replay.add(
-                    acc[i].push(r_obs[i], residual[i], reward, nxt, bool(terminated[i]), bool(ended[i]))
-                )
-                returns[i] += reward
-                if ended[i] and (terminated[i] or truncated[i]):
-                    self.episodes.append((float(returns[i]), bool(success[i])))
-                    returns[i] = 0.0
-            r_obs, base_action = next_r_obs, next_base
-            on_step(n)
+            for group in groups:
+                stats += self._updates(len(group.rows))  # while the group's processes simulate
+                self._receive(group, last_step=step == steps - 1)
+                if step < steps - 1:
+                    self._send(group)
+                on_step(len(group.rows))
         keys = sorted({k for s in stats for k in s})
         return {k: float(np.mean([s[k] for s in stats if k in s])) for k in keys} | {"updates": len(stats)}
+
+    def _receive(self, group: _Group, last_step: bool) -> None:
+        """The group's step results into the replay; its next observations through the frozen base."""
+        base, cfg, envs, rows = self.base, self.algo.cfg, group.envs, group.rows
+        if group.pending is not None:
+            next_obs, env_reward, terminated, truncated, info = envs.step(group.pending)
+            group.pending = None
+        else:
+            next_obs, env_reward, terminated, truncated, info = envs.step_wait()
+        n = envs.num_envs
+        success = terminated  # the training envs end an episode at its success and only then
+        last = truncated | last_step  # the segment's end cuts the episodes in flight
+        ended = terminated | last
+        # Bootstrap observation of the episodes cut short: their own last observation, through their
+        # executors before those are reset.
+        cut = np.flatnonzero(last & ~terminated)
+        final = dict.fromkeys(range(n))
+        if len(cut):
+            finals = info.get("final_obs")
+            cut_obs = {k: torch.stack([torch.as_tensor(np.asarray(
+                finals[i][k] if truncated[i] else next_obs[k][i])) for i in cut]) for k in next_obs}  # fmt: skip
+            cut_r_obs, _ = base.observe(cut_obs, rows=[rows[i] for i in cut])
+            final.update({int(i): cut_r_obs[k] for k, i in enumerate(cut)})
+        base.reset([rows[i] for i in np.flatnonzero(ended)])
+        next_r_obs, next_base = base.observe(_rows(next_obs, np.arange(n)), rows=rows)
+        for i in range(n):
+            nxt = final[i] if final[i] is not None else next_r_obs[i]
+            reward = cfg.rl_reward(float(env_reward[i]), bool(success[i]))
+            self.replay.add(group.acc[i].push(group.r_obs[i], group.residual[i], reward, nxt,
+                                              bool(terminated[i]), bool(ended[i])))  # fmt: skip
+            group.returns[i] += reward
+            if ended[i] and (terminated[i] or truncated[i]):
+                self.episodes.append((float(group.returns[i]), bool(success[i])))
+                group.returns[i] = 0.0
+        group.r_obs, group.base_action = next_r_obs, next_base
+
+
+class _Group:
+    """One env group's state inside a segment: its rows of the frozen base, the observation and base action
+    its next actions are chosen from, the residual it last sent, its n-step accumulators and returns."""
+
+    def __init__(self, envs: gym.vector.VectorEnv, rows: list[int], r_obs: Tensor, base_action: Tensor,
+                 cfg: ResidualTD3Config):  # fmt: skip
+        self.envs, self.rows, self.r_obs, self.base_action = envs, rows, r_obs, base_action
+        self.residual: Tensor | None = None
+        self.pending: np.ndarray | None = None  # a SyncVectorEnv's action, stepped when waited for
+        self.acc = [NStep(cfg.n_step, cfg.gamma) for _ in rows]
+        self.returns = np.zeros(len(rows))

@@ -97,6 +97,9 @@ class PointCloudPolicyConfig(PreTrainedConfig):
     # added to the BC action. None: a BC policy (no residual).
     residual_mlp: list[int] | None = None
     residual_scale: float = 0.1
+    # What the residual actor reads besides the base action (common.residual.RESIDUAL_INPUTS): "features",
+    # every frame's frozen features; "state", the robot state and the goal only.
+    residual_input: str = "features"
     # Set from an RGB-D dataset (``set_dataset_feature_metadata``; fm-il generate --observation rgbd): the
     # cameras' calibration, the robot model and the ground height; the preprocessor then builds the cloud
     # (kinematics step, depth-to-cloud step) before the frame transform. None: the data has the cloud.
@@ -153,6 +156,12 @@ class PointCloudPolicyConfig(PreTrainedConfig):
             )
         if not self.residual_scale > 0:
             raise ConfigError(f"residual_scale must be > 0, got {self.residual_scale}")
+        from lerobot_policy_fm_il.common.residual import RESIDUAL_INPUTS
+
+        if self.residual_input not in RESIDUAL_INPUTS:
+            raise ConfigError(
+                f"unknown residual_input {self.residual_input!r}; choose one of {list(RESIDUAL_INPUTS)}"
+            )
         if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
             raise ConfigError(
                 f"temporal ensembling predicts at every step: n_action_steps must be 1, got {self.n_action_steps}"

@@ -34,7 +34,8 @@ class MultiFrameEncoder(nn.Module):
             # voxel_size is in metres: in the scaled unit it is voxel_size * geometry_scale
             voxel = config.voxel_size * config.geometry_scale
             self.backbone = MultiFrameSparseResNet(n_frames, n_ch, config.sparse_channels, voxel)
-        self.state_dim = config.input_features[OBS_STATE].shape[0] + (3 if config.use_goal else 0)
+        self.robot_state_dim = config.input_features[OBS_STATE].shape[0]
+        self.state_dim = self.robot_state_dim + (3 if config.use_goal else 0)  # per frame: state ++ goal
         self.feature_dim = self.backbone.out_dim + self.state_dim
 
     def inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:

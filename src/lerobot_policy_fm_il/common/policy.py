@@ -13,7 +13,13 @@ from lerobot_policy_fm_il.common.augment import augment_batch, augmentation_enab
 from lerobot_policy_fm_il.common.config import PointCloudPolicyConfig
 from lerobot_policy_fm_il.common.ema import WeightEMA
 from lerobot_policy_fm_il.common.encoder import MultiFrameEncoder
-from lerobot_policy_fm_il.common.residual import ChunkExecutor, ResidualActor, residual_observation
+from lerobot_policy_fm_il.common.residual import (
+    ChunkExecutor,
+    ResidualActor,
+    residual_observation,
+    residual_observation_dim,
+    state_input_index,
+)
 
 
 def _shape_mismatch(model_file: str, config: PointCloudPolicyConfig, error: str) -> str:
@@ -104,8 +110,33 @@ class PointCloudPolicy(PreTrainedPolicy):
 
     @property
     def residual_obs_dim(self) -> int:
-        """Size of ``residual_observation``: every frame's features, then the base action."""
-        return len(self.encoder.frames) * self.encoder.feature_dim + self.action_dim
+        """Size of ``residual_observation`` (what ``config.residual_input`` names, then the base action)."""
+        return self.residual_observation_dim(self.config.residual_input)
+
+    def residual_observation(
+        self, features: Tensor, base: Tensor, residual_input: str | None = None
+    ) -> Tensor:
+        """The residual actor's input (``residual_input``: another layout, default the config's) from the
+        encoder's ``features`` and the base action (``common.residual``)."""
+        return residual_observation(features, base, residual_input or self.config.residual_input,
+                                    self.encoder.backbone.out_dim, self.encoder.robot_state_dim)  # fmt: skip
+
+    def residual_input_index(self, layout: str) -> Tensor | None:
+        """Where the actor's input sits in a ``layout`` residual observation (None: it is all of it)."""
+        if layout == self.config.residual_input:
+            return None
+        if layout != "features":
+            raise ValueError(
+                f"a {layout!r} residual observation does not hold a {self.config.residual_input!r} one"
+            )
+        enc = self.encoder
+        return state_input_index(len(enc.frames), enc.backbone.out_dim, enc.state_dim, enc.robot_state_dim,
+                                 self.action_dim)  # fmt: skip
+
+    def residual_observation_dim(self, layout: str) -> int:
+        enc = self.encoder
+        return residual_observation_dim(layout, len(enc.frames), enc.backbone.out_dim, enc.state_dim,
+                                        enc.robot_state_dim, self.action_dim)  # fmt: skip
 
     def new_executor(self) -> ChunkExecutor:
         cfg = self.config
@@ -192,7 +223,7 @@ class PointCloudPolicy(PreTrainedPolicy):
             return self.executor.next(lambda: self.predict(batch))
         features = self.encoder(batch)
         base = self.executor.next(lambda: self.chunk_from_features(features))
-        return self.corrected(base, self.residual(residual_observation(features, base)))
+        return self.corrected(base, self.residual(self.residual_observation(features, base)))
 
     def corrected(self, base: Tensor, residual: Tensor) -> Tensor:
         """The executed action: the base action plus the scaled residual ``r`` in ``[-1, 1]``."""

@@ -20,11 +20,49 @@ from torch import Tensor, nn
 
 from lerobot_policy_fm_il.backbones import MLP
 
+RESIDUAL_INPUTS = ("features", "state")
 
-def residual_observation(features: Tensor, base_action: Tensor) -> Tensor:
-    """What the residual actor (and the RL critics) read: the flat frozen features ``(B, F * D)``, then the
-    base action ``(B, A)``."""
-    return torch.cat([features.flatten(1), base_action], dim=-1)
+
+def residual_observation(features: Tensor, base_action: Tensor, residual_input: str = "features",
+                         backbone_dim: int = 0, state_dim: int = 0) -> Tensor:  # fmt: skip
+    """What the residual actor (and the RL critics) read, then the base action ``(B, A)``. ``features`` are
+    the encoder's ``(B, F, backbone_dim + S)``: per frame the backbone's pooled feature, then the low-dim
+    inputs (the robot state, ``state_dim`` numbers, then the goal in that frame, if any).
+
+    ``"features"``: every frame's whole feature ``(B, F * (backbone_dim + S))``. ``"state"``: the low-dim
+    inputs alone, the state once and every frame's goal: no point-cloud feature, so a correction learned on
+    the training objects cannot key on what tells those objects apart (Policy Decorator's residual reads the
+    state; a drawer run reading every feature raised training-object success and not held-out,
+    benchmarks/NOTEBOOK.md, session 37)."""
+    if residual_input == "features":
+        x = features.flatten(1)
+    elif residual_input == "state":
+        low = features[:, :, backbone_dim:]
+        x = torch.cat([low[:, 0, :state_dim], low[:, :, state_dim:].flatten(1)], dim=-1)
+    else:
+        raise ValueError(f"unknown residual_input {residual_input!r}; choose one of {list(RESIDUAL_INPUTS)}")
+    return torch.cat([x, base_action], dim=-1)
+
+
+def state_input_index(
+    n_frames: int, backbone_dim: int, low_dim: int, state_dim: int, action_dim: int
+) -> Tensor:
+    """Where a ``"state"`` residual observation's numbers sit in the ``"features"`` one of the same step:
+    ``features_obs[..., index] == state_obs`` (an actor that reads the state beside critics that read every
+    feature, both from one replay)."""
+    width = backbone_dim + low_dim
+    state = [backbone_dim + i for i in range(state_dim)]
+    goals = [f * width + backbone_dim + j for f in range(n_frames) for j in range(state_dim, low_dim)]
+    base = [n_frames * width + a for a in range(action_dim)]
+    return torch.tensor(state + goals + base)
+
+
+def residual_observation_dim(residual_input: str, n_frames: int, backbone_dim: int, low_dim: int,
+                             state_dim: int, action_dim: int) -> int:  # fmt: skip
+    """Size of ``residual_observation`` (``low_dim``: the per-frame low-dim inputs, state and goal)."""
+    if residual_input == "features":
+        return n_frames * (backbone_dim + low_dim) + action_dim
+    return state_dim + n_frames * (low_dim - state_dim) + action_dim
 
 
 class ResidualActor(nn.Module):
