@@ -114,7 +114,12 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_crr_online_stateactor_dense_state": (
                 "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
                 "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.actor_input=state",
-                "--td3.critic_input=features")}  # fmt: skip
+                "--td3.critic_input=features"),
+            # the first CRR online row with the actor held until the critics have fit the return (20 000 critic
+            # updates, 40k env steps: their TD loss fell from 165 at 20k to 12 at 40k in that row)
+            "residual_td3_crr_online_warmup20k_dense_state": (
+                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 
