@@ -527,10 +527,9 @@ class Segment:
     run while a group simulates. A group's envs are rows ``offset .. offset + n`` of the frozen base's
     executors, and its episodes are seeded as one vector env of all of them would seed them."""
 
-    def __init__(self, groups: gym.vector.VectorEnv | list[gym.vector.VectorEnv], base: FrozenBase,
-                 algo: ResidualTD3, replay: Replay, demos: Replay | None,
-                 to_env_action: Callable[[Tensor], np.ndarray], episodes: list):  # fmt: skip
-        self.groups = list(groups) if isinstance(groups, list | tuple) else [groups]
+    def __init__(self, groups: list[gym.vector.VectorEnv], base: FrozenBase, algo: ResidualTD3, replay: Replay,
+                 demos: Replay | None, to_env_action: Callable[[Tensor], np.ndarray], episodes: list):  # fmt: skip
+        self.groups = groups
         self.base, self.algo, self.replay, self.demos = base, algo, replay, demos
         self.to_env_action, self.episodes = to_env_action, episodes
         self.num_envs = sum(g.num_envs for g in self.groups)

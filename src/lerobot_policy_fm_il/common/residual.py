@@ -11,6 +11,7 @@ take the policy far from its BC behaviour (the ResFiT / ResiP / Policy Decorator
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from collections.abc import Callable
 
@@ -30,26 +31,29 @@ def residual_observation(features: Tensor, base_action: Tensor, residual_input: 
     inputs (the robot state, ``state_dim`` numbers, then the goal in that frame, if any).
 
     ``"features"``: every frame's whole feature ``(B, F * (backbone_dim + S))``. ``"state"``: the low-dim
-    inputs alone, the state once and every frame's goal: no point-cloud feature, so a correction learned on
-    the training objects cannot key on what tells those objects apart (Policy Decorator's residual reads the
-    state; a drawer run reading every feature raised training-object success and not held-out,
-    benchmarks/NOTEBOOK.md, session 37)."""
+    inputs alone, the state once and every frame's goal (``state_input_index``): no point-cloud feature, so a
+    correction learned on the training objects cannot key on what tells those objects apart (Policy
+    Decorator's residual reads the state; a drawer run reading every feature raised training-object success
+    and not held-out, benchmarks/NOTEBOOK.md, session 37)."""
+    full = torch.cat([features.flatten(1), base_action], dim=-1)
     if residual_input == "features":
-        x = features.flatten(1)
-    elif residual_input == "state":
-        low = features[:, :, backbone_dim:]
-        x = torch.cat([low[:, 0, :state_dim], low[:, :, state_dim:].flatten(1)], dim=-1)
-    else:
-        raise ValueError(f"unknown residual_input {residual_input!r}; choose one of {list(RESIDUAL_INPUTS)}")
-    return torch.cat([x, base_action], dim=-1)
+        return full
+    if residual_input == "state":
+        n_frames, width = features.shape[1:]
+        index = state_input_index(
+            n_frames, backbone_dim, width - backbone_dim, state_dim, base_action.shape[-1]
+        )
+        return full[..., index.to(full.device)]
+    raise ValueError(f"unknown residual_input {residual_input!r}; choose one of {list(RESIDUAL_INPUTS)}")
 
 
+@functools.cache  # the same few shapes on every env step
 def state_input_index(
     n_frames: int, backbone_dim: int, low_dim: int, state_dim: int, action_dim: int
 ) -> Tensor:
-    """Where a ``"state"`` residual observation's numbers sit in the ``"features"`` one of the same step:
-    ``features_obs[..., index] == state_obs`` (an actor that reads the state beside critics that read every
-    feature, both from one replay)."""
+    """The ``"state"`` layout, declared here only: where its numbers sit in the ``"features"`` residual
+    observation of the same step (``low_dim``: the per-frame low-dim inputs, state and goal). Also what an
+    actor that reads the state takes from a replay of critics that read every feature."""
     width = backbone_dim + low_dim
     state = [backbone_dim + i for i in range(state_dim)]
     goals = [f * width + backbone_dim + j for f in range(n_frames) for j in range(state_dim, low_dim)]
@@ -59,10 +63,10 @@ def state_input_index(
 
 def residual_observation_dim(residual_input: str, n_frames: int, backbone_dim: int, low_dim: int,
                              state_dim: int, action_dim: int) -> int:  # fmt: skip
-    """Size of ``residual_observation`` (``low_dim``: the per-frame low-dim inputs, state and goal)."""
+    """Size of ``residual_observation``."""
     if residual_input == "features":
         return n_frames * (backbone_dim + low_dim) + action_dim
-    return state_dim + n_frames * (low_dim - state_dim) + action_dim
+    return len(state_input_index(n_frames, backbone_dim, low_dim, state_dim, action_dim))
 
 
 class ResidualActor(nn.Module):
