@@ -15,6 +15,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from fm_il.atomic import write_atomic
+
 RESULTS = Path(__file__).resolve().parent / "results"
 # The task the BC recipe was chosen on (the paper's recipe study, bench_bc, and the recipe's lever rows,
 # bench_recipe, are its); every other benchmark takes the task from the command line.
@@ -184,6 +186,6 @@ def write_result(name: str, payload: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {"benchmark": name, "date": time.strftime("%Y-%m-%dT%H:%M:%S"), "machine": machine(), **payload}
     path = RESULTS / f"{name}.json"
-    path.write_text(json.dumps(payload, indent=2))
+    write_atomic(path, json.dumps(payload, indent=2).encode())  # a kill mid-write keeps the old rows whole
     print(f"wrote {path}")
     return path
