@@ -2,6 +2,7 @@
 (n-step returns, demo relabelling, per-env chunk execution) do what they say, it resumes bit for bit, and
 its checkpoints are ordinary LeRobot policies."""
 
+import copy
 import json
 import os
 import subprocess
@@ -324,6 +325,29 @@ def test_crr_filters_by_agreeing_critics_and_can_leave_the_demos_out():
         assert (loss.item() > 0) == (expected > 0)
     with pytest.raises(ConfigError, match="unknown td3.crr_filter 'max'"):
         ResidualTD3Config(crr_filter="max").validate()
+
+
+def test_the_critics_warm_up_bootstraps_through_moving_targets_while_the_actor_stays():
+    """During ``critic_warmup_updates`` the actor does not learn, but the target critics follow the critics
+    (Polyak, every ``policy_delay`` updates): with reward 1 at every step and no terminal, Q climbs past the
+    one-step return toward 1 / (1 - gamma), where frozen targets would hold it near 1 plus their initial
+    values."""
+    from lerobot_policy_fm_il.common.residual import ResidualActor
+
+    cfg = ResidualTD3Config(n_step=1, gamma=0.9, tau=0.05, critic_lr=1e-2, critic_warmup_updates=10_000)
+    actor = ResidualActor(3, 2, [16])
+    algo = ResidualTD3(actor, 3, 2, cfg, seed=0)
+    actor_before = copy.deepcopy(actor.state_dict())
+    target_before = copy.deepcopy(algo.critics_target.state_dict())
+    g = torch.Generator().manual_seed(0)
+    batch = {"obs": torch.randn(64, 3, generator=g), "action": torch.rand(64, 2, generator=g) * 2 - 1,
+             "ret": torch.ones(64), "discount": torch.full((64,), 0.9), "next_obs": torch.randn(64, 3, generator=g)}  # fmt: skip
+    for _ in range(600):
+        stats = algo.update(batch)
+    assert "actor_loss" not in stats
+    assert all(torch.equal(v, actor_before[k]) for k, v in actor.state_dict().items())
+    assert not all(torch.equal(v, target_before[k]) for k, v in algo.critics_target.state_dict().items())
+    assert stats["q_mean"] > 5.0  # 10 = 1 / (1 - 0.9); one-step return alone: 1 + 0.9 * Q_target(init)
 
 
 def finetune(out, ckpt, *extra):

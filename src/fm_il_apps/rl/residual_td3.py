@@ -454,6 +454,12 @@ class ResidualTD3:
             actor_loss.backward()
             self.actor_opt.step()
             stats["actor_loss"] = float(actor_loss.detach())
+        # The targets follow at TD3's delayed cadence during the critics' warm-up too (CleanRL moves them only
+        # with the actor): with frozen target critics the warm-up fits Q to the n-step return plus the
+        # untrained targets' values (the drawer: mean Q 3 against returns of ~100, TD loss 204 after 9 000
+        # updates), and the actor then starts on critics that cannot rank its residuals. While the actor
+        # does not learn, it equals its target and the lerp leaves the target as it is.
+        if self.updates % cfg.policy_delay == 0:
             with torch.no_grad():
                 for net, target_net in ((self.actor, self.actor_target), (self.critics, self.critics_target)):
                     torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), cfg.tau)
