@@ -116,10 +116,18 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
                 "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.actor_input=state",
                 "--td3.critic_input=features"),
             # the first CRR online row with the actor held until the critics have fit the return (20 000 critic
-            # updates, 40k env steps: their TD loss fell from 165 at 20k to 12 at 40k in that row)
+            # updates, 40k env steps; run after the fix that moves the target critics during the warm-up: TD loss
+            # 50 at 20k, 4 at 40k)
             "residual_td3_crr_online_warmup20k_dense_state": (
                 "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
-                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000")}  # fmt: skip
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000"),
+            # the same long warm-up (its critics, with targets that move during it, fit the return: TD loss 4 at
+            # 40k), the actor reading the state: the row above rose on the training objects (85 -> 95 %) and
+            # fell on fresh held-out ones (86 -> 70 %), an actor that keys its correction on the objects' features
+            "residual_td3_crr_online_warmup20k_stateactor_dense_state": (
+                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
+                "--td3.actor_input=state", "--td3.critic_input=features")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 
@@ -360,6 +368,8 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             "chosen_env_steps": summary["best"]["env_steps"], "demos": summary["demos"],
             "curve": curve, "finetune_wall_s": curve[-1]["wall_s"], "num_envs": num_envs,
             "env_steps_per_s_median": statistics.median(speeds) if speeds else None,
+            # rows without it ran while the target critics stayed frozen during the critic-only warm-up
+            "warmup_targets_follow": True,
             **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
@@ -405,8 +415,7 @@ def main() -> None:
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
     args.expert = args.expert or study_expert(args.task)
-    name = f"finetune_{args.task}"
-    path = RESULTS / f"{name}.json"
+    path = RESULTS / f"finetune_{args.task}.json"
     runs = json.loads(path.read_text())["runs"] if path.exists() else []
     for settings in args.settings:
         for seed in args.seeds:
@@ -415,10 +424,7 @@ def main() -> None:
             if done and not args.force:
                 continue
             if is_residual(settings):
-                runs = [r for r in runs if run_key(r) != key] + [residual_run(args, seed, settings)]
-                runs.sort(key=lambda r: (run_expert(r), r["settings"], r["seed"]))
-                write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
-                plot(args.task, runs, RESULTS / f"{name}.png")
+                runs = save_run(args.task, key, residual_run(args, seed, settings))
                 continue
             if (start := bc_checkpoint(args, seed)) is None:
                 print(f"stopped at the deadline; rerun the same command to go on with seed {seed}'s BC run")
@@ -435,17 +441,28 @@ def main() -> None:
             )
             before = evaluate(ckpts[0] / PRETRAINED, out / "eval_start", eargs, seed)
             after = evaluate(ckpts[-1] / PRETRAINED, out / "eval_final", eargs, seed)
-            runs = [r for r in runs if run_key(r) != key]
-            runs.append({"seed": seed, "settings": settings, "settings_flags": list(SETTINGS[settings]),
+            runs = save_run(args.task, key, {"seed": seed, "settings": settings, "settings_flags": list(SETTINGS[settings]),
                          "expert": args.expert,
                          "variant": args.variant, "policy": VARIANTS[args.variant][0],
                          "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
                          **starting_point(model, bc),
                          "start": before, "final": after, "curve": curve,
                          "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
-            runs.sort(key=lambda r: (run_expert(r), r["settings"], r["seed"]))
-            write_result(name, {"task": args.task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
-            plot(args.task, runs, RESULTS / f"{name}.png")
+
+
+def save_run(task: str, key: tuple, run: dict) -> list[dict]:
+    """``run`` into ``finetune_<task>.json`` in place of the row of the same ``key``, read again from disk (a run
+    takes an hour: what was written to the file meanwhile stays), and its curves replotted; all the rows."""
+    name = f"finetune_{task}"
+    path = RESULTS / f"{name}.json"
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    runs = sorted(
+        [r for r in runs if run_key(r) != key] + [run],
+        key=lambda r: (run_expert(r), r["settings"], r["seed"]),
+    )
+    write_result(name, {"task": task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
+    plot(task, runs, RESULTS / f"{name}.png")
+    return runs
 
 
 if __name__ == "__main__":

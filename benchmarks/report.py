@@ -423,6 +423,9 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
             f"the training objects; fine-tuning on the training objects. The periodic evaluations (other held-out "
             f"episodes: the learning curve) show whether a run ever lost the policy. The paper's PPO from scratch, FM-MA, 4-20 M "
             f"env steps: {PAPER_RL_FM_MA[task]} %" + (f" (CPU: {cpus[0]})." if len(cpus) == 1 else "."))  # fmt: skip
+    if any(not r.get("warmup_targets_follow") for r in runs):
+        lead += (" † ran while the target critics stayed frozen during the critic-only warm-up (fixed since: "
+                 "they follow the critics from the first update).")  # fmt: skip
     return [lead, ""] + _table(header, rows) + [""]
 
 
@@ -433,7 +436,8 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     for r in runs:
         speed = r.get("env_steps_per_s_median")
         periodic = [p["eval"]["pc_success"] for p in r["curve"]]
-        rows.append([f"{label}, {r['seed']}", f"{100 * r['start']['success_rate']:.0f} %",
+        frozen = "" if r.get("warmup_targets_follow") else " †"
+        rows.append([f"{label}, {r['seed']}{frozen}", f"{100 * r['start']['success_rate']:.0f} %",
                      f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
                      f"{periodic[0]:.0f} / {min(periodic):.0f} %", f"{r['env_steps']:,}",
                      f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",

@@ -7,7 +7,7 @@ import json
 import pytest
 
 import fm_il.generate
-from benchmarks import bench_finetune
+from benchmarks import bench_finetune, common
 from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
 from benchmarks.common import RUN_MODEL, run_expert
 from fm_il_apps.shipped import provenance, shipped_policy, shipped_tasks
@@ -152,3 +152,18 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
         and row["env_steps_per_s_median"] == 42.0
     )
     assert (row["variant"], row["seed"], row["settings"]) == (prov["variant"], 7, "residual_td3")
+
+
+def test_a_finished_run_is_saved_beside_the_rows_written_while_it_ran(tmp_path, monkeypatch):
+    """``save_run`` reads the results file again: a row another process wrote during the hour a run takes
+    stays, the run's own earlier row is replaced."""
+    monkeypatch.setattr(bench_finetune, "RESULTS", tmp_path)
+    monkeypatch.setattr(common, "RESULTS", tmp_path)  # where write_result writes
+    monkeypatch.setattr(bench_finetune, "plot", lambda *a: None)
+    row = lambda seed, settings, after: {"seed": seed, "settings": settings, "expert": "rl", "final": after}  # noqa: E731
+    path = tmp_path / "finetune_PickObject-v0.json"
+    # row 2 written by another process while this run trained (its own row 1 from an earlier try)
+    path.write_text(json.dumps({"runs": [row(1, "a", 0.5), row(2, "b", 0.7)]}))
+    runs = bench_finetune.save_run("PickObject-v0", (1, "a", "rl"), row(1, "a", 0.9))
+    saved = json.loads(path.read_text())["runs"]
+    assert saved == runs == [row(1, "a", 0.9), row(2, "b", 0.7)]

@@ -58,7 +58,7 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": ["--algo=residual_td3"], "policy": "frameminer_ma",
              "frames": ["base", "ee"], "start": {**split, "success_rate": 0.8}, "final": {**split, "success_rate": after},
              "chosen_env_steps": 40000, "env_steps": 100000, "finetune_wall_s": 2400.0, "env_steps_per_s_median": 45.2,
-             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "cpu": "EPYC",
+             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "cpu": "EPYC", "warmup_targets_follow": True,
              "curve": [{"eval": {"pc_success": 70.0}}, {"eval": {"pc_success": low}}, {"eval": {"pc_success": 80.0}}]}
             for seed, after, low in ((1000, 0.9, 65.0), (1001, 0.96, 75.0))]  # fmt: skip
     ppo = {"seed": 1000, "settings": "paper", "settings_flags": ["--algo=ppo"], "policy": "frameminer_ma",
@@ -80,6 +80,13 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
         in lines
     )
     assert lines.index("Residual RL fine-tuning") < lines.index("PPO fine-tuning (`--algo ppo`)")
+    assert "†" not in lines
+    # a row that predates the warm-up fix (no "warmup_targets_follow") is marked, and the lead says why
+    del runs[1]["warmup_targets_follow"]
+    (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
+    lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
+    assert "| residual_td3 (defaults), 1001 † |" in lines and "| residual_td3 (defaults), 1000 |" in lines
+    assert "† ran while the target critics stayed frozen" in lines
 
 
 def test_run_cpu_names_the_vector_extension_where_a_run_recorded_it():
