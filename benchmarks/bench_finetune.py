@@ -127,7 +127,13 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_crr_online_warmup20k_stateactor_dense_state": (
                 "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
                 "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
-                "--td3.actor_input=state", "--td3.critic_input=features")}  # fmt: skip
+                "--td3.actor_input=state", "--td3.critic_input=features"),
+            # the long warm-up row, CRR's targets only residuals whose lowest critic value beats the highest of
+            # the actor's own (a third of the explored residuals passed the "min" filter in that row)
+            "residual_td3_crr_online_warmup20k_bounds_dense_state": (
+                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
+                "--td3.crr_filter=bounds")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

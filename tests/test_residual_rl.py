@@ -314,6 +314,8 @@ def test_crr_filters_by_agreeing_critics_and_can_leave_the_demos_out():
         ("agree", PreferLarger(), True, 1.0),
         ("min", Disagree(), True, 1.0),  # min over critics: 0.5 at the batch's, 0 at the actor's own
         ("agree", Disagree(), True, 0.0),  # critic 1 prefers the actor's own
+        ("bounds", PreferLarger(), True, 1.0),  # 0.5 at the batch's beats 0 at the actor's on both
+        ("bounds", Disagree(), True, 0.0),  # lowest at the batch's 0.5 < highest at the actor's own 1.0
         ("min", PreferLarger(), False, 0.5),  # the four demo rows are left out
     ]:
         cfg = ResidualTD3Config(actor_loss="crr", crr_filter=crr_filter, crr_demos=crr_demos)

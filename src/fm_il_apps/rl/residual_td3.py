@@ -40,7 +40,7 @@ from lerobot_policy_fm_il.common.residual import RESIDUAL_INPUTS, ChunkExecutor
 
 REWARDS = ("sparse", "dense")
 ACTOR_LOSSES = ("td3_bc", "crr")
-CRR_FILTERS = ("min", "agree")
+CRR_FILTERS = ("min", "agree", "bounds")
 
 
 @dataclass
@@ -102,6 +102,9 @@ class ResidualTD3Config:
     # critics Q(s, actor(s)). "agree": only where every critic prefers it, Q_i(s, a) > Q_i(s, actor(s)) for
     # each i: where the critics disagree, the difference is their error, and regressing onto it moves the
     # policy without improving it (session 33's run changed 10 of 50 held-out outcomes, 4 won, 6 lost).
+    # "bounds": only where the critics' lowest value of ``a`` beats their highest of the actor's own,
+    # min_i Q_i(s, a) > max_i Q_i(s, actor(s)): a residual preferred by more than the critics' spread (with
+    # critics that fit, "min" still passed 31-39 % of residuals explored at noise 0.05 on the drawer; session 39).
     crr_filter: str = "min"
     # Whether CRR's targets include the demos' residuals. They are the BC policy's errors on the training
     # objects' demos, so regressing onto them is more BC on those demos (session 33: training-object success
@@ -474,6 +477,8 @@ class ResidualTD3:
             q_data, q_actor = self.critics(obs, action), self.critics(obs, residual)
             if self.cfg.crr_filter == "agree":
                 better = (q_data > q_actor).all(0).float()
+            elif self.cfg.crr_filter == "bounds":
+                better = (q_data.min(0).values > q_actor.max(0).values).float()
             else:
                 better = (q_data.min(0).values > q_actor.min(0).values).float()
             if demo is not None:
