@@ -421,8 +421,7 @@ def main() -> None:
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
     args.expert = args.expert or study_expert(args.task)
-    path = RESULTS / f"finetune_{args.task}.json"
-    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    runs = saved_runs(args.task)
     for settings in args.settings:
         for seed in args.seeds:
             key = (seed, settings, args.expert)
@@ -456,14 +455,18 @@ def main() -> None:
                          "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
 
 
+def saved_runs(task: str) -> list[dict]:
+    """The rows of ``finetune_<task>.json`` as it is on disk now (none before the first run)."""
+    path = RESULTS / f"finetune_{task}.json"
+    return json.loads(path.read_text())["runs"] if path.exists() else []
+
+
 def save_run(task: str, key: tuple, run: dict) -> list[dict]:
     """``run`` into ``finetune_<task>.json`` in place of the row of the same ``key``, read again from disk (a run
     takes an hour: what was written to the file meanwhile stays), and its curves replotted; all the rows."""
     name = f"finetune_{task}"
-    path = RESULTS / f"{name}.json"
-    runs = json.loads(path.read_text())["runs"] if path.exists() else []
     runs = sorted(
-        [r for r in runs if run_key(r) != key] + [run],
+        [r for r in saved_runs(task) if run_key(r) != key] + [run],
         key=lambda r: (run_expert(r), r["settings"], r["seed"]),
     )
     write_result(name, {"task": task, "recipe": RECIPE, "eval_split": "test", "runs": runs})
