@@ -133,7 +133,18 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_crr_online_warmup20k_bounds_dense_state": (
                 "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
                 "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
-                "--td3.crr_filter=bounds")}  # fmt: skip
+                "--td3.crr_filter=bounds"),
+            # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
+            # new; the held-out ones unchanged): it rose on its 40 training cabinets and fell on held-out ones
+            "residual_td3_crr_online_warmup20k_objects1000_dense_state": (
+                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
+                "--env.train_objects=1000"),
+            # the same with the bounds filter
+            "residual_td3_crr_online_warmup20k_bounds_objects1000_dense_state": (
+                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
+                "--td3.crr_filter=bounds", "--env.train_objects=1000")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from fm_il.envs.cabinets import PART_KINDS, build_cabinet, cabinet_split
+from fm_il.envs.procedural import SceneCache, split_sizes
+from fm_il.errors import ConfigError
 from fm_il.tasks import task_spec
 
 SIZES = {kind: task_spec(f"OpenCabinet{kind.title()}-v0").split_sizes for kind in PART_KINDS}
@@ -45,3 +47,47 @@ def test_every_cabinet_compiles_and_its_parts_open_outward(kind):
             assert opened[0] > closed[0] + 0.1  # opening moves the handle out, away from the carcass
             data.qpos[model.jnt_qposadr[joint.id]] = 0.0
             mujoco.mj_forward(model, data)
+
+
+@pytest.mark.parametrize("kind", PART_KINDS)
+def test_more_training_objects_keep_the_tasks_own_first_and_the_held_out_ones_unchanged(kind):
+    """``train_objects``: RL fine-tuning on new cabinets must not change the ones the demos and the
+    held-out evaluation use."""
+    more = split_sizes(SIZES[kind], 100)
+    train, wide = cabinet_split(kind, "train", SIZES[kind]), cabinet_split(kind, "train", more)
+    assert len(wide) == 100 and wide[: len(train)] == train
+    assert cabinet_split(kind, "test", more) == cabinet_split(kind, "test", SIZES[kind])
+    assert not {c.parts for c in wide} & {c.parts for c in cabinet_split(kind, "test", more)}
+    assert len({c.parts for c in wide}) == 100  # new cabinets, not repeats
+    assert split_sizes(SIZES[kind], None) == SIZES[kind]
+    with pytest.raises(ValueError, match="train_objects"):
+        split_sizes(SIZES[kind], 0)
+
+
+def test_the_scene_cache_drops_the_least_recently_used_and_keeps_the_current():
+    built: list[str] = []
+    cache = SceneCache(max_scenes=2)
+    get = lambda key: cache.get_or_build(key, lambda: built.append(key) or key.upper())  # noqa: E731
+    assert [get("a"), get("b"), get("a"), get("c")] == ["A", "B", "A", "C"]
+    assert list(cache) == ["a", "c"]  # b was the least recently used
+    assert get("b") == "B" and built == ["a", "b", "c", "b"]  # compiled again when needed
+    with pytest.raises(ValueError, match="max_scenes"):
+        SceneCache(max_scenes=1)
+
+
+def test_the_drawer_env_and_its_config_take_more_training_objects():
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+    from fm_il.envs.open_cabinet import OpenCabinetDrawerEnv
+
+    cfg = FrameMiningEnvConfig(task="OpenCabinetDrawer-v0", split="train", train_objects=120)
+    assert cfg.gym_kwargs["train_objects"] == 120
+    env = OpenCabinetDrawerEnv(split="train", render_mode=None, train_objects=120)
+    try:
+        assert len(env.cabinets) == 120
+        env.reset(seed=0, options={"cabinet_index": 110})
+        assert env.cabinet.name == "train_drawer_110"
+    finally:
+        env.close()
+    assert len(OpenCabinetDrawerEnv(split="test", render_mode=None, train_objects=120).cabinets) == 15
+    with pytest.raises(ConfigError, match="train_objects must be a positive"):
+        FrameMiningEnvConfig(task="OpenCabinetDrawer-v0", train_objects=0)

@@ -42,6 +42,10 @@ class FrameMiningEnvConfig(EnvConfig):
     camera_mount: str | None = None
     # False: the robot's points are left out of the cloud (the paper's ablation; fm_il.envs.base).
     robot_points: bool = True
+    # How many training objects the "train" split draws (None: the task's own, e.g. 40 cabinets). The first
+    # are always the task's own and the held-out objects never change (fm_il.envs.procedural.split_sizes):
+    # RL fine-tuning on more objects than the demos saw, so a correction cannot fit a few of them.
+    train_objects: int | None = None
     # "rgbd": what a robot's cameras and encoders give (per camera RGB and depth, joints; no cloud, no
     # frame poses), for a policy trained on an RGB-D dataset (fm-il generate --observation rgbd), whose
     # preprocessor builds the cloud and the frames itself.
@@ -56,6 +60,8 @@ class FrameMiningEnvConfig(EnvConfig):
             raise ConfigError(f"unknown split {self.split!r}; choose one of {list(SPLITS)}")
         if self.camera_mount is not None and not spec.mobile:
             raise ConfigError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
+        if self.train_objects is not None and self.train_objects < 1:
+            raise ConfigError(f"train_objects must be a positive number of objects, got {self.train_objects}")
         if self.observation not in ENV_OBSERVATIONS:
             raise ConfigError(
                 f"unknown observation {self.observation!r}; choose one of {list(ENV_OBSERVATIONS)}"
@@ -103,6 +109,7 @@ class FrameMiningEnvConfig(EnvConfig):
 
     def _scene_kwargs(self) -> dict:
         kwargs = {} if self.camera_mount is None else {"camera_mount": self.camera_mount}
+        kwargs |= {} if self.train_objects is None else {"train_objects": self.train_objects}
         return kwargs | ({} if self.robot_points else {"robot_points": False})
 
     def create_envs(

@@ -1,7 +1,8 @@
 """What the mobile-manipulation tasks share: the scene's room, the robot, one compiled model per object.
 
 A mobile task (cabinets, chair, bucket) has one procedural object per episode; each object's scene
-(room + object + robot) is compiled once and cached, so a reset only switches models. The robot is the
+(room + object + robot) is compiled once and cached (the 32 most recently used), so a reset only switches
+models. The robot is the
 mobile manipulator of ``mobile_robot.py`` with as many arms as the task's action groups name, and the
 frames ``world``, ``base`` and one ``ee`` per arm (``ee`` for one arm, ``ee_left`` / ``ee_right`` for
 two); a task adds its ``target`` frame, its object and its success conditions.
@@ -26,6 +27,7 @@ from fm_il.envs.mobile_robot import (
     mobile_action_groups,
     mobile_state_layout,
 )
+from fm_il.envs.procedural import SceneCache, split_sizes
 from fm_il.kinematics import RobotKinematics, compile_alone
 
 WORLD_POSE = np.array([0, 0, 0, 1, 0, 0, 0], dtype=np.float64)
@@ -62,14 +64,18 @@ class MobileTaskEnv(PointCloudTaskEnv):
     render_camera = "viewer"
     head_height: float = CAMERA_MOUNTS["head"]  # the head rig's height (PushChair: 2 m, as ManiSkill 1)
 
-    def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
+    def __init__(
+        self, split: str = "train", camera_mount: str = "head", train_objects: int | None = None, **kwargs
+    ):
         self.camera_mount = (
             camera_mount  # before the base's __init__: an RGB-D space reads the robot's joints
         )
         self.layout = MobileRobotLayout(n_arms=self.n_arms, camera_mount=camera_mount)
         super().__init__(**kwargs)
         self.split = split
-        self._models: dict[str, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        # the object family's split sizes (train_objects: more or fewer training objects, fm_il.envs.procedural)
+        self.object_split_sizes = split_sizes(self.task_spec.split_sizes, train_objects)
+        self._models: SceneCache[tuple[mujoco.MjModel, mujoco.MjData]] = SceneCache()
 
     @property
     def n_arms(self) -> int:
@@ -104,12 +110,14 @@ class MobileTaskEnv(PointCloudTaskEnv):
         """Switch to the compiled scene ``key``: on first use ``build()`` gives the room with the task's
         object (``mobile_room`` + object + viewer camera) and the robot is attached to it. Returns whether
         the model changed (the task then re-reads its ids)."""
-        if key not in self._models:
+
+        def compile_scene() -> tuple[mujoco.MjModel, mujoco.MjData]:
             root = build()
             root.worldbody.attach(self.build_robot())
             model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
-            self._models[key] = (model, mujoco.MjData(model))
-        model, data = self._models[key]
+            return model, mujoco.MjData(model)
+
+        model, data = self._models.get_or_build(key, compile_scene)
         if model is self.model:
             return False
         self._use_model(model, data)

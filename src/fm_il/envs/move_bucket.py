@@ -73,7 +73,7 @@ class MoveBucketEnv(MobileTaskEnv):
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
         super().__init__(split=split, camera_mount=camera_mount, **kwargs)
-        self.buckets = bucket_split(split, self.task_spec.split_sizes)
+        self.buckets = bucket_split(split, self.object_split_sizes)
         self.bucket: BucketSpec | None = None
 
     # ---- scene ------------------------------------------------------------------------------------

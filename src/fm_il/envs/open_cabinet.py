@@ -52,7 +52,7 @@ class OpenCabinetEnv(MobileTaskEnv):
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
         super().__init__(split=split, camera_mount=camera_mount, **kwargs)
-        self.cabinets = cabinet_split(self.part_kind, split, self.task_spec.split_sizes)
+        self.cabinets = cabinet_split(self.part_kind, split, self.object_split_sizes)
         self.cabinet: CabinetSpec | None = None
         self.target = 0
 

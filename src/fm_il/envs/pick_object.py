@@ -20,6 +20,7 @@ from fm_il import se3
 from fm_il.envs.base import PointCloudTaskEnv, classify_geoms_by_body
 from fm_il.envs.controllers import EndEffectorIK, GripperController, joint_indices
 from fm_il.envs.objects import ObjectSpec, object_split
+from fm_il.envs.procedural import SceneCache, split_sizes
 from fm_il.kinematics import RobotKinematics, compile_alone
 from fm_il.tasks import TaskSpec, register_task
 
@@ -143,21 +144,19 @@ class PickObjectEnv(PointCloudTaskEnv):
     render_camera = "viewer"
     table_height = TABLE_Z
 
-    def __init__(self, split: str = "train", **kwargs):
+    def __init__(self, split: str = "train", train_objects: int | None = None, **kwargs):
         super().__init__(**kwargs)
         self.split = split
-        self.objects = object_split(split, self.task_spec.split_sizes)
+        self.objects = object_split(split, split_sizes(self.task_spec.split_sizes, train_objects))
         self._physics: dm_mujoco.Physics | None = None
         # One compiled model per object, per env instance (vector envs must not share MjData).
-        self._physics_cache: dict[str, dm_mujoco.Physics] = {}
+        self._physics_cache: SceneCache[dm_mujoco.Physics] = SceneCache()
         self.object_spec: ObjectSpec | None = None
         self._object_start_z = 0.0
 
     # ---- scene bookkeeping ------------------------------------------------------------------------
     def _load_object(self, spec: ObjectSpec) -> None:
-        if spec.name not in self._physics_cache:
-            self._physics_cache[spec.name] = compile_scene(spec)
-        physics = self._physics_cache[spec.name]
+        physics = self._physics_cache.get_or_build(spec.name, lambda: compile_scene(spec))
         if physics is self._physics:
             return
         self._physics = physics

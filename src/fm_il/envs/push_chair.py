@@ -80,7 +80,7 @@ class PushChairEnv(MobileTaskEnv):
 
     def __init__(self, split: str = "train", camera_mount: str = "head", **kwargs):
         super().__init__(split=split, camera_mount=camera_mount, **kwargs)
-        self.chairs = chair_split(split, self.task_spec.split_sizes)
+        self.chairs = chair_split(split, self.object_split_sizes)
         self.chair: ChairSpec | None = None
 
     # ---- scene ------------------------------------------------------------------------------------
