@@ -386,7 +386,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             "curve": curve, "finetune_wall_s": curve[-1]["wall_s"], "num_envs": num_envs,
             "env_steps_per_s_median": statistics.median(speeds) if speeds else None,
             # rows without it ran while the target critics stayed frozen during the critic-only warm-up
-            "warmup_targets_follow": True,
+            "warmup_targets_follow": True, **({"shared_cpu": args.shared_cpu} if args.shared_cpu else {}),
             **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
@@ -419,6 +419,8 @@ def main() -> None:
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", type=Path, default=None, help="default outputs/bench_finetune/<task>")
     p.add_argument("--force", action="store_true")
+    p.add_argument("--shared-cpu", default=None, metavar="WHAT",
+                   help="what else ran on the CPU meanwhile (stored in the row; its times are then not comparable)")  # fmt: skip
     p.add_argument(
         "--deadline",
         default=None,

@@ -426,6 +426,9 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     if any(not r.get("warmup_targets_follow") for r in runs):
         lead += (" † ran while the target critics stayed frozen during the critic-only warm-up (fixed since: "
                  "they follow the critics from the first update).")  # fmt: skip
+    if shared := sorted({r["shared_cpu"] for r in runs if r.get("shared_cpu")}):
+        lead += (f" ‡ shared the CPU ({'; '.join(shared)}): its time and speeds are not comparable with the other "
+                 "rows' (its success rates are: a run's episodes do not depend on its speed).")  # fmt: skip
     return [lead, ""] + _table(header, rows) + [""]
 
 
@@ -436,7 +439,7 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     for r in runs:
         speed = r.get("env_steps_per_s_median")
         periodic = [p["eval"]["pc_success"] for p in r["curve"]]
-        frozen = "" if r.get("warmup_targets_follow") else " †"
+        frozen = ("" if r.get("warmup_targets_follow") else " †") + (" ‡" if r.get("shared_cpu") else "")
         rows.append([f"{label}, {r['seed']}{frozen}", f"{100 * r['start']['success_rate']:.0f} %",
                      f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
                      f"{periodic[0]:.0f} / {min(periodic):.0f} %", f"{r['env_steps']:,}",

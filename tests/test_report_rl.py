@@ -86,7 +86,15 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
     assert "| residual_td3 (defaults), 1001 † |" in lines and "| residual_td3 (defaults), 1000 |" in lines
-    assert "† ran while the target critics stayed frozen" in lines
+    assert "† ran while the target critics stayed frozen" in lines and "‡" not in lines
+    # a row that shared the CPU is marked too, and the lead names what ran beside it
+    runs[0]["shared_cpu"] = "beside another fine-tuning row"
+    (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
+    lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
+    assert "| residual_td3 (defaults), 1000 ‡ |" in lines and "| residual_td3 (defaults), 1001 † |" in lines
+    assert (
+        "‡ shared the CPU (beside another fine-tuning row): its time and speeds are not comparable" in lines
+    )
 
 
 def test_run_cpu_names_the_vector_extension_where_a_run_recorded_it():
