@@ -259,6 +259,12 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
     return json.loads(done.read_text())
 
 
+def trained_split(model: Path) -> str:
+    """The split a fine-tuned checkpoint trained on, from the config it saved (before session 40 a run with
+    any --env.* flag trained on the held-out objects: ``fm_il_apps.rl.finetune.FinetuneConfig``)."""
+    return json.loads((model / "finetune_config.json").read_text())["env"]["split"]
+
+
 def run_key(run: dict) -> tuple[int, str, str]:
     """A fine-tuning run's identity: (seed, PPO settings, expert of its BC starting point's demos)."""
     return run["seed"], run["settings"], run_expert(run)
@@ -387,6 +393,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             "env_steps_per_s_median": statistics.median(speeds) if speeds else None,
             # rows without it ran while the target critics stayed frozen during the critic-only warm-up
             "warmup_targets_follow": True, **({"shared_cpu": args.shared_cpu} if args.shared_cpu else {}),
+            "trained_on": trained_split(out / BEST),
             **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
@@ -465,7 +472,8 @@ def main() -> None:
                          "frames": variant_frames(args.variant, args.task), "env_steps": curve[-1]["env_steps"],
                          **starting_point(model, bc),
                          "start": before, "final": after, "curve": curve,
-                         "finetune_wall_s": curve[-1]["wall_s"], "cpu": cpu_model()})  # fmt: skip
+                         "finetune_wall_s": curve[-1]["wall_s"], "trained_on": trained_split(ckpts[-1] / PRETRAINED),
+                         "cpu": cpu_model()})  # fmt: skip
 
 
 def saved_runs(task: str) -> list[dict]:

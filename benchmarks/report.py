@@ -401,6 +401,19 @@ def _loop_speed_table() -> list[str]:
             *_source("finetune_speeds", "bench_finetune --speeds")]  # fmt: skip
 
 
+HELD_OUT_NOTE = (
+    "§ trained on the held-out objects: until session 40 `fm-il finetune --env.task=...` built its "
+    "env config with evaluation's split (fixed), so its held-out numbers are on the objects it was "
+    'fine-tuned on and its "training objects" are objects it never saw.'
+)
+
+
+def _on_held_out(run: dict) -> bool:
+    """Whether a fine-tuning row trained on the held-out objects (every row recorded before the fix: they
+    have no ``trained_on``)."""
+    return run.get("trained_on", "test") != "train"
+
+
 def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     """Residual TD3 from the shipped BC policy: BC and the chosen checkpoint on the same fresh held-out episodes,
     one row per run and, for settings with several seeds, their mean."""
@@ -426,6 +439,8 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     if any(not r.get("warmup_targets_follow") for r in runs):
         lead += (" † ran while the target critics stayed frozen during the critic-only warm-up (fixed since: "
                  "they follow the critics from the first update).")  # fmt: skip
+    if any(_on_held_out(r) for r in runs):
+        lead += " " + HELD_OUT_NOTE
     if shared := sorted({r["shared_cpu"] for r in runs if r.get("shared_cpu")}):
         lead += (f" ‡ shared the CPU ({'; '.join(shared)}): its time and speeds are not comparable with the other "
                  "rows' (its success rates are: a run's episodes do not depend on its speed).")  # fmt: skip
@@ -440,6 +455,7 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
         speed = r.get("env_steps_per_s_median")
         periodic = [p["eval"]["pc_success"] for p in r["curve"]]
         frozen = ("" if r.get("warmup_targets_follow") else " †") + (" ‡" if r.get("shared_cpu") else "")
+        frozen += " §" if _on_held_out(r) else ""
         rows.append([f"{label}, {r['seed']}{frozen}", f"{100 * r['start']['success_rate']:.0f} %",
                      f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
                      f"{periodic[0]:.0f} / {min(periodic):.0f} %", f"{r['env_steps']:,}",
@@ -460,7 +476,8 @@ def _ppo_table(task: str, runs: list[dict]) -> list[str]:
     rows = []
     for r in runs:
         speeds = [p["update"]["collect_steps_per_s"] for p in r["curve"] if p.get("update")]
-        rows.append([f"{r['settings']} ({' '.join(r['settings_flags']) or 'defaults'}), {r['seed']}",
+        rows.append([f"{r['settings']} ({' '.join(r['settings_flags']) or 'defaults'}), {r['seed']}"
+                     + (" §" if _on_held_out(r) else ""),
                      f"{run_expert(r)} expert's", f"{100 * r['bc_success_rate']:.0f} %" if r.get("bc_success_rate") is not None else "-",
                      f"{100 * r['start']['success_rate']:.0f} %", f"{100 * r['final']['success_rate']:.0f} %",
                      f"{r['env_steps']:,}", f"{r['finetune_wall_s'] / 60:.0f} min",
@@ -472,7 +489,9 @@ def _ppo_table(task: str, runs: list[dict]) -> list[str]:
     lead = (f"PPO fine-tuning (`--algo ppo`) of BC policies on {task} (the BC recipe's {policy}, one run per seed): success on "
             "held-out objects (50 episodes per run) of the BC policy as trained (action chunks), of the fine-tuning's "
             "start (the same weights executing one action per step, as PPO acts) and of its last checkpoint; "
-            "fine-tuning on the training objects" + (f" (CPU: {cpus[0]}):" if len(cpus) == 1 else ":"))  # fmt: skip
+            "fine-tuning on the training objects" + (f" (CPU: {cpus[0]})." if len(cpus) == 1 else "."))  # fmt: skip
+    if any(_on_held_out(r) for r in runs):
+        lead += " " + HELD_OUT_NOTE
     return [lead, ""] + _table(header, rows)
 
 

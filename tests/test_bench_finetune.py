@@ -133,11 +133,16 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
         }
 
     (run_dir / "curve.json").write_text(json.dumps(curve))  # finished: no demos to make
+    (run_dir / BEST).mkdir()  # the chosen checkpoint's config says which split it trained on
+    (run_dir / BEST / "finetune_config.json").write_text(json.dumps({"env": {"split": "train"}}))
     monkeypatch.setattr(bench_finetune, "finetune", lambda *a: curve)
     monkeypatch.setattr(bench_finetune, "evaluate", evaluate)
     monkeypatch.setattr(bench_finetune, "loop_speeds", lambda *a: {"env_only_steps_per_s": 300.0})
-    args = argparse.Namespace(task=task, output_dir=out, eval_episodes=100, eval_batch_size=5)
+    args = argparse.Namespace(
+        task=task, output_dir=out, eval_episodes=100, eval_batch_size=5, shared_cpu=None
+    )
     row = bench_finetune.residual_run(args, 7)
+    assert row["trained_on"] == "train" and "shared_cpu" not in row
     prov = provenance(task)
     assert evaluated == [(shipped_policy(task), bench_finetune.FINAL_EVAL_SEED, "test", 100),
                          (run_dir / BEST, bench_finetune.FINAL_EVAL_SEED, "test", 100)]  # fmt: skip

@@ -29,11 +29,13 @@ def test_rl_tables_render(tmp_path, monkeypatch):
         "500,000 (best at 450,000) | 31 min | no |"
     ) in lines
     assert (
-        "| gentle (--ppo.lr=3e-5), 1000 | scripted expert's | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |"
+        "| gentle (--ppo.lr=3e-5), 1000 § | scripted expert's | 82 % | 80 % | 86 % | 100,000 | 25 min | 80 |"
         in lines
     )
     assert "finetune_PickObject-v0.png" in lines
-    assert "(CPU: Xeon A):" in lines  # one CPU: named once, in the lead
+    assert "(CPU: Xeon A)." in lines  # one CPU: named once, in the lead
+    # a row without "trained_on" predates the split fix: marked, and the lead says what it means
+    assert "§ trained on the held-out objects" in lines
 
 
 def test_finetune_table_names_each_rows_cpu_when_runs_differ(tmp_path, monkeypatch):
@@ -58,13 +60,13 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": ["--algo=residual_td3"], "policy": "frameminer_ma",
              "frames": ["base", "ee"], "start": {**split, "success_rate": 0.8}, "final": {**split, "success_rate": after},
              "chosen_env_steps": 40000, "env_steps": 100000, "finetune_wall_s": 2400.0, "env_steps_per_s_median": 45.2,
-             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "cpu": "EPYC", "warmup_targets_follow": True,
+             "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "cpu": "EPYC", "warmup_targets_follow": True, "trained_on": "train",
              "curve": [{"eval": {"pc_success": 70.0}}, {"eval": {"pc_success": low}}, {"eval": {"pc_success": 80.0}}]}
             for seed, after, low in ((1000, 0.9, 65.0), (1001, 0.96, 75.0))]  # fmt: skip
     ppo = {"seed": 1000, "settings": "paper", "settings_flags": ["--algo=ppo"], "policy": "frameminer_ma",
            "frames": ["base", "ee"], "bc_success_rate": 0.84, "start": {"success_rate": 0.82},
            "final": {"success_rate": 0.0}, "env_steps": 100000, "finetune_wall_s": 1860.0,
-           "curve": [{"update": {"collect_steps_per_s": 83.0}}], "cpu": "EPYC"}  # fmt: skip
+           "curve": [{"update": {"collect_steps_per_s": 83.0}}], "cpu": "EPYC", "trained_on": "train"}  # fmt: skip
     (tmp_path / "finetune_PickObject-v0.json").write_text(
         json.dumps({"task": "PickObject-v0", "runs": [*runs, ppo]})
     )
@@ -95,6 +97,11 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     assert (
         "‡ shared the CPU (beside another fine-tuning row): its time and speeds are not comparable" in lines
     )
+    assert "§" not in lines
+    runs[0]["trained_on"] = "test"
+    (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
+    lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
+    assert "| residual_td3 (defaults), 1000 ‡ § |" in lines and "§ trained on the held-out objects" in lines
 
 
 def test_run_cpu_names_the_vector_extension_where_a_run_recorded_it():

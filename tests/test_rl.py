@@ -193,6 +193,8 @@ def test_finetune_runs_end_to_end_and_resumes(tmp_path, policy_type):
         assert all(math.isfinite(v) for v in point["update"].values())
     last = out / CHECKPOINTS / "last"
     assert last.resolve().name == "000000024" and (last / PRETRAINED / "config.json").exists()
+    # trained on the training objects although --env.task rebuilt the env config (split="test" by default)
+    assert json.loads((last / PRETRAINED / "finetune_config.json").read_text())["env"]["split"] == "train"
     bc_weights = get_policy_class(policy_type).from_pretrained(ckpt).state_dict()
     tuned = get_policy_class(policy_type).from_pretrained(last / PRETRAINED).state_dict()
     assert any(not torch.equal(bc_weights[k], tuned[k]) for k in tuned)  # the actor was updated
@@ -227,3 +229,16 @@ def test_finetuned_checkpoint_loads_in_lerobot_eval_and_acts_deterministically(t
 def test_finetune_without_a_policy_says_what_is_missing(tmp_path):
     with pytest.raises(ConfigError, match="needs a trained policy: --policy.path"):
         main([f"--env.task={TASK}", f"--output_dir={tmp_path / 'ft'}"])
+
+
+def test_finetune_trains_on_the_training_objects_and_refuses_another_split(tmp_path):
+    """Any --env.* flag makes draccus build the env config from the class, whose split is evaluation's
+    "test": until session 40 every fine-tuning run trained on the held-out objects."""
+    import draccus
+
+    from fm_il_apps.rl.finetune import FinetuneConfig
+
+    cfg = draccus.parse(FinetuneConfig, args=[f"--env.task={TASK}", "--env.n_points=600"])
+    assert cfg.env.split == "train" and cfg.env.gym_kwargs["split"] == "train"
+    with pytest.raises(ConfigError, match="drop --env.split"):
+        main([f"--env.task={TASK}", "--env.split=test", f"--output_dir={tmp_path / 'ft'}"])

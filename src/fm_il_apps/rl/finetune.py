@@ -77,15 +77,11 @@ REPLAY = "replay.pt"  # residual_td3: the replay, kept in the newest checkpoint 
 ALGOS = ("residual_td3", "ppo")
 
 
-def _default_env() -> FrameMiningEnvConfig:
-    return FrameMiningEnvConfig(split="train")  # fine-tune on the training objects, evaluate on held-out
-
-
 @dataclass
 class FinetuneConfig(RunConfig):
     # The BC checkpoint: --policy.path=<pretrained_model dir or Hub repo id> (a LeRobot path field).
     policy: PreTrainedConfig | None = None
-    env: FrameMiningEnvConfig = field(default_factory=_default_env)
+    env: FrameMiningEnvConfig = field(default_factory=FrameMiningEnvConfig)  # its split: see __post_init__
     algo: str = "residual_td3"  # one of ALGOS
     td3: ResidualTD3Config = field(default_factory=ResidualTD3Config)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -94,6 +90,14 @@ class FinetuneConfig(RunConfig):
     eval_seed: int = 2000  # the first episode seed, the same at every evaluation
 
     def __post_init__(self) -> None:
+        # Fine-tuning trains on the training objects and evaluates on both splits, so the split is set here.
+        # A default factory with split="train" is not enough: draccus builds the env config from the class
+        # (split="test", evaluation's default) as soon as any --env.* flag is given, and until session 40
+        # every fine-tuning run with --env.task trained on the held-out objects.
+        if any(a.startswith("--split") for a in parser.get_cli_overrides("env") or []):
+            raise ConfigError("fm-il finetune trains on the training objects and evaluates on both splits: "
+                              "drop --env.split")  # fmt: skip
+        self.env = dataclasses.replace(self.env, split="train")
         policy_path = parser.get_path_arg("policy")
         if policy_path:
             overrides = parser.get_cli_overrides("policy") or []
