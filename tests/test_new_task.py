@@ -18,9 +18,17 @@ from fm_il.tasks import TASKS, register_task, task_spec
 @pytest.fixture(scope="module")
 def touch():
     """The task registered for this module's tests only (registration happens on import), then forgotten,
-    so no other test sees an extra task."""
-    import touch_task
+    so no other test sees an extra task. Imported again where an earlier setup in this worker imported it
+    (pytest-xdist's worksteal can set a module fixture up twice in one process): a cached import would not
+    register the task again."""
+    import importlib
+    import sys
 
+    touch_task = (
+        importlib.reload(sys.modules["touch_task"])
+        if "touch_task" in sys.modules
+        else importlib.import_module("touch_task")
+    )
     yield touch_task
     TASKS.pop(touch_task.NAME)
     gym.registry.pop(touch_task.SPEC.gym_id)
