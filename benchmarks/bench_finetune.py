@@ -66,6 +66,10 @@ from fm_il_apps.rl.ppo import CHECKPOINTS  # noqa: E402
 from fm_il_apps.shipped import provenance, shipped_policy  # noqa: E402
 
 BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
+# CRR online with the dense reward and state-reading critics, the actor held for 20 000 critic-only updates
+# (~42k env steps): the base of the drawer's session 39-40 rows
+WARMUP20K = ("--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
+             "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000")  # fmt: skip
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
 # settings, made for training from scratch. "gentle": a smaller learning rate and exploration noise, for a
 # BC policy that already succeeds: with the paper's log-std of -1 (a standard deviation of 0.37 in the
@@ -118,33 +122,22 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # the first CRR online row with the actor held until the critics have fit the return (20 000 critic
             # updates, 40k env steps; run after the fix that moves the target critics during the warm-up: TD loss
             # 50 at 20k, 4 at 40k)
-            "residual_td3_crr_online_warmup20k_dense_state": (
-                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
-                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000"),
+            "residual_td3_crr_online_warmup20k_dense_state": WARMUP20K,
             # the same long warm-up (its critics, with targets that move during it, fit the return: TD loss 4 at
             # 40k), the actor reading the state: the row above rose on the training objects (85 -> 95 %) and
             # fell on fresh held-out ones (86 -> 70 %), an actor that keys its correction on the objects' features
+            # (both rows trained on the held-out objects, before session 40's split fix)
             "residual_td3_crr_online_warmup20k_stateactor_dense_state": (
-                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
-                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
-                "--td3.actor_input=state", "--td3.critic_input=features"),
+                *WARMUP20K, "--td3.actor_input=state", "--td3.critic_input=features"),
             # the long warm-up row, CRR's targets only residuals whose lowest critic value beats the highest of
             # the actor's own (a third of the explored residuals passed the "min" filter in that row)
-            "residual_td3_crr_online_warmup20k_bounds_dense_state": (
-                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
-                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
-                "--td3.crr_filter=bounds"),
+            "residual_td3_crr_online_warmup20k_bounds_dense_state": (*WARMUP20K, "--td3.crr_filter=bounds"),
             # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
-            # new; the held-out ones unchanged): it rose on its 40 training cabinets and fell on held-out ones
-            "residual_td3_crr_online_warmup20k_objects1000_dense_state": (
-                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
-                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
-                "--env.train_objects=1000"),
+            # new; the held-out ones unchanged), against a correction that fits the 40
+            "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),
             # the same with the bounds filter
             "residual_td3_crr_online_warmup20k_bounds_objects1000_dense_state": (
-                "--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
-                "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000",
-                "--td3.crr_filter=bounds", "--env.train_objects=1000")}  # fmt: skip
+                *WARMUP20K, "--td3.crr_filter=bounds", "--env.train_objects=1000")}  # fmt: skip
 RESIDUAL = "residual_td3"
 
 
