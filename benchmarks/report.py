@@ -454,9 +454,9 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     for r in runs:
         speed = r.get("env_steps_per_s_median")
         periodic = [p["eval"]["pc_success"] for p in r["curve"]]
-        frozen = ("" if r.get("warmup_targets_follow") else " †") + (" ‡" if r.get("shared_cpu") else "")
-        frozen += " §" if _on_held_out(r) else ""
-        rows.append([f"{label}, {r['seed']}{frozen}", f"{100 * r['start']['success_rate']:.0f} %",
+        marks = ("" if r.get("warmup_targets_follow") else " †") + (" ‡" if r.get("shared_cpu") else "")
+        marks += " §" if _on_held_out(r) else ""
+        rows.append([f"{label}, {r['seed']}{marks}", f"{100 * r['start']['success_rate']:.0f} %",
                      f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
                      f"{periodic[0]:.0f} / {min(periodic):.0f} %", f"{r['env_steps']:,}",
                      f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",

@@ -10,6 +10,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from fm_il.envs.procedural import split_sizes
 from fm_il.errors import ConfigError
 from fm_il.frames import (
     ENV_GOAL_KEY,
@@ -60,8 +61,10 @@ class FrameMiningEnvConfig(EnvConfig):
             raise ConfigError(f"unknown split {self.split!r}; choose one of {list(SPLITS)}")
         if self.camera_mount is not None and not spec.mobile:
             raise ConfigError(f"camera_mount is an option of the mobile-robot tasks, not of {self.task}")
-        if self.train_objects is not None and self.train_objects < 1:
-            raise ConfigError(f"train_objects must be a positive number of objects, got {self.train_objects}")
+        try:  # the envs' own rule (fm_il.envs.procedural), said as a config error
+            split_sizes(spec.split_sizes, self.train_objects)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         if self.observation not in ENV_OBSERVATIONS:
             raise ConfigError(
                 f"unknown observation {self.observation!r}; choose one of {list(ENV_OBSERVATIONS)}"

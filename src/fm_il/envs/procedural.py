@@ -36,7 +36,7 @@ def split_sizes(task_sizes: dict[str, int], train_objects: int | None) -> dict[s
     if train_objects is None:
         return dict(task_sizes)
     if train_objects < 1:
-        raise ValueError(f"train_objects must be positive, got {train_objects}")
+        raise ValueError(f"train_objects must be a positive number of objects, got {train_objects}")
     return {**task_sizes, "train": int(train_objects)}
 
 
