@@ -63,7 +63,7 @@ from fm_il.tasks import TASKS  # noqa: E402
 from fm_il_apps.commands import console_script  # noqa: E402
 from fm_il_apps.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il_apps.rl.ppo import CHECKPOINTS  # noqa: E402
-from fm_il_apps.shipped import provenance, shipped_policy  # noqa: E402
+from fm_il_apps.shipped import bc_provenance, shipped_bc_policy  # noqa: E402
 
 BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
 # CRR online with the dense reward and state-reading critics, the actor held for 20 000 critic-only updates
@@ -167,13 +167,13 @@ def shipped_copy(task: str, run: dict) -> Path | None:
     training flags and expert's demos): the weights that run's evaluation used, its EMA adopted as ``fm-il finetune`` adopts
     it, so a fresh checkout (no ``outputs/``) fine-tunes that run without training it again."""
     try:
-        prov = provenance(task)
+        prov = bc_provenance(task)
     except ConfigError:
         return None
     source = bc_results(task).name
     same = (Path(prov["source"]).name, prov["variant"], prov["seed"], prov["train_flags"], run_expert(prov))
     ours = (source, run["variant"], run["seed"], run.get("train_flags"), run_expert(run))
-    return shipped_policy(task) if same == ours else None
+    return shipped_bc_policy(task) if same == ours else None
 
 
 def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | None:
@@ -225,7 +225,7 @@ def study_expert(task: str) -> str:
     (the task's default expert where none ships), so the table's starting points are that policy and its
     sibling seeds, and stay so when the task's default expert changes."""
     try:
-        return run_expert(provenance(task))
+        return run_expert(bc_provenance(task))
     except ConfigError:
         return default_expert(task)
 
@@ -256,6 +256,11 @@ def trained_split(model: Path) -> str:
     """The split a fine-tuned checkpoint trained on, from the config it saved (before session 40 a run with
     any --env.* flag trained on the held-out objects: ``fm_il_apps.rl.finetune.FinetuneConfig``)."""
     return json.loads((model / "finetune_config.json").read_text())["env"]["split"]
+
+
+def residual_dir(task: str, run: dict) -> Path:
+    """A residual row's run folder (rows before session 41 do not say: the default ``--output-dir``'s)."""
+    return Path(run.get("run_dir") or f"outputs/bench_finetune/{task}/{run['settings']}_seed{run['seed']}")
 
 
 def run_key(run: dict) -> tuple[int, str, str]:
@@ -359,7 +364,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
     from fm_il.generate import generate_dataset
     from fm_il_apps.rl.finetune import BEST, run_summary
 
-    model, prov = shipped_policy(args.task), provenance(args.task)
+    model, prov = shipped_bc_policy(args.task), bc_provenance(args.task)
     out = args.output_dir / f"{settings}_seed{seed}"
     # the demos the shipped policy learned from, replayed as residuals (made again where outputs/ lacks them)
     demos = bc_dataset(args.task, run_expert(prov), ROWS[RECIPE].demos)
@@ -386,7 +391,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             "env_steps_per_s_median": statistics.median(speeds) if speeds else None,
             # rows without it ran while the target critics stayed frozen during the critic-only warm-up
             "warmup_targets_follow": True, **({"shared_cpu": args.shared_cpu} if args.shared_cpu else {}),
-            "trained_on": trained_split(out / BEST),
+            "trained_on": trained_split(out / BEST), "run_dir": str(out),
             **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
@@ -394,7 +399,7 @@ def speeds_main(tasks: list[str], num_envs: int = 2) -> None:
     """``--speeds``: every task's env alone and with its shipped policy in the loop, one run, one JSON."""
     rows = []
     for task in tasks:
-        row = {"task": task, "num_envs": num_envs, **loop_speeds(task, shipped_policy(task), num_envs)}
+        row = {"task": task, "num_envs": num_envs, **loop_speeds(task, shipped_bc_policy(task), num_envs)}
         row["in_loop_over_env"] = row["policy_in_loop_steps_per_s"] / row["env_only_steps_per_s"]
         rows.append(row)
         print(json.dumps(row))

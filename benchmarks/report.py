@@ -159,18 +159,39 @@ def _shipped_table() -> list[str]:
         return []
 
     def fresh(r: dict) -> str:
-        f = r.get("fresh_eval")
-        return f"{100 * f['success_rate']:.0f} % ({f['n_episodes']})" if f else "not measured yet"
+        f, bc = r.get("fresh_eval"), r.get("bc_base", {}).get("fresh_eval")
+        if not f:
+            return "not measured yet"
+        return f"{100 * f['success_rate']:.0f} % ({f['n_episodes']})" + (
+            f"; its BC {100 * bc['success_rate']:.0f} %" if bc and bc["eval_seed"] == f["eval_seed"] else ""
+        )
 
-    rows = [[f"`{task}`", _policy_label(r["policy"], r["frames"]), fresh(r), f"{100 * r['held_out_success']:.0f} %",
-             f"{r['n_episodes']}", f"{len(r['chosen_from'])} ({', '.join(f'{100 * c['success']:.0f}' for c in r['chosen_from'])})",
-             f"{r['bytes'] / 1e6:.1f} MB"] for task, r in sorted(shipped["shipped"].items())]  # fmt: skip
+    def label(r: dict) -> str:
+        name = _policy_label(r["policy"], r["frames"])
+        return (
+            name
+            if r.get("kind") != "finetuned"
+            else f"{name} + residual TD3 ({r['env_steps'] // 1000}k env steps)"
+        )
+
+    def chosen(r: dict) -> str:
+        if r.get("kind") == "finetuned":
+            return f"{len(r['chosen_from'])} fine-tuning runs ({', '.join(f'{100 * c["bc_success"]:.0f}->{100 * c["success"]:.0f}' for c in r['chosen_from'])})"
+        return f"{len(r['chosen_from'])} ({', '.join(f'{100 * c["success"]:.0f}' for c in r['chosen_from'])})"
+
+    rows = [[f"`{task}`", label(r), fresh(r), f"{100 * r['held_out_success']:.0f} %", f"{r['n_episodes']}",
+             chosen(r), f"{r['bytes'] / 1e6:.1f} MB"] for task, r in sorted(shipped["shipped"].items())]  # fmt: skip
+    tuned = any(r.get("kind") == "finetuned" for r in shipped["shipped"].values())
     return _table(["shipped policy (`fm-il eval --task T`)", "policy", "held-out success (fresh episodes)",
                    "in the benchmark that chose it", "its episodes", "chosen from runs (their success %)", "size"], rows) + [
         "",
         "Each is the best FM-MA run of its task's BC benchmark, so its benchmark number is the best of those runs "
         f"on the episodes that chose it; the stated success is a fresh evaluation on held-out episodes that chose "
-        f"nothing (seeds from {_fresh_seed(shipped)}). The tables below have the means.",
+        f"nothing (seeds from {_fresh_seed(shipped)}). The tables below have the means."
+        + (" Where RL fine-tuning beat that BC policy (the fine-tuning table below), the fine-tuned policy ships "
+           "(the BC policy frozen in it, plus its residual; the BC policy itself beside it in `bc_base/`), chosen "
+           "among the fine-tuning runs that beat BC on their final 50 held-out episodes; \"its BC\" is the BC "
+           "policy's fresh evaluation on the same episodes." if tuned else ""),
     ] + _source("shipped_policies", "ship_policies")  # fmt: skip
 
 

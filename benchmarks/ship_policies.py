@@ -15,6 +15,13 @@ user should expect: every shipped policy is then evaluated on ``--fresh-episodes
 that chose nothing (seeds from ``FRESH_EVAL_SEED``), and that is its stated success (``fresh_eval`` in its
 provenance; the README's shipped table, ``make demo``'s summary). A policy whose weights have not changed
 since its fresh evaluation is not evaluated again.
+
+Then RL fine-tuning: the rows of ``bench_finetune`` (``finetune_<task>.json``) that fine-tuned the task's
+shipped BC policy on the training objects and beat it on their final evaluation (50 held-out episodes, the
+same for both) are the candidates; the best of them (highest fine-tuned success, ties: the lower seed) ships
+in the BC policy's place, the BC policy beside it in ``bc_base/`` (``fm_il_apps.shipped``), and both get the
+fresh evaluation on the same ``--fresh-episodes`` episodes: the fine-tuned policy's stated success and its
+"before". A row whose ``best/`` is gone, or that fine-tuned other BC weights, ships nothing.
 """
 
 from __future__ import annotations
@@ -26,7 +33,15 @@ from pathlib import Path
 from benchmarks.bench_recipe import bc_results, is_recipe_run
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
 from fm_il.tasks import TASKS
-from fm_il_apps.shipped import ship_checkpoint, shipped_policy, weights_digest, write_provenance
+from fm_il_apps.shipped import (
+    BC_BASE,
+    holds_base,
+    ship_checkpoint,
+    shipped_bc_policy,
+    shipped_policy,
+    weights_digest,
+    write_provenance,
+)
 
 FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
 # First episode seed of the fresh evaluation: far from every seed that chose a policy (the BC tables' held-out
@@ -35,19 +50,29 @@ FRESH_EVAL_SEED = 300_000
 FRESH_EPISODES = 100
 
 
-def fresh_evaluation(task: str, episodes: int, record: dict) -> dict:
-    """``record["fresh_eval"]`` if it is of the shipped weights with ``episodes`` episodes, else a new one:
-    ``fm-il eval`` of the shipped policy on ``episodes`` held-out episodes from ``FRESH_EVAL_SEED``."""
+def fresh_evaluation(task: str, episodes: int, record: dict, policy: Path | None = None) -> dict:
+    """``record["fresh_eval"]`` if it is of ``policy``'s weights (default: the task's shipped policy) with
+    ``episodes`` episodes, else a new one: ``fm-il eval`` of it on ``episodes`` held-out episodes from
+    ``FRESH_EVAL_SEED``."""
     from benchmarks.bench_bc import evaluate
 
-    digest = weights_digest(shipped_policy(task))
+    policy = policy or shipped_policy(task)
+    digest = weights_digest(policy)
     old = record.get("fresh_eval")
     if old and old.get("weights") == digest and old["n_episodes"] == episodes:
         return old
     args = argparse.Namespace(task=task, eval_episodes=episodes, eval_batch_size=5)
-    out = Path("outputs/ship_policies") / task / "fresh_eval"
-    result = evaluate(shipped_policy(task), out, args, seed=0, eval_seed=FRESH_EVAL_SEED)
-    keep = ("success_rate", "n_episodes", "eval_seed", "eval_split", "stage_breakdown", "eval_seconds")
+    out = Path("outputs/ship_policies") / task / f"fresh_eval_{digest}"
+    result = evaluate(policy, out, args, seed=0, eval_seed=FRESH_EVAL_SEED)
+    keep = (
+        "success_rate",
+        "n_episodes",
+        "eval_seed",
+        "eval_split",
+        "stage_breakdown",
+        "eval_seconds",
+        "episodes",
+    )
     return {k: result[k] for k in keep} | {"weights": digest}
 
 
@@ -73,6 +98,148 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     return ("ship" if ready else "missing"), best
 
 
+def repo_path(out: Path) -> str:
+    """Where a shipped policy is, relative to the repository (as the results file records it)."""
+    out, repo = out.resolve(), RESULTS.resolve().parents[1]
+    return str(out.relative_to(repo)) if out.is_relative_to(repo) else str(out)
+
+
+def finetuned_candidates(task: str) -> list[dict]:
+    """``bench_finetune``'s residual rows of ``task`` trained on the training objects that beat the BC policy
+    on their final evaluation (the same held-out episodes for both)."""
+    from benchmarks.bench_finetune import is_residual, saved_runs
+
+    return [
+        r for r in saved_runs(task)
+        if is_residual(r["settings"]) and r.get("trained_on") == "train"
+        and r["final"]["success_rate"] > r["start"]["success_rate"]
+    ]  # fmt: skip
+
+
+def finetuned_record(task: str, row: dict, rows: list[dict], bc_record: dict) -> dict:
+    """The provenance of a fine-tuned policy shipped from ``row`` (chosen from ``rows``), on ``bc_record``'s BC."""
+    return {
+        "task": task, "kind": "finetuned", "source": f"benchmarks/results/finetune_{task}.json",
+        "algo": "residual_td3", "settings": row["settings"], "settings_flags": row["settings_flags"],
+        "seed": row["seed"], "variant": row["variant"], "policy": row["policy"], "frames": row["frames"],
+        "expert": run_expert(row), "env_steps": row["chosen_env_steps"], "env_steps_run": row["env_steps"],
+        "finetune_wall_s": row["finetune_wall_s"], "cpu": row["cpu"],
+        "held_out_success": row["final"]["success_rate"], "bc_held_out_success": row["start"]["success_rate"],
+        "n_episodes": row["final"]["n_episodes"], "eval_seed": row["final"]["eval_seed"],
+        "eval_split": row["final"]["eval_split"],
+        "chosen_from": [{"settings": r["settings"], "seed": r["seed"], "success": r["final"]["success_rate"],
+                         "bc_success": r["start"]["success_rate"]} for r in rows],
+        "bc_base": {k: v for k, v in bc_record.items() if k not in ("bytes", "path")},
+    }  # fmt: skip
+
+
+def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
+    """The fine-tuning step for one task (``shipped[task]`` updated): see the module's docstring."""
+    from benchmarks.bench_finetune import residual_dir
+    from fm_il_apps.rl.finetune import BEST
+
+    rows = finetuned_candidates(task)
+    current = shipped[task]
+    bc_record = current.get("bc_base", current)
+    if not rows:
+        if (
+            current.get("kind") == "finetuned"
+        ):  # its rows are gone or lost to BC: the BC policy ships alone again
+            out = ship_checkpoint(shipped_bc_policy(task), task, bc_record)
+            shipped[task] = bc_record | {
+                "bytes": sum(f.stat().st_size for f in out.iterdir()),
+                "path": current["path"],
+            }
+        print(f"{task}: no fine-tuning row beats its BC policy; the BC policy ships")
+        return
+    best = max(rows, key=lambda r: (r["final"]["success_rate"], -r["seed"]))
+    label = f"{best['settings']} seed {best['seed']}"
+    if current.get("kind") == "finetuned" and (current["settings"], current["seed"]) == (
+        best["settings"],
+        best["seed"],
+    ):
+        record = finetuned_record(task, best, rows, bc_record) | {"fresh_eval": current.get("fresh_eval")}
+        record["fresh_eval"] = fresh_evaluation(task, episodes, record)
+        write_provenance(shipped_policy(task), record)
+        shipped[task] = record | {k: current[k] for k in ("bytes", "path")}
+        print(f"{task}: fine-tuned {label} is still the best of {len(rows)}; kept")
+        return
+    checkpoint = residual_dir(task, best) / BEST
+    bc = shipped_bc_policy(task)
+    if not (checkpoint / "model.safetensors").exists():
+        print(
+            f"{task}: the best fine-tuning row, {label}, has no checkpoint at {checkpoint}; nothing changed"
+        )
+        return
+    if not holds_base(checkpoint, bc):
+        print(f"{task}: {label} fine-tuned other BC weights than the shipped BC policy {bc}; nothing changed")
+        return
+    record = finetuned_record(task, best, rows, bc_record)
+    out = ship_checkpoint(checkpoint, task, record, bc_base=bc)
+    # its BC policy's fresh evaluation (kept if of its weights): the "before" on the same episodes
+    record["bc_base"]["fresh_eval"] = fresh_evaluation(task, episodes, bc_record, out / BC_BASE)
+    write_provenance(out / BC_BASE, record["bc_base"])
+    record["fresh_eval"] = fresh_evaluation(task, episodes, record)
+    write_provenance(out, record)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    shipped[task] = record | {
+        "bytes": size,
+        "path": repo_path(out),
+    }
+    print(f"{task}: shipped fine-tuned {label} ({best['start']['success_rate']:.0%} -> "
+          f"{best['final']['success_rate']:.0%} on its final episodes; fresh: BC "
+          f"{record['bc_base']['fresh_eval']['success_rate']:.0%} -> {record['fresh_eval']['success_rate']:.0%} "
+          f"on {episodes}) -> {out}")  # fmt: skip
+
+
+def ship_bc(task: str, shipped: dict, episodes: int) -> bool:
+    """The BC step for one task (``shipped[task]`` updated); whether a BC policy ships for it."""
+    source, runs = candidates(task)
+    if not runs:
+        print(f"{task}: no FM-MA run in {source}; nothing shipped")
+        return False
+    current = shipped.get(task)
+    bc_record = current.get("bc_base", current) if current else None
+    action, best = decide(runs, bc_record)
+    chosen_from = [
+        {"variant": r["variant"], "seed": r["seed"], "expert": run_expert(r), "success": r["success_rate"]}
+        for r in runs
+    ]
+    checkpoint = run_model(best)
+    if action == "keep":
+        bc_record["chosen_from"] = chosen_from
+        bc_record["fresh_eval"] = fresh_evaluation(task, episodes, bc_record, shipped_bc_policy(task))
+        record = {k: v for k, v in bc_record.items() if k not in ("bytes", "path")}
+        write_provenance(shipped_bc_policy(task), record)
+        print(f"{task}: {best['variant']} seed {best['seed']} is still the best of {len(runs)} BC runs; kept "
+              f"({bc_record['fresh_eval']['success_rate']:.0%} on {episodes} fresh episodes)")  # fmt: skip
+        return True
+    if action == "missing":
+        print(f"{task}: the best run, {best['variant']} seed {best['seed']}, has no checkpoint at {checkpoint} "
+              f"(outputs/ of another clone?); rerun it to ship it; nothing changed")  # fmt: skip
+        return current is not None
+    record = {
+        "task": task, "source": f"benchmarks/results/{source}", "variant": best["variant"],
+        "policy": best["policy"], "frames": best["frames"], "seed": best["seed"], "expert": run_expert(best),
+        "held_out_success": best["success_rate"], "n_episodes": best["n_episodes"],
+        "eval_seed": best["eval_seed"], "eval_split": best.get("eval_split", "test"),
+        "train_flags": best["train_flags"], "chosen_from": chosen_from,
+    }  # fmt: skip
+    out = ship_checkpoint(checkpoint, task, record)  # replaces a fine-tuned policy of another BC base too
+    record["fresh_eval"] = fresh_evaluation(task, episodes, record)
+    write_provenance(out, record)
+    size = sum(f.stat().st_size for f in out.iterdir())
+    shipped[task] = {
+        **record,
+        "bytes": size,
+        "path": repo_path(out),
+    }
+    print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
+          f"of {len(runs)}; {record['fresh_eval']['success_rate']:.0%} on {episodes} fresh episodes) "
+          f"-> {out} ({size / 1e6:.1f} MB)")  # fmt: skip
+    return True
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=sorted(TASKS))
@@ -84,52 +251,8 @@ def main() -> None:
     previous = RESULTS / "shipped_policies.json"
     shipped = json.loads(previous.read_text())["shipped"] if previous.exists() else {}
     for task in args.tasks:
-        source, runs = candidates(task)
-        if not runs:
-            print(f"{task}: no FM-MA run in {source}; nothing shipped")
-            continue
-        action, best = decide(runs, shipped.get(task))
-        chosen_from = [
-            {
-                "variant": r["variant"],
-                "seed": r["seed"],
-                "expert": run_expert(r),
-                "success": r["success_rate"],
-            }
-            for r in runs
-        ]
-        checkpoint = run_model(best)
-        if action == "keep":
-            shipped[task]["chosen_from"] = chosen_from
-            shipped[task]["fresh_eval"] = fresh_evaluation(task, args.fresh_episodes, shipped[task])
-            record = {k: v for k, v in shipped[task].items() if k not in ("bytes", "path")}
-            write_provenance(shipped_policy(task), record)
-            print(f"{task}: {best['variant']} seed {best['seed']} is still the best of {len(runs)}; kept "
-                  f"({shipped[task]['fresh_eval']['success_rate']:.0%} on {args.fresh_episodes} fresh episodes)")  # fmt: skip
-            continue
-        if action == "missing":
-            print(f"{task}: the best run, {best['variant']} seed {best['seed']}, has no checkpoint at {checkpoint} "
-                  f"(outputs/ of another clone?); rerun it to ship it; nothing changed")  # fmt: skip
-            continue
-        record = {
-            "task": task, "source": f"benchmarks/results/{source}", "variant": best["variant"],
-            "policy": best["policy"], "frames": best["frames"], "seed": best["seed"], "expert": run_expert(best),
-            "held_out_success": best["success_rate"], "n_episodes": best["n_episodes"],
-            "eval_seed": best["eval_seed"], "eval_split": best.get("eval_split", "test"),
-            "train_flags": best["train_flags"], "chosen_from": chosen_from,
-        }  # fmt: skip
-        out = ship_checkpoint(checkpoint, task, record)
-        record["fresh_eval"] = fresh_evaluation(task, args.fresh_episodes, record)
-        write_provenance(out, record)
-        size = sum(f.stat().st_size for f in out.iterdir())
-        shipped[task] = {
-            **record,
-            "bytes": size,
-            "path": str(out.resolve().relative_to(RESULTS.resolve().parents[1])),
-        }
-        print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
-              f"of {len(runs)}; {record['fresh_eval']['success_rate']:.0%} on {args.fresh_episodes} fresh episodes) "
-              f"-> {out} ({size / 1e6:.1f} MB)")  # fmt: skip
+        if ship_bc(task, shipped, args.fresh_episodes):
+            ship_finetuned(task, shipped, args.fresh_episodes)
     write_result("shipped_policies", {"command": "python -m benchmarks.ship_policies", "shipped": shipped})
 
 

@@ -239,3 +239,40 @@ def test_a_shipped_policy_card_states_its_fresh_evaluation_and_only_for_its_own_
     from fm_il_apps.shipped import stated_fresh_eval
 
     assert stated_fresh_eval(shipped_policy("PickObject-v0")) == fresh and stated_fresh_eval(changed) is None
+
+
+def test_a_shipped_fine_tuned_policy_card_gives_before_and_after_on_the_same_fresh_episodes(
+    tmp_path, monkeypatch
+):
+    from test_rl import TASK, write_checkpoint
+    from test_shipped import fine_tuned
+
+    import fm_il_apps.shipped as shipped
+
+    monkeypatch.setattr(shipped, "shipped_root", lambda: tmp_path / "pretrained")
+    bc = shipped.ship_checkpoint(write_checkpoint(tmp_path / "bc", "frameminer_ma"), TASK, {"task": TASK})
+    (bc / "train_config.json").write_text(json.dumps(
+        {"policy": {"type": "frameminer_ma", "frames": ["base", "ee"]}, "dataset": {"repo_id": "fm_il/PickObject-v0"},
+         "steps": 123, "batch_size": 32, "seed": 1000}))  # fmt: skip
+    out = shipped.ship_checkpoint(fine_tuned(tmp_path, bc), TASK, {}, bc_base=bc)
+
+    def fresh(policy, rate):
+        return {
+            "success_rate": rate,
+            "n_episodes": 100,
+            "eval_seed": 300_000,
+            "weights": shipped.weights_digest(policy),
+        }
+
+    record = {"task": TASK, "kind": "finetuned", "bc_base": {"fresh_eval": fresh(out / shipped.BC_BASE, 0.89)},
+              "fresh_eval": fresh(out, 0.95)}  # fmt: skip
+    shipped.write_provenance(out, record)
+    card = (Path(publish_policy(out, "me/pick-ft", dry_run=tmp_path / "dry")) / "README.md").read_text()
+    for expected in ("then residual RL fine-tuning (TD3)", "**95.0 %** over 100 episodes",
+                     "Before / after (fresh evaluation, the same 100 held-out episodes, seeds from 300000",
+                     "BC 89 % -> **95 %** fine-tuned", "**BC before it:**", "123 steps"):  # fmt: skip
+        assert expected in card, expected
+    record["bc_base"]["fresh_eval"]["eval_seed"] = 0  # other episodes: no before / after claimed on them
+    shipped.write_provenance(out, record)
+    card = (Path(publish_policy(out, "me/pick-ft", dry_run=tmp_path / "dry2")) / "README.md").read_text()
+    assert "Before / after (fresh" not in card and "**95.0 %** over 100 episodes" in card

@@ -286,3 +286,26 @@ def test_speed_renders_one_block_per_cpu_and_leaves_bf16_out_where_the_cpu_has_n
 def test_cpu_slug_names_a_file_per_cpu_model():
     assert cpu_slug("Intel(R) Xeon(R) Processor @ 2.00GHz") == "intel-xeon-processor-2-00ghz"
     assert cpu_slug("AMD EPYC") == "amd-epyc" and cpu_slug("") == "unknown-cpu"
+
+
+def test_a_shipped_fine_tuned_policy_says_so_with_its_bc_policy_on_the_same_fresh_episodes(monkeypatch):
+    from fm_il_apps.cli import _shipped_training
+
+    fresh = {"success_rate": 0.95, "n_episodes": 100, "eval_seed": 300_000}
+    bc = {"policy": "frameminer_ma", "frames": ["base", "ee"], "held_out_success": 0.96, "n_episodes": 50,
+          "chosen_from": [{"success": 0.96}], "fresh_eval": dict(fresh, success_rate=0.89)}  # fmt: skip
+    tuned = {"kind": "finetuned", "policy": "frameminer_ma", "frames": ["base", "ee"], "env_steps": 60_000,
+             "held_out_success": 0.94, "n_episodes": 50, "fresh_eval": fresh, "bc_base": bc, "bytes": 4e6,
+             "chosen_from": [{"success": 0.94, "bc_success": 0.86}, {"success": 0.90, "bc_success": 0.86}]}  # fmt: skip
+    monkeypatch.setattr(
+        report,
+        "_load",
+        lambda name: {"shipped": {"OpenCabinetDrawer-v0": tuned, "PickObject-v0": bc | {"bytes": 3e6}}},
+    )
+    text = "\n".join(report._shipped_table())
+    assert ("| `OpenCabinetDrawer-v0` | FM-MA (base + ee) + residual TD3 (60k env steps) | 95 % (100); its BC 89 % | "
+            "94 % | 50 | 2 fine-tuning runs (86->94, 86->90) |") in text  # fmt: skip
+    assert "| `PickObject-v0` | FM-MA (base + ee) | 89 % (100) | 96 % |" in text and "`bc_base/`" in text
+    assert _shipped_training(tuned) == ("BC on 100 demos, then residual TD3 for 60000 env steps, its BC policy 89% "
+                                        "on the same fresh episodes")  # fmt: skip
+    assert _shipped_training(bc) == "BC on 100 demos"

@@ -52,7 +52,7 @@ def test_the_fresh_evaluation_is_of_the_shipped_weights_and_reused_only_for_them
     def evaluate(model, out, args, seed, eval_seed=None, split="test"):
         calls.append((model, args.eval_episodes, eval_seed))
         return {"success_rate": 0.8, "n_episodes": args.eval_episodes, "eval_seed": eval_seed, "eval_split": split,
-                "stage_breakdown": {}, "eval_seconds": 1.0}  # fmt: skip
+                "stage_breakdown": {}, "eval_seconds": 1.0, "episodes": []}  # fmt: skip
 
     monkeypatch.setattr(benchmarks.bench_bc, "evaluate", evaluate)
     record = {"held_out_success": 0.9, "eval_seed": 2002, "n_episodes": 50}
@@ -69,3 +69,86 @@ def test_the_fresh_evaluation_is_of_the_shipped_weights_and_reused_only_for_them
     (policy / "model.safetensors").write_bytes(b"weights B")
     ship_policies.fresh_evaluation("PickObject-v0", 100, record)
     assert [c[1] for c in calls] == [100, 200, 100]
+
+
+def finetune_row(
+    seed: int, bc: float, final: float, run_dir: Path, trained_on: str = "train", **extra
+) -> dict:
+    return {"seed": seed, "settings": "residual_td3_crr_online_warmup20k_bounds_dense_state", "settings_flags": ["--algo=residual_td3"], "expert": "rl",
+            "variant": "fm_ma", "policy": "frameminer_ma", "frames": ["base", "ee"], "env_steps": 100_000,
+            "chosen_env_steps": 60_000, "finetune_wall_s": 3000.0, "cpu": "cpu", "trained_on": trained_on,
+            "run_dir": str(run_dir),
+            "start": {"success_rate": bc, "n_episodes": 50, "eval_seed": 100_000, "eval_split": "test"},
+            "final": {"success_rate": final, "n_episodes": 50, "eval_seed": 100_000, "eval_split": "test"}, **extra}  # fmt: skip
+
+
+def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get_the_fresh_episodes(
+    tmp_path, monkeypatch
+):
+    """Candidates: rows on the training objects that beat BC on their final episodes; the best ships in the BC
+    policy's place, the BC policy inside it; the stated success and its "before" on the same fresh episodes;
+    the next call keeps it; with no row left that beats BC the BC policy ships alone again."""
+    from test_rl import TASK, write_checkpoint
+    from test_shipped import fine_tuned
+
+    import benchmarks.bench_bc
+    import benchmarks.bench_finetune
+    import fm_il_apps.shipped as shipped
+    from benchmarks import ship_policies
+
+    monkeypatch.setattr(shipped, "shipped_root", lambda: tmp_path / "pretrained")
+    for module in (ship_policies, benchmarks.bench_finetune):
+        for name in ("shipped_policy", "shipped_bc_policy"):
+            if hasattr(module, name):
+                monkeypatch.setattr(module, name, getattr(shipped, name))
+    bc_record = {"task": TASK, "variant": "fm_ma", "seed": 1000, "held_out_success": 0.8, "n_episodes": 50,
+                 "chosen_from": [{"success": 0.8}], "bytes": 1, "path": "p"}  # fmt: skip
+    bc = shipped.ship_checkpoint(write_checkpoint(tmp_path / "bc", "frameminer_ma"), TASK, bc_record)
+    best_run = tmp_path / "runs" / "best_row"
+    (best_run / "best").parent.mkdir(parents=True)
+    fine_tuned(tmp_path, bc).rename(best_run / "best")
+    rows = [
+        finetune_row(1000, 0.86, 0.90, tmp_path / "gone"),  # no checkpoint: never chosen, it is not the best
+        finetune_row(1001, 0.86, 0.94, best_run),
+        finetune_row(
+            1002, 0.86, 0.98, tmp_path / "held_out", trained_on="test"
+        ),  # trained on held-out objects
+        finetune_row(1003, 0.90, 0.88, tmp_path / "lost"),
+    ]  # lost to BC
+    monkeypatch.setattr(benchmarks.bench_finetune, "saved_runs", lambda task: rows)
+    evaluated = []
+
+    def evaluate(model, out, args, seed, eval_seed=None, split="test"):
+        evaluated.append((Path(model), eval_seed))
+        ft = (Path(model) / "finetune_config.json").exists()
+        return {"success_rate": 0.95 if ft else 0.89, "n_episodes": args.eval_episodes, "eval_seed": eval_seed,
+                "eval_split": split, "stage_breakdown": {}, "eval_seconds": 1.0, "episodes": []}  # fmt: skip
+
+    monkeypatch.setattr(benchmarks.bench_bc, "evaluate", evaluate)
+    assert [r["seed"] for r in ship_policies.finetuned_candidates(TASK)] == [1000, 1001]
+    record = {TASK: dict(bc_record)}
+    ship_policies.ship_finetuned(TASK, record, episodes=100)
+    out = shipped.shipped_policy(TASK)
+    assert record[TASK]["kind"] == "finetuned" and record[TASK]["seed"] == 1001
+    assert shipped.shipped_bc_policy(TASK) == out / shipped.BC_BASE and shipped.holds_base(
+        out, out / shipped.BC_BASE
+    )
+    assert evaluated == [
+        (out / shipped.BC_BASE, ship_policies.FRESH_EVAL_SEED),
+        (out, ship_policies.FRESH_EVAL_SEED),
+    ]
+    prov = shipped.provenance(TASK)
+    assert (prov["fresh_eval"]["success_rate"], prov["bc_base"]["fresh_eval"]["success_rate"]) == (0.95, 0.89)
+    assert (
+        prov["held_out_success"] == 0.94
+        and prov["bc_held_out_success"] == 0.86
+        and len(prov["chosen_from"]) == 2
+    )
+    assert shipped.bc_provenance(TASK)["fresh_eval"]["success_rate"] == 0.89
+
+    ship_policies.ship_finetuned(TASK, record, episodes=100)  # nothing new: kept, evaluated again never
+    assert len(evaluated) == 2 and record[TASK]["kind"] == "finetuned"
+    rows[:] = rows[2:]
+    ship_policies.ship_finetuned(TASK, record, episodes=100)
+    assert "kind" not in record[TASK] and not (out / shipped.BC_BASE).exists()
+    assert shipped.provenance(TASK)["fresh_eval"]["success_rate"] == 0.89

@@ -29,7 +29,14 @@ def test_every_shipped_policy_loads_and_says_where_it_came_from():
         record = shipped.provenance(task)
         assert record["task"] == task and record["eval_split"] == "test" and record["n_episodes"] >= 50
         assert record["held_out_success"] == max(c["success"] for c in record["chosen_from"])
-        assert sum(f.stat().st_size for f in path.iterdir()) < 5e6
+        assert sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) < 10e6
+        if record.get("kind") == "finetuned":  # the BC policy it was fine-tuned from, unchanged inside it
+            bc = shipped.shipped_bc_policy(task)
+            assert bc == path / shipped.BC_BASE and shipped.holds_base(path, bc)
+            assert record["bc_base"]["held_out_success"] == shipped.bc_provenance(task)["held_out_success"]
+            assert (
+                record["held_out_success"] > record["bc_held_out_success"]
+            )  # it beat BC where it was chosen
 
 
 def test_a_shipped_copy_acts_as_its_checkpoint_evaluated(tmp_path):
@@ -84,3 +91,58 @@ def test_fm_il_eval_with_only_a_task_evaluates_the_shipped_policy(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and info["fm_il_stages"]["per_episode"]
+
+
+def fine_tuned(tmp_path, bc):
+    """``bc`` plus a residual whose output is not zero (as after fine-tuning), saved with its fine-tuning record."""
+    from fm_il_apps.rl.finetune import load_residual_policy
+    from fm_il_apps.rl.residual_td3 import ResidualTD3Config
+
+    policy, pre, post = load_residual_policy(
+        PreTrainedConfig.from_pretrained(bc), bc, ResidualTD3Config(), torch.device("cpu")
+    )
+    with torch.no_grad():
+        policy.residual.mlp.out.bias.fill_(0.5)
+    out = tmp_path / "finetuned"
+    for thing in (policy, pre, post):
+        thing.save_pretrained(out)
+    (out / "finetune_config.json").write_text(json.dumps({"algo": "residual_td3", "env": {"task": TASK}}))
+    return out
+
+
+def test_a_fine_tuned_policy_ships_with_the_bc_policy_it_replaces(tmp_path, monkeypatch):
+    root = tmp_path / "pretrained"
+    monkeypatch.setattr(shipped, "shipped_root", lambda: root)
+    bc = shipped.ship_checkpoint(
+        write_checkpoint(tmp_path / "bc", "frameminer_ma"), TASK, {"task": TASK, "kind": "bc"}
+    )
+    assert shipped.shipped_bc_policy(TASK) == bc == shipped.shipped_policy(TASK)
+    bc_weights = (bc / "model.safetensors").read_bytes()
+    ft = fine_tuned(tmp_path, bc)
+    assert shipped.holds_base(ft, bc)
+
+    out = shipped.ship_checkpoint(
+        ft, TASK, {"task": TASK, "kind": "finetuned"}, bc_base=bc
+    )  # bc is inside out
+    base = shipped.shipped_bc_policy(TASK)
+    assert out == shipped.shipped_policy(TASK) and base == out / shipped.BC_BASE
+    assert (base / "model.safetensors").read_bytes() == bc_weights and shipped.bc_provenance(TASK)[
+        "kind"
+    ] == "bc"
+    assert shipped.provenance(TASK)["kind"] == "finetuned" and (out / "finetune_config.json").exists()
+    cfg = PreTrainedConfig.from_pretrained(out)
+    policy = get_policy_class(cfg.type).from_pretrained(out, config=cfg)
+    assert policy.residual is not None and policy.residual.mlp.out.bias[0].item() == 0.5
+    assert shipped.holds_base(out, base)
+
+    # weights of another BC policy are refused: the shipped pair would not be base and fine-tuned
+    other = write_checkpoint(tmp_path / "other", "frameminer_ma")
+    with torch.no_grad():
+        moved = get_policy_class("frameminer_ma").from_pretrained(other)
+        next(moved.parameters()).add_(1.0)
+        moved.save_pretrained(other)
+    with pytest.raises(ConfigError, match="plus a residual"):
+        shipped.ship_checkpoint(ft, TASK, {"task": TASK}, bc_base=other)
+    # the BC policy shipped alone again, from the folder it is being copied out of
+    again = shipped.ship_checkpoint(base, TASK, {"task": TASK, "kind": "bc"})
+    assert (again / "model.safetensors").read_bytes() == bc_weights and not (again / shipped.BC_BASE).exists()

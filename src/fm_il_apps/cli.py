@@ -127,7 +127,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"brief run ({args.steps} steps on {args.episodes} demos): {overall.get('pc_success', float('nan')):.1f}% "
           f"success over {overall.get('n_episodes')} held-out episodes (not meant to be high)")  # fmt: skip
     if shipped:
-        print(f"shipped policy ({shipped['policy']}, frames {'+'.join(shipped['frames'])}, trained on 100 demos): "
+        print(f"shipped policy ({shipped['policy']}, frames {'+'.join(shipped['frames'])}, {shipped['training']}): "
               f"{shipped['pc_success']:.1f}% success over {shipped['n_episodes']} held-out episodes here "
               f"(stated: {shipped['stated_success']:.0%} over {shipped['stated_episodes']} held-out episodes "
               + ("that played no part in choosing it" if shipped["stated_fresh"] else "of the benchmark that chose it")
@@ -162,8 +162,17 @@ def _demo_shipped_policy(args: argparse.Namespace, out: Path, env: dict) -> dict
     return {"policy": record["policy"], "frames": record["frames"], "pc_success": overall["pc_success"],
             "n_episodes": overall["n_episodes"], "stated_success": stated["success_rate"],
             "stated_episodes": stated["n_episodes"], "stated_fresh": "fresh_eval" in record,
-            "chosen_from": len(record["chosen_from"]),
+            "chosen_from": len(record["chosen_from"]), "training": _shipped_training(record),
             "strip": str(strip)}  # fmt: skip
+
+
+def _shipped_training(record: dict) -> str:
+    """How a shipped policy was trained, from its provenance (a fine-tuned one names its BC policy's success)."""
+    if record.get("kind") != "finetuned":
+        return "BC on 100 demos"
+    bc = record["bc_base"].get("fresh_eval")
+    before = f", its BC policy {bc['success_rate']:.0%} on the same fresh episodes" if bc else ""
+    return f"BC on 100 demos, then residual TD3 for {record['env_steps']} env steps{before}"
 
 
 # Subcommands that hand every argument to a LeRobot script: name -> (function, help, description).

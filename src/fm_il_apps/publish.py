@@ -140,11 +140,40 @@ def _training_of(model: Path) -> tuple[str, dict[str, Any]]:
     )
 
 
-def _bc_source_config(finetune_config: dict[str, Any]) -> dict[str, Any] | None:
-    """The train_config of the BC checkpoint a fine-tuned policy started from, where it is on this disk."""
+def _bc_source_config(model: Path, finetune_config: dict[str, Any]) -> dict[str, Any] | None:
+    """The train_config of the BC checkpoint a fine-tuned policy started from: its ``bc_base/`` where it ships
+    with one (``fm_il_apps.shipped``), else the checkpoint it names, where that is on this disk."""
+    from fm_il_apps.shipped import BC_BASE
+
     source = finetune_config.get("policy", {}).get("pretrained_path")
-    path = Path(source) / "train_config.json" if source else None
-    return json.loads(path.read_text()) if path is not None and path.exists() else None
+    for path in (
+        model / BC_BASE / "train_config.json",
+        Path(source) / "train_config.json" if source else None,
+    ):
+        if path is not None and path.exists():
+            return json.loads(path.read_text())
+    return None
+
+
+def _fresh_before_after(model: Path) -> str | None:
+    """A shipped fine-tuned policy's before / after line: it and its BC policy on the same fresh held-out episodes."""
+    from fm_il_apps.shipped import PROVENANCE, stated_fresh_eval
+
+    path = model / PROVENANCE
+    record = json.loads(path.read_text()) if path.exists() else {}
+    after, before = stated_fresh_eval(model), record.get("bc_base", {}).get("fresh_eval")
+    if not (
+        after
+        and before
+        and before["eval_seed"] == after["eval_seed"]
+        and before["n_episodes"] == after["n_episodes"]
+    ):
+        return None
+    return (
+        f"- **Before / after (fresh evaluation, the same {after['n_episodes']} held-out episodes, seeds from "
+        f"{after['eval_seed']}, which chose nothing):** BC {100 * before['success_rate']:.0f} % -> "
+        f"**{100 * after['success_rate']:.0f} %** fine-tuned."
+    )
 
 
 def _train_command(train_config: dict[str, Any]) -> str:
@@ -201,7 +230,7 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
 
     config = json.loads((model / "config.json").read_text())
     kind, training = _training_of(model)
-    train_config = training if kind == "bc" else _bc_source_config(training)
+    train_config = training if kind == "bc" else _bc_source_config(model, training)
     dataset = dataset_repo_id or (
         train_config["dataset"]["repo_id"] if train_config else task_spec(task).repo_id
     )
@@ -222,7 +251,7 @@ its tasks): {"behaviour cloning through LeRobot" if kind == "bc" else _finetune_
 - **Policy type:** `{config["type"]}`; frames: {", ".join(f"`{f}`" for f in frames)}; backbone: \
 `{config.get("backbone", "pointnet")}`{f"; mixing: `{config['mixing']}`" if config.get("mixing") else ""}.
 - **Task:** {task}: {spec.description}
-{_training_lines(kind, training, train_config, dataset)}
+{_training_lines(kind, training, train_config, dataset, _fresh_before_after(model))}
 - **Held-out success:** **{success["pc_success"]:.1f} %** over {success["n_episodes"]} episodes on held-out \
 objects (`lerobot-eval`, `--env.split=test`).
 
@@ -250,7 +279,11 @@ def _finetune_kind(finetune_config: dict[str, Any]) -> str:
 
 
 def _training_lines(
-    kind: str, training: dict[str, Any], train_config: dict[str, Any] | None, dataset: str
+    kind: str,
+    training: dict[str, Any],
+    train_config: dict[str, Any] | None,
+    dataset: str,
+    fresh: str | None = None,
 ) -> str:
     link = f"[`{dataset}`](https://huggingface.co/datasets/{dataset})"
     if kind == "bc":
@@ -273,7 +306,9 @@ def _training_lines(
                  f"{training.get('seed', '?')}; every setting: `finetune_config.json`.",
                  f"- **Fine-tuning command:** `fm-il finetune --policy.path=<the BC policy> --env.task={task} "
                  f"--td3.total_env_steps={td3.get('total_env_steps', '?')} --output_dir=<dir>`"]  # fmt: skip
-        if result:
+        if fresh:
+            lines.append(fresh)
+        elif result:
             start, now = result["start"], result["eval"]
             lines.append(f"- **Before / after (the run's periodic evaluation, {result['eval_episodes']} held-out "
                          f"episodes each):** BC {start['pc_success']:.0f} % -> {now['pc_success']:.0f} % after "

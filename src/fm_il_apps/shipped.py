@@ -2,9 +2,13 @@
 
 ``src/fm_il_apps/pretrained/<task>/`` is a LeRobot ``pretrained_model`` folder (``--policy.path`` loads it as it is)
 plus ``provenance.json``: which benchmark run it is, its held-out success as that benchmark measured it,
-and how many runs it was chosen from (chosen by held-out success, so the number is the best of those runs,
-not an unbiased estimate: the benchmark tables have the means). ``benchmarks/ship_policies.py`` writes
-them; ``fm-il eval --task T`` and ``make demo`` use them.
+how many runs it was chosen from (so that number is the best of those runs; the stated success is
+``fresh_eval``, on held-out episodes that chose nothing). ``benchmarks/ship_policies.py`` writes them;
+``fm-il eval --task T`` and ``make demo`` use them.
+
+Where RL fine-tuning beat the task's BC policy, the shipped policy is the fine-tuned one (the BC policy
+frozen inside it plus its residual) and the BC policy it started from ships beside it in ``bc_base/``
+(``shipped_bc_policy``): fine-tuning benchmarks start from that, and the card's "before" is its evaluation.
 
 A shipped copy carries the weights its evaluation used: where the run kept a weight EMA, the average is
 written as the weights and the EMA is dropped (``ema_decay=None``), which halves the file and changes no
@@ -17,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+import tempfile
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -26,6 +31,9 @@ from fm_il.tasks import task_spec
 
 PROVENANCE = "provenance.json"
 PROCESSOR_FILES = ("policy_preprocessor*", "policy_postprocessor*", "train_config.json")
+# a fine-tuned checkpoint's own record of its training (``fm-il finetune``), which its model card reads
+FINETUNE_FILES = ("finetune_config.json", "finetune_result.json")
+BC_BASE = "bc_base"  # a shipped fine-tuned policy's BC policy, beside it
 
 
 def shipped_root() -> Path:
@@ -46,6 +54,29 @@ def shipped_policy(task: str) -> Path:
             f"no trained policy ships for {name}; shipped: {shipped_tasks()} (pass --policy.path)"
         )
     return path
+
+
+def shipped_bc_policy(task: str) -> Path:
+    """The BC policy of ``task`` that ships: the shipped policy itself, or (where that is fine-tuned) the BC
+    policy it was fine-tuned from, in its ``bc_base/``."""
+    policy = shipped_policy(task)
+    return policy / BC_BASE if (policy / BC_BASE / "config.json").exists() else policy
+
+
+def bc_provenance(task: str) -> dict[str, Any]:
+    return json.loads((shipped_bc_policy(task) / PROVENANCE).read_text())
+
+
+def holds_base(finetuned: Path, bc: Path) -> bool:
+    """Whether the fine-tuned checkpoint ``finetuned`` is ``bc`` plus a residual: every weight of ``bc`` is in
+    it, unchanged (fine-tuning freezes them), and it has nothing else but ``residual.*``."""
+    import torch
+    from safetensors.torch import load_file
+
+    ours, base = load_file(Path(finetuned) / "model.safetensors"), load_file(Path(bc) / "model.safetensors")
+    extra = set(ours) - set(base)
+    return (set(base) <= set(ours) and all(k.startswith("residual.") for k in extra)
+            and all(torch.equal(ours[k], base[k]) for k in base))  # fmt: skip
 
 
 def weights_digest(policy_dir: Path) -> str:
@@ -80,10 +111,16 @@ def policy_with_ema_adopted(cfg, checkpoint: str | Path, **overrides: Any):
 
 
 def ship_checkpoint(
-    checkpoint: str | Path, task: str, record: dict[str, Any], root: Path | None = None
+    checkpoint: str | Path,
+    task: str,
+    record: dict[str, Any],
+    root: Path | None = None,
+    bc_base: Path | None = None,
 ) -> Path:
     """Copy ``checkpoint`` (a ``pretrained_model`` folder) into the package as ``task``'s shipped policy,
-    the EMA average (if any) adopted as its weights, with ``record`` as its provenance."""
+    the EMA average (if any) adopted as its weights, with ``record`` as its provenance. A fine-tuned
+    ``checkpoint`` ships with its BC policy ``bc_base`` (a shipped policy folder, e.g. the one it replaces)
+    copied into ``bc_base/``; it must hold that policy's weights unchanged."""
     from lerobot.configs.policies import PreTrainedConfig
 
     import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy types)
@@ -95,13 +132,28 @@ def ship_checkpoint(
     shipped = policy_with_ema_adopted(
         PreTrainedConfig.from_pretrained(checkpoint), checkpoint, pretrained_path=None
     )
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
-    shipped.save_pretrained(out)
-    for pattern in PROCESSOR_FILES:
-        for f in checkpoint.glob(pattern):
-            shutil.copy2(f, out / f.name)
+    if bc_base is not None and not holds_base(checkpoint, bc_base):
+        raise ConfigError(
+            f"{checkpoint} is not {bc_base} plus a residual: ship it with the BC policy it started from"
+        )
+    with tempfile.TemporaryDirectory() as tmp:
+        # both copied first: either may be (inside) the folder replaced below, e.g. a BC base shipped again alone
+        checkpoint = Path(
+            shutil.copytree(checkpoint, Path(tmp) / "checkpoint", ignore=shutil.ignore_patterns(BC_BASE))
+        )
+        if bc_base is not None:
+            bc_base = Path(
+                shutil.copytree(bc_base, Path(tmp) / BC_BASE, ignore=shutil.ignore_patterns(BC_BASE))
+            )
+        if out.exists():
+            shutil.rmtree(out)
+        out.mkdir(parents=True)
+        shipped.save_pretrained(out)
+        for pattern in PROCESSOR_FILES + (FINETUNE_FILES if bc_base is not None else ()):
+            for f in checkpoint.glob(pattern):
+                shutil.copy2(f, out / f.name)
+        if bc_base is not None:
+            shutil.copytree(bc_base, out / BC_BASE)
     write_provenance(out, record)
     return out
 
