@@ -10,15 +10,15 @@ import fm_il.generate
 from benchmarks import bench_finetune, common
 from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
 from benchmarks.common import RUN_MODEL, run_expert
-from fm_il_apps.shipped import provenance, shipped_policy, shipped_tasks
+from fm_il_apps.shipped import bc_provenance, shipped_bc_policy, shipped_tasks
 
 
 @pytest.mark.parametrize("task", shipped_tasks())
 def test_the_shipped_policy_stands_in_only_for_the_run_it_was_shipped_from(task):
-    prov = provenance(task)
+    prov = bc_provenance(task)  # the shipped BC policy (itself, or the one a shipped fine-tuned policy holds)
     run = bc_run(task, prov["variant"], prov["seed"], run_expert(prov))  # on the shipped run's expert's demos
     assert run is not None, f"{task}: the shipped run is not in its BC results"
-    assert shipped_copy(task, run) == shipped_policy(task)
+    assert shipped_copy(task, run) == shipped_bc_policy(task)
     assert shipped_copy(task, run | {"seed": run["seed"] + 1}) is None
     other_demos = "rl" if run_expert(run) == "scripted" else "scripted"
     assert shipped_copy(task, run | {"expert": other_demos}) is None
@@ -30,7 +30,7 @@ def test_the_shipped_policy_stands_in_only_for_the_run_it_was_shipped_from(task)
 def test_the_studys_default_demos_are_the_shipped_policys_and_a_run_is_told_apart_by_them():
     from benchmarks.bench_finetune import run_key, study_expert
 
-    assert study_expert("PickObject-v0") == run_expert(provenance("PickObject-v0"))
+    assert study_expert("PickObject-v0") == run_expert(bc_provenance("PickObject-v0"))
     # a run recorded before the runs named their demos: the scripted expert's
     old = {"seed": 1001, "settings": "gentle"}
     assert run_key(old) == (1001, "gentle", "scripted") != run_key(old | {"expert": "rl"})
@@ -38,11 +38,11 @@ def test_the_studys_default_demos_are_the_shipped_policys_and_a_run_is_told_apar
 
 @pytest.mark.parametrize("task", shipped_tasks())
 def test_a_run_started_from_the_shipped_copy_names_the_bc_run_it_came_from(task):
-    prov = provenance(task)
+    prov = bc_provenance(task)
     run = bc_run(task, prov["variant"], prov["seed"], run_expert(prov))
     start = starting_point(shipped_copy(task, run), run)
     # the package folder's contents change when another policy ships; the run folder stays this run's
-    assert start["bc_checkpoint"] == str(shipped_policy(task))
+    assert start["bc_checkpoint"] == str(shipped_bc_policy(task))
     assert start["bc_run_dir"] == run["run_dir"] != start["bc_checkpoint"]
     assert start["bc_success_rate"] == run["success_rate"]
 
@@ -143,8 +143,8 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
     )
     row = bench_finetune.residual_run(args, 7)
     assert row["trained_on"] == "train" and "shared_cpu" not in row
-    prov = provenance(task)
-    assert evaluated == [(shipped_policy(task), bench_finetune.FINAL_EVAL_SEED, "test", 100),
+    prov = bc_provenance(task)
+    assert evaluated == [(shipped_bc_policy(task), bench_finetune.FINAL_EVAL_SEED, "test", 100),
                          (run_dir / BEST, bench_finetune.FINAL_EVAL_SEED, "test", 100)]  # fmt: skip
     chose_shipped = range(prov["eval_seed"], prov["eval_seed"] + prov["n_episodes"])
     periodic = range(bench_finetune.PERIODIC_EVAL_SEED, bench_finetune.PERIODIC_EVAL_SEED + 1000)

@@ -34,8 +34,11 @@ def _shape_mismatch(model_file: str, config: PointCloudPolicyConfig, error: str)
     trained = json.loads(saved.read_text()) if saved.exists() else {}
     trained_features = {**trained.get("input_features", {}), **trained.get("output_features", {})}
     tasks = tasks_fitting(trained_features) if trained_features else []
-    # Tasks of equal shapes (the door and the drawer): the run's own record names the one it learned.
-    named = _trained_task(Path(model_file).with_name("train_config.json"))
+    # Tasks of equal shapes (the door and the drawer): the run's own record names the one it learned (a BC
+    # run's train_config.json, a fine-tuning's finetune_config.json).
+    named = _trained_task(Path(model_file).with_name("train_config.json")) or _trained_task(
+        Path(model_file).with_name("finetune_config.json")
+    )
     tasks = [named] if named in tasks else tasks
     given = policy_shapes({**(config.input_features or {}), **(config.output_features or {})})
     first = next((line.strip() for line in error.splitlines() if "size mismatch" in line), "")
@@ -46,7 +49,8 @@ def _shape_mismatch(model_file: str, config: PointCloudPolicyConfig, error: str)
 
 
 def _trained_task(train_config) -> str | None:
-    """The task a training run's ``train_config.json`` names (its env, else its dataset's default repo id)."""
+    """The task a training run's ``train_config.json`` (or ``fm-il finetune``'s ``finetune_config.json``) names:
+    its env, else its dataset's default repo id."""
     import json
 
     try:
