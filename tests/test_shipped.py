@@ -146,3 +146,18 @@ def test_a_fine_tuned_policy_ships_with_the_bc_policy_it_replaces(tmp_path, monk
     # the BC policy shipped alone again, from the folder it is being copied out of
     again = shipped.ship_checkpoint(base, TASK, {"task": TASK, "kind": "bc"})
     assert (again / "model.safetensors").read_bytes() == bc_weights and not (again / shipped.BC_BASE).exists()
+
+
+def test_every_shipped_file_is_package_data():
+    """A wheel carries only what ``[tool.setuptools.package-data]`` names: every file of every shipped policy
+    (a fine-tuned one's ``bc_base/`` too) must match one of its globs."""
+    import glob
+    import tomllib
+    from pathlib import Path
+
+    root = Path(shipped.__file__).parent
+    pyproject = tomllib.loads((root.parents[1] / "pyproject.toml").read_text())
+    patterns = pyproject["tool"]["setuptools"]["package-data"]["fm_il_apps"]
+    covered = {Path(p) for pattern in patterns for p in glob.glob(str(root / pattern)) if Path(p).is_file()}
+    files = {p for p in (root / "pretrained").rglob("*") if p.is_file()}
+    assert files and files <= covered, sorted(str(f) for f in files - covered)[:5]
