@@ -18,7 +18,7 @@ since its fresh evaluation is not evaluated again.
 
 Then RL fine-tuning: the rows of ``bench_finetune`` (``finetune_<task>.json``) that fine-tuned the task's
 shipped BC policy on the training objects and beat it on their final evaluation (50 held-out episodes, the
-same for both) are the candidates; the best of them (highest fine-tuned success, ties: the lower seed) ships
+same for both; ``beats_bc``: more episodes won than lost, beyond chance) are the candidates; the best of them (highest fine-tuned success, ties: the lower seed) ships
 in the BC policy's place, the BC policy beside it in ``bc_base/`` (``fm_il_apps.shipped``), and both get the
 fresh evaluation on the same ``--fresh-episodes`` episodes: the fine-tuned policy's stated success and its
 "before". A row whose ``best/`` is gone, or that fine-tuned other BC weights, ships nothing.
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, is_recipe_run
@@ -104,15 +105,36 @@ def repo_path(out: Path) -> str:
     return str(out.relative_to(repo)) if out.is_relative_to(repo) else str(out)
 
 
+# A fine-tuning beats its BC policy when, on the row's final episodes (the same for both), the episodes it won
+# outnumber those it lost by more than chance would give a policy equal to BC: the exact one-sided sign test
+# (McNemar's on the discordant episodes) at this level. One episode either way (e.g. 4 won, 3 lost) is not it.
+BEATS_BC_P = 0.1
+
+
+def won_lost(row: dict) -> tuple[int, int]:
+    """Episodes of a fine-tuning row's final evaluation that the fine-tuned policy won / lost against BC."""
+    bc = {e["seed"]: e["success"] for e in row["start"]["episodes"]}
+    tuned = {e["seed"]: e["success"] for e in row["final"]["episodes"]}
+    if bc.keys() != tuned.keys():
+        raise ValueError(f"seed {row['seed']}: BC and the fine-tuned policy were evaluated on other episodes")
+    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
+
+
+def beats_bc(row: dict) -> bool:
+    won, lost = won_lost(row)
+    n = won + lost
+    p = sum(math.comb(n, k) for k in range(won, n + 1)) / 2**n if n else 1.0
+    return won > lost and p <= BEATS_BC_P
+
+
 def finetuned_candidates(task: str) -> list[dict]:
     """``bench_finetune``'s residual rows of ``task`` trained on the training objects that beat the BC policy
-    on their final evaluation (the same held-out episodes for both)."""
+    on their final evaluation (``beats_bc``)."""
     from benchmarks.bench_finetune import is_residual, saved_runs
 
     return [
         r for r in saved_runs(task)
-        if is_residual(r["settings"]) and r.get("trained_on") == "train"
-        and r["final"]["success_rate"] > r["start"]["success_rate"]
+        if is_residual(r["settings"]) and r.get("trained_on") == "train" and beats_bc(r)
     ]  # fmt: skip
 
 

@@ -71,15 +71,24 @@ def test_the_fresh_evaluation_is_of_the_shipped_weights_and_reused_only_for_them
     assert [c[1] for c in calls] == [100, 200, 100]
 
 
+def outcomes(rate: float, start: int = 0) -> list[dict]:
+    """50 episodes, ``rate`` of them succeeded (consecutive, from ``start``)."""
+    wins = set(range(start, start + round(50 * rate)))
+    return [{"seed": 100_000 + i, "success": i in wins} for i in range(50)]
+
+
 def finetune_row(
     seed: int, bc: float, final: float, run_dir: Path, trained_on: str = "train", **extra
 ) -> dict:
+    """A residual row whose fine-tuned policy succeeded on every episode its BC policy did, and more (or fewer)."""
     return {"seed": seed, "settings": "residual_td3_crr_online_warmup20k_bounds_dense_state", "settings_flags": ["--algo=residual_td3"], "expert": "rl",
             "variant": "fm_ma", "policy": "frameminer_ma", "frames": ["base", "ee"], "env_steps": 100_000,
             "chosen_env_steps": 60_000, "finetune_wall_s": 3000.0, "cpu": "cpu", "trained_on": trained_on,
             "run_dir": str(run_dir),
-            "start": {"success_rate": bc, "n_episodes": 50, "eval_seed": 100_000, "eval_split": "test"},
-            "final": {"success_rate": final, "n_episodes": 50, "eval_seed": 100_000, "eval_split": "test"}, **extra}  # fmt: skip
+            "start": {"success_rate": bc, "n_episodes": 50, "eval_seed": 100_000, "eval_split": "test",
+                      "episodes": outcomes(bc)},
+            "final": {"success_rate": final, "n_episodes": 50, "eval_seed": 100_000, "eval_split": "test",
+                      "episodes": outcomes(final)}, **extra}  # fmt: skip
 
 
 def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get_the_fresh_episodes(
@@ -108,13 +117,13 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
     (best_run / "best").parent.mkdir(parents=True)
     fine_tuned(tmp_path, bc).rename(best_run / "best")
     rows = [
-        finetune_row(1000, 0.86, 0.90, tmp_path / "gone"),  # no checkpoint: never chosen, it is not the best
-        finetune_row(1001, 0.86, 0.94, best_run),
-        finetune_row(
-            1002, 0.86, 0.98, tmp_path / "held_out", trained_on="test"
-        ),  # trained on held-out objects
-        finetune_row(1003, 0.90, 0.88, tmp_path / "lost"),
-    ]  # lost to BC
+        finetune_row(1000, 0.80, 0.90, tmp_path / "gone"),  # 5 won: no checkpoint, but not the best
+        finetune_row(1001, 0.86, 0.94, best_run),  # 4 won, 0 lost: p = 1/16
+        finetune_row(1002, 0.86, 0.98, tmp_path / "held_out", trained_on="test"),  # on held-out objects
+        finetune_row(1003, 0.90, 0.88, tmp_path / "lost"),  # lost to BC
+        finetune_row(1004, 0.86, 0.96, tmp_path / "noise"),  # 7 won, 3 lost (below): p = 0.17, chance
+    ]  # fmt: skip
+    rows[-1]["final"]["episodes"] = outcomes(0.96, start=3)
     monkeypatch.setattr(benchmarks.bench_finetune, "saved_runs", lambda task: rows)
     evaluated = []
 
@@ -126,6 +135,7 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
 
     monkeypatch.setattr(benchmarks.bench_bc, "evaluate", evaluate)
     assert [r["seed"] for r in ship_policies.finetuned_candidates(TASK)] == [1000, 1001]
+    assert [ship_policies.won_lost(r) for r in rows] == [(5, 0), (4, 0), (6, 0), (0, 1), (7, 3)]
     record = {TASK: dict(bc_record)}
     ship_policies.ship_finetuned(TASK, record, episodes=100)
     out = shipped.shipped_policy(TASK)
@@ -148,7 +158,7 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
 
     ship_policies.ship_finetuned(TASK, record, episodes=100)  # nothing new: kept, evaluated again never
     assert len(evaluated) == 2 and record[TASK]["kind"] == "finetuned"
-    rows[:] = rows[2:]
+    rows[:] = rows[2:]  # the rows that beat BC are gone
     ship_policies.ship_finetuned(TASK, record, episodes=100)
     assert "kind" not in record[TASK] and not (out / shipped.BC_BASE).exists()
     assert shipped.provenance(TASK)["fresh_eval"]["success_rate"] == 0.89
