@@ -176,7 +176,7 @@ def _shipped_table() -> list[str]:
 
     def chosen(r: dict) -> str:
         if r.get("kind") == "finetuned":
-            return f"{len(r['chosen_from'])} fine-tuning runs ({', '.join(f'{100 * c["bc_success"]:.0f}->{100 * c["success"]:.0f}' for c in r['chosen_from'])})"
+            return f"fine-tuning runs that beat BC: {len(r['chosen_from'])} ({', '.join(f'{100 * c["bc_success"]:.0f}->{100 * c["success"]:.0f}' for c in r['chosen_from'])})"
         return f"{len(r['chosen_from'])} ({', '.join(f'{100 * c["success"]:.0f}' for c in r['chosen_from'])})"
 
     rows = [[f"`{task}`", label(r), fresh(r), f"{100 * r['held_out_success']:.0f} %", f"{r['n_episodes']}",

@@ -304,7 +304,7 @@ def test_a_shipped_fine_tuned_policy_says_so_with_its_bc_policy_on_the_same_fres
     )
     text = "\n".join(report._shipped_table())
     assert ("| `OpenCabinetDrawer-v0` | FM-MA (base + ee) + residual TD3 (60k env steps) | 95 % (100); its BC 89 % | "
-            "94 % | 50 | 2 fine-tuning runs (86->94, 86->90) |") in text  # fmt: skip
+            "94 % | 50 | fine-tuning runs that beat BC: 2 (86->94, 86->90) |") in text  # fmt: skip
     assert "| `PickObject-v0` | FM-MA (base + ee) | 89 % (100) | 96 % |" in text and "`bc_base/`" in text
     assert _shipped_training(tuned) == ("BC on 100 demos, then residual TD3 for 60000 env steps, its BC policy 89% "
                                         "on the same fresh episodes")  # fmt: skip
