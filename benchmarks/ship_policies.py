@@ -33,10 +33,10 @@ from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, is_recipe_run
 from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
+from fm_il.errors import ConfigError
 from fm_il.tasks import TASKS
 from fm_il_apps.shipped import (
     BC_BASE,
-    holds_base,
     ship_checkpoint,
     shipped_bc_policy,
     shipped_policy,
@@ -99,10 +99,15 @@ def decide(runs: list[dict], shipped: dict | None) -> tuple[str, dict]:
     return ("ship" if ready else "missing"), best
 
 
-def repo_path(out: Path) -> str:
-    """Where a shipped policy is, relative to the repository (as the results file records it)."""
-    out, repo = out.resolve(), RESULTS.resolve().parents[1]
-    return str(out.relative_to(repo)) if out.is_relative_to(repo) else str(out)
+def shipped_entry(record: dict, out: Path) -> dict:
+    """A task's entry in shipped_policies.json: its provenance ``record``, the size of the shipped folder ``out``
+    (with a ``bc_base/`` inside) and where it is, relative to the repository."""
+    where, repo = out.resolve(), RESULTS.resolve().parents[1]
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    return record | {
+        "bytes": size,
+        "path": str(where.relative_to(repo)) if where.is_relative_to(repo) else str(where),
+    }
 
 
 # A fine-tuning beats its BC policy when, on the row's final episodes (the same for both), the episodes it won
@@ -168,10 +173,7 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
             current.get("kind") == "finetuned"
         ):  # its rows are gone or lost to BC: the BC policy ships alone again
             out = ship_checkpoint(shipped_bc_policy(task), task, bc_record)
-            shipped[task] = bc_record | {
-                "bytes": sum(f.stat().st_size for f in out.iterdir()),
-                "path": current["path"],
-            }
+            shipped[task] = shipped_entry(bc_record, out)
         print(f"{task}: no fine-tuning row beats its BC policy; the BC policy ships")
         return
     best = max(rows, key=lambda r: (r["final"]["success_rate"], -r["seed"]))
@@ -193,21 +195,18 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
             f"{task}: the best fine-tuning row, {label}, has no checkpoint at {checkpoint}; nothing changed"
         )
         return
-    if not holds_base(checkpoint, bc):
-        print(f"{task}: {label} fine-tuned other BC weights than the shipped BC policy {bc}; nothing changed")
-        return
     record = finetuned_record(task, best, rows, bc_record)
-    out = ship_checkpoint(checkpoint, task, record, bc_base=bc)
+    try:  # it checks that the checkpoint holds the shipped BC policy's weights before it changes anything
+        out = ship_checkpoint(checkpoint, task, record, bc_base=bc)
+    except ConfigError as e:
+        print(f"{task}: {label}: {e}; nothing changed")
+        return
     # its BC policy's fresh evaluation (kept if of its weights): the "before" on the same episodes
     record["bc_base"]["fresh_eval"] = fresh_evaluation(task, episodes, bc_record, out / BC_BASE)
     write_provenance(out / BC_BASE, record["bc_base"])
     record["fresh_eval"] = fresh_evaluation(task, episodes, record)
     write_provenance(out, record)
-    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
-    shipped[task] = record | {
-        "bytes": size,
-        "path": repo_path(out),
-    }
+    shipped[task] = shipped_entry(record, out)
     print(f"{task}: shipped fine-tuned {label} ({best['start']['success_rate']:.0%} -> "
           f"{best['final']['success_rate']:.0%} on its final episodes; fresh: BC "
           f"{record['bc_base']['fresh_eval']['success_rate']:.0%} -> {record['fresh_eval']['success_rate']:.0%} "
@@ -250,15 +249,10 @@ def ship_bc(task: str, shipped: dict, episodes: int) -> bool:
     out = ship_checkpoint(checkpoint, task, record)  # replaces a fine-tuned policy of another BC base too
     record["fresh_eval"] = fresh_evaluation(task, episodes, record)
     write_provenance(out, record)
-    size = sum(f.stat().st_size for f in out.iterdir())
-    shipped[task] = {
-        **record,
-        "bytes": size,
-        "path": repo_path(out),
-    }
+    shipped[task] = shipped_entry(record, out)
     print(f"{task}: shipped {best['variant']} seed {best['seed']} ({best['success_rate']:.0%} held out, best "
           f"of {len(runs)}; {record['fresh_eval']['success_rate']:.0%} on {episodes} fresh episodes) "
-          f"-> {out} ({size / 1e6:.1f} MB)")  # fmt: skip
+          f"-> {out} ({shipped[task]['bytes'] / 1e6:.1f} MB)")  # fmt: skip
     return True
 
 
