@@ -54,3 +54,62 @@ def test_two_cpu_processes_train_one_policy(entry, tiny_dataset, tmp_path):
         assert "held in memory (" in log  # LeRobot logs from the main process only
     model = out / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((model / "config.json").read_text())["frames"] == ["base", "ee"]
+
+
+class _Run:
+    def __init__(self, num_processes: int):
+        self.num_processes, self.ended = num_processes, False
+
+
+def _patched_end_training(monkeypatch) -> list[int]:
+    """Accelerator.end_training as exit_after_distributed_training leaves it, over a recording original;
+    the exit statuses it asks for."""
+    from accelerate import Accelerator
+
+    from lerobot_policy_fm_il import lerobot_train_hook
+
+    def original(self):
+        self.ended = True
+
+    exits: list[int] = []
+    monkeypatch.setattr(Accelerator, "end_training", original)
+    monkeypatch.setattr(lerobot_train_hook.os, "_exit", exits.append)
+    lerobot_train_hook.exit_after_distributed_training()
+    lerobot_train_hook.exit_after_distributed_training()  # a second call does not wrap it twice
+    return exits
+
+
+def test_each_process_of_a_multi_process_run_exits_after_end_training(monkeypatch):
+    """The gloo teardown deadlock (lerobot_train_hook) is avoided by leaving after LeRobot's last call."""
+    from accelerate import Accelerator
+
+    exits = _patched_end_training(monkeypatch)
+    run = _Run(num_processes=2)
+    Accelerator.end_training(run)
+    assert run.ended and exits == [0]
+
+
+def test_a_single_process_run_returns_from_end_training(monkeypatch):
+    from accelerate import Accelerator
+
+    exits = _patched_end_training(monkeypatch)
+    run = _Run(num_processes=1)
+    Accelerator.end_training(run)
+    assert run.ended and exits == []
+
+
+def test_only_a_lerobot_train_process_gets_the_exit(monkeypatch):
+    from accelerate import Accelerator
+
+    from lerobot_policy_fm_il import lerobot_train_hook
+
+    def original(self):
+        pass
+
+    monkeypatch.setattr(Accelerator, "end_training", original)
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval"])
+    lerobot_train_hook.exit_after_distributed_lerobot_train()
+    assert Accelerator.end_training is original
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/lerobot-train", "--steps=3"])
+    lerobot_train_hook.exit_after_distributed_lerobot_train()
+    assert Accelerator.end_training is not original

@@ -192,7 +192,8 @@ def test_a_fine_tuned_policy_publishes_with_its_fine_tuning_on_the_card(trained,
     assert (out / "finetune_config.json").exists() and not (out / "train_config.json").exists()
     card = (out / "README.md").read_text()
     for expected in ("behaviour cloning, then PPO fine-tuning", "PPO (`fm-il finetune --algo ppo`, skrl), 12 env steps",
-                     "--env.task=PickObject-v0", "**BC before it:**", "2 steps", "- fm_il/PickObject-v0"):  # fmt: skip
+                     "--env.task=PickObject-v0", "**BC before it:**", "2 steps", "- fm_il/PickObject-v0",
+                     "its train_config.json is not in this upload"):  # fmt: skip
         assert expected in card, expected
 
 
@@ -267,11 +268,16 @@ def test_a_shipped_fine_tuned_policy_card_gives_before_and_after_on_the_same_fre
     record = {"task": TASK, "kind": "finetuned", "bc_base": {"fresh_eval": fresh(out / shipped.BC_BASE, 0.89)},
               "fresh_eval": fresh(out, 0.95)}  # fmt: skip
     shipped.write_provenance(out, record)
-    card = (Path(publish_policy(out, "me/pick-ft", dry_run=tmp_path / "dry")) / "README.md").read_text()
+    staged = Path(publish_policy(out, "me/pick-ft", dry_run=tmp_path / "dry"))
+    card = (staged / "README.md").read_text()
     for expected in ("then residual RL fine-tuning (TD3)", "**95.0 %** over 100 episodes",
                      "Before / after (fresh evaluation, the same 100 held-out episodes, seeds from 300000",
-                     "BC 89 % -> **95 %** fine-tuned", "**BC before it:**", "123 steps"):  # fmt: skip
+                     "BC 89 % -> **95 %** fine-tuned", "**BC before it:**", "123 steps",
+                     "--config_path=bc_base/train_config.json", "the BC policy itself: `bc_base/`"):  # fmt: skip
         assert expected in card, expected
+    # the BC policy the card names goes up with it, as it ships
+    for name in ("model.safetensors", "config.json", "train_config.json"):
+        assert (staged / shipped.BC_BASE / name).read_bytes() == (out / shipped.BC_BASE / name).read_bytes()
     record["bc_base"]["fresh_eval"]["eval_seed"] = 0  # other episodes: no before / after claimed on them
     shipped.write_provenance(out, record)
     card = (Path(publish_policy(out, "me/pick-ft", dry_run=tmp_path / "dry2")) / "README.md").read_text()

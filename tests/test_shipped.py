@@ -130,6 +130,10 @@ def test_a_fine_tuned_policy_ships_with_the_bc_policy_it_replaces(tmp_path, monk
         "kind"
     ] == "bc"
     assert shipped.provenance(TASK)["kind"] == "finetuned" and (out / "finetune_config.json").exists()
+    # its record names the BC policy beside it, not the training machine's path (the folder it replaced)
+    assert (
+        json.loads((out / "finetune_config.json").read_text())["policy"]["pretrained_path"] == shipped.BC_BASE
+    )
     cfg = PreTrainedConfig.from_pretrained(out)
     policy = get_policy_class(cfg.type).from_pretrained(out, config=cfg)
     assert policy.residual is not None and policy.residual.mlp.out.bias[0].item() == 0.5

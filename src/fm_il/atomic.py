@@ -3,10 +3,15 @@ the old one or the new one, never a mix. Used by generation's journal and by eve
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
+
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2  # <fcntl.h>, <linux/fs.h>
 
 
 def fsync_dir(path: Path) -> None:
@@ -46,10 +51,39 @@ def replace_symlink(link: Path, target: str) -> None:
     fsync_dir(link.parent)
 
 
+def exchange_paths(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the system or
+    the filesystem has no such call. The standard library has none: ``os.replace`` cannot replace a folder
+    that holds files, so replacing one takes two renames, and a kill between them leaves neither in place."""
+    if sys.platform != "linux":
+        return False
+    renameat2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if renameat2 is None:  # glibc < 2.28
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL):  # the kernel or this filesystem cannot exchange
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
 def publish_folder(building: Path, final: Path) -> None:
-    """``building`` (complete) becomes ``final`` in one rename; an older ``final`` (a checkpoint a resumed run
-    is writing again, bit for bit) is removed first."""
+    """``building`` (complete) becomes ``final``: a kill at any moment leaves ``final`` either the old folder
+    or the new one, whole (on Linux: one exchange; the old one, then under ``building``'s name, is removed
+    after it, and a caller clears a leftover ``building`` before it builds again). Elsewhere the old folder
+    is renamed aside first, and a kill between the two renames leaves it there, beside a missing ``final``."""
+    if final.exists() and exchange_paths(building, final):
+        fsync_dir(final.parent)
+        shutil.rmtree(building)
+        return
     if final.exists():
-        shutil.rmtree(final)
+        aside = final.with_name(f".{final.name}.old")
+        shutil.rmtree(aside, ignore_errors=True)
+        os.rename(final, aside)
+        os.rename(building, final)
+        fsync_dir(final.parent)
+        shutil.rmtree(aside)
+        return
     os.rename(building, final)
     fsync_dir(final.parent)

@@ -140,18 +140,21 @@ def _training_of(model: Path) -> tuple[str, dict[str, Any]]:
     )
 
 
-def _bc_source_config(model: Path, finetune_config: dict[str, Any]) -> dict[str, Any] | None:
-    """The train_config of the BC checkpoint a fine-tuned policy started from: its ``bc_base/`` where it ships
-    with one (``fm_il_apps.shipped``), else the checkpoint it names, where that is on this disk."""
+def _bc_source_config(
+    model: Path, finetune_config: dict[str, Any]
+) -> tuple[dict[str, Any], str | None] | None:
+    """The train_config of the BC checkpoint a fine-tuned policy started from, and where the upload holds it:
+    its ``bc_base/`` where it ships with one (``fm_il_apps.shipped``; uploaded beside it), else the checkpoint it
+    names, where that is on this disk (not uploaded: None)."""
     from fm_il_apps.shipped import BC_BASE
 
+    shipped_with = model / BC_BASE / "train_config.json"
+    if shipped_with.exists():
+        return json.loads(shipped_with.read_text()), f"{BC_BASE}/train_config.json"
     source = finetune_config.get("policy", {}).get("pretrained_path")
-    for path in (
-        model / BC_BASE / "train_config.json",
-        Path(source) / "train_config.json" if source else None,
-    ):
-        if path is not None and path.exists():
-            return json.loads(path.read_text())
+    named = Path(model, source) / "train_config.json" if source else None
+    if named is not None and named.exists():
+        return json.loads(named.read_text()), None
     return None
 
 
@@ -176,7 +179,7 @@ def _fresh_before_after(model: Path) -> str | None:
     )
 
 
-def _train_command(train_config: dict[str, Any]) -> str:
+def _train_command(train_config: dict[str, Any], config_file: str | None = "train_config.json") -> str:
     from fm_il_apps.commands import policy_flags
 
     policy = train_config["policy"]
@@ -184,9 +187,9 @@ def _train_command(train_config: dict[str, Any]) -> str:
     args = [*policy_flags(policy["type"], frames), f"--dataset.repo_id={train_config['dataset']['repo_id']}",
             f"--steps={train_config['steps']}", f"--batch_size={train_config['batch_size']}",
             f"--seed={train_config['seed']}"]  # fmt: skip
-    return (
-        "fm-il train " + " ".join(args) + "   (every setting: lerobot-train --config_path=train_config.json)"
-    )
+    every = (f"every setting: lerobot-train --config_path={config_file}" if config_file
+             else "its train_config.json is not in this upload")  # fmt: skip
+    return "fm-il train " + " ".join(args) + f"   ({every})"
 
 
 def _task_of(kind: str, config: dict[str, Any], task: str | None) -> str:
@@ -230,7 +233,10 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
 
     config = json.loads((model / "config.json").read_text())
     kind, training = _training_of(model)
-    train_config = training if kind == "bc" else _bc_source_config(model, training)
+    bc_source = None if kind == "bc" else _bc_source_config(model, training)
+    train_config, bc_config_file = (
+        (training, "train_config.json") if kind == "bc" else (bc_source or (None, None))
+    )
     dataset = dataset_repo_id or (
         train_config["dataset"]["repo_id"] if train_config else task_spec(task).repo_id
     )
@@ -251,7 +257,7 @@ its tasks): {"behaviour cloning through LeRobot" if kind == "bc" else _finetune_
 - **Policy type:** `{config["type"]}`; frames: {", ".join(f"`{f}`" for f in frames)}; backbone: \
 `{config.get("backbone", "pointnet")}`{f"; mixing: `{config['mixing']}`" if config.get("mixing") else ""}.
 - **Task:** {task}: {spec.description}
-{_training_lines(kind, training, train_config, dataset, _fresh_before_after(model))}
+{_training_lines(kind, training, train_config, dataset, _fresh_before_after(model), bc_config_file)}
 - **Held-out success:** **{success["pc_success"]:.1f} %** over {success["n_episodes"]} episodes on held-out \
 objects (`lerobot-eval`, `--env.split=test`).
 
@@ -284,6 +290,7 @@ def _training_lines(
     train_config: dict[str, Any] | None,
     dataset: str,
     fresh: str | None = None,
+    bc_config_file: str | None = "train_config.json",
 ) -> str:
     link = f"[`{dataset}`](https://huggingface.co/datasets/{dataset})"
     if kind == "bc":
@@ -315,7 +322,12 @@ def _training_lines(
                          f"{steps} env steps (checkpoint chosen on the training objects).")  # fmt: skip
     if train_config is not None:
         lines.append(
-            f"- **BC before it:** {link}, {train_config['steps']} steps; `{_train_command(train_config)}`"
+            f"- **BC before it:** {link}, {train_config['steps']} steps; `{_train_command(train_config, bc_config_file)}`"
+            + (
+                f"; the BC policy itself: `{Path(bc_config_file).parent}/`"
+                if bc_config_file and "/" in bc_config_file
+                else ""
+            )
         )
     else:
         lines.append(f"- **BC before it:** on {link} (its train_config is not on this machine)")
@@ -335,6 +347,7 @@ def stage_policy(
     from lerobot.configs.policies import PreTrainedConfig
 
     import lerobot_policy_fm_il  # noqa: F401  (registers the fm-il policy types)
+    from fm_il_apps.shipped import BC_BASE
 
     model = Path(model)
     for name in ("config.json", "model.safetensors"):
@@ -350,6 +363,11 @@ def stage_policy(
     for pattern in POLICY_FILES:
         for f in model.glob(pattern):
             shutil.copy2(f, out / f.name)
+    if (model / BC_BASE).is_dir():  # a shipped fine-tuned policy: the BC policy it started from goes with it
+        (out / BC_BASE).mkdir()
+        for pattern in POLICY_FILES:
+            for f in (model / BC_BASE).glob(pattern):
+                shutil.copy2(f, out / BC_BASE / f.name)
     model_card(model, repo_id, task, success, dataset_repo_id).save(str(out / "README.md"))
     return out
 

@@ -21,11 +21,11 @@ import dataclasses
 import hashlib
 import json
 import shutil
-import tempfile
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
+from fm_il.atomic import publish_folder, write_json_atomic
 from fm_il.errors import ConfigError
 from fm_il.tasks import task_spec
 
@@ -136,28 +136,33 @@ def ship_checkpoint(
         raise ConfigError(
             f"{checkpoint} is not {bc_base} plus a residual: ship it with the BC policy it started from"
         )
-    with tempfile.TemporaryDirectory() as tmp:
-        # both copied first: either may be (inside) the folder replaced below, e.g. a BC base shipped again alone
-        checkpoint = Path(
-            shutil.copytree(checkpoint, Path(tmp) / "checkpoint", ignore=shutil.ignore_patterns(BC_BASE))
-        )
-        if bc_base is not None:
-            bc_base = Path(
-                shutil.copytree(bc_base, Path(tmp) / BC_BASE, ignore=shutil.ignore_patterns(BC_BASE))
-            )
-        if out.exists():
-            shutil.rmtree(out)
-        out.mkdir(parents=True)
-        shipped.save_pretrained(out)
-        for pattern in PROCESSOR_FILES + (FINETUNE_FILES if bc_base is not None else ()):
-            for f in checkpoint.glob(pattern):
-                shutil.copy2(f, out / f.name)
-        if bc_base is not None:
-            shutil.copytree(bc_base, out / BC_BASE)
-    write_provenance(out, record)
+    # Built whole beside the shipped folder, then swapped in (fm_il.atomic.publish_folder): a kill at any moment
+    # leaves the package's policy the old one or the new one, never none or half of each. The sources are read
+    # before the swap, so either may be (inside) the folder being replaced, e.g. a BC base shipped again alone.
+    building = out.with_name(f".{out.name}.building")
+    shutil.rmtree(building, ignore_errors=True)
+    building.mkdir(parents=True)
+    shipped.save_pretrained(building)
+    for pattern in PROCESSOR_FILES + (FINETUNE_FILES if bc_base is not None else ()):
+        for f in checkpoint.glob(pattern):
+            shutil.copy2(f, building / f.name)
+    if bc_base is not None:
+        shutil.copytree(bc_base, building / BC_BASE, ignore=shutil.ignore_patterns(BC_BASE))
+        _name_the_shipped_base(building / "finetune_config.json")
+    write_provenance(building, record)
+    publish_folder(building, out)
     return out
+
+
+def _name_the_shipped_base(finetune_config: Path) -> None:
+    """The fine-tuning's record names the BC policy it started from by its path on the training machine (for a
+    shipped one: the package folder this policy now replaces); shipped, it names the copy beside it."""
+    if finetune_config.exists():
+        config = json.loads(finetune_config.read_text())
+        config.setdefault("policy", {})["pretrained_path"] = BC_BASE  # relative to the policy folder
+        write_json_atomic(finetune_config, config)
 
 
 def write_provenance(policy_dir: Path, record: dict[str, Any]) -> None:
     """A shipped policy's provenance file (also rewritten alone when only its list of candidates changes)."""
-    (policy_dir / PROVENANCE).write_text(json.dumps(record, indent=1) + "\n")
+    write_json_atomic(policy_dir / PROVENANCE, record)

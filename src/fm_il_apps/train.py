@@ -45,11 +45,13 @@ def main(argv: list[str]) -> int:
     from lerobot.scripts import lerobot_train
 
     from fm_il.fast_dataset import InMemoryLeRobotDataset
+    from lerobot_policy_fm_il.lerobot_train_hook import exit_after_distributed_training
 
     # The one seam LeRobot offers: make_dataset / make_train_eval_datasets construct the dataset
     # through this module-level name.
     dataset_factory.LeRobotDataset = InMemoryLeRobotDataset
     whole_checkpoints(lerobot_train)
+    exit_after_distributed_training()  # a torch deadlock at a multi-process run's teardown (see there)
     if not any(a.startswith("--num_workers") for a in argv):
         argv = [*argv, "--num_workers=0"]
     return run_lerobot_main("lerobot-train", lerobot_train.main, argv)

@@ -23,9 +23,13 @@ from lerobot_policy_fm_il.frameminer_ma.processor_frameminer_ma import make_fram
 from lerobot_policy_fm_il.frameminer_tg.configuration_frameminer_tg import FrameMinerTGConfig
 from lerobot_policy_fm_il.frameminer_tg.modeling_frameminer_tg import FrameMinerTGPolicy
 from lerobot_policy_fm_il.frameminer_tg.processor_frameminer_tg import make_frameminer_tg_pre_post_processors
-from lerobot_policy_fm_il.lerobot_train_hook import name_damaged_dataset_in_lerobot_train
+from lerobot_policy_fm_il.lerobot_train_hook import (
+    exit_after_distributed_lerobot_train,
+    name_damaged_dataset_in_lerobot_train,
+)
 
 name_damaged_dataset_in_lerobot_train()
+exit_after_distributed_lerobot_train()
 
 # policy type -> (config, policy, processor factory), for fm-il's own tools and tests.
 POLICIES = {
