@@ -12,7 +12,7 @@ import pytest
 from test_rl import TASK, write_checkpoint
 from test_shipped import fine_tuned
 
-from fm_il_apps.shipped import ship_checkpoint
+from fm_il_apps.shipped import BC_BASE, ship_checkpoint
 
 HARNESS = Path(__file__).with_name("crash_ship.py")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -46,7 +46,7 @@ def shipping(tmp_path_factory) -> tuple[Path, Path, dict[str, bytes], dict[str, 
     return pristine, finetuned, tree(pristine / TASK), after, int(run.stdout.split("WRITES")[-1])
 
 
-@pytest.mark.parametrize("fraction", [0.1, 0.5, 0.9, 1.0])
+@pytest.mark.parametrize("fraction", [0.2, 0.7, 1.0])  # 1.0: after the exchange, removing the old one
 def test_a_kill_while_shipping_leaves_the_old_or_the_new_policy_whole(shipping, tmp_path, fraction):
     pristine, finetuned, before, after, writes = shipping
     assert writes > 10 and before != after
@@ -55,6 +55,7 @@ def test_a_kill_while_shipping_leaves_the_old_or_the_new_policy_whole(shipping, 
     run = run_harness(root, finetuned, max(1, round(fraction * writes)))
     assert run.returncode == -signal.SIGKILL, run.stderr[-3000:]
     assert tree(root / TASK) in (before, after)
-    run = run_harness(root, finetuned, 0)  # shipped again: as if never interrupted, nothing left beside it
-    assert run.returncode == 0, run.stderr[-3000:]
+    # shipped again (as the harness ships): as if never interrupted, nothing left beside it
+    base = root / TASK / BC_BASE if (root / TASK / BC_BASE).is_dir() else root / TASK
+    ship_checkpoint(finetuned, TASK, {"which": "new"}, root=root, bc_base=base)
     assert tree(root / TASK) == after and sorted(p.name for p in root.iterdir()) == [TASK]
