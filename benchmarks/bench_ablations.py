@@ -28,6 +28,7 @@ from benchmarks.bench_recipe import RECIPE, ROWS
 from benchmarks.common import (
     RUN_EVAL,
     RUN_MODEL,
+    complete_demos,
     cpu_model,
     locked,
     parse_deadline,
@@ -35,7 +36,7 @@ from benchmarks.common import (
     write_result,
 )
 from fm_il.experts import default_expert
-from fm_il.generate import env_kwargs, generate_dataset, observation_options
+from fm_il.generate import env_kwargs, observation_options
 from fm_il.tasks import TASKS
 
 NAME = "ablations"
@@ -133,8 +134,7 @@ def run_one(name: str, task: str, variant: str, seed: int, args: argparse.Namesp
     ablation, recipe, expert = table[name], ROWS[RECIPE], args.expert or default_expert(task)
     dataset = dataset_root(task, ablation, args.demos, expert)
     with locked(dataset):
-        generate_dataset(task, dataset, n_episodes=args.demos, seed=0, expert=expert, resume=dataset.exists(),
-                         progress=False, **ablation.observation)  # fmt: skip
+        complete_demos(task, dataset, args.demos, expert=expert, **ablation.observation)
     rargs = argparse.Namespace(task=task, dataset=str(dataset), steps=args.steps or recipe.steps,
                                batch_size=recipe.batch_size, eval_episodes=args.eval_episodes,
                                eval_batch_size=args.eval_batch_size, output_dir=str(args.output_dir))  # fmt: skip

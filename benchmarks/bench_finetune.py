@@ -48,6 +48,7 @@ from benchmarks.common import (  # noqa: E402
     RUN_EVAL,
     RUN_MODEL,
     can_resume,
+    complete_demos,
     cpu_features,
     cpu_model,
     expert_suffix,
@@ -195,10 +196,7 @@ def bc_checkpoint(args: argparse.Namespace, seed: int) -> tuple[Path, dict] | No
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=recipe.steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
                                output_dir=str(args.output_dir / "bc"))  # fmt: skip
-    from fm_il.generate import generate_dataset
-
-    generate_dataset(args.task, dataset, n_episodes=recipe.demos, seed=0, expert=args.expert, resume=dataset.exists(),
-                     progress=False)  # fmt: skip
+    complete_demos(args.task, dataset, recipe.demos, expert=args.expert)
     info = train(
         args.variant, rargs, seed, recipe.flags, run_dir, save_every=SAVE_EVERY, deadline=args.deadline
     )
@@ -361,16 +359,14 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
     policy and the run's ``best/`` on the same fresh held-out episodes."""
     import statistics
 
-    from fm_il.generate import generate_dataset
     from fm_il_apps.rl.finetune import BEST, run_summary
 
     model, prov = shipped_bc_policy(args.task), bc_provenance(args.task)
     out = args.output_dir / f"{settings}_seed{seed}"
-    # the demos the shipped policy learned from, replayed as residuals (made again where outputs/ lacks them)
+    # the demos the shipped policy learned from, replayed as residuals (made again where outputs/ lacks them,
+    # finished where a generation was stopped: also on resume, so a run never goes on with part of them)
     demos = bc_dataset(args.task, run_expert(prov), ROWS[RECIPE].demos)
-    if not (out / CURVE).exists():
-        generate_dataset(args.task, demos, n_episodes=ROWS[RECIPE].demos, seed=0, expert=run_expert(prov),
-                         resume=demos.exists(), progress=False)  # fmt: skip
+    complete_demos(args.task, demos, ROWS[RECIPE].demos, expert=run_expert(prov))
     curve = finetune(args, model, seed, out, settings, (f"--td3.demos={demos}",))
     if curve is None:
         raise SystemExit(f"stopped at the deadline; rerun the same command to resume {out}")

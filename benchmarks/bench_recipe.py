@@ -37,6 +37,7 @@ from benchmarks.common import (
     RESULTS,
     RUN_EVAL,
     RUN_MODEL,
+    complete_demos,
     cpu_model,
     expert_suffix,
     fits,
@@ -47,7 +48,6 @@ from benchmarks.common import (
     write_result,
 )
 from fm_il.experts import EXPERT_KINDS
-from fm_il.generate import generate_dataset
 
 COSINE = ("--policy.lr_schedule=warmup_cosine", "--policy.lr_warmup_steps=500")
 EMA = ("--policy.ema_decay=0.999",)
@@ -242,8 +242,9 @@ def main() -> None:
         row = ROWS[row_name]
         rargs = row_args(row, args)
         # Generate (or finish) the row's demos; a complete dataset made with the same settings is kept.
-        gen = generate_dataset(args.task, row.dataset, n_episodes=row.demos, seed=0, action_noise=row.action_noise,
-                               expert=row.expert, resume=Path(row.dataset).exists(), progress=False)  # fmt: skip
+        gen = complete_demos(
+            args.task, Path(row.dataset), row.demos, action_noise=row.action_noise, expert=row.expert
+        )
         datasets[row.dataset] = {"episodes": gen.episodes, "attempts": gen.attempts, "expert": row.expert,
                                  "expert_success": gen.success_rate, "action_noise": row.action_noise}  # fmt: skip
         for seed in args.seeds:

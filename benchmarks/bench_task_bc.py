@@ -49,6 +49,7 @@ from benchmarks.common import (
     RUN_EVAL,
     RUN_MODEL,
     bc_datasets,
+    complete_demos,
     cpu_model,
     expert_suffix,
     fits,
@@ -60,7 +61,7 @@ from benchmarks.common import (
     write_result,
 )
 from fm_il.experts import EXPERT_KINDS, default_expert
-from fm_il.generate import GenerationResult, generate_dataset
+from fm_il.generate import GenerationResult
 from fm_il.tasks import TASKS, task_spec
 
 
@@ -156,8 +157,7 @@ def main() -> None:
     out = Path(args.output_dir or f"outputs/bench_task_bc/{args.task}")
     path = RESULTS / f"{name}.json"
     with locked(dataset):  # a second queue on this task waits here, then resumes the finished dataset
-        gen = generate_dataset(args.task, dataset, n_episodes=args.demos, seed=0, resume=dataset.exists(),
-                               progress=False, expert=expert)  # fmt: skip
+        gen = complete_demos(args.task, dataset, args.demos, expert=expert)
     steps = args.steps or recipe.steps
     rargs = argparse.Namespace(task=args.task, dataset=str(dataset), steps=steps, batch_size=recipe.batch_size,
                                eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,

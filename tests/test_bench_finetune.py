@@ -6,7 +6,6 @@ import json
 
 import pytest
 
-import fm_il.generate
 from benchmarks import bench_finetune, common
 from benchmarks.bench_finetune import bc_run, shipped_copy, starting_point
 from benchmarks.common import RUN_MODEL, run_expert
@@ -58,7 +57,7 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
         raise AssertionError("trained the starting point again")
 
     monkeypatch.setattr(bench_finetune, "train", must_not_train)
-    monkeypatch.setattr(fm_il.generate, "generate_dataset", lambda *a, **k: None)
+    monkeypatch.setattr(bench_finetune, "complete_demos", lambda *a, **k: None)
     run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
     run_dir.mkdir(parents=True)
     (run_dir / bench_finetune.BC_RESULT).write_text(
@@ -75,7 +74,7 @@ def test_a_resumed_fine_tuning_reuses_the_bc_run_it_trained_itself(tmp_path, mon
 def test_a_bc_run_cut_short_is_trained_on_and_evaluated_only_once_trained(tmp_path, monkeypatch):
     """A BC starting point that the deadline stopped has no result (nothing evaluated a half-trained policy);
     the call that finishes it evaluates its own checkpoint once and keeps the result; later calls reuse it."""
-    monkeypatch.setattr(fm_il.generate, "generate_dataset", lambda *a, **k: None)
+    monkeypatch.setattr(bench_finetune, "complete_demos", lambda *a, **k: None)
     run_dir = tmp_path / "bc" / "fm_ma_target_seed4242"
 
     def must_not_evaluate(*a, **k):

@@ -219,3 +219,26 @@ def test_the_demo_set_record_counts_the_whole_sets_frames_also_when_generation_r
     demos = demo_set_record(gen, "scripted")
     total = LeRobotDatasetMetadata("fm_il/PickObject-v0", root=root).total_frames
     assert demos["total_frames"] == total > 0 and demos["episodes"] == 2 and demos["root"] == str(root)
+
+
+def test_benchmarks_stop_on_demos_whose_generation_was_interrupted(tmp_path, monkeypatch):
+    """Ctrl-C / SIGTERM stops a generation early and it returns (episodes kept, ``interrupted`` set): a benchmark
+    stops there, naming it, rather than train or fine-tune on the few demos written so far."""
+    import fm_il.generate
+    from benchmarks.common import complete_demos
+    from fm_il.generate import GenerationResult
+
+    calls = []
+
+    def generate(task, root, n_episodes, seed, resume, progress, **kwargs):
+        calls.append((task, root, n_episodes, seed, resume, progress, kwargs))
+        return GenerationResult(root, episodes=25 if interrupted else 100, frames=0, attempts=25, seconds=1.0,
+                                interrupted=interrupted)  # fmt: skip
+
+    monkeypatch.setattr(fm_il.generate, "generate_dataset", generate)
+    interrupted = True
+    with pytest.raises(SystemExit, match=r"stopped while generating .*demos \(25 of 100 demos kept\); rerun"):
+        complete_demos("MoveBucket-v0", tmp_path / "demos", 100, expert="rl")
+    interrupted = False
+    assert complete_demos("MoveBucket-v0", tmp_path / "demos", 100, expert="rl").episodes == 100
+    assert calls[-1] == ("MoveBucket-v0", tmp_path / "demos", 100, 0, False, False, {"expert": "rl"})

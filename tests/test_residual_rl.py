@@ -240,6 +240,27 @@ def test_demos_are_relabelled_as_residuals_of_the_base(tmp_path):
     assert [round(t.discount, 6) for t in dense] == [0.81, 0.0, 0.0]
 
 
+def test_demos_whose_generation_stopped_early_are_refused_by_name(tiny_dataset, tmp_path):
+    """A generation stopped by Ctrl-C / SIGTERM leaves a valid LeRobot dataset of the episodes so far: fine-tuning
+    on it would replay part of the demos without a word."""
+    import json
+    import shutil
+
+    from fm_il.errors import ConfigError
+    from fm_il.generate import PROGRESS_FILE
+    from fm_il_apps.rl.finetune import demo_episodes
+
+    root = tmp_path / "demos"
+    shutil.copytree(tiny_dataset, root)
+    assert len(demo_episodes(root, TASK)) == 2  # a finished generation reads as usual
+    progress = root / "meta" / PROGRESS_FILE
+    progress.write_text(json.dumps(json.loads(progress.read_text()) | {"n_episodes": 5}))
+    with pytest.raises(
+        ConfigError, match=r"holds 2 of the 5 episodes .* --episodes 5 --seed 0 --expert \w+ --resume"
+    ):
+        demo_episodes(root, TASK)
+
+
 def test_the_critic_state_is_the_privileged_state_without_extras_online_and_in_the_demos(tmp_path):
     """``--td3.critic_state``: what the critics read besides the features is the state experts' privileged
     state (less the task's extras), computed from the observation's own keys, online and in the demos."""

@@ -421,6 +421,21 @@ def generate_dataset(
 COUNTERS = ("attempts", "episodes", "retry", "episode_seeds", "files", "commit")
 
 
+def unfinished_generation(root: str | Path) -> str | None:
+    """What is missing from a dataset that ``fm-il generate`` stopped before its target (Ctrl-C, SIGTERM, a
+    kill: the episodes committed so far are a valid LeRobot dataset, so nothing else notices), or None."""
+    path = Path(root) / "meta" / PROGRESS_FILE
+    if not path.exists():
+        return None
+    state = json.loads(path.read_text())
+    if state.get("shard") is not None or state.get("episodes", 0) >= state.get("n_episodes", 0):
+        return None
+    return (f"{root} holds {state['episodes']} of the {state['n_episodes']} episodes its generation was asked for "
+            f"(stopped before the end): finish it with fm-il generate --task {state['task']} --root {root} "
+            f"--episodes {state['n_episodes']} --seed {state['seed']} --expert {state['expert']} --resume "
+            "(and the other options it was started with)")  # fmt: skip
+
+
 def _commit(root: Path, progress_path: Path, journal: Journal, state: dict) -> None:
     """The dataset as it is now (finalised) becomes what a resume trusts: its rewritten metadata copied into
     the journal, every file and its size in the progress file (replaced atomically), then the committed

@@ -327,7 +327,10 @@ def load_residual_policy(policy_cfg: PreTrainedConfig, weights: Path | str, td3:
 def demo_episodes(root: str | Path, task: str) -> list[dict[str, torch.Tensor]]:
     """A demo dataset's episodes (LeRobot keys; ``action`` in env units), read with LeRobot's dataset."""
     from fm_il.fast_dataset import InMemoryLeRobotDataset
+    from fm_il.generate import unfinished_generation
 
+    if (missing := unfinished_generation(root)) is not None:
+        raise ConfigError(f"--td3.demos: {missing}")
     ds = InMemoryLeRobotDataset(task_spec(task).repo_id, root=root)
     cols, episodes = ds._columns, []
     keys = [k for k in cols if k.startswith("observation.")] + ["action", "next.reward", "next.success"]
