@@ -132,15 +132,14 @@ def torch_threads() -> int:
     return int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
 
 
-def complete_demos(task: str, root: Path, n_episodes: int, **kwargs):
+def complete_demos(task: str, root: Path, n_episodes: int, seed: int = 0, progress: bool = False, **options):
     """``fm_il.generate.generate_dataset`` (resumed where ``root`` exists), its result only once the dataset is
     complete: a generation stopped by Ctrl-C or SIGTERM returns early with ``interrupted`` set (committed
     episodes kept), and a benchmark that went on would train or fine-tune on the few demos written so far."""
     from fm_il.generate import generate_dataset
 
-    kwargs.setdefault("progress", False)
-    gen = generate_dataset(task, root, n_episodes=n_episodes, seed=kwargs.pop("seed", 0), resume=Path(root).exists(),
-                           **kwargs)  # fmt: skip
+    gen = generate_dataset(task, root, n_episodes=n_episodes, seed=seed, resume=Path(root).exists(), progress=progress,
+                           **options)  # fmt: skip
     if gen.interrupted:
         raise SystemExit(f"stopped while generating {root} ({gen.episodes} of {n_episodes} demos kept); "
                          "rerun the same command to finish it")  # fmt: skip

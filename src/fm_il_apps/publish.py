@@ -233,9 +233,10 @@ def model_card(model: Path, repo_id: str, task: str, success: dict[str, Any], da
 
     config = json.loads((model / "config.json").read_text())
     kind, training = _training_of(model)
-    bc_source = None if kind == "bc" else _bc_source_config(model, training)
     train_config, bc_config_file = (
-        (training, "train_config.json") if kind == "bc" else (bc_source or (None, None))
+        (training, "train_config.json")
+        if kind == "bc"
+        else (_bc_source_config(model, training) or (None, None))
     )
     dataset = dataset_repo_id or (
         train_config["dataset"]["repo_id"] if train_config else task_spec(task).repo_id
@@ -360,14 +361,12 @@ def stage_policy(
     task = _task_of(kind, training, task)
     success = _held_out_success(model, task, eval_info, eval_episodes)
     out = _fresh_dir(out)
-    for pattern in POLICY_FILES:
-        for f in model.glob(pattern):
-            shutil.copy2(f, out / f.name)
-    if (model / BC_BASE).is_dir():  # a shipped fine-tuned policy: the BC policy it started from goes with it
-        (out / BC_BASE).mkdir()
+    # a shipped fine-tuned policy: the BC policy it started from (bc_base/) goes with it
+    for folder in (Path(), Path(BC_BASE)) if (model / BC_BASE).is_dir() else (Path(),):
+        (out / folder).mkdir(exist_ok=True)
         for pattern in POLICY_FILES:
-            for f in (model / BC_BASE).glob(pattern):
-                shutil.copy2(f, out / BC_BASE / f.name)
+            for f in (model / folder).glob(pattern):
+                shutil.copy2(f, out / folder / f.name)
     model_card(model, repo_id, task, success, dataset_repo_id).save(str(out / "README.md"))
     return out
 

@@ -20,8 +20,8 @@ def exit_after_distributed_training() -> None:
     """Each process of a multi-process run leaves right after ``Accelerator.end_training()`` (the last call of
     LeRobot's ``train()``), with status 0 and its streams flushed, instead of tearing ``train()``'s locals down.
 
-    Why: with gloo (CPU processes) that teardown can deadlock in torch 2.11 (seen 3 times in CI, about 1 run
-    in 8 here under load; gdb stacks in benchmarks/NOTEBOOK.md, session 42). Dropping the DDP-wrapped policy
+    Why: with gloo (CPU processes) that teardown can deadlock in torch 2.11 (seen 3 times in CI, 2 runs in 11
+    here under load; gdb stacks in benchmarks/NOTEBOOK.md, session 42). Dropping the DDP-wrapped policy
     destroys its reducer's ProcessGroupGloo, whose destructor takes the work mutex while the main thread holds
     the GIL; meanwhile a gloo worker thread that holds that mutex is freeing the last barrier's work, whose
     tensors have Python objects, and waits for the GIL. By then every checkpoint is written and every rank
