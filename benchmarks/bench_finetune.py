@@ -34,6 +34,7 @@ import argparse
 import datetime as dt
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -65,6 +66,9 @@ from fm_il_apps.commands import console_script  # noqa: E402
 from fm_il_apps.rl.finetune import CURVE, PRETRAINED  # noqa: E402
 from fm_il_apps.rl.ppo import CHECKPOINTS  # noqa: E402
 from fm_il_apps.shipped import bc_provenance, shipped_bc_policy  # noqa: E402
+
+if TYPE_CHECKING:
+    from fm_il_apps.rl.residual_td3 import ResidualTD3Config
 
 BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
 # CRR online with the dense reward and state-reading critics, the actor held for 20 000 critic-only updates
@@ -296,13 +300,30 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
-def loop_speeds(
-    task: str, model: Path, num_envs: int, steps: int = 300, repeats: int = 3
-) -> dict[str, float]:
+def td3_config(flags: tuple[str, ...], **overrides) -> ResidualTD3Config:
+    """The ``ResidualTD3Config`` a setting's ``--td3.*`` flags give ``fm-il finetune`` (parsed by draccus, as
+    there), with ``overrides``."""
+    import dataclasses
+
+    import draccus
+
+    from fm_il_apps.rl.residual_td3 import ResidualTD3Config
+
+    args = ["--" + f.removeprefix("--td3.") for f in flags if f.startswith("--td3.")]
+    return dataclasses.replace(draccus.parse(ResidualTD3Config, args=args), **overrides)
+
+
+def loop_speeds(task: str, model: Path, num_envs: int, td3_flags: tuple[str, ...] = (), steps: int = 300,
+                repeats: int = 3) -> dict[str, float]:  # fmt: skip
     """Env steps/s of the training vector env alone (random actions) and with the policy in the loop (the
-    frozen base + the residual actor choosing every action, as fine-tuning collects, no updates), the envs
-    in one vector env and in ``ResidualTD3Config.env_groups`` groups stepped in turn (what training uses):
-    medians of ``repeats``, measured back to back in this process."""
+    frozen base + the residual actor choosing every action, as fine-tuning collects), the envs in one vector
+    env and in ``ResidualTD3Config.env_groups`` groups stepped in turn (what training uses), without updates
+    and with the updates of the setting ``td3_flags`` at its rate (training's speed); and what each piece
+    costs alone, in core-milliseconds per env step (the env, the frozen base's forward pass, the updates), and
+    the most env steps/s those costs allow on this machine's cores if nothing waited. Medians of ``repeats``,
+    measured back to back in this process."""
+    import dataclasses
+    import os
     import statistics
     import time
 
@@ -312,11 +333,13 @@ def loop_speeds(
 
     from fm_il.envs.lerobot_env import FrameMiningEnvConfig
     from fm_il.tasks import task_spec
-    from fm_il_apps.rl.finetune import load_residual_policy, observation_batcher
+    from fm_il_apps.rl.finetune import critic_state_of, load_residual_policy, observation_batcher
+    from fm_il_apps.rl.loop import collection_threads, intra_op_threads
     from fm_il_apps.rl.ppo import make_env_groups
-    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, ResidualTD3Config, Segment
+    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, Segment
 
-    gym_id, kwargs = task_spec(task).gym_id, {"split": "train", "render_mode": None}
+    spec = task_spec(task)
+    gym_id, kwargs = spec.gym_id, {"split": "train", "render_mode": None}
     (envs,) = make_env_groups(gym_id, kwargs, num_envs, 1, end_on_success=True)
     envs.reset(seed=0)
     rng, alone = np.random.default_rng(0), []
@@ -327,30 +350,74 @@ def loop_speeds(
         alone.append(steps * num_envs / (time.perf_counter() - t0))
     cfg = PreTrainedConfig.from_pretrained(model)
     cfg.pretrained_path = model
-    td3 = ResidualTD3Config(learning_starts=10**12, num_envs=num_envs)  # collection only
+    td3 = td3_config(td3_flags, num_envs=num_envs)
     policy, pre, post = load_residual_policy(cfg, model, td3, torch.device("cpu"))
-    algo = ResidualTD3(policy.residual, policy.residual_obs_dim, policy.action_dim, td3, 0)
-    batcher = observation_batcher(FrameMiningEnvConfig(task=task), pre)
+    obs_dim = policy.residual_observation_dim(td3.critic_layout)
+    state_dim = spec.base_frame_state_dim if td3.critic_state else 0
+    algo = ResidualTD3(policy.residual, obs_dim, policy.action_dim, td3, 0, state_dim=state_dim,
+                       actor_index=policy.residual_input_index(td3.critic_layout))  # fmt: skip
+    env_cfg = FrameMiningEnvConfig(task=task)
+    critic_state = None
+    if td3.critic_state:
+        keys, state = env_cfg.features_map, critic_state_of(task)
+        critic_state = lambda obs: state({keys[k]: v for k, v in obs.items()})  # noqa: E731
+    batcher = observation_batcher(env_cfg, pre)
+    replay = Replay(steps * num_envs * repeats * 3, obs_dim + state_dim, policy.action_dim)
     speeds = {}
-    for name, groups in (("one_group", [envs]),
-                         ("groups", make_env_groups(gym_id, kwargs, num_envs, td3.groups, end_on_success=True))):  # fmt: skip
-        segment = Segment(groups, FrozenBase(policy, batcher, num_envs), algo,
-                          Replay(steps * num_envs, policy.residual_obs_dim, policy.action_dim), None,
-                          lambda a: post(a).numpy(), [])  # fmt: skip
+    runs = (("one_group", [envs], False), ("groups", None, False), ("training", None, True))
+    for name, groups, updates in runs:
+        groups = groups or make_env_groups(gym_id, kwargs, num_envs, td3.groups, end_on_success=True)
+        # no updates: a replay they never start on; with them: from the first step, at the setting's rate
+        algo.cfg = dataclasses.replace(td3, learning_starts=1 if updates else 10**12)
+        segment = Segment(groups, FrozenBase(policy, batcher, num_envs, critic_state, td3.critic_layout), algo,
+                          replay, None, lambda a: post(a).numpy(), [])  # fmt: skip
         in_loop = []
         for r in range(repeats):
-            segment.replay.size = segment.replay.cursor = 0
             t0 = time.perf_counter()
             segment.run(steps, seed=r)
             in_loop.append(steps * num_envs / (time.perf_counter() - t0))
         speeds[name] = statistics.median(in_loop)
         for g in groups:
             g.close()
+    # Each piece alone, nothing else running, with the threads training gives it.
+    rows = num_envs // td3.groups  # the frozen base reads one group's observations per call
+    (probe,) = make_env_groups(gym_id, kwargs, rows, 1, end_on_success=True)
+    obs = {k: torch.as_tensor(np.asarray(v)) for k, v in probe.reset(seed=0)[0].items()}
+    probe.close()
+    base = FrozenBase(policy, batcher, rows, critic_state, td3.critic_layout)
+    algo.cfg = dataclasses.replace(td3, critic_warmup_updates=0)  # the actor's updates count too
+    batch = replay.sample(td3.batch_size, algo.generator)
+    base_ms, update_ms = [], []
+    with intra_op_threads(collection_threads(num_envs)):
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(20):
+                base.observe(obs)
+            base_ms.append((time.perf_counter() - t0) * 1000 / (20 * rows))
+            t0 = time.perf_counter()
+            for _ in range(10 * td3.policy_delay):  # whole cycles of critic and actor updates
+                algo.update(batch)
+            update_ms.append((time.perf_counter() - t0) * 1000 / (10 * td3.policy_delay))
+    env_ms = 1000 * num_envs / statistics.median(alone)  # each env process on a core of its own
+    base_ms, update_ms = statistics.median(base_ms), statistics.median(update_ms)
+    cores = min(os.cpu_count() or 1, num_envs + 1)  # the envs and this process: at most that many busy
     return {
         "env_only_steps_per_s": statistics.median(alone),
         "policy_in_loop_one_group_steps_per_s": speeds["one_group"],
         "policy_in_loop_steps_per_s": speeds["groups"],
+        "policy_in_loop_training_steps_per_s": speeds["training"],
         "env_groups": td3.groups,
+        "updates_per_env_step": td3.updates_per_env_step,
+        "td3_flags": list(td3_flags),
+        "env_core_ms_per_step": env_ms,
+        "frozen_base_core_ms_per_step": base_ms,
+        "update_core_ms": update_ms,
+        "cores_used": cores,
+        # cores / (core-ms of one env step): the ceiling if every core were busy all the time
+        "cpu_bound_collection_steps_per_s": min(statistics.median(alone), 1000 * cores / (env_ms + base_ms)),
+        "cpu_bound_training_steps_per_s": min(
+            statistics.median(alone), 1000 * cores / (env_ms + base_ms + td3.updates_per_env_step * update_ms)
+        ),
     }
 
 
@@ -388,14 +455,16 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             # rows without it ran while the target critics stayed frozen during the critic-only warm-up
             "warmup_targets_follow": True, **({"shared_cpu": args.shared_cpu} if args.shared_cpu else {}),
             "trained_on": trained_split(out / BEST), "run_dir": str(out),
-            **loop_speeds(args.task, model, num_envs), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
+            **loop_speeds(args.task, model, num_envs, SETTINGS[settings]), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
-def speeds_main(tasks: list[str], num_envs: int = 2) -> None:
-    """``--speeds``: every task's env alone and with its shipped policy in the loop, one run, one JSON."""
+def speeds_main(tasks: list[str], settings: str, num_envs: int = 2) -> None:
+    """``--speeds``: every task's env alone and with its shipped policy in the loop (updates: ``settings``'),
+    one run, one JSON."""
     rows = []
     for task in tasks:
-        row = {"task": task, "num_envs": num_envs, **loop_speeds(task, shipped_bc_policy(task), num_envs)}
+        row = {"task": task, "num_envs": num_envs, "settings": settings,
+               **loop_speeds(task, shipped_bc_policy(task), num_envs, SETTINGS[settings])}  # fmt: skip
         row["in_loop_over_env"] = row["policy_in_loop_steps_per_s"] / row["env_only_steps_per_s"]
         rows.append(row)
         print(json.dumps(row))
@@ -429,7 +498,9 @@ def main() -> None:
     )
     args = p.parse_args()
     if args.speeds:
-        return speeds_main([args.task] if args.task else sorted(TASKS))
+        if len(args.settings) != 1 or not is_residual(args.settings[0]):
+            p.error("--speeds measures one residual setting's updates: pass one --settings residual_td3...")
+        return speeds_main([args.task] if args.task else sorted(TASKS), args.settings[0])
     if args.task is None:
         p.error("--task is required (except with --speeds)")
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))

@@ -406,20 +406,44 @@ def _finetune_table(name: str) -> list[str]:
 
 
 def _loop_speed_table() -> list[str]:
-    """Fine-tuning's collection speed beside the env's own, per task, one run (``bench_finetune --speeds``)."""
+    """Fine-tuning's collection speed beside the env's own, per task, one run (``bench_finetune --speeds``),
+    with what each piece costs and the ceiling those costs allow on the machine's cores."""
     res = _load("finetune_speeds")
     if res is None:
         return []
-    rows = [[f"`{r['task']}`", f"{r['env_only_steps_per_s']:.0f}", f"{r['policy_in_loop_one_group_steps_per_s']:.0f}",
-             f"{r['policy_in_loop_steps_per_s']:.0f}", f"{100 * r['in_loop_over_env']:.0f} %"] for r in res["rows"]]  # fmt: skip
-    groups = res["rows"][0]["env_groups"]
-    return ["Collection speed of residual fine-tuning with 2 envs: the env alone (random actions) and with the "
+    first = res["rows"][0]
+    groups, costs = first["env_groups"], "update_core_ms" in first
+    rows = []
+    for r in res["rows"]:
+        row = [f"`{r['task']}`", f"{r['env_only_steps_per_s']:.0f}", f"{r['policy_in_loop_one_group_steps_per_s']:.0f}",
+               f"{r['policy_in_loop_steps_per_s']:.0f}", f"{100 * r['in_loop_over_env']:.0f} %"]  # fmt: skip
+        if costs:
+            row += [f"{r['cpu_bound_collection_steps_per_s']:.0f}", f"{r['policy_in_loop_training_steps_per_s']:.0f}",
+                    f"{r['cpu_bound_training_steps_per_s']:.0f}", f"{r['env_core_ms_per_step']:.1f}",
+                    f"{r['frozen_base_core_ms_per_step']:.1f}", f"{r['update_core_ms']:.1f}"]  # fmt: skip
+
+        rows.append(row)
+    head = ["task", "env steps/s, env alone", "policy in the loop, one vector env",
+            f"policy in the loop, {groups} groups (training's)", "policy in the loop / env alone"]  # fmt: skip
+    lead = ("Collection speed of residual fine-tuning with 2 envs: the env alone (random actions) and with the "
             "shipped policy in the loop (its frozen backbones once per env step, batched, and the residual actor; "
             f"no updates), the envs as one vector env and as {groups} groups stepped in turn (the default: one group "
-            "simulates while the policy computes the other's actions), medians of 3." + _measured_on([res]), "",
-            *_table(["task", "env steps/s, env alone", "policy in the loop, one vector env",
-                     f"policy in the loop, {groups} groups (training's)", "policy in the loop / env alone"], rows),
-            *_source("finetune_speeds", "bench_finetune --speeds")]  # fmt: skip
+            "simulates while the policy computes the other's actions), medians of 3.")  # fmt: skip
+    if costs:
+        head += ["CPU ceiling, collection", "with updates (training)", "CPU ceiling, training",
+                 "env core-ms / step", "frozen base core-ms / step", "core-ms / update"]  # fmt: skip
+        lead += (f" With updates: the setting `{res['rows'][0]['settings']}` at "
+                 f"{first['updates_per_env_step']:g} updates per env step, run in the learner thread. Each piece "
+                 "alone in core-milliseconds (an env step; the frozen base's forward pass per env; one update), "
+                 f"and the ceiling they allow on {first['cores_used']} busy cores (the envs and the learner "
+                 "process): cores x 1000 / (env + base [+ updates per step x update]) env steps/s, at most the "
+                 "env's own speed: no scheduling can go past it.")  # fmt: skip
+    return [
+        lead + _measured_on([res]),
+        "",
+        *_table(head, rows),
+        *_source("finetune_speeds", "bench_finetune --speeds"),
+    ]
 
 
 HELD_OUT_NOTE = (

@@ -141,3 +141,30 @@ def test_expert_training_killed_at_a_checkpoint_write_resumes_to_whole_checkpoin
     assert names[0] == names[1] and f"{EXPERT_STEPS:09d}" in names[0]  # no hidden leftover either
     assert (out / CHECKPOINTS / "last").resolve().name == f"{EXPERT_STEPS:09d}"
     assert (out / "best" / "config.json").exists() and (out / "best" / "model.safetensors").exists()
+
+
+def test_building_folder_replaces_whole_or_not_at_all(tmp_path: Path) -> None:
+    """The one way checkpoints, shipped policies and merged datasets are written (fm_il.atomic.building_folder):
+    a leftover of a killed build is not carried into the next, an exception inside leaves the old folder as it
+    was, and leaving the block puts the new folder in place with nothing hidden left beside it."""
+    from fm_il.atomic import building_folder
+
+    final = tmp_path / "policy"
+    final.mkdir()
+    (final / "weights").write_text("old")
+    leftover = tmp_path / ".policy.building"
+    leftover.mkdir()
+    (leftover / "stale").write_text("half")
+    with pytest.raises(RuntimeError), building_folder(final) as building:
+        assert not (building / "stale").exists()
+        (building / "weights").write_text("new, half-written")
+        raise RuntimeError("killed")
+    assert (final / "weights").read_text() == "old"
+    with building_folder(final) as building:
+        (building / "weights").write_text("new")
+    assert (final / "weights").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy"]
+    with building_folder(tmp_path / "merged", suffix="merging", create=False) as building:
+        assert not building.exists()
+        building.mkdir()
+    assert (tmp_path / "merged").is_dir()

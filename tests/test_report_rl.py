@@ -113,3 +113,23 @@ def test_run_cpu_names_the_vector_extension_where_a_run_recorded_it():
     assert report.run_cpu(
         {"cpu": "Xeon", "cpu_features": {"avx2": True, "avx512f": True, "amx_bf16": True}}
     ) == ("Xeon (AMX)")
+
+
+def test_loop_speed_table_shows_each_pieces_cost_and_the_cpu_ceiling(tmp_path, monkeypatch):
+    """``bench_finetune --speeds`` rows with the pieces' costs render them with the ceiling and training's
+    speed; older rows (no costs) keep the collection-only table."""
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    row = {"task": "PickObject-v0", "env_only_steps_per_s": 200.0, "policy_in_loop_one_group_steps_per_s": 80.0,
+           "policy_in_loop_steps_per_s": 90.0, "in_loop_over_env": 0.45, "env_groups": 2}  # fmt: skip
+    record = {"rows": [row], "machine": {"cpu_model": "AMD EPYC"}}
+    (tmp_path / "finetune_speeds.json").write_text(json.dumps(record))
+    old = "\n".join(report._loop_speed_table())
+    assert "| `PickObject-v0` | 200 | 80 | 90 | 45 % |" in old and "ceiling" not in old
+    row |= {"settings": "residual_td3", "updates_per_env_step": 0.5, "cores_used": 2,
+            "policy_in_loop_training_steps_per_s": 40.0, "env_core_ms_per_step": 10.0,
+            "frozen_base_core_ms_per_step": 5.0, "update_core_ms": 30.0, "cpu_bound_collection_steps_per_s": 133.3,
+            "cpu_bound_training_steps_per_s": 66.7}  # fmt: skip
+    (tmp_path / "finetune_speeds.json").write_text(json.dumps(record))
+    new = "\n".join(report._loop_speed_table())
+    assert "| `PickObject-v0` | 200 | 80 | 90 | 45 % | 133 | 40 | 67 | 10.0 | 5.0 | 30.0 |" in new
+    assert "`residual_td3` at 0.5 updates per env step" in new and "on 2 busy cores" in new

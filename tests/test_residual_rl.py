@@ -172,6 +172,56 @@ def test_two_env_groups_collect_what_one_vector_env_collects(tmp_path):
     assert not torch.allclose(a["obs"][:2], a["obs"][2:4], atol=1e-3)  # the steps differ from each other
 
 
+class InlineLearner:
+    """A stand-in for ``Segment.run``'s learner thread that runs each update where it is submitted."""
+
+    def __init__(self, workers: int):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        done = Future()
+        done.set_result(fn(*args))
+        return done
+
+
+def test_updates_in_the_learner_thread_give_the_numbers_of_running_them_in_turn(tmp_path, monkeypatch):
+    """The learner thread (updates overlapping the envs and the frozen base) changes no number: the
+    replay, the updates' statistics and every network equal, bit for bit, those of the updates run inline
+    one after the other (its shared state is the replay and the generator, taken only after a join)."""
+    import fm_il_apps.rl.residual_td3 as residual_td3
+
+    bc, policy, pre = bc_and_residual(tmp_path, chunk_size=4, temporal_ensemble_coeff=0.01)
+    td3 = ResidualTD3Config(learning_starts=4, num_envs=2, n_step=2, batch_size=8, critic_warmup_updates=2,
+                            policy_delay=1, updates_per_env_step=1.0, actor_lr=1e-2)  # fmt: skip
+    runs = []
+    for learner in (InlineLearner, residual_td3.ThreadPoolExecutor):
+        monkeypatch.setattr(residual_td3, "ThreadPoolExecutor", learner)
+        run_policy = copy.deepcopy(policy)  # each run trains its own copy of the same actor
+        actor = run_policy.residual
+        envs = make_env_groups(task_spec(TASK).gym_id, {"render_mode": None}, 2, 2, end_on_success=True)
+        algo = ResidualTD3(actor, policy.residual_obs_dim, policy.action_dim, td3, seed=3)
+        replay = Replay(64, policy.residual_obs_dim, policy.action_dim)
+        stats = Segment(envs, FrozenBase(run_policy, observation_batcher(ENV_CFG, pre), 2), algo, replay, None,
+                        lambda a: a.numpy(), []).run(12, seed=5)  # fmt: skip
+        for e in envs:
+            e.close()
+        runs.append((replay.state_dict(), stats, algo.state_dict()))
+    (ra, sa, aa), (rb, sb, ab) = runs
+    assert sa["updates"] == sb["updates"] > 10 and sa == sb
+    assert all(torch.equal(ra[k], rb[k]) for k in Replay.FIELDS)
+    for net in ("actor", "critics", "critics_target", "actor_target"):
+        assert all(torch.equal(aa[net][k], ab[net][k]) for k in aa[net])
+    assert any(aa["actor"][k].abs().sum() > 0 for k in aa["actor"] if k.endswith("out.weight"))  # it learned
+
+
 def test_n_step_returns_by_hand():
     obs = [torch.full((2,), float(t)) for t in range(6)]
     act = torch.zeros(1)

@@ -9,6 +9,8 @@ import json
 import os
 import shutil
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 _AT_FDCWD, _RENAME_EXCHANGE = -100, 2  # <fcntl.h>, <linux/fs.h>
@@ -87,3 +89,16 @@ def publish_folder(building: Path, final: Path) -> None:
         return
     os.rename(building, final)
     fsync_dir(final.parent)
+
+
+@contextmanager
+def building_folder(final: Path, suffix: str = "building", create: bool = True) -> Iterator[Path]:
+    """A hidden folder beside ``final`` (``.<name>.<suffix>``, a leftover of a killed build cleared first, made
+    unless ``create`` is False, for writers that make it themselves) to build ``final`` in; on leaving the block
+    it becomes ``final`` (:func:`publish_folder`). An exception leaves ``final`` as it was."""
+    building = final.with_name(f".{final.name}.{suffix}")
+    shutil.rmtree(building, ignore_errors=True)
+    if create:
+        building.mkdir(parents=True)
+    yield building
+    publish_folder(building, final)

@@ -33,7 +33,7 @@ from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
-from fm_il.atomic import publish_folder, write_json_atomic
+from fm_il.atomic import building_folder, write_json_atomic
 from fm_il.envs import make_env
 from fm_il.errors import ConfigError
 from fm_il.experts import default_expert, make_expert
@@ -516,19 +516,17 @@ def merge_shards(root: str | Path, overwrite: bool = False) -> Path:
     repo_id = states[0].get("repo_id") or task_spec(states[0]["task"]).repo_id
     # Merged into a hidden folder that becomes `root` in one rename: a kill leaves no half-merged dataset
     # where a later command would take it for a whole one (the next merge starts the hidden folder anew).
-    building = root.with_name(f".{root.name}.merging")
-    shutil.rmtree(building, ignore_errors=True)
-    with _multidim_features_survive_aggregation():
-        # concatenate_data=False: one data file per shard file (pandas cannot concatenate the
-        # Array2D columns either, the same upstream issue).
-        lerobot_aggregate.aggregate_datasets(
-            [repo_id] * len(roots), repo_id, roots=roots, aggr_root=building, concatenate_data=False
-        )
-    merged = {**{k: states[0][k] for k in settings}, "shard": None, "first_episode": 0,
-              "attempts": sum(s["attempts"] for s in states), "episodes": sum(s["episodes"] for s in states),
-              "retry": 0, "episode_seeds": [x for s in states for x in s["episode_seeds"]], "repo_id": repo_id,
-              "merged_from": [r.name for r in roots]}  # fmt: skip
-    merged["files"] = dataset_files(building, PROGRESS_FILE)  # what a later --resume checks (restore_commit)
-    write_json_atomic(building / "meta" / PROGRESS_FILE, merged)
-    publish_folder(building, root)
+    with building_folder(root, suffix="merging", create=False) as building:
+        with _multidim_features_survive_aggregation():
+            # concatenate_data=False: one data file per shard file (pandas cannot concatenate the
+            # Array2D columns either, the same upstream issue).
+            lerobot_aggregate.aggregate_datasets(
+                [repo_id] * len(roots), repo_id, roots=roots, aggr_root=building, concatenate_data=False
+            )
+        merged = {**{k: states[0][k] for k in settings}, "shard": None, "first_episode": 0,
+                  "attempts": sum(s["attempts"] for s in states), "episodes": sum(s["episodes"] for s in states),
+                  "retry": 0, "episode_seeds": [x for s in states for x in s["episode_seeds"]],
+                  "repo_id": repo_id, "merged_from": [r.name for r in roots]}  # fmt: skip
+        merged["files"] = dataset_files(building, PROGRESS_FILE)  # what a later --resume checks
+        write_json_atomic(building / "meta" / PROGRESS_FILE, merged)
     return root

@@ -25,7 +25,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
-from fm_il.atomic import publish_folder, write_json_atomic
+from fm_il.atomic import building_folder, write_json_atomic
 from fm_il.errors import ConfigError
 from fm_il.tasks import task_spec
 
@@ -136,21 +136,18 @@ def ship_checkpoint(
         raise ConfigError(
             f"{checkpoint} is not {bc_base} plus a residual: ship it with the BC policy it started from"
         )
-    # Built whole beside the shipped folder, then swapped in (fm_il.atomic.publish_folder): a kill at any moment
+    # Built whole beside the shipped folder, then swapped in (fm_il.atomic.building_folder): a kill at any moment
     # leaves the package's policy the old one or the new one, never none or half of each. The sources are read
     # before the swap, so either may be (inside) the folder being replaced, e.g. a BC base shipped again alone.
-    building = out.with_name(f".{out.name}.building")
-    shutil.rmtree(building, ignore_errors=True)
-    building.mkdir(parents=True)
-    shipped.save_pretrained(building)
-    for pattern in PROCESSOR_FILES + (FINETUNE_FILES if bc_base is not None else ()):
-        for f in checkpoint.glob(pattern):
-            shutil.copy2(f, building / f.name)
-    if bc_base is not None:
-        shutil.copytree(bc_base, building / BC_BASE, ignore=shutil.ignore_patterns(BC_BASE))
-        _name_the_shipped_base(building / "finetune_config.json")
-    write_provenance(building, record)
-    publish_folder(building, out)
+    with building_folder(out) as building:
+        shipped.save_pretrained(building)
+        for pattern in PROCESSOR_FILES + (FINETUNE_FILES if bc_base is not None else ()):
+            for f in checkpoint.glob(pattern):
+                shutil.copy2(f, building / f.name)
+        if bc_base is not None:
+            shutil.copytree(bc_base, building / BC_BASE, ignore=shutil.ignore_patterns(BC_BASE))
+            _name_the_shipped_base(building / "finetune_config.json")
+        write_provenance(building, record)
     return out
 
 

@@ -10,10 +10,9 @@ faster than shipping batches between processes.
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
-from fm_il.atomic import publish_folder, replace_symlink
+from fm_il.atomic import building_folder, replace_symlink
 from fm_il_apps.lerobot_cli import run_lerobot_main
 
 
@@ -28,11 +27,8 @@ def whole_checkpoints(lerobot_train) -> None:
     save = lerobot_train.save_checkpoint
 
     def save_whole(checkpoint_dir: Path, *args, **kwargs) -> None:
-        checkpoint_dir = Path(checkpoint_dir)
-        building = checkpoint_dir.with_name(f".{checkpoint_dir.name}.tmp")
-        shutil.rmtree(building, ignore_errors=True)
-        save(building, *args, **kwargs)
-        publish_folder(building, checkpoint_dir)
+        with building_folder(Path(checkpoint_dir), suffix="tmp", create=False) as building:
+            save(building, *args, **kwargs)
 
     def update_last(checkpoint_dir: Path) -> None:
         replace_symlink(Path(checkpoint_dir).parent / LAST_CHECKPOINT_LINK, Path(checkpoint_dir).name)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK
 
-from fm_il.atomic import publish_folder, replace_symlink
+from fm_il.atomic import building_folder, replace_symlink
 from fm_il.errors import ConfigError
 
 
@@ -121,11 +121,8 @@ def building_checkpoint(out: Path, env_steps: int) -> Iterator[Path]:
     at a whole checkpoint (what ``--resume`` reads) and at most a hidden half-written folder, rewritten
     next time."""
     ckpt = checkpoint_dir(out, env_steps)
-    building = ckpt.with_name(f".{ckpt.name}.tmp")
-    shutil.rmtree(building, ignore_errors=True)
-    building.mkdir(parents=True)
-    yield building
-    publish_folder(building, ckpt)
+    with building_folder(ckpt, suffix="tmp") as building:
+        yield building
     link_last(ckpt)
 
 

@@ -9,8 +9,9 @@ the replay with their actions relabelled as residuals (``(demo - base) / scale``
 with online data.
 
 Each env step runs the frozen backbones once, batched over the envs, without gradients; the replay stores
-their features, so an update costs MLPs, not PointNets. Env stepping (in ``num_envs`` processes) overlaps
-the updates of the same step (``step_async`` / ``step_wait``).
+their features, so an update costs MLPs, not PointNets. The updates of a step run in a learner thread while
+the envs (in ``num_envs`` processes, ``step_async`` / ``step_wait``) simulate it and the frozen base reads
+their observations (``Segment.run``).
 
 Why TD3 is written here and not taken from skrl / SB3: neither replays n-step returns, samples a fixed
 fraction of each batch from a second (demo) buffer, or checkpoints its replay for a bit-exact resume; the
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -535,7 +537,7 @@ class Segment:
     for one group runs while the other's processes simulate (with the shipped policies in the loop, 2 envs on 2
     cores: 8-24 % more env steps/s than one group, e.g. the door 48 -> 60, PickObject 83 -> 93;
     ``benchmarks.bench_finetune --speeds``, benchmarks/NOTEBOOK.md, session 38). Updates
-    run while a group simulates. A group's envs are rows ``offset .. offset + n`` of the frozen base's
+    run in a learner thread while a group simulates and its observations go through the base (``run``). A group's envs are rows ``offset .. offset + n`` of the frozen base's
     executors, and its episodes are seeded as one vector env of all of them would seed them."""
 
     def __init__(self, groups: list[gym.vector.VectorEnv], base: FrozenBase, algo: ResidualTD3, replay: Replay,
@@ -567,8 +569,14 @@ class Segment:
         return stats
 
     def run(self, steps: int, seed: int, on_step: Callable[[int], None] = lambda n: None) -> dict:
-        with intra_op_threads(collection_threads(self.num_envs)):
-            return self._run(steps, seed, on_step)
+        # One learner thread: a group's updates run in it while this thread waits for the group's envs and
+        # runs their observations through the frozen base (torch releases the GIL inside its ops), so the
+        # updates take the time the collection leaves instead of adding to it. Neither touches what the
+        # other reads: the base is frozen and reads no RL network; the updates read the replay and the
+        # generator, which this thread touches only after it has waited for them (``_receive``). So the
+        # numbers are those of running the two one after the other, bit for bit (resume tests).
+        with intra_op_threads(collection_threads(self.num_envs)), ThreadPoolExecutor(1) as learner:
+            return self._run(steps, seed, on_step, learner)
 
     def _send(self, group: _Group) -> None:
         """The group's next actions (the residual exploring), to its env processes."""
@@ -579,7 +587,9 @@ class Segment:
         else:  # a SyncVectorEnv steps when it is waited for
             group.pending = action
 
-    def _run(self, steps: int, seed: int, on_step: Callable[[int], None]) -> dict:
+    def _run(
+        self, steps: int, seed: int, on_step: Callable[[int], None], learner: ThreadPoolExecutor
+    ) -> dict:
         self.update_credit = 0.0  # a segment owes no fraction of an update to the last (a resume starts here)
         groups, offset = [], 0
         for envs in self.groups:
@@ -594,16 +604,17 @@ class Segment:
         stats: list[dict[str, float]] = []
         for step in range(steps):
             for group in groups:
-                stats += self._updates(len(group.rows))  # while the group's processes simulate
-                self._receive(group, last_step=step == steps - 1)
+                updating = learner.submit(self._updates, len(group.rows))  # while the group simulates
+                stats += self._receive(group, last_step=step == steps - 1, updating=updating)
                 if step < steps - 1:
                     self._send(group)
                 on_step(len(group.rows))
         keys = sorted({k for s in stats for k in s})
         return {k: float(np.mean([s[k] for s in stats if k in s])) for k in keys} | {"updates": len(stats)}
 
-    def _receive(self, group: _Group, last_step: bool) -> None:
-        """The group's step results into the replay; its next observations through the frozen base."""
+    def _receive(self, group: _Group, last_step: bool, updating: Future) -> list[dict[str, float]]:
+        """The group's step results into the replay, once ``updating`` (the learner's updates of this step,
+        its result returned) is done; its next observations through the frozen base before that."""
         base, cfg, envs, rows = self.base, self.algo.cfg, group.envs, group.rows
         if group.pending is not None:
             next_obs, env_reward, terminated, truncated, info = envs.step(group.pending)
@@ -626,6 +637,7 @@ class Segment:
             final.update({int(i): cut_r_obs[k] for k, i in enumerate(cut)})
         base.reset([rows[i] for i in np.flatnonzero(ended)])
         next_r_obs, next_base = base.observe(_rows(next_obs, np.arange(n)), rows=rows)
+        stats = updating.result()  # the replay is the learner's until its updates are done
         for i in range(n):
             nxt = final[i] if final[i] is not None else next_r_obs[i]
             reward = cfg.rl_reward(float(env_reward[i]), bool(success[i]))
@@ -636,6 +648,7 @@ class Segment:
                 self.episodes.append((float(group.returns[i]), bool(success[i])))
                 group.returns[i] = 0.0
         group.r_obs, group.base_action = next_r_obs, next_base
+        return stats
 
 
 class _Group:
