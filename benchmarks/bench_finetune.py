@@ -137,6 +137,10 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # the long warm-up row, CRR's targets only residuals whose lowest critic value beats the highest of
             # the actor's own (a third of the explored residuals passed the "min" filter in that row)
             "residual_td3_crr_online_warmup20k_bounds_dense_state": (*WARMUP20K, "--td3.crr_filter=bounds"),
+            # the same, the rows the filter passes over regressed onto the target actor's residual (a trust
+            # region: MoveBucket's row above fell from 80 to 20 % on the training objects after the warm-up)
+            "residual_td3_crr_online_warmup20k_bounds_anchor_dense_state": (
+                *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true"),
             # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
             # new; the held-out ones unchanged), against a correction that fits the 40
             "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),

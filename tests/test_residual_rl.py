@@ -4,6 +4,7 @@ its checkpoints are ordinary LeRobot policies."""
 
 import copy
 import json
+import math
 import os
 import subprocess
 
@@ -363,6 +364,44 @@ def test_crr_moves_the_actor_only_toward_residuals_the_critics_prefer():
     assert stats["crr_better"] == 1.0 and torch.allclose(actor(obs).mean(0), best, atol=0.05)
     with pytest.raises(ConfigError, match="unknown td3.actor_loss 'awr'"):
         ResidualTD3Config(actor_loss="awr").validate()
+
+
+def test_crr_anchor_holds_the_actor_at_its_target_where_the_critics_prefer_nothing():
+    """``--td3.crr_anchor``: rows whose batch residual the critics do not prefer pull the actor back to the
+    target actor's residual (without it they carry no loss at all), and preferred rows still pull it to them."""
+    from lerobot_policy_fm_il.common.residual import ResidualActor
+
+    class PreferLarger(torch.nn.Module):
+        def forward(self, obs, action):
+            return action[:, 0].expand(2, -1)
+
+    obs = torch.randn(64, 3, generator=torch.Generator().manual_seed(0))
+    worse = torch.tensor([-0.5, 0.0]).expand(64, 2)  # smaller first component than the actor's
+    losses = {}
+    for anchor in (False, True):
+        cfg = ResidualTD3Config(actor_loss="crr", crr_anchor=anchor, actor_lr=1e-2)
+        algo = ResidualTD3(ResidualActor(3, 2, [16]), 3, 2, cfg, seed=0)
+        algo.critics = PreferLarger()
+        with torch.no_grad():  # the actor has moved away from its target (which keeps the zero residual)
+            algo.actor.mlp.out.bias.fill_(0.3)
+        losses[anchor] = algo.crr_loss(obs, worse, algo.actor(obs), {}).item()
+        if anchor:
+            for _ in range(200):
+                loss = algo.crr_loss(obs, worse, algo.actor(obs), {})
+                algo.actor_opt.zero_grad()
+                loss.backward()
+                algo.actor_opt.step()
+            assert torch.allclose(algo.actor(obs), algo.actor_target(obs), atol=0.02)
+            better = torch.tensor([0.9, 0.0]).expand(64, 2)
+            for _ in range(300):
+                loss = algo.crr_loss(obs, better, algo.actor(obs), {})
+                algo.actor_opt.zero_grad()
+                loss.backward()
+                algo.actor_opt.step()
+            assert algo.actor(obs)[:, 0].mean() > 0.5  # a preferred residual still moves it
+    assert losses[False] == 0.0 and losses[True] == pytest.approx(2 * math.tanh(0.3) ** 2, rel=1e-4)
+    with pytest.raises(ConfigError, match="td3.crr_anchor=true .* needs td3.actor_loss=crr"):
+        ResidualTD3Config(crr_anchor=True).validate()
 
 
 def test_crr_filters_by_agreeing_critics_and_can_leave_the_demos_out():

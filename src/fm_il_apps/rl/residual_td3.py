@@ -113,6 +113,14 @@ class ResidualTD3Config:
     # 84 -> 90 %, held-out 78 -> 74 %); false: the actor regresses only onto its own explored residuals (the
     # critics still learn from the demos).
     crr_demos: bool = True
+    # Whether the rows CRR's filter passes over still carry a loss: regress the actor there onto the target
+    # actor's residual (where the critics prefer nothing, the correction stays where it was). CRR's binary
+    # filter passes ~1 % of explored residuals, so without it 99 % of a batch carries no gradient and the
+    # actor's correction everywhere follows what it fits on the 1 %: a MoveBucket run fell from 80 % to
+    # 20 % training-object success in the 20 000 env steps after the critics' warm-up, at a mean squared
+    # residual of 0.03 (benchmarks/NOTEBOOK.md, session 43). A trust region around the target actor, as
+    # PPO's is around the old policy.
+    crr_anchor: bool = False
     buffer_size: int = 200_000  # online transitions kept (the oldest are overwritten)
     # "sparse": 1 at the step that succeeds (the episode ends there), else 0. "dense": the task's staged
     # reward in [0, 1] at every step, and at the success the value of staying there (reward 1 for ever,
@@ -171,6 +179,8 @@ class ResidualTD3Config:
         if self.critic_layout == "state" and self.actor_input == "features":
             raise ConfigError("td3.critic_input=state cannot serve td3.actor_input=features (the critics' input "
                               "must hold the actor's): use td3.critic_input=features or null")  # fmt: skip
+        if self.crr_anchor and self.actor_loss != "crr":
+            raise ConfigError("td3.crr_anchor=true anchors CRR's actor loss: it needs td3.actor_loss=crr")
         if self.crr_filter not in CRR_FILTERS:
             raise ConfigError(
                 f"unknown td3.crr_filter {self.crr_filter!r}; choose one of {list(CRR_FILTERS)}"
@@ -474,7 +484,8 @@ class ResidualTD3:
                  demo: Tensor | None = None) -> Tensor:  # fmt: skip
         """Squared distance to the batch's residuals that the critics prefer to the actor's own (CRR, binary
         filter: ``crr_filter``), averaged over the whole batch, so the actor moves only toward actions it has
-        data for. ``demo``: 1 where a row is a demo's (none is a target unless ``crr_demos``)."""
+        data for; with ``crr_anchor``, on the other rows the distance to the target actor's residual.
+        ``demo``: 1 where a row is a demo's (none is a target unless ``crr_demos``)."""
         with torch.no_grad():
             q_data, q_actor = self.critics(obs, action), self.critics(obs, residual)
             if self.cfg.crr_filter == "agree":
@@ -492,7 +503,12 @@ class ResidualTD3:
                     better = better * (~is_demo).float()
         stats["crr_better"] = float(better.mean())
         stats["residual_sq"] = float(residual.detach().pow(2).mean())
-        return (better * (residual - action).pow(2).sum(-1)).mean()
+        loss = better * (residual - action).pow(2).sum(-1)
+        if self.cfg.crr_anchor:
+            with torch.no_grad():
+                anchor = self.act(obs, target=True)
+            loss = loss + (1.0 - better) * (residual - anchor).pow(2).sum(-1)
+        return loss.mean()
 
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(),
