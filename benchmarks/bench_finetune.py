@@ -4,6 +4,7 @@
     .venv/bin/python -m benchmarks.bench_finetune --task OpenCabinetDoor-v0 --seeds 1000 1001 --env-steps 200000
     .venv/bin/python -m benchmarks.bench_finetune --task PickObject-v0 --settings gentle paper   # PPO rows
     .venv/bin/python -m benchmarks.bench_finetune --speeds   # env steps/s alone and with the policy in the loop
+    .venv/bin/python -m benchmarks.bench_finetune --speeds --settings residual_td3_crr_online_warmup20k_bounds_dense_state
 
 ``--settings residual_td3`` (the default, ``fm-il finetune``'s default method): every seed fine-tunes the
 package's shipped BC policy of the task (the seed is the fine-tuning's), ``--env-steps`` env steps; then

@@ -442,7 +442,10 @@ def _loop_speed_table() -> list[str]:
         lead + _measured_on([res]),
         "",
         *_table(head, rows),
-        *_source("finetune_speeds", "bench_finetune --speeds"),
+        *_source(
+            "finetune_speeds",
+            "bench_finetune --speeds" + (f" --settings {first['settings']}" if "settings" in first else ""),
+        ),
     ]
 
 
