@@ -338,13 +338,17 @@ def loop_speeds(task: str, model: Path, num_envs: int, td3_flags: tuple[str, ...
 
     from fm_il.envs.lerobot_env import FrameMiningEnvConfig
     from fm_il.tasks import task_spec
-    from fm_il_apps.rl.finetune import critic_state_of, load_residual_policy, observation_batcher
+    from fm_il_apps.rl.finetune import (
+        env_critic_state,
+        load_residual_policy,
+        observation_batcher,
+        residual_learner,
+    )
     from fm_il_apps.rl.loop import collection_threads, intra_op_threads
     from fm_il_apps.rl.ppo import make_env_groups
-    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, Segment
+    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, Segment
 
-    spec = task_spec(task)
-    gym_id, kwargs = spec.gym_id, {"split": "train", "render_mode": None}
+    gym_id, kwargs = task_spec(task).gym_id, {"split": "train", "render_mode": None}
     (envs,) = make_env_groups(gym_id, kwargs, num_envs, 1, end_on_success=True)
     envs.reset(seed=0)
     rng, alone = np.random.default_rng(0), []
@@ -357,17 +361,11 @@ def loop_speeds(task: str, model: Path, num_envs: int, td3_flags: tuple[str, ...
     cfg.pretrained_path = model
     td3 = td3_config(td3_flags, num_envs=num_envs)
     policy, pre, post = load_residual_policy(cfg, model, td3, torch.device("cpu"))
-    obs_dim = policy.residual_observation_dim(td3.critic_layout)
-    state_dim = spec.base_frame_state_dim if td3.critic_state else 0
-    algo = ResidualTD3(policy.residual, obs_dim, policy.action_dim, td3, 0, state_dim=state_dim,
-                       actor_index=policy.residual_input_index(td3.critic_layout))  # fmt: skip
+    algo = residual_learner(policy, task, td3, 0)
     env_cfg = FrameMiningEnvConfig(task=task)
-    critic_state = None
-    if td3.critic_state:
-        keys, state = env_cfg.features_map, critic_state_of(task)
-        critic_state = lambda obs: state({keys[k]: v for k, v in obs.items()})  # noqa: E731
+    critic_state = env_critic_state(env_cfg, td3)
     batcher = observation_batcher(env_cfg, pre)
-    replay = Replay(steps * num_envs * repeats * 3, obs_dim + state_dim, policy.action_dim)
+    replay = Replay(steps * num_envs * repeats * 3, algo.obs_dim + algo.critics.state_dim, policy.action_dim)
     speeds = {}
     runs = (("one_group", [envs], False), ("groups", None, False), ("training", None, True))
     for name, groups, updates in runs:

@@ -176,6 +176,29 @@ def critic_state_of(task: str) -> Callable[[dict[str, torch.Tensor]], torch.Tens
     return state
 
 
+def env_critic_state(
+    env_cfg: FrameMiningEnvConfig, td3: ResidualTD3Config
+) -> Callable[[dict[str, torch.Tensor]], torch.Tensor] | None:
+    """Env observations (env keys) -> the critics' state (``critic_state_of``); None without ``td3.critic_state``."""
+    if not td3.critic_state:
+        return None
+    keys, state = env_cfg.features_map, critic_state_of(env_cfg.task)
+    return lambda obs: state({keys[k]: v for k, v in obs.items()})
+
+
+def residual_learner(
+    policy, task: str, td3: ResidualTD3Config, seed: int, device: torch.device | str = "cpu"
+):
+    """TD3 for ``policy``'s residual actor as ``td3`` sets it up: critics reading ``td3.critic_layout`` and,
+    with ``td3.critic_state``, the task's critic-only state after it (``algo.obs_dim`` +
+    ``algo.critics.state_dim``: the replay's observation size)."""
+    from fm_il_apps.rl.residual_td3 import ResidualTD3
+
+    state_dim = task_spec(task).base_frame_state_dim if td3.critic_state else 0
+    return ResidualTD3(policy.residual, policy.residual_observation_dim(td3.critic_layout), policy.action_dim,
+                       td3, seed, device, state_dim, policy.residual_input_index(td3.critic_layout))  # fmt: skip
+
+
 # ---- checkpoints -------------------------------------------------------------------------------------------
 def save_checkpoint(out: Path, env_steps: int, policy, pre, post, model, agent, progress: dict, cfg) -> Path:
     """``checkpoints/<env_steps>/pretrained_model`` (LeRobot's layout) + ``training_state.pt``; ``last`` -> it
@@ -361,7 +384,7 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
     """Residual TD3 on the frozen BC policy; see ``fm_il_apps.rl.residual_td3``."""
     from lerobot.utils.random_utils import set_seed
 
-    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, ResidualTD3, Segment, relabel_demos
+    from fm_il_apps.rl.residual_td3 import FrozenBase, Replay, Segment, relabel_demos
 
     td3, out = cfg.td3, Path(cfg.output_dir)
     last = open_run_dir(out, cfg.resume, "--resume=true")
@@ -372,11 +395,9 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
         weights = last / PRETRAINED
         policy_cfg = dataclasses.replace(PreTrainedConfig.from_pretrained(weights), device=cfg.policy.device)
     policy, pre, post = load_residual_policy(policy_cfg, weights, td3, device)
-    obs_dim, action_dim = policy.residual_observation_dim(td3.critic_layout), policy.action_dim
+    algo = residual_learner(policy, cfg.env.task, td3, cfg.seed, device)
+    obs_dim, state_dim, action_dim = algo.obs_dim, algo.critics.state_dim, policy.action_dim
     critic_state = critic_state_of(cfg.env.task) if td3.critic_state else None
-    state_dim = task_spec(cfg.env.task).base_frame_state_dim if td3.critic_state else 0
-    algo = ResidualTD3(policy.residual, obs_dim, action_dim, td3, cfg.seed, device, state_dim,
-                       policy.residual_input_index(td3.critic_layout))  # fmt: skip
     replay = Replay(td3.buffer_size, obs_dim + state_dim, action_dim)
     demos, root = None, demo_root(cfg)
     if root is not None:
@@ -452,11 +473,12 @@ def finetune_residual(cfg: FinetuneConfig) -> dict:
 
     groups = make_env_groups(cfg.env.gym_id, cfg.env.gym_kwargs | {"render_mode": None}, td3.num_envs,
                              td3.groups, end_on_success=True)  # fmt: skip
-    keys = cfg.env.features_map
-    env_critic_state = None if critic_state is None else (
-        lambda obs: critic_state({keys[k]: v for k, v in obs.items()}))  # fmt: skip
     base = FrozenBase(
-        policy, observation_batcher(cfg.env, pre), td3.num_envs, env_critic_state, td3.critic_layout
+        policy,
+        observation_batcher(cfg.env, pre),
+        td3.num_envs,
+        env_critic_state(cfg.env, td3),
+        td3.critic_layout,
     )
     segment = Segment(
         groups, base, algo, replay, demos, lambda a: post(a).cpu().numpy(), progress["train_episodes"]
