@@ -142,6 +142,10 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # region: MoveBucket's row above fell from 80 to 20 % on the training objects after the warm-up)
             "residual_td3_crr_online_warmup20k_bounds_anchor_dense_state": (
                 *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true"),
+            # the same, exploring also with an offset held for each episode (0.005 normalised: a residual of
+            # that RMS lost 8 of 18 held-out successes to a drift step-wise noise never shows the critics)
+            "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_dense_state": (
+                *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true", "--td3.exploration_episode_std=0.005"),
             # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
             # new; the held-out ones unchanged), against a correction that fits the 40
             "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),

@@ -173,6 +173,32 @@ def test_two_env_groups_collect_what_one_vector_env_collects(tmp_path):
     assert not torch.allclose(a["obs"][:2], a["obs"][2:4], atol=1e-3)  # the steps differ from each other
 
 
+def test_an_episode_held_exploration_offset_is_one_draw_per_episode_and_env(tmp_path):
+    """``exploration_episode_std``: each env's episode explores with one offset held for all its steps (no
+    step-wise noise here), the envs' offsets differ, and the next episodes draw new ones."""
+    bc, policy, pre = bc_and_residual(tmp_path)
+    td3 = ResidualTD3Config(learning_starts=10**9, num_envs=2, n_step=1, exploration_std=0.0,
+                            exploration_episode_std=0.02)  # fmt: skip
+    envs = make_env_groups(task_spec(TASK).gym_id, {"render_mode": None}, 2, 2, end_on_success=True)
+    algo = ResidualTD3(policy.residual, policy.residual_obs_dim, policy.action_dim, td3, seed=3)
+    replay = Replay(64, policy.residual_obs_dim, policy.action_dim)
+    segment = Segment(envs, FrozenBase(policy, observation_batcher(ENV_CFG, pre), 2), algo, replay, None,
+                      lambda a: a.numpy(), [])  # fmt: skip
+    offsets = []
+    for k, seed in enumerate((5, 6)):  # each segment starts new episodes
+        segment.run(6, seed=seed)
+        actions = replay.state_dict()["action"][k * 12 : (k + 1) * 12]
+        rows = [actions[i::2] for i in range(2)]  # the two envs' transitions alternate
+        assert all(torch.equal(r, r[:1].expand_as(r)) for r in rows)  # held for the whole episode
+        offsets += [r[0] for r in rows]
+    for e in envs:
+        e.close()
+    assert len({tuple(o.tolist()) for o in offsets}) == 4
+    assert 0.1 < float(torch.stack(offsets).std()) < 0.3  # 0.02 in normalised units: 0.2 in residual units
+    with pytest.raises(ConfigError, match="exploration_episode_std"):
+        ResidualTD3Config(exploration_episode_std=-0.1).validate()
+
+
 class InlineLearner:
     """A stand-in for ``Segment.run``'s learner thread that runs each update where it is submitted."""
 

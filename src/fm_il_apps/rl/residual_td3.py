@@ -73,6 +73,14 @@ class ResidualTD3Config:
     scale: float = 0.1  # the largest correction per normalised action dimension (policy.residual_scale)
     # Gaussian exploration and TD3's target smoothing, in normalised action units (like the scale).
     exploration_std: float = 0.05
+    # A second exploration noise, drawn once per episode and env and held for the whole episode (normalised
+    # action units; 0: none). Step-wise noise shows the critics what one step's deviation does, but the
+    # actor's correction, a smooth function of the state, is nearly the same deviation step after step: a
+    # MoveBucket residual of RMS 0.005 lost 8 of 18 successes where step-wise noise of that size lost 1
+    # (benchmarks.residual_sensitivity; benchmarks/NOTEBOOK.md, session 44), a drift the velocity actions
+    # integrate and no critic fit to step-wise noise can rank. With a held offset the
+    # transitions carry consistent deviations and the returns they lead to (colored / episode-level noise).
+    exploration_episode_std: float = 0.0
     target_noise: float = 0.05
     target_noise_clip: float = 0.1
     gamma: float = 0.99
@@ -153,6 +161,8 @@ class ResidualTD3Config:
                               "into equal groups")  # fmt: skip
         if self.n_critics < 2:
             raise ConfigError(f"td3.n_critics must be >= 2 (clipped double Q), got {self.n_critics}")
+        if self.exploration_std < 0 or self.exploration_episode_std < 0:
+            raise ConfigError("td3.exploration_std and td3.exploration_episode_std must be >= 0")
         for name in ("scale", "updates_per_env_step"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"td3.{name} must be > 0, got {getattr(self, name)}")
@@ -432,9 +442,16 @@ class ResidualTD3:
         return (self.actor_target if target else self.actor)(x)
 
     @torch.no_grad()
-    def explore(self, obs: Tensor) -> Tensor:
+    def explore(self, obs: Tensor, offset: Tensor | None = None) -> Tensor:
+        """The actor's residual plus step-wise noise and ``offset`` (the episodes' held noise, residual units)."""
         r = self.act(obs)
-        return (r + self.noise(r.shape, self.cfg.exploration_std)).clamp(-1.0, 1.0)
+        r = r + self.noise(r.shape, self.cfg.exploration_std)
+        return (r if offset is None else r + offset).clamp(-1.0, 1.0)
+
+    def episode_offsets(self, n: int, action_dim: int) -> Tensor | None:
+        """``n`` episodes' held exploration noise (``exploration_episode_std``), or None when it is off."""
+        std = self.cfg.exploration_episode_std
+        return self.noise(torch.Size((n, action_dim)), std) if std > 0 else None
 
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
         batch = {k: v.to(self.device) for k, v in batch.items()}
@@ -596,7 +613,7 @@ class Segment:
 
     def _send(self, group: _Group) -> None:
         """The group's next actions (the residual exploring), to its env processes."""
-        group.residual = self.algo.explore(group.r_obs)
+        group.residual = self.algo.explore(group.r_obs, group.offset)
         action = self.to_env_action(self.base.policy.corrected(group.base_action, group.residual))
         if hasattr(group.envs, "step_async"):
             group.envs.step_async(action)
@@ -614,6 +631,7 @@ class Segment:
             self.base.reset(rows)
             r_obs, base_action = self.base.observe(_rows(obs, np.arange(envs.num_envs)), rows=rows)
             groups.append(_Group(envs, rows, r_obs, base_action, self.algo.cfg))
+            groups[-1].offset = self.algo.episode_offsets(envs.num_envs, base_action.shape[-1])
             offset += envs.num_envs
         for group in groups:
             self._send(group)
@@ -663,6 +681,9 @@ class Segment:
             if ended[i] and (terminated[i] or truncated[i]):
                 self.episodes.append((float(group.returns[i]), bool(success[i])))
                 group.returns[i] = 0.0
+        if group.offset is not None and (new_episodes := np.flatnonzero(ended)).size:
+            # drawn after the learner's updates are joined, so the generator's draws keep one order
+            group.offset[new_episodes] = self.algo.episode_offsets(new_episodes.size, group.offset.shape[-1])
         group.r_obs, group.base_action = next_r_obs, next_base
         return stats
 
@@ -675,6 +696,7 @@ class _Group:
                  cfg: ResidualTD3Config):  # fmt: skip
         self.envs, self.rows, self.r_obs, self.base_action = envs, rows, r_obs, base_action
         self.residual: Tensor | None = None
+        self.offset: Tensor | None = None  # each episode's held exploration noise (residual units), or None
         self.pending: np.ndarray | None = None  # a SyncVectorEnv's action, stepped when waited for
         self.acc = [NStep(cfg.n_step, cfg.gamma) for _ in rows]
         self.returns = np.zeros(len(rows))

@@ -1,0 +1,136 @@
+"""How much a fine-tuned residual changes, and how much it takes to change an outcome.
+
+A periodic evaluation of a residual fine-tuning run can fall 20-40 points while the residual it learned is
+small (MoveBucket, session 44: held-out 90 -> 50 % at a mean squared residual of 0.002 in residual units).
+Either the correction is wrong where it matters, or the task's outcomes flip under any small change of the
+actions (chaos), so that every residual reshuffles the episodes. This script tells the two apart on the same
+episodes (LeRobot's ``eval_policy_all``; by default the periodic evaluations' of ``bench_finetune``), three ways:
+
+- ``fine_tuned``: the checkpoint as it is, recording ``scale * r`` (normalised action units) at every step;
+- ``base``: the same policy with its residual switched off (the BC policy it started from);
+- ``base_again``: ``base`` once more, in the same process (evaluation's own reproducibility);
+- ``base_noise``: the base plus i.i.d. Gaussian noise with the fine-tuned residual's per-dimension RMS: a
+  change of the same size with no direction. If it flips as many outcomes as the residual, outcome changes
+  of that size are chaos, not the correction's doing.
+
+Writes ``benchmarks/results/residual_sensitivity_<task>.json`` (per variant: success per episode seed, the
+episodes won / lost against ``base``; for ``fine_tuned`` the residual's mean, RMS and largest magnitude per dimension).
+
+    .venv/bin/python -m benchmarks.residual_sensitivity --task MoveBucket-v0 \\
+        --checkpoint outputs/bench_finetune/MoveBucket-v0/<row>_seed1000/checkpoints/000080000/pretrained_model
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from benchmarks.bench_finetune import PERIODIC_EVAL_SEED
+from benchmarks.common import RESULTS, cpu_model
+from fm_il_apps.evaluate import with_stage_records
+
+
+def load(checkpoint: Path):
+    """The fine-tuned policy and its processors, as ``lerobot-eval --policy.path`` loads them."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = PreTrainedConfig.from_pretrained(str(checkpoint))
+    cfg.pretrained_path = checkpoint
+    policy = get_policy_class(cfg.type).from_pretrained(str(checkpoint), config=cfg).eval()
+    if policy.residual is None:
+        raise SystemExit(f"{checkpoint} holds no residual (a BC policy): pass a fine-tuned checkpoint")
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    return policy, pre, post
+
+
+def run(policy, pre, post, task: str, split: str, episodes: int, seed: int, batch: int) -> list[bool]:
+    """Success per episode (seeds ``seed`` ...), LeRobot's evaluation with fm-il's per-episode records."""
+    import lerobot.scripts.lerobot_eval as lerobot_eval
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+
+    env_cfg = FrameMiningEnvConfig(task=task, split=split)
+    envs = make_env(env_cfg, n_envs=batch, use_async_envs=batch > 1)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    evaluate = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
+    with torch.no_grad():
+        info = evaluate(envs, policy, env_pre, env_post, pre, post, n_episodes=episodes, start_seed=seed)
+    return [bool(e["success"]) for e in info["fm_il_stages"]["per_episode"]]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a fine-tuned pretrained_model folder")
+    p.add_argument("--split", default="test", choices=("test", "train"))
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=PERIODIC_EVAL_SEED,
+        help="first episode seed (default: bench_finetune's periodic)",
+    )
+    p.add_argument("--batch", type=int, default=5)
+    args = p.parse_args()
+
+    policy, pre, post = load(args.checkpoint)
+    scale, corrected = policy.config.residual_scale, policy.corrected
+    steps: list[torch.Tensor] = []
+
+    def recording(base, residual):
+        steps.append((scale * residual).detach().cpu().reshape(-1, residual.shape[-1]))
+        return corrected(base, residual)
+
+    outcomes = {}
+    policy.corrected = recording
+    outcomes["fine_tuned"] = run(
+        policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch
+    )
+    applied = torch.cat(steps)
+    rms = applied.pow(2).mean(0).sqrt()
+    policy.corrected = lambda base, residual: base
+    outcomes["base"] = run(policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch)
+    # the same again, in the same process: whether evaluation itself gives the same outcomes twice
+    outcomes["base_again"] = run(
+        policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch
+    )
+    generator = torch.Generator().manual_seed(0)
+    policy.corrected = lambda base, residual: (
+        base + rms.to(base) * torch.randn(base.shape, generator=generator).to(base)
+    )
+    outcomes["base_noise"] = run(
+        policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch
+    )
+
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    base = outcomes["base"]
+    result = {
+        "task": args.task, "checkpoint": str(args.checkpoint), "split": args.split, "seeds": seeds,
+        "cpu": cpu_model(), "residual_scale": scale, "steps_recorded": len(applied),
+        "residual_rms_per_dim": rms.tolist(), "residual_mean_per_dim": applied.mean(0).tolist(),
+        "residual_max_abs_per_dim": applied.abs().max(0).values.tolist(),
+        "variants": {
+            name: {"pc_success": 100.0 * sum(ok) / len(ok), "successes": ok,
+                   "won_vs_base": sum(o and not b for o, b in zip(ok, base, strict=True)),
+                   "lost_vs_base": sum(b and not o for o, b in zip(ok, base, strict=True))}
+            for name, ok in outcomes.items()
+        },
+    }  # fmt: skip
+    out = RESULTS / f"residual_sensitivity_{args.task}.json"
+    out.write_text(json.dumps(result, indent=1))
+    for name, v in result["variants"].items():
+        print(f"{name:11s} {v['pc_success']:5.1f} %  won {v['won_vs_base']}  lost {v['lost_vs_base']}")
+    print(
+        f"residual mean per dim (normalised units): {[round(x, 4) for x in result['residual_mean_per_dim']]}"
+    )
+    print(f"residual rms per dim (normalised units): {[round(x, 4) for x in result['residual_rms_per_dim']]}")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
