@@ -47,14 +47,11 @@ def load(checkpoint: Path):
     return policy, pre, post
 
 
-def run(policy, pre, post, task: str, split: str, episodes: int, seed: int, batch: int) -> list[bool]:
+def run(policy, pre, post, env_cfg, episodes: int, seed: int, batch: int) -> list[bool]:
     """Success per episode (seeds ``seed`` ...), LeRobot's evaluation with fm-il's per-episode records."""
     import lerobot.scripts.lerobot_eval as lerobot_eval
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
 
-    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
-
-    env_cfg = FrameMiningEnvConfig(task=task, split=split)
     envs = make_env(env_cfg, n_envs=batch, use_async_envs=batch > 1)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     evaluate = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
@@ -63,22 +60,9 @@ def run(policy, pre, post, task: str, split: str, episodes: int, seed: int, batc
     return [bool(e["success"]) for e in info["fm_il_stages"]["per_episode"]]
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True)
-    p.add_argument("--checkpoint", type=Path, required=True, help="a fine-tuned pretrained_model folder")
-    p.add_argument("--split", default="test", choices=("test", "train"))
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=PERIODIC_EVAL_SEED,
-        help="first episode seed (default: bench_finetune's periodic)",
-    )
-    p.add_argument("--batch", type=int, default=5)
-    args = p.parse_args()
-
-    policy, pre, post = load(args.checkpoint)
+def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int) -> dict:
+    """The four variants on the same episodes, and the residual the fine-tuned one applied."""
+    policy, pre, post = load(checkpoint)
     scale, corrected = policy.config.residual_scale, policy.corrected
     steps: list[torch.Tensor] = []
 
@@ -86,33 +70,26 @@ def main() -> None:
         steps.append((scale * residual).detach().cpu().reshape(-1, residual.shape[-1]))
         return corrected(base, residual)
 
-    outcomes = {}
-    policy.corrected = recording
-    outcomes["fine_tuned"] = run(
-        policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch
-    )
+    def variant(correct) -> list[bool]:
+        policy.corrected = correct
+        return run(policy, pre, post, env_cfg, episodes, seed, batch)
+
+    outcomes = {"fine_tuned": variant(recording)}
     applied = torch.cat(steps)
     rms = applied.pow(2).mean(0).sqrt()
-    policy.corrected = lambda base, residual: base
-    outcomes["base"] = run(policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch)
+    outcomes["base"] = variant(lambda base, residual: base)
     # the same again, in the same process: whether evaluation itself gives the same outcomes twice
-    outcomes["base_again"] = run(
-        policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch
-    )
+    outcomes["base_again"] = variant(lambda base, residual: base)
     generator = torch.Generator().manual_seed(0)
-    policy.corrected = lambda base, residual: (
-        base + rms.to(base) * torch.randn(base.shape, generator=generator).to(base)
+    outcomes["base_noise"] = variant(
+        lambda base, residual: base + rms.to(base) * torch.randn(base.shape, generator=generator).to(base)
     )
-    outcomes["base_noise"] = run(
-        policy, pre, post, args.task, args.split, args.episodes, args.seed, args.batch
-    )
-
-    seeds = list(range(args.seed, args.seed + args.episodes))
     base = outcomes["base"]
-    result = {
-        "task": args.task, "checkpoint": str(args.checkpoint), "split": args.split, "seeds": seeds,
-        "cpu": cpu_model(), "residual_scale": scale, "steps_recorded": len(applied),
-        "residual_rms_per_dim": rms.tolist(), "residual_mean_per_dim": applied.mean(0).tolist(),
+    return {
+        "task": env_cfg.task, "checkpoint": str(checkpoint), "split": env_cfg.split,
+        "seeds": list(range(seed, seed + episodes)), "cpu": cpu_model(), "residual_scale": scale,
+        "steps_recorded": len(applied), "residual_rms_per_dim": rms.tolist(),
+        "residual_mean_per_dim": applied.mean(0).tolist(),
         "residual_max_abs_per_dim": applied.abs().max(0).values.tolist(),
         "variants": {
             name: {"pc_success": 100.0 * sum(ok) / len(ok), "successes": ok,
@@ -121,14 +98,31 @@ def main() -> None:
             for name, ok in outcomes.items()
         },
     }  # fmt: skip
-    out = RESULTS / f"residual_sensitivity_{args.task}.json"
+
+
+def main(argv: list[str] | None = None) -> None:
+    from fm_il.envs.lerobot_env import FrameMiningEnvConfig
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a fine-tuned pretrained_model folder")
+    p.add_argument("--split", default="test", choices=("test", "train"))
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=PERIODIC_EVAL_SEED,
+                   help="first episode seed (default: bench_finetune's periodic)")  # fmt: skip
+    p.add_argument("--batch", type=int, default=5)
+    p.add_argument("--episode-length", type=int, default=None, help="default: the task's")
+    p.add_argument("--out", type=Path, default=None, help="default: results/residual_sensitivity_<task>.json")
+    args = p.parse_args(argv)
+    env_cfg = FrameMiningEnvConfig(task=args.task, split=args.split, episode_length=args.episode_length)
+    result = sensitivity(args.checkpoint, env_cfg, args.episodes, args.seed, args.batch)
+    out = args.out or RESULTS / f"residual_sensitivity_{args.task}.json"
     out.write_text(json.dumps(result, indent=1))
     for name, v in result["variants"].items():
         print(f"{name:11s} {v['pc_success']:5.1f} %  won {v['won_vs_base']}  lost {v['lost_vs_base']}")
-    print(
-        f"residual mean per dim (normalised units): {[round(x, 4) for x in result['residual_mean_per_dim']]}"
-    )
-    print(f"residual rms per dim (normalised units): {[round(x, 4) for x in result['residual_rms_per_dim']]}")
+    for stat in ("mean", "rms"):
+        values = [round(x, 4) for x in result[f"residual_{stat}_per_dim"]]
+        print(f"residual {stat} per dim (normalised units): {values}")
     print(f"wrote {out}")
 
 
