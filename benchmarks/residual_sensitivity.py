@@ -4,14 +4,16 @@ A periodic evaluation of a residual fine-tuning run can fall 20-40 points while 
 small (MoveBucket, session 44: held-out 90 -> 50 % at a mean squared residual of 0.002 in residual units).
 Either the correction is wrong where it matters, or the task's outcomes flip under any small change of the
 actions (chaos), so that every residual reshuffles the episodes. This script tells the two apart on the same
-episodes (LeRobot's ``eval_policy_all``; by default the periodic evaluations' of ``bench_finetune``), three ways:
+episodes (LeRobot's ``eval_policy_all``; by default the periodic evaluations' of ``bench_finetune``):
 
 - ``fine_tuned``: the checkpoint as it is, recording ``scale * r`` (normalised action units) at every step;
 - ``base``: the same policy with its residual switched off (the BC policy it started from);
 - ``base_again``: ``base`` once more, in the same process (evaluation's own reproducibility);
 - ``base_noise``: the base plus i.i.d. Gaussian noise with the fine-tuned residual's per-dimension RMS: a
   change of the same size with no direction. If it flips as many outcomes as the residual, outcome changes
-  of that size are chaos, not the correction's doing.
+  of that size are chaos, not the correction's doing;
+- ``reversed``: the base minus the correction. If it wins where the correction loses, the critics'
+  preferences (or a sign) point the wrong way.
 
 Writes ``benchmarks/results/residual_sensitivity_<task>.json`` (per variant: success per episode seed, the
 episodes won / lost against ``base``; for ``fine_tuned`` the residual's mean, RMS and largest magnitude per dimension).
@@ -60,8 +62,12 @@ def run(policy, pre, post, env_cfg, episodes: int, seed: int, batch: int) -> lis
     return [bool(e["success"]) for e in info["fm_il_stages"]["per_episode"]]
 
 
-def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int) -> dict:
-    """The four variants on the same episodes, and the residual the fine-tuned one applied."""
+VARIANTS = ("base_again", "base_noise", "reversed")  # besides "fine_tuned" and "base", which always run
+
+
+def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int,
+                variants: tuple[str, ...] = VARIANTS) -> dict:  # fmt: skip
+    """The variants on the same episodes, and the residual the fine-tuned one applied."""
     policy, pre, post = load(checkpoint)
     scale, corrected = policy.config.residual_scale, policy.corrected
     steps: list[torch.Tensor] = []
@@ -78,12 +84,16 @@ def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int)
     applied = torch.cat(steps)
     rms = applied.pow(2).mean(0).sqrt()
     outcomes["base"] = variant(lambda base, residual: base)
-    # the same again, in the same process: whether evaluation itself gives the same outcomes twice
-    outcomes["base_again"] = variant(lambda base, residual: base)
     generator = torch.Generator().manual_seed(0)
-    outcomes["base_noise"] = variant(
-        lambda base, residual: base + rms.to(base) * torch.randn(base.shape, generator=generator).to(base)
-    )
+    others = {
+        # the same again, in the same process: whether evaluation itself gives the same outcomes twice
+        "base_again": lambda base, residual: base,
+        "base_noise": lambda base, residual: base + rms.to(base) * torch.randn(base.shape, generator=generator).to(base),
+        # the correction reversed: where it wins, the critics' preferences point the wrong way (or a sign does)
+        "reversed": lambda base, residual: corrected(base, -residual),
+    }  # fmt: skip
+    for name in variants:
+        outcomes[name] = variant(others[name])
     base = outcomes["base"]
     return {
         "task": env_cfg.task, "checkpoint": str(checkpoint), "split": env_cfg.split,
@@ -112,10 +122,14 @@ def main(argv: list[str] | None = None) -> None:
                    help="first episode seed (default: bench_finetune's periodic)")  # fmt: skip
     p.add_argument("--batch", type=int, default=5)
     p.add_argument("--episode-length", type=int, default=None, help="default: the task's")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {VARIANTS}")
     p.add_argument("--out", type=Path, default=None, help="default: results/residual_sensitivity_<task>.json")
     args = p.parse_args(argv)
     env_cfg = FrameMiningEnvConfig(task=args.task, split=args.split, episode_length=args.episode_length)
-    result = sensitivity(args.checkpoint, env_cfg, args.episodes, args.seed, args.batch)
+    variants = tuple(v for v in args.variants.split(",") if v)
+    if unknown := [v for v in variants if v not in VARIANTS]:
+        p.error(f"unknown --variants {unknown}; choose from {list(VARIANTS)}")
+    result = sensitivity(args.checkpoint, env_cfg, args.episodes, args.seed, args.batch, variants)
     out = args.out or RESULTS / f"residual_sensitivity_{args.task}.json"
     out.write_text(json.dumps(result, indent=1))
     for name, v in result["variants"].items():

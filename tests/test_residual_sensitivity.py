@@ -3,6 +3,7 @@ variants on the same episodes."""
 
 import json
 
+import pytest
 import torch
 from lerobot.policies.factory import get_policy_class
 from test_residual_rl import finetune
@@ -29,7 +30,13 @@ def test_it_records_the_applied_residual_and_the_variants_on_the_same_episodes(t
     assert all(0 < r <= m <= scale for r, m in zip(result["residual_rms_per_dim"],
                                                    result["residual_max_abs_per_dim"], strict=True))  # fmt: skip
     variants = result["variants"]
-    assert list(variants) == ["fine_tuned", "base", "base_again", "base_noise"]
+    assert list(variants) == ["fine_tuned", "base", "base_again", "base_noise", "reversed"]
     assert variants["base"]["successes"] == variants["base_again"]["successes"]
     for v in variants.values():
         assert len(v["successes"]) == 2 and v["won_vs_base"] + v["lost_vs_base"] <= 2
+
+
+def test_an_unknown_variant_is_named(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--task=PickObject-v0", f"--checkpoint={tmp_path}", "--variants=base_noise,flipped"])
+    assert "unknown --variants ['flipped']" in capsys.readouterr().err
