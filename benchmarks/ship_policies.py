@@ -18,7 +18,9 @@ since its fresh evaluation is not evaluated again.
 
 Then RL fine-tuning: the rows of ``bench_finetune`` (``finetune_<task>.json``) that fine-tuned the task's
 shipped BC policy on the training objects and beat it on their final evaluation (50 held-out episodes, the
-same for both; ``beats_bc``: more episodes won than lost, beyond chance) are the candidates; the best of them (highest fine-tuned success, ties: the lower seed) ships
+same for both; ``beats_bc``: more episodes won than lost, beyond chance) are the candidates; the best of them
+(highest fine-tuned success, ties: the lower seed), if it also wins more than it loses against the BC policy on
+as many confirmation episodes (seeds from ``CONFIRM_EVAL_SEED``, which then took part in choosing it) ships
 in the BC policy's place, the BC policy beside it in ``bc_base/`` (``fm_il_apps.shipped``), and both get the
 fresh evaluation on the same ``--fresh-episodes`` episodes: the fine-tuned policy's stated success and its
 "before". A row whose ``best/`` is gone, or that fine-tuned other BC weights, ships nothing.
@@ -49,6 +51,14 @@ FM_MA_VARIANTS = ("fm_ma", "fm_ma_target")
 # episodes start at training seed + 1000, fine-tuning's periodic and final ones at 50 000 and 100 000).
 FRESH_EVAL_SEED = 300_000
 FRESH_EPISODES = 100
+# A fine-tuned candidate must also win more than it loses against its BC policy on these episodes (as many as
+# the fresh ones, other seeds) before it ships: a MoveBucket row that beat BC on its final 50 episodes (7 won,
+# 2 lost; p = 0.09) was, on the 100 fresh ones, 80 % against BC's 84 % (benchmarks/NOTEBOOK.md, session 44).
+# Deciding on the fresh episodes would make them choose; these choose, the fresh ones only state.
+CONFIRM_EVAL_SEED = 400_000
+CONFIRMATIONS = (
+    "ship_confirmations"  # results/<this>.json: the confirmation evaluations, per task and weights
+)
 
 
 def fresh_evaluation(task: str, episodes: int, record: dict, policy: Path | None = None) -> dict:
@@ -75,6 +85,34 @@ def fresh_evaluation(task: str, episodes: int, record: dict, policy: Path | None
         "episodes",
     )
     return {k: result[k] for k in keep} | {"weights": digest}
+
+
+def confirmation(task: str, policy: Path, episodes: int) -> dict:
+    """``fm-il eval`` of ``policy`` on ``episodes`` held-out episodes from ``CONFIRM_EVAL_SEED`` (kept in
+    ``CONFIRMATIONS`` by its weights, so a candidate is confirmed once)."""
+    import benchmarks.common as common
+    from benchmarks.bench_bc import evaluate
+
+    digest, path = weights_digest(policy), common.RESULTS / f"{CONFIRMATIONS}.json"
+    saved = json.loads(path.read_text())["confirmations"] if path.exists() else {}
+    key = f"{task}/{digest}/{episodes}"
+    if key not in saved:
+        args = argparse.Namespace(task=task, eval_episodes=episodes, eval_batch_size=5)
+        out = Path("outputs/ship_policies") / task / f"confirm_eval_{digest}"
+        result = evaluate(policy, out, args, seed=0, eval_seed=CONFIRM_EVAL_SEED)
+        saved[key] = {k: result[k] for k in ("success_rate", "n_episodes", "eval_seed", "episodes")}
+        write_result(CONFIRMATIONS, {"command": "python -m benchmarks.ship_policies", "confirmations": saved})
+    return saved[key]
+
+
+def confirmed(task: str, candidate: Path, bc: Path, episodes: int) -> tuple[bool, str]:
+    """Whether ``candidate`` wins more of the confirmation episodes than it loses against ``bc``, and a line."""
+    tuned, base = confirmation(task, candidate, episodes), confirmation(task, bc, episodes)
+    bc_ok = {e["seed"]: e["success"] for e in base["episodes"]}
+    won = sum(e["success"] and not bc_ok[e["seed"]] for e in tuned["episodes"])
+    lost = sum(bc_ok[e["seed"]] and not e["success"] for e in tuned["episodes"])
+    return won > lost, (f"BC {base['success_rate']:.0%} -> {tuned['success_rate']:.0%} on {episodes} "
+                        f"confirmation episodes, {won} won, {lost} lost")  # fmt: skip
 
 
 def candidates(task: str) -> tuple[str, list[dict]]:
@@ -195,6 +233,13 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
             f"{task}: the best fine-tuning row, {label}, has no checkpoint at {checkpoint}; nothing changed"
         )
         return
+    ok, line = confirmed(task, checkpoint, bc, episodes)
+    if not ok:
+        print(f"{task}: {label} beat its BC policy on its final episodes but not on the confirmation ones "
+              f"({line}); the BC policy ships")  # fmt: skip
+        if current.get("kind") == "finetuned":
+            shipped[task] = shipped_entry(bc_record, ship_checkpoint(bc, task, bc_record))
+        return
     record = finetuned_record(task, best, rows, bc_record)
     try:  # it checks that the checkpoint holds the shipped BC policy's weights before it changes anything
         out = ship_checkpoint(checkpoint, task, record, bc_base=bc)
@@ -210,7 +255,7 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
     print(f"{task}: shipped fine-tuned {label} ({best['start']['success_rate']:.0%} -> "
           f"{best['final']['success_rate']:.0%} on its final episodes; fresh: BC "
           f"{record['bc_base']['fresh_eval']['success_rate']:.0%} -> {record['fresh_eval']['success_rate']:.0%} "
-          f"on {episodes}) -> {out}")  # fmt: skip
+          f"on {episodes}; {line}) -> {out}")  # fmt: skip
 
 
 def ship_bc(task: str, shipped: dict, episodes: int) -> bool:

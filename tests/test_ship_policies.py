@@ -102,6 +102,7 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
 
     import benchmarks.bench_bc
     import benchmarks.bench_finetune
+    import benchmarks.common
     import fm_il_apps.shipped as shipped
     from benchmarks import ship_policies
 
@@ -125,18 +126,36 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
     ]  # fmt: skip
     rows[-1]["final"]["episodes"] = outcomes(0.96, start=3)
     monkeypatch.setattr(benchmarks.bench_finetune, "saved_runs", lambda task: rows)
+    monkeypatch.setattr(benchmarks.common, "RESULTS", tmp_path / "results")
     evaluated = []
 
     def evaluate(model, out, args, seed, eval_seed=None, split="test"):
         evaluated.append((Path(model), eval_seed))
         ft = (Path(model) / "finetune_config.json").exists()
+        wins = (confirm_wins if ft else 8) if eval_seed == ship_policies.CONFIRM_EVAL_SEED else 0
         return {"success_rate": 0.95 if ft else 0.89, "n_episodes": args.eval_episodes, "eval_seed": eval_seed,
-                "eval_split": split, "stage_breakdown": {}, "eval_seconds": 1.0, "episodes": []}  # fmt: skip
+                "eval_split": split, "stage_breakdown": {}, "eval_seconds": 1.0,
+                "episodes": [{"seed": eval_seed + i, "success": i < wins} for i in range(10)]}  # fmt: skip
 
     monkeypatch.setattr(benchmarks.bench_bc, "evaluate", evaluate)
     assert [r["seed"] for r in ship_policies.finetuned_candidates(TASK)] == [1000, 1001]
     assert [ship_policies.won_lost(r) for r in rows] == [(5, 0), (4, 0), (6, 0), (0, 1), (7, 3)]
     record = {TASK: dict(bc_record)}
+    confirm_wins = 8  # on the confirmation episodes the candidate wins none more than BC: BC stays
+    ship_policies.ship_finetuned(TASK, record, episodes=100)
+    assert "kind" not in record[TASK] and shipped.provenance(TASK)["seed"] == 1000
+    assert not (shipped.shipped_policy(TASK) / shipped.BC_BASE).exists()
+    checkpoint = best_run / "best"
+    bc_model = shipped.shipped_policy(TASK)
+    assert evaluated == [
+        (checkpoint, ship_policies.CONFIRM_EVAL_SEED),
+        (bc_model, ship_policies.CONFIRM_EVAL_SEED),
+    ]
+    ship_policies.ship_finetuned(TASK, record, episodes=100)  # confirmed once: not evaluated again
+    assert len(evaluated) == 2 and "kind" not in record[TASK]
+    evaluated.clear()
+    confirm_wins = 9  # the same weights confirmed anew (the saved confirmations gone) win one more: it ships
+    (tmp_path / "results" / f"{ship_policies.CONFIRMATIONS}.json").unlink()
     ship_policies.ship_finetuned(TASK, record, episodes=100)
     out = shipped.shipped_policy(TASK)
     assert record[TASK]["kind"] == "finetuned" and record[TASK]["seed"] == 1001
@@ -144,6 +163,8 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
         out, out / shipped.BC_BASE
     )
     assert evaluated == [
+        (checkpoint, ship_policies.CONFIRM_EVAL_SEED),
+        (bc_model, ship_policies.CONFIRM_EVAL_SEED),
         (out / shipped.BC_BASE, ship_policies.FRESH_EVAL_SEED),
         (out, ship_policies.FRESH_EVAL_SEED),
     ]
@@ -157,7 +178,7 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
     assert shipped.bc_provenance(TASK)["fresh_eval"]["success_rate"] == 0.89
 
     ship_policies.ship_finetuned(TASK, record, episodes=100)  # nothing new: kept, evaluated again never
-    assert len(evaluated) == 2 and record[TASK]["kind"] == "finetuned"
+    assert len(evaluated) == 4 and record[TASK]["kind"] == "finetuned"
     rows[:] = rows[2:]  # the rows that beat BC are gone
     ship_policies.ship_finetuned(TASK, record, episodes=100)
     assert "kind" not in record[TASK] and not (out / shipped.BC_BASE).exists()
