@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from benchmarks.bench_finetune import PERIODIC_EVAL_SEED
-from benchmarks.common import RESULTS, cpu_model
+from benchmarks.common import RESULTS, cpu_features, cpu_model
 from fm_il_apps.evaluate import with_stage_records
 
 
@@ -97,7 +97,7 @@ def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int,
     base = outcomes["base"]
     return {
         "task": env_cfg.task, "checkpoint": str(checkpoint), "split": env_cfg.split,
-        "seeds": list(range(seed, seed + episodes)), "cpu": cpu_model(), "residual_scale": scale,
+        "seeds": list(range(seed, seed + episodes)), "cpu": cpu_model(), "cpu_features": cpu_features(), "residual_scale": scale,
         "steps_recorded": len(applied), "residual_rms_per_dim": rms.tolist(),
         "residual_mean_per_dim": applied.mean(0).tolist(),
         "residual_max_abs_per_dim": applied.abs().max(0).values.tolist(),

@@ -56,25 +56,30 @@ FRESH_EPISODES = 100
 # 2 lost; p = 0.09) was, on the 100 fresh ones, 80 % against BC's 84 % (benchmarks/NOTEBOOK.md, session 44).
 # Deciding on the fresh episodes would make them choose; these choose, the fresh ones only state.
 CONFIRM_EVAL_SEED = 400_000
-CONFIRMATIONS = (
-    "ship_confirmations"  # results/<this>.json: the confirmation evaluations, per task and weights
-)
+# results/<this>.json: the confirmation evaluations, per task and weights
+CONFIRMATIONS = "ship_confirmations"
+
+
+def held_out_evaluation(task: str, policy: Path, episodes: int, eval_seed: int, name: str) -> dict:
+    """``fm-il eval`` of ``policy`` on ``episodes`` held-out episodes from ``eval_seed`` (its output under
+    outputs/ship_policies/<task>/<name>_<weights digest>)."""
+    from benchmarks.bench_bc import evaluate
+
+    args = argparse.Namespace(task=task, eval_episodes=episodes, eval_batch_size=5)
+    out = Path("outputs/ship_policies") / task / f"{name}_{weights_digest(policy)}"
+    return evaluate(policy, out, args, seed=0, eval_seed=eval_seed)
 
 
 def fresh_evaluation(task: str, episodes: int, record: dict, policy: Path | None = None) -> dict:
     """``record["fresh_eval"]`` if it is of ``policy``'s weights (default: the task's shipped policy) with
     ``episodes`` episodes, else a new one: ``fm-il eval`` of it on ``episodes`` held-out episodes from
     ``FRESH_EVAL_SEED``."""
-    from benchmarks.bench_bc import evaluate
-
     policy = policy or shipped_policy(task)
     digest = weights_digest(policy)
     old = record.get("fresh_eval")
     if old and old.get("weights") == digest and old["n_episodes"] == episodes:
         return old
-    args = argparse.Namespace(task=task, eval_episodes=episodes, eval_batch_size=5)
-    out = Path("outputs/ship_policies") / task / f"fresh_eval_{digest}"
-    result = evaluate(policy, out, args, seed=0, eval_seed=FRESH_EVAL_SEED)
+    result = held_out_evaluation(task, policy, episodes, FRESH_EVAL_SEED, "fresh_eval")
     keep = (
         "success_rate",
         "n_episodes",
@@ -91,15 +96,12 @@ def confirmation(task: str, policy: Path, episodes: int) -> dict:
     """``fm-il eval`` of ``policy`` on ``episodes`` held-out episodes from ``CONFIRM_EVAL_SEED`` (kept in
     ``CONFIRMATIONS`` by its weights, so a candidate is confirmed once)."""
     import benchmarks.common as common
-    from benchmarks.bench_bc import evaluate
 
-    digest, path = weights_digest(policy), common.RESULTS / f"{CONFIRMATIONS}.json"
+    path = common.RESULTS / f"{CONFIRMATIONS}.json"
     saved = json.loads(path.read_text())["confirmations"] if path.exists() else {}
-    key = f"{task}/{digest}/{episodes}"
+    key = f"{task}/{weights_digest(policy)}/{episodes}"
     if key not in saved:
-        args = argparse.Namespace(task=task, eval_episodes=episodes, eval_batch_size=5)
-        out = Path("outputs/ship_policies") / task / f"confirm_eval_{digest}"
-        result = evaluate(policy, out, args, seed=0, eval_seed=CONFIRM_EVAL_SEED)
+        result = held_out_evaluation(task, policy, episodes, CONFIRM_EVAL_SEED, "confirm_eval")
         saved[key] = {k: result[k] for k in ("success_rate", "n_episodes", "eval_seed", "episodes")}
         write_result(CONFIRMATIONS, {"command": "python -m benchmarks.ship_policies", "confirmations": saved})
     return saved[key]
@@ -108,9 +110,7 @@ def confirmation(task: str, policy: Path, episodes: int) -> dict:
 def confirmed(task: str, candidate: Path, bc: Path, episodes: int) -> tuple[bool, str]:
     """Whether ``candidate`` wins more of the confirmation episodes than it loses against ``bc``, and a line."""
     tuned, base = confirmation(task, candidate, episodes), confirmation(task, bc, episodes)
-    bc_ok = {e["seed"]: e["success"] for e in base["episodes"]}
-    won = sum(e["success"] and not bc_ok[e["seed"]] for e in tuned["episodes"])
-    lost = sum(bc_ok[e["seed"]] and not e["success"] for e in tuned["episodes"])
+    won, lost = won_lost_episodes(base["episodes"], tuned["episodes"])
     return won > lost, (f"BC {base['success_rate']:.0%} -> {tuned['success_rate']:.0%} on {episodes} "
                         f"confirmation episodes, {won} won, {lost} lost")  # fmt: skip
 
@@ -154,13 +154,21 @@ def shipped_entry(record: dict, out: Path) -> dict:
 BEATS_BC_P = 0.1
 
 
+def won_lost_episodes(bc_episodes: list[dict], tuned_episodes: list[dict]) -> tuple[int, int]:
+    """Episodes (seed, success) the fine-tuned policy won / lost against BC; both must be of the same seeds."""
+    bc = {e["seed"]: e["success"] for e in bc_episodes}
+    tuned = {e["seed"]: e["success"] for e in tuned_episodes}
+    if bc.keys() != tuned.keys():
+        raise ValueError("BC and the fine-tuned policy were evaluated on other episodes")
+    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
+
+
 def won_lost(row: dict) -> tuple[int, int]:
     """Episodes of a fine-tuning row's final evaluation that the fine-tuned policy won / lost against BC."""
-    bc = {e["seed"]: e["success"] for e in row["start"]["episodes"]}
-    tuned = {e["seed"]: e["success"] for e in row["final"]["episodes"]}
-    if bc.keys() != tuned.keys():
-        raise ValueError(f"seed {row['seed']}: BC and the fine-tuned policy were evaluated on other episodes")
-    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
+    try:
+        return won_lost_episodes(row["start"]["episodes"], row["final"]["episodes"])
+    except ValueError as e:
+        raise ValueError(f"seed {row['seed']}: {e}") from None
 
 
 def beats_bc(row: dict) -> bool:

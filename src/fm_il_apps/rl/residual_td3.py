@@ -630,8 +630,8 @@ class Segment:
             obs, _ = envs.reset(seed=seed + offset)
             self.base.reset(rows)
             r_obs, base_action = self.base.observe(_rows(obs, np.arange(envs.num_envs)), rows=rows)
-            groups.append(_Group(envs, rows, r_obs, base_action, self.algo.cfg))
-            groups[-1].offset = self.algo.episode_offsets(envs.num_envs, base_action.shape[-1])
+            offsets = self.algo.episode_offsets(envs.num_envs, base_action.shape[-1])
+            groups.append(_Group(envs, rows, r_obs, base_action, self.algo.cfg, offsets))
             offset += envs.num_envs
         for group in groups:
             self._send(group)
@@ -693,10 +693,10 @@ class _Group:
     its next actions are chosen from, the residual it last sent, its n-step accumulators and returns."""
 
     def __init__(self, envs: gym.vector.VectorEnv, rows: list[int], r_obs: Tensor, base_action: Tensor,
-                 cfg: ResidualTD3Config):  # fmt: skip
+                 cfg: ResidualTD3Config, offset: Tensor | None = None):  # fmt: skip
         self.envs, self.rows, self.r_obs, self.base_action = envs, rows, r_obs, base_action
         self.residual: Tensor | None = None
-        self.offset: Tensor | None = None  # each episode's held exploration noise (residual units), or None
+        self.offset = offset  # each episode's held exploration noise (residual units), or None
         self.pending: np.ndarray | None = None  # a SyncVectorEnv's action, stepped when waited for
         self.acc = [NStep(cfg.n_step, cfg.gamma) for _ in rows]
         self.returns = np.zeros(len(rows))
