@@ -25,7 +25,8 @@ episodes (seeds from training seed + 1000, as the BC tables) of (a) the fine-tun
 BC weights executing one action per step, as PPO acts) and (b) the fine-tuned checkpoint. The BC
 checkpoint's own success (chunks executed ``n_action_steps`` at a time) is copied from its BC results for
 reference. Results accumulate in benchmarks/results/finetune_<task>.json (a finished seed is skipped
-unless ``--force``); the learning curves (periodic 10-episode held-out evaluations and the training
+unless ``--force``; a run of another ``--env-steps`` than 100 000 is a row of its own, in a folder named
+``..._seed<N>_<budget>k``); the learning curves (periodic 10-episode held-out evaluations and the training
 episodes' returns against env steps) go to benchmarks/results/finetune_<task>.png.
 """
 
@@ -274,9 +275,18 @@ def residual_dir(task: str, run: dict) -> Path:
     return Path(run.get("run_dir") or f"outputs/bench_finetune/{task}/{run['settings']}_seed{run['seed']}")
 
 
-def run_key(run: dict) -> tuple[int, str, str]:
-    """A fine-tuning run's identity: (seed, PPO settings, expert of its BC starting point's demos)."""
-    return run["seed"], run["settings"], run_expert(run)
+DEFAULT_ENV_STEPS = 100_000  # the fine-tuning budget per seed unless --env-steps says otherwise
+
+
+def run_key(run: dict) -> tuple[int, str, str, int]:
+    """A fine-tuning run's identity: (seed, settings, expert of its BC starting point's demos, env steps), so
+    that a longer run of the same settings and seed is a row of its own beside the 100k one."""
+    return run["seed"], run["settings"], run_expert(run), run.get("env_steps", DEFAULT_ENV_STEPS)
+
+
+def budget_suffix(env_steps: int) -> str:
+    """A run folder's suffix for a budget other than the default (``_300k``): the rows keep their own folders."""
+    return "" if env_steps == DEFAULT_ENV_STEPS else f"_{env_steps // 1000}k"
 
 
 def plot(task: str, runs: list[dict], path: Path) -> None:
@@ -436,7 +446,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
     from fm_il_apps.rl.finetune import BEST, run_summary
 
     model, prov = shipped_bc_policy(args.task), bc_provenance(args.task)
-    out = args.output_dir / f"{settings}_seed{seed}"
+    out = args.output_dir / f"{settings}_seed{seed}{budget_suffix(args.env_steps)}"
     # the demos the shipped policy learned from, replayed as residuals (made again where outputs/ lacks them,
     # finished where a generation was stopped: also on resume, so a run never goes on with part of them)
     demos = bc_dataset(args.task, run_expert(prov), ROWS[RECIPE].demos)
@@ -488,7 +498,7 @@ def main() -> None:
     p.add_argument("--settings", nargs="+", default=[RESIDUAL], choices=sorted(SETTINGS))
     p.add_argument("--expert", default=None, choices=EXPERT_KINDS,
                    help="whose demos the BC starting points were trained on (default: the shipped policy's)")  # fmt: skip
-    p.add_argument("--env-steps", type=int, default=100_000, help="the fine-tuning budget per seed")
+    p.add_argument("--env-steps", type=int, default=DEFAULT_ENV_STEPS, help="the fine-tuning budget per seed")
     p.add_argument("--eval-freq", type=int, default=20_000)
     p.add_argument("--periodic-episodes", type=int, default=20,
                    help="residual rows: episodes per split of every periodic evaluation")  # fmt: skip
@@ -516,8 +526,8 @@ def main() -> None:
     runs = saved_runs(args.task)
     for settings in args.settings:
         for seed in args.seeds:
-            key = (seed, settings, args.expert)
-            done = any(run_key(r) == key and r["env_steps"] == args.env_steps for r in runs)
+            key = (seed, settings, args.expert, args.env_steps)
+            done = any(run_key(r) == key for r in runs)
             if done and not args.force:
                 continue
             if is_residual(settings):
@@ -527,7 +537,8 @@ def main() -> None:
                 print(f"stopped at the deadline; rerun the same command to go on with seed {seed}'s BC run")
                 return
             model, bc = start
-            out = args.output_dir / f"{args.variant}_{settings}_seed{seed}{expert_suffix(args.expert)}"
+            out = args.output_dir / (f"{args.variant}_{settings}_seed{seed}{expert_suffix(args.expert)}"
+                                     f"{budget_suffix(args.env_steps)}")  # fmt: skip
             curve = finetune(args, model, seed, out, settings)
             if curve is None:
                 print(f"stopped at the deadline; rerun the same command to resume {out}")

@@ -21,6 +21,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # The task the BC recipe was chosen on (the paper's recipe study, bench_bc, and the recipe's lever rows,
 # bench_recipe, are its); every other benchmark takes the task from the command line.
 RECIPE_TASK = "PickObject-v0"
+# Issue 44's goals for RL fine-tuning (held-out success, %, mean over >= 2 seeds, <= 500k env steps per run)
+FINETUNE_GOALS = {"PickObject-v0": 95, "OpenCabinetDrawer-v0": 97, "OpenCabinetDoor-v0": 75, "PushChair-v0": 85,
+                  "MoveBucket-v0": 92}  # fmt: skip
+FINETUNE_MAX_ENV_STEPS = 500_000
 # A benchmark run's folder (bench_bc.train / evaluate): lerobot-train's output, its last checkpoint and the
 # held-out evaluation; every benchmark that reads a run folder takes these.
 RUN_TRAIN = Path("train")

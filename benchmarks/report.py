@@ -13,7 +13,7 @@ import statistics
 from collections import Counter
 from pathlib import Path
 
-from benchmarks.common import RESULTS, bc_datasets, run_expert
+from benchmarks.common import FINETUNE_GOALS, FINETUNE_MAX_ENV_STEPS, RESULTS, bc_datasets, run_expert
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BENCH_README = Path(__file__).resolve().parent / "README.md"
@@ -67,6 +67,7 @@ def render() -> str:
     for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
         lines += _weights_block(name)
     lines += _experts_table()
+    lines += _finetune_summary()
     for name in sorted(p.stem for p in RESULTS.glob("finetune_*-v0.json")):
         lines += _finetune_table(name)
     lines += _loop_speed_table()
@@ -391,6 +392,71 @@ START_LABELS = {
 }
 
 
+def _won_lost(run: dict) -> tuple[int, int]:
+    """A residual row's final episodes won / lost against its BC policy on the same seeds."""
+    bc = {e["seed"]: e["success"] for e in run["start"]["episodes"]}
+    tuned = {e["seed"]: e["success"] for e in run["final"]["episodes"]}
+    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
+
+
+def _shipped_kind(task: str) -> str:
+    """What ships for ``task``: "BC", or the fine-tuned policy with its fresh evaluation beside its BC's."""
+    ship = ((_load("shipped_policies") or {}).get("shipped") or {}).get(task)
+    if not ship:
+        return "-"
+    tuned, bc = ship.get("fresh_eval"), ship.get("bc_base", {}).get("fresh_eval")
+    if ship.get("kind") != "finetuned" or not tuned or not bc:
+        return "BC"
+    return (f"fine-tuned ({tuned['n_episodes']} fresh held-out episodes: its BC {100 * bc['success_rate']:.0f} % -> "
+            f"{100 * tuned['success_rate']:.0f} %)")  # fmt: skip
+
+
+def _finetune_summary() -> list[str]:
+    """Per task, where residual fine-tuning stands against its goal: the setting whose seeds' mean gained the
+    most over BC on their final held-out episodes (chosen on those episodes, so it flatters), beside the goal,
+    the paper's PPO from scratch and what ships."""
+    mean = lambda rs, key: statistics.mean(100 * r[key]["success_rate"] for r in rs)  # noqa: E731
+    rows, measured = [], False
+    for task, goal in FINETUNE_GOALS.items():
+        runs = [r for r in (_load(f"finetune_{task}") or {}).get("runs", [])
+                if r["settings"].startswith("residual_td3") and "episodes" in r["final"] and not _on_held_out(r)]  # fmt: skip
+        groups: dict[tuple[str, int], list[dict]] = {}
+        for r in runs:
+            groups.setdefault((r["settings"], r["env_steps"]), []).append(r)
+        paper = f"{PAPER_RL_FM_MA[task]} %"
+        if not groups:
+            rows.append(
+                [task, "no residual row yet", "", "", "", f"{goal} %", "no", paper, "0", _shipped_kind(task)]
+            )
+            continue
+        measured = True
+        gain = lambda kv: (mean(kv[1], "final") - mean(kv[1], "start"), len(kv[1]))  # noqa: E731
+        (settings, steps), best = max(groups.items(), key=gain)
+        won, lost = (sum(x) for x in zip(*(_won_lost(r) for r in best), strict=True))
+        after, seeds = mean(best, "final"), len(best)
+        reached = "yes" if seeds >= 2 and after >= goal and steps <= FINETUNE_MAX_ENV_STEPS else "no"
+        rows.append([task, f"{mean(best, 'start'):.0f} %", f"{after:.0f} % ({seeds} seed{'s' * (seeds > 1)})",
+                     f"{won} / {lost}", f"`{settings}`, {steps:,} env steps", f"{goal} %",
+                     reached + (" (one seed)" if seeds == 1 and after >= goal else ""), paper,
+                     f"{len(groups)} ({len(runs)} runs)", _shipped_kind(task)])  # fmt: skip
+    if not measured:
+        return []
+    header = ["task", "BC (shipped), the rows' final held-out episodes", "after residual fine-tuning (mean over seeds)",
+              "episodes won / lost against BC (all seeds)", "the setting (the largest mean gain)", "goal (issue 44)",
+              "goal reached (>= 2 seeds)", "the paper's PPO from scratch (FM-MA, 4-20 M env steps)",
+              "settings tried (runs)", "shipped policy"]  # fmt: skip
+    return [
+        "Where RL fine-tuning stands per task: of the residual settings measured (the tables below), the one "
+        "whose seeds gained most over BC on their final 50 held-out episodes. It is chosen on those episodes, so "
+        "its gain is the best case; `ship_policies` ships a fine-tuned policy only where its gain holds on other "
+        "held-out episodes too (where BC ships, no gain did or none was tried). Rows that trained on the held-out "
+        "objects (§ below) are left out.",
+        "",
+        *_table(header, rows),
+        "",
+    ]
+
+
 def _finetune_table(name: str) -> list[str]:
     ft = _load(name)
     residual = [r for r in ft["runs"] if r["settings"].startswith("residual_td3")]
@@ -468,13 +534,13 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     cpus = sorted({run_cpu(r) for r in runs})
     groups: dict[str, list[dict]] = {}
     for r in runs:
-        groups.setdefault(r["settings"], []).append(r)
+        groups.setdefault(f"{r['settings']} {r['env_steps']}", []).append(r)  # a mean over one budget's seeds
     rows = [row for group in groups.values() for row in _residual_rows(group, cpus)]
     policy = _policy_label(runs[0]["policy"], runs[0]["frames"])
     n = runs[0]["final"]["n_episodes"]
     header = [f"residual TD3, {task}, {policy}: settings, fine-tuning seed", f"BC (shipped), {n} held-out episodes",
               "after fine-tuning, same episodes", "chosen at env steps (training objects)",
-              "periodic held-out success: start / lowest", "env steps", "time",
+              "periodic held-out success: start / lowest (its episodes won, lost against the start's)", "env steps", "time",
               "env steps/s, training (policy + updates, median)", "env steps/s, policy in the loop (no updates)",
               "env steps/s, env alone", "demo transitions replayed"] + (
               ["CPU"] if len(cpus) > 1 else [])  # fmt: skip
@@ -495,6 +561,15 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     return [lead, ""] + _table(header, rows) + [""]
 
 
+def _paired(start: dict, point: dict) -> str:
+    """`` (W won, L lost)``: a periodic evaluation's episodes against the start's, the same seeds, where the
+    curve records each episode (runs since session 45); 20 episodes swing by chance, the pairs show how far."""
+    if "successes" not in start or "successes" not in point or point is start:
+        return ""
+    pairs = list(zip(start["successes"], point["successes"], strict=True))
+    return f" ({sum(p and not s for s, p in pairs)} won, {sum(s and not p for s, p in pairs)} lost)"
+
+
 def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     """One settings' runs, then their mean where there are several."""
     label = f"{runs[0]['settings']} ({' '.join(runs[0]['settings_flags'][1:]) or 'defaults'})"
@@ -502,20 +577,21 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     for r in runs:
         speed = r.get("env_steps_per_s_median")
         periodic = [p["eval"]["pc_success"] for p in r["curve"]]
+        lowest = min(r["curve"], key=lambda p: p["eval"]["pc_success"])["eval"]
         marks = ("" if r.get("warmup_targets_follow") else " †") + (" ‡" if r.get("shared_cpu") else "")
         marks += " §" if _on_held_out(r) else ""
         rows.append([f"{label}, {r['seed']}{marks}", f"{100 * r['start']['success_rate']:.0f} %",
                      f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
-                     f"{periodic[0]:.0f} / {min(periodic):.0f} %", f"{r['env_steps']:,}",
+                     f"{periodic[0]:.0f} / {min(periodic):.0f} %{_paired(r['curve'][0]['eval'], lowest)}", f"{r['env_steps']:,}",
                      f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",
                      f"{r['policy_in_loop_steps_per_s']:.0f}", f"{r['env_only_steps_per_s']:.0f}",
                      f"{r['demos']['transitions']:,}" if r.get("demos") else "none"]
                     + ([run_cpu(r)] if len(cpus) > 1 else []))  # fmt: skip
     if len(runs) > 1:
         mean = lambda key: statistics.mean(100 * r[key]["success_rate"] for r in runs)  # noqa: E731
-        rows.append(
-            [f"{label}, mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %"] + [""] * (len(rows[0]) - 3)
-        )
+        # the env steps column names the budget the mean is over (a longer run's seeds have a mean of their own)
+        rows.append([f"{label}, mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %", "", "",
+                     f"{runs[0]['env_steps']:,}"] + [""] * (len(rows[0]) - 6))  # fmt: skip
     return rows
 
 

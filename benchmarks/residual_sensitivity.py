@@ -32,7 +32,7 @@ import torch
 
 from benchmarks.bench_finetune import PERIODIC_EVAL_SEED
 from benchmarks.common import RESULTS, cpu_features, cpu_model
-from fm_il_apps.evaluate import with_stage_records
+from fm_il_apps.rl.finetune import evaluate_episodes
 
 
 def load(checkpoint: Path):
@@ -47,19 +47,6 @@ def load(checkpoint: Path):
         raise SystemExit(f"{checkpoint} holds no residual (a BC policy): pass a fine-tuned checkpoint")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     return policy, pre, post
-
-
-def run(policy, pre, post, env_cfg, episodes: int, seed: int, batch: int) -> list[bool]:
-    """Success per episode (seeds ``seed`` ...), LeRobot's evaluation with fm-il's per-episode records."""
-    import lerobot.scripts.lerobot_eval as lerobot_eval
-    from lerobot.envs.factory import make_env, make_env_pre_post_processors
-
-    envs = make_env(env_cfg, n_envs=batch, use_async_envs=batch > 1)
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
-    evaluate = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
-    with torch.no_grad():
-        info = evaluate(envs, policy, env_pre, env_post, pre, post, n_episodes=episodes, start_seed=seed)
-    return [bool(e["success"]) for e in info["fm_il_stages"]["per_episode"]]
 
 
 VARIANTS = ("base_again", "base_noise", "reversed")  # besides "fine_tuned" and "base", which always run
@@ -78,7 +65,7 @@ def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int,
 
     def variant(correct) -> list[bool]:
         policy.corrected = correct
-        return run(policy, pre, post, env_cfg, episodes, seed, batch)
+        return evaluate_episodes(policy, pre, post, env_cfg, episodes, seed, batch)["successes"]
 
     outcomes = {"fine_tuned": variant(recording)}
     applied = torch.cat(steps)

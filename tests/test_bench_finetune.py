@@ -27,12 +27,15 @@ def test_the_shipped_policy_stands_in_only_for_the_run_it_was_shipped_from(task)
 
 
 def test_the_studys_default_demos_are_the_shipped_policys_and_a_run_is_told_apart_by_them():
-    from benchmarks.bench_finetune import run_key, study_expert
+    from benchmarks.bench_finetune import budget_suffix, run_key, study_expert
 
     assert study_expert("PickObject-v0") == run_expert(bc_provenance("PickObject-v0"))
     # a run recorded before the runs named their demos: the scripted expert's
     old = {"seed": 1001, "settings": "gentle"}
-    assert run_key(old) == (1001, "gentle", "scripted") != run_key(old | {"expert": "rl"})
+    assert run_key(old) == (1001, "gentle", "scripted", 100_000) != run_key(old | {"expert": "rl"})
+    # a longer run of the same settings and seed is a row of its own, in a folder of its own
+    assert run_key(old | {"env_steps": 300_000}) != run_key(old | {"env_steps": 100_000}) == run_key(old)
+    assert budget_suffix(100_000) == "" and budget_suffix(300_000) == "_300k"
 
 
 @pytest.mark.parametrize("task", shipped_tasks())
@@ -138,7 +141,7 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
     monkeypatch.setattr(bench_finetune, "evaluate", evaluate)
     monkeypatch.setattr(bench_finetune, "loop_speeds", lambda *a: {"env_only_steps_per_s": 300.0})
     args = argparse.Namespace(
-        task=task, output_dir=out, eval_episodes=100, eval_batch_size=5, shared_cpu=None
+        task=task, output_dir=out, eval_episodes=100, eval_batch_size=5, shared_cpu=None, env_steps=100_000
     )
     row = bench_finetune.residual_run(args, 7)
     assert row["trained_on"] == "train" and "shared_cpu" not in row
@@ -168,6 +171,6 @@ def test_a_finished_run_is_saved_beside_the_rows_written_while_it_ran(tmp_path, 
     path = tmp_path / "finetune_PickObject-v0.json"
     # row 2 written by another process while this run trained (its own row 1 from an earlier try)
     path.write_text(json.dumps({"runs": [row(1, "a", 0.5), row(2, "b", 0.7)]}))
-    runs = bench_finetune.save_run("PickObject-v0", (1, "a", "rl"), row(1, "a", 0.9))
+    runs = bench_finetune.save_run("PickObject-v0", (1, "a", "rl", 100_000), row(1, "a", 0.9))
     saved = json.loads(path.read_text())["runs"]
     assert saved == runs == [row(1, "a", 0.9), row(2, "b", 0.7)]

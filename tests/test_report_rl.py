@@ -75,7 +75,7 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
         "| residual_td3 (defaults), 1000 | 80 % | 90 % | 40,000 | 70 / 65 % | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |"
         in lines
     )
-    assert "| residual_td3 (defaults), mean | 80 % | 93 % |" in lines
+    assert "| residual_td3 (defaults), mean | 80 % | 93 % |  |  | 100,000 |" in lines
     assert "FM-MA, 4-20 M env steps: 94 ± 2 %" in lines and "seeds from 100000" in lines
     assert (
         "| paper (--algo=ppo), 1000 | scripted expert's | 84 % | 82 % | 0 % | 100,000 | 31 min | 83 |"
@@ -102,6 +102,12 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
     assert "| residual_td3 (defaults), 1000 ‡ § |" in lines and "§ trained on the held-out objects" in lines
+    # a curve that records each episode: the lowest point's episodes counted against the start's
+    runs[0]["curve"][0]["eval"]["successes"] = [True, True, False, False]
+    runs[0]["curve"][1]["eval"]["successes"] = [True, False, True, False]
+    (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
+    lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
+    assert "| 70 / 65 % (1 won, 1 lost) |" in lines and "| 70 / 70 % |" in lines  # the start its lowest
 
 
 def test_run_cpu_names_the_vector_extension_where_a_run_recorded_it():
@@ -133,3 +139,37 @@ def test_loop_speed_table_shows_each_pieces_cost_and_the_cpu_ceiling(tmp_path, m
     new = "\n".join(report._loop_speed_table())
     assert "| `PickObject-v0` | 200 | 80 | 90 | 45 % | 133 | 40 | 67 | 10.0 | 5.0 | 30.0 |" in new
     assert "`residual_td3` at 0.5 updates per env step" in new and "on 2 busy cores" in new
+
+
+def test_the_finetune_summary_takes_each_tasks_largest_gain_and_reaches_a_goal_only_on_two_seeds(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+
+    def episodes(successes: int) -> list[dict]:
+        return [{"seed": 100_000 + i, "success": i < successes} for i in range(50)]
+
+    def run(settings, seed, bc, after, trained_on="train", env_steps=100_000):
+        return {"settings": settings, "seed": seed, "env_steps": env_steps, "trained_on": trained_on,
+                "start": {"success_rate": bc / 50, "episodes": episodes(bc)},
+                "final": {"success_rate": after / 50, "episodes": episodes(after)}}  # fmt: skip
+
+    drawer = [run("residual_td3_a", 1000, 43, 49), run("residual_td3_a", 1001, 43, 49),
+              run("residual_td3_b", 1000, 43, 44),
+              run("residual_td3_c", 1000, 10, 50, trained_on="test")]  # fmt: skip
+    bucket = [run("residual_td3_a", 1000, 40, 48), run("gentle", 1000, 40, 0)]
+    for task, runs in (("OpenCabinetDrawer-v0", drawer), ("MoveBucket-v0", bucket)):
+        (tmp_path / f"finetune_{task}.json").write_text(json.dumps({"task": task, "runs": runs}))
+    lines = "\n".join(report._finetune_summary())
+    # the drawer: setting a (two seeds, 86 -> 98 %) beats b; c trained on the held-out objects, left out
+    assert (
+        "| OpenCabinetDrawer-v0 | 86 % | 98 % (2 seeds) | 12 / 0 | `residual_td3_a`, 100,000 env steps | 97 % | yes |"
+        in lines
+    )
+    assert "| 2 (3 runs) |" in lines
+    # the bucket: 96 % on one seed is above the goal, but one seed does not reach it
+    assert "| MoveBucket-v0 | 80 % | 96 % (1 seed) | 8 / 0 |" in lines and "| 92 % | no (one seed) |" in lines
+    assert "| PushChair-v0 | no residual row yet |" in lines
+    for path in tmp_path.glob("finetune_*.json"):
+        path.unlink()
+    assert report._finetune_summary() == []

@@ -29,6 +29,7 @@ from fm_il_apps.rl.finetune import (
     REPLAY,
     TRAINING_STATE,
     critic_state_of,
+    evaluate_episodes,
     load_residual_policy,
     main,
     observation_batcher,
@@ -600,6 +601,10 @@ def test_the_start_is_the_bc_policy_episode_for_episode(tmp_path):
         metrics = info["per_task"][0]["metrics"]
         results.append((metrics["successes"], metrics["sum_rewards"]))
     assert results[0] == results[1] and len(results[0][0]) == 4
+    # fine-tuning's own periodic evaluation of its start records the same episodes, one by one
+    point = evaluate_episodes(start, pre, post, env_cfg, episodes=4, seed=7, batch=2)
+    assert point["successes"] == [bool(x) for x in results[0][0]]
+    assert point["pc_success"] == 100.0 * sum(point["successes"]) / 4
     assert json.loads((tmp_path / "start" / "config.json").read_text())["residual_mlp"] == [256, 256]
 
 

@@ -242,18 +242,31 @@ def load_training_state(ckpt: Path, model, agent) -> dict:
 
 # ---- evaluation ------------------------------------------------------------------------------------------
 def evaluate(policy, pre, post, env_cfg: FrameMiningEnvConfig, cfg: FinetuneConfig) -> dict:
-    """LeRobot's ``eval_policy_all`` on the held-out objects (deterministic: the policy's own action). It
-    closes the envs it is given, so each evaluation makes its own."""
-    from lerobot.envs.factory import make_env, make_env_pre_post_processors
-    from lerobot.scripts.lerobot_eval import eval_policy_all
+    """A periodic evaluation: ``evaluate_episodes`` on ``cfg.eval_episodes`` episodes from ``cfg.eval_seed``."""
+    return evaluate_episodes(
+        policy, pre, post, env_cfg, cfg.eval_episodes, cfg.eval_seed, cfg.eval_batch_size
+    )
 
-    eval_envs = make_env(env_cfg, n_envs=cfg.eval_batch_size, use_async_envs=cfg.eval_batch_size > 1)
+
+def evaluate_episodes(policy, pre, post, env_cfg: FrameMiningEnvConfig, episodes: int, seed: int,
+                      batch: int) -> dict:  # fmt: skip
+    """LeRobot's ``eval_policy_all`` (deterministic: the policy's own action) on episodes with seeds ``seed``
+    ...: the success rate, the mean return and each episode's success, so that two evaluations on the same
+    seeds compare episode for episode. It closes the envs it is given, so each evaluation makes its own."""
+    import lerobot.scripts.lerobot_eval as lerobot_eval
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+
+    from fm_il_apps.evaluate import with_stage_records
+
+    eval_envs = make_env(env_cfg, n_envs=batch, use_async_envs=batch > 1)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    eval_policy_all = with_stage_records(lerobot_eval.eval_policy_all, lerobot_eval)
     with torch.no_grad():
-        info = eval_policy_all(eval_envs, policy, env_pre, env_post, pre, post,
-                               n_episodes=cfg.eval_episodes, start_seed=cfg.eval_seed)  # fmt: skip
+        info = eval_policy_all(eval_envs, policy, env_pre, env_post, pre, post, n_episodes=episodes,
+                               start_seed=seed)  # fmt: skip
     overall = info["overall"]
-    return {"pc_success": float(overall["pc_success"]), "avg_sum_reward": float(overall["avg_sum_reward"])}
+    return {"pc_success": float(overall["pc_success"]), "avg_sum_reward": float(overall["avg_sum_reward"]),
+            "successes": [bool(e["success"]) for e in info["fm_il_stages"]["per_episode"]]}  # fmt: skip
 
 
 # ---- the loop ------------------------------------------------------------------------------------------------
