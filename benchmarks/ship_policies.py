@@ -21,7 +21,7 @@ shipped BC policy on the training objects and beat it on their final evaluation 
 same for both; ``beats_bc``: more episodes won than lost, beyond chance) are the candidates; the best of them
 (highest fine-tuned success, ties: the lower seed), if it also wins more than it loses against the BC policy on
 as many confirmation episodes (seeds from ``CONFIRM_EVAL_SEED``, which then took part in choosing it) ships
-in the BC policy's place, the BC policy beside it in ``bc_base/`` (``fm_il_apps.shipped``), and both get the
+in the BC policy's place (and a fine-tuned policy already shipped stays only while it holds there too), the BC policy beside it in ``bc_base/`` (``fm_il_apps.shipped``), and both get the
 fresh evaluation on the same ``--fresh-episodes`` episodes: the fine-tuned policy's stated success and its
 "before". A row whose ``best/`` is gone, or that fine-tuned other BC weights, ships nothing.
 """
@@ -228,11 +228,21 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
         best["settings"],
         best["seed"],
     ):
+        # the shipped one confirmed too (it may have shipped before the confirmation rule; cached per weights)
+        ok, line = confirmed(task, shipped_policy(task), shipped_bc_policy(task), episodes)
+        if not ok:
+            print(f"{task}: the shipped fine-tuned {label} does not hold on the confirmation episodes ({line}); "
+                  "the BC policy ships")  # fmt: skip
+            shipped[task] = shipped_entry(
+                bc_record, ship_checkpoint(shipped_bc_policy(task), task, bc_record)
+            )
+            return
         record = finetuned_record(task, best, rows, bc_record) | {"fresh_eval": current.get("fresh_eval")}
+        record["confirmation"] = line
         record["fresh_eval"] = fresh_evaluation(task, episodes, record)
         write_provenance(shipped_policy(task), record)
         shipped[task] = record | {k: current[k] for k in ("bytes", "path")}
-        print(f"{task}: fine-tuned {label} is still the best of {len(rows)}; kept")
+        print(f"{task}: fine-tuned {label} is still the best of {len(rows)}; kept ({line})")
         return
     checkpoint = residual_dir(task, best) / BEST
     bc = shipped_bc_policy(task)
@@ -248,7 +258,7 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
         if current.get("kind") == "finetuned":
             shipped[task] = shipped_entry(bc_record, ship_checkpoint(bc, task, bc_record))
         return
-    record = finetuned_record(task, best, rows, bc_record)
+    record = finetuned_record(task, best, rows, bc_record) | {"confirmation": line}
     try:  # it checks that the checkpoint holds the shipped BC policy's weights before it changes anything
         out = ship_checkpoint(checkpoint, task, record, bc_base=bc)
     except ConfigError as e:

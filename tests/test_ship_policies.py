@@ -179,7 +179,22 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
 
     ship_policies.ship_finetuned(TASK, record, episodes=100)  # nothing new: kept, evaluated again never
     assert len(evaluated) == 4 and record[TASK]["kind"] == "finetuned"
+    assert "1 won, 0 lost" in prov["confirmation"]  # on the confirmation episodes
     rows[:] = rows[2:]  # the rows that beat BC are gone
     ship_policies.ship_finetuned(TASK, record, episodes=100)
     assert "kind" not in record[TASK] and not (out / shipped.BC_BASE).exists()
     assert shipped.provenance(TASK)["fresh_eval"]["success_rate"] == 0.89
+
+    # a shipped fine-tuned policy that does not hold on the confirmation episodes (confirmed anew: it may have
+    # shipped before the rule) gives way to its BC policy
+    rows[:] = [finetune_row(1001, 0.86, 0.94, best_run)]
+    ship_policies.ship_finetuned(TASK, record, episodes=100)  # confirmed before (cached): it ships again
+    assert record[TASK]["kind"] == "finetuned"
+    (tmp_path / "results" / f"{ship_policies.CONFIRMATIONS}.json").unlink()
+    confirm_wins, evaluated[:] = 8, []
+    ship_policies.ship_finetuned(TASK, record, episodes=100)
+    assert evaluated == [
+        (out, ship_policies.CONFIRM_EVAL_SEED),
+        (out / shipped.BC_BASE, ship_policies.CONFIRM_EVAL_SEED),
+    ]
+    assert "kind" not in record[TASK] and not (out / shipped.BC_BASE).exists()
