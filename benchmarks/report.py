@@ -407,8 +407,9 @@ def _shipped_kind(task: str) -> str:
     tuned, bc = ship.get("fresh_eval"), ship.get("bc_base", {}).get("fresh_eval")
     if ship.get("kind") != "finetuned" or not tuned or not bc:
         return "BC"
+    confirmation = f"; {ship['confirmation']}" if ship.get("confirmation") else ""
     return (f"fine-tuned ({tuned['n_episodes']} fresh held-out episodes: its BC {100 * bc['success_rate']:.0f} % -> "
-            f"{100 * tuned['success_rate']:.0f} %)")  # fmt: skip
+            f"{100 * tuned['success_rate']:.0f} %{confirmation})")  # fmt: skip
 
 
 def _finetune_summary() -> list[str]:
@@ -438,7 +439,7 @@ def _finetune_summary() -> list[str]:
         rows.append([task, f"{mean(best, 'start'):.0f} %", f"{after:.0f} % ({seeds} seed{'s' * (seeds > 1)})",
                      f"{won} / {lost}", f"`{settings}`, {steps:,} env steps", f"{goal} %",
                      reached + (" (one seed)" if seeds == 1 and after >= goal else ""), paper,
-                     f"{len(groups)} ({len(runs)} runs)", _shipped_kind(task)])  # fmt: skip
+                     f"{len(groups)} ({len(runs)} run{'s' * (len(runs) > 1)})", _shipped_kind(task)])  # fmt: skip
     if not measured:
         return []
     header = ["task", "BC (shipped), the rows' final held-out episodes", "after residual fine-tuning (mean over seeds)",

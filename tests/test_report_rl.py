@@ -166,7 +166,7 @@ def test_the_finetune_summary_takes_each_tasks_largest_gain_and_reaches_a_goal_o
         "| OpenCabinetDrawer-v0 | 86 % | 98 % (2 seeds) | 12 / 0 | `residual_td3_a`, 100,000 env steps | 97 % | yes |"
         in lines
     )
-    assert "| 2 (3 runs) |" in lines
+    assert "| 2 (3 runs) |" in lines and "| 1 (1 run) |" in lines
     # the bucket: 96 % on one seed is above the goal, but one seed does not reach it
     assert "| MoveBucket-v0 | 80 % | 96 % (1 seed) | 8 / 0 |" in lines and "| 92 % | no (one seed) |" in lines
     assert "| PushChair-v0 | no residual row yet |" in lines
