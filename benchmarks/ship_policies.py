@@ -224,9 +224,12 @@ def ship_finetuned(task: str, shipped: dict, episodes: int) -> None:
         return
     best = max(rows, key=lambda r: (r["final"]["success_rate"], -r["seed"]))
     label = f"{best['settings']} seed {best['seed']}"
-    if current.get("kind") == "finetuned" and (current["settings"], current["seed"]) == (
+    # the same row: settings, seed and budget (a longer run of the same settings and seed is another row)
+    same_row = ("settings", "seed", "env_steps_run")
+    if current.get("kind") == "finetuned" and tuple(current.get(k) for k in same_row) == (
         best["settings"],
         best["seed"],
+        best["env_steps"],
     ):
         # the shipped one confirmed too (it may have shipped before the confirmation rule; cached per weights)
         ok, line = confirmed(task, shipped_policy(task), shipped_bc_policy(task), episodes)

@@ -92,7 +92,7 @@ def finetune_row(
 
 
 def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get_the_fresh_episodes(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, capsys
 ):
     """Candidates: rows on the training objects that beat BC on their final episodes; the best ships in the BC
     policy's place, the BC policy inside it; the stated success and its "before" on the same fresh episodes;
@@ -198,3 +198,14 @@ def test_the_best_fine_tuning_that_beat_bc_ships_with_its_bc_policy_and_both_get
         (out / shipped.BC_BASE, ship_policies.CONFIRM_EVAL_SEED),
     ]
     assert "kind" not in record[TASK] and not (out / shipped.BC_BASE).exists()
+
+    # a longer run of the same settings and seed is another row: it ships as itself, not as the one kept
+    confirm_wins = 9
+    (tmp_path / "results" / f"{ship_policies.CONFIRMATIONS}.json").unlink()
+    ship_policies.ship_finetuned(TASK, record, episodes=100)
+    assert (record[TASK]["kind"], record[TASK]["env_steps_run"]) == ("finetuned", 100_000)
+    rows.append(finetune_row(1001, 0.86, 0.98, best_run) | {"env_steps": 250_000})
+    capsys.readouterr()
+    ship_policies.ship_finetuned(TASK, record, episodes=100)
+    assert "shipped fine-tuned" in capsys.readouterr().out  # not "kept"
+    assert record[TASK]["env_steps_run"] == 250_000 and shipped.provenance(TASK)["held_out_success"] == 0.98
