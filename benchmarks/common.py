@@ -207,3 +207,12 @@ def write_result(name: str, payload: dict) -> Path:
     write_atomic(path, json.dumps(payload, indent=2).encode())  # a kill mid-write keeps the old rows whole
     print(f"wrote {path}")
     return path
+
+
+def won_lost_episodes(bc_episodes: list[dict], tuned_episodes: list[dict]) -> tuple[int, int]:
+    """Episodes (seed, success) the fine-tuned policy won / lost against BC; both must be of the same seeds."""
+    bc = {e["seed"]: e["success"] for e in bc_episodes}
+    tuned = {e["seed"]: e["success"] for e in tuned_episodes}
+    if bc.keys() != tuned.keys():
+        raise ValueError("BC and the fine-tuned policy were evaluated on other episodes")
+    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)

@@ -13,7 +13,14 @@ import statistics
 from collections import Counter
 from pathlib import Path
 
-from benchmarks.common import FINETUNE_GOALS, FINETUNE_MAX_ENV_STEPS, RESULTS, bc_datasets, run_expert
+from benchmarks.common import (
+    FINETUNE_GOALS,
+    FINETUNE_MAX_ENV_STEPS,
+    RESULTS,
+    bc_datasets,
+    run_expert,
+    won_lost_episodes,
+)
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BENCH_README = Path(__file__).resolve().parent / "README.md"
@@ -392,13 +399,6 @@ START_LABELS = {
 }
 
 
-def _won_lost(run: dict) -> tuple[int, int]:
-    """A residual row's final episodes won / lost against its BC policy on the same seeds."""
-    bc = {e["seed"]: e["success"] for e in run["start"]["episodes"]}
-    tuned = {e["seed"]: e["success"] for e in run["final"]["episodes"]}
-    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
-
-
 def _shipped_kind(task: str) -> str:
     """What ships for ``task``: "BC", or the fine-tuned policy with its fresh evaluation beside its BC's."""
     ship = ((_load("shipped_policies") or {}).get("shipped") or {}).get(task)
@@ -433,7 +433,13 @@ def _finetune_summary() -> list[str]:
         measured = True
         gain = lambda kv: (mean(kv[1], "final") - mean(kv[1], "start"), len(kv[1]))  # noqa: E731
         (settings, steps), best = max(groups.items(), key=gain)
-        won, lost = (sum(x) for x in zip(*(_won_lost(r) for r in best), strict=True))
+        won, lost = (
+            sum(x)
+            for x in zip(
+                *(won_lost_episodes(r["start"]["episodes"], r["final"]["episodes"]) for r in best),
+                strict=True,
+            )
+        )
         after, seeds = mean(best, "final"), len(best)
         reached = "yes" if seeds >= 2 and after >= goal and steps <= FINETUNE_MAX_ENV_STEPS else "no"
         rows.append([task, f"{mean(best, 'start'):.0f} %", f"{after:.0f} % ({seeds} seed{'s' * (seeds > 1)})",

@@ -34,7 +34,7 @@ import math
 from pathlib import Path
 
 from benchmarks.bench_recipe import bc_results, is_recipe_run
-from benchmarks.common import RESULTS, run_expert, run_model, same_run, write_result
+from benchmarks.common import RESULTS, run_expert, run_model, same_run, won_lost_episodes, write_result
 from fm_il.errors import ConfigError
 from fm_il.tasks import TASKS
 from fm_il_apps.shipped import (
@@ -152,15 +152,6 @@ def shipped_entry(record: dict, out: Path) -> dict:
 # outnumber those it lost by more than chance would give a policy equal to BC: the exact one-sided sign test
 # (McNemar's on the discordant episodes) at this level. One episode either way (e.g. 4 won, 3 lost) is not it.
 BEATS_BC_P = 0.1
-
-
-def won_lost_episodes(bc_episodes: list[dict], tuned_episodes: list[dict]) -> tuple[int, int]:
-    """Episodes (seed, success) the fine-tuned policy won / lost against BC; both must be of the same seeds."""
-    bc = {e["seed"]: e["success"] for e in bc_episodes}
-    tuned = {e["seed"]: e["success"] for e in tuned_episodes}
-    if bc.keys() != tuned.keys():
-        raise ValueError("BC and the fine-tuned policy were evaluated on other episodes")
-    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
 
 
 def won_lost(row: dict) -> tuple[int, int]:
