@@ -209,10 +209,16 @@ def write_result(name: str, payload: dict) -> Path:
     return path
 
 
+def won_lost(base: list[bool], other: list[bool]) -> tuple[int, int]:
+    """Episodes ``other`` won / lost against ``base``: both the outcomes of the same episodes, in one order."""
+    pairs = list(zip(base, other, strict=True))
+    return sum(o and not b for b, o in pairs), sum(b and not o for b, o in pairs)
+
+
 def won_lost_episodes(bc_episodes: list[dict], tuned_episodes: list[dict]) -> tuple[int, int]:
     """Episodes (seed, success) the fine-tuned policy won / lost against BC; both must be of the same seeds."""
     bc = {e["seed"]: e["success"] for e in bc_episodes}
     tuned = {e["seed"]: e["success"] for e in tuned_episodes}
     if bc.keys() != tuned.keys():
         raise ValueError("BC and the fine-tuned policy were evaluated on other episodes")
-    return sum(tuned[s] and not bc[s] for s in bc), sum(bc[s] and not tuned[s] for s in bc)
+    return won_lost([bc[s] for s in bc], [tuned[s] for s in bc])

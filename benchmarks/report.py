@@ -19,6 +19,7 @@ from benchmarks.common import (
     RESULTS,
     bc_datasets,
     run_expert,
+    won_lost,
     won_lost_episodes,
 )
 
@@ -546,7 +547,9 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     policy = _policy_label(runs[0]["policy"], runs[0]["frames"])
     n = runs[0]["final"]["n_episodes"]
     header = [f"residual TD3, {task}, {policy}: settings, fine-tuning seed", f"BC (shipped), {n} held-out episodes",
-              "after fine-tuning, same episodes", "chosen at env steps (training objects)",
+              "after fine-tuning, same episodes",
+              f"failed episodes by first missed stage ({' / '.join(_failure_stages(runs[0]['start']))}): BC -> after",
+              "chosen at env steps (training objects)",
               "periodic held-out success: start / lowest (its episodes won, lost against the start's)", "env steps", "time",
               "env steps/s, training (policy + updates, median)", "env steps/s, policy in the loop (no updates)",
               "env steps/s, env alone", "demo transitions replayed"] + (
@@ -568,13 +571,25 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
     return [lead, ""] + _table(header, rows) + [""]
 
 
+def _failure_stages(evaluation: dict) -> list[str]:
+    """The task's stages in order, as an evaluation's breakdown names them (``succeeded`` is not a failure)."""
+    return [st for st in evaluation["stage_breakdown"]["first_missed_stage"] if st != "succeeded"]
+
+
+def _failures(evaluation: dict) -> str:
+    """An evaluation's failed episodes by the first stage they missed, ``0 / 3 / 0 / 4 / 0``: where fine-tuning
+    moved the failures (or where the ones it cannot fix stay) is what limits it."""
+    counts = evaluation["stage_breakdown"]["first_missed_stage"]
+    return " / ".join(str(counts[st]) for st in _failure_stages(evaluation))
+
+
 def _paired(start: dict, point: dict) -> str:
     """`` (W won, L lost)``: a periodic evaluation's episodes against the start's, the same seeds, where the
     curve records each episode (runs since session 45); 20 episodes swing by chance, the pairs show how far."""
     if "successes" not in start or "successes" not in point or point is start:
         return ""
-    pairs = list(zip(start["successes"], point["successes"], strict=True))
-    return f" ({sum(p and not s for s, p in pairs)} won, {sum(s and not p for s, p in pairs)} lost)"
+    won, lost = won_lost(start["successes"], point["successes"])
+    return f" ({won} won, {lost} lost)"
 
 
 def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
@@ -588,7 +603,8 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
         marks = ("" if r.get("warmup_targets_follow") else " †") + (" ‡" if r.get("shared_cpu") else "")
         marks += " §" if _on_held_out(r) else ""
         rows.append([f"{label}, {r['seed']}{marks}", f"{100 * r['start']['success_rate']:.0f} %",
-                     f"{100 * r['final']['success_rate']:.0f} %", f"{r['chosen_env_steps']:,}",
+                     f"{100 * r['final']['success_rate']:.0f} %",
+                     f"{_failures(r['start'])} -> {_failures(r['final'])}", f"{r['chosen_env_steps']:,}",
                      f"{periodic[0]:.0f} / {min(periodic):.0f} %{_paired(r['curve'][0]['eval'], lowest)}", f"{r['env_steps']:,}",
                      f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",
                      f"{r['policy_in_loop_steps_per_s']:.0f}", f"{r['env_only_steps_per_s']:.0f}",
@@ -597,8 +613,8 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     if len(runs) > 1:
         mean = lambda key: statistics.mean(100 * r[key]["success_rate"] for r in runs)  # noqa: E731
         # the env steps column names the budget the mean is over (a longer run's seeds have a mean of their own)
-        rows.append([f"{label}, mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %", "", "",
-                     f"{runs[0]['env_steps']:,}"] + [""] * (len(rows[0]) - 6))  # fmt: skip
+        rows.append([f"{label}, mean", f"{mean('start'):.0f} %", f"{mean('final'):.0f} %", "", "", "",
+                     f"{runs[0]['env_steps']:,}"] + [""] * (len(rows[0]) - 7))  # fmt: skip
     return rows
 
 

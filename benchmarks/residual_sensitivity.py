@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from benchmarks.bench_finetune import PERIODIC_EVAL_SEED
-from benchmarks.common import RESULTS, cpu_features, cpu_model
+from benchmarks.common import RESULTS, cpu_features, cpu_model, won_lost
 from fm_il_apps.rl.finetune import evaluate_episodes
 
 
@@ -90,8 +90,7 @@ def sensitivity(checkpoint: Path, env_cfg, episodes: int, seed: int, batch: int,
         "residual_max_abs_per_dim": applied.abs().max(0).values.tolist(),
         "variants": {
             name: {"pc_success": 100.0 * sum(ok) / len(ok), "successes": ok,
-                   "won_vs_base": sum(o and not b for o, b in zip(ok, base, strict=True)),
-                   "lost_vs_base": sum(b and not o for o, b in zip(ok, base, strict=True))}
+                   **dict(zip(("won_vs_base", "lost_vs_base"), won_lost(base, ok), strict=True))}
             for name, ok in outcomes.items()
         },
     }  # fmt: skip

@@ -57,8 +57,17 @@ def test_finetune_table_names_each_rows_cpu_when_runs_differ(tmp_path, monkeypat
 def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_papers_rl(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     split = {"n_episodes": 100, "eval_seed": 100000}
+
+    def stages(*n: int) -> dict:
+        return {
+            "stage_breakdown": {
+                "first_missed_stage": dict(zip(("reach", "grasp", "succeeded"), n, strict=True))
+            }
+        }
+
     runs = [{"seed": seed, "settings": "residual_td3", "settings_flags": ["--algo=residual_td3"], "policy": "frameminer_ma",
-             "frames": ["base", "ee"], "start": {**split, "success_rate": 0.8}, "final": {**split, "success_rate": after},
+             "frames": ["base", "ee"], "start": {**split, **stages(5, 15, 80), "success_rate": 0.8},
+             "final": {**split, **stages(2, 100 - 2 - round(100 * after), round(100 * after)), "success_rate": after},
              "chosen_env_steps": 40000, "env_steps": 100000, "finetune_wall_s": 2400.0, "env_steps_per_s_median": 45.2,
              "policy_in_loop_steps_per_s": 150.4, "env_only_steps_per_s": 301.0, "demos": {"transitions": 8513}, "cpu": "EPYC", "warmup_targets_follow": True, "trained_on": "train",
              "curve": [{"eval": {"pc_success": 70.0}}, {"eval": {"pc_success": low}}, {"eval": {"pc_success": 80.0}}]}
@@ -72,10 +81,11 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     )
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
     assert (
-        "| residual_td3 (defaults), 1000 | 80 % | 90 % | 40,000 | 70 / 65 % | 100,000 | 40 min | 45 | 150 | 301 | 8,513 |"
-        in lines
+        "| residual_td3 (defaults), 1000 | 80 % | 90 % | 5 / 15 -> 2 / 8 | 40,000 | 70 / 65 % | 100,000 | 40 min | 45 "
+        "| 150 | 301 | 8,513 |" in lines
     )
-    assert "| residual_td3 (defaults), mean | 80 % | 93 % |  |  | 100,000 |" in lines
+    assert "| failed episodes by first missed stage (reach / grasp): BC -> after |" in lines
+    assert "| residual_td3 (defaults), mean | 80 % | 93 % |  |  |  | 100,000 |" in lines
     assert "FM-MA, 4-20 M env steps: 94 ± 2 %" in lines and "seeds from 100000" in lines
     assert (
         "| paper (--algo=ppo), 1000 | scripted expert's | 84 % | 82 % | 0 % | 100,000 | 31 min | 83 |"
