@@ -6,7 +6,8 @@
     .venv/bin/python -m benchmarks.bench_finetune --speeds   # env steps/s alone and with the policy in the loop
     .venv/bin/python -m benchmarks.bench_finetune --speeds --settings residual_td3_crr_online_warmup20k_bounds_dense_state
 
-``--settings residual_td3`` (the default, ``fm-il finetune``'s default method): every seed fine-tunes the
+``--settings residual_td3_crr_online_warmup20k_bounds_dense_state`` (the default, ``fm-il finetune``'s
+defaults; every residual setting, as ``residual_td3``, the defaults until session 46): every seed fine-tunes the
 package's shipped BC policy of the task (the seed is the fine-tuning's), ``--env-steps`` env steps; then
 ``fm-il eval`` on ``--eval-episodes`` held-out episodes with seeds from ``FINAL_EVAL_SEED`` (episodes that
 chose nothing: not the BC tables' that chose the shipped policy, not the run's periodic ones) of the BC
@@ -47,6 +48,7 @@ import matplotlib.ticker  # noqa: E402
 from benchmarks.bench_bc import ENV, SAVE_EVERY, VARIANTS, evaluate, train, variant_frames  # noqa: E402
 from benchmarks.bench_recipe import RECIPE, ROWS, bc_dataset, bc_results, is_recipe_run  # noqa: E402
 from benchmarks.common import (  # noqa: E402
+    FINETUNE_DEFAULT_SETTINGS,
     RESULTS,
     RUN_EVAL,
     RUN_MODEL,
@@ -73,6 +75,13 @@ if TYPE_CHECKING:
     from fm_il_apps.rl.residual_td3 import ResidualTD3Config
 
 BC_RESULT = "bc_result.json"  # written once a BC run trained here is trained and evaluated
+# Every residual setting below is the change it makes to fm-il finetune's residual defaults as they were
+# until session 46 (TD3+BC's actor loss on the sparse reward), so each command pins those first: the defaults
+# have since become the setting that raised the drawer's success (residual_td3_crr_online_warmup20k_bounds_
+# dense_state), and a rerun of any row must train what its row trained.
+TD3_BC_SPARSE = ("--td3.actor_loss=td3_bc", "--td3.reward=sparse", "--td3.critic_state=false",
+                 "--td3.actor_lr=1e-5", "--td3.crr_demos=true", "--td3.critic_warmup_updates=5000",
+                 "--td3.crr_filter=min")  # fmt: skip
 # CRR online with the dense reward and state-reading critics, the actor held for 20 000 critic-only updates
 # (~42k env steps): the base of the drawer's session 39-40 rows
 WARMUP20K = ("--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
@@ -153,11 +162,18 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # the same with the bounds filter
             "residual_td3_crr_online_warmup20k_bounds_objects1000_dense_state": (
                 *WARMUP20K, "--td3.crr_filter=bounds", "--env.train_objects=1000")}  # fmt: skip
-RESIDUAL = "residual_td3"
+RESIDUAL = FINETUNE_DEFAULT_SETTINGS  # fm-il finetune's defaults since session 46
 
 
 def is_residual(settings: str) -> bool:
     return SETTINGS[settings][0] == "--algo=residual_td3"
+
+
+def command_flags(settings: str) -> tuple[str, ...]:
+    """The fm-il finetune flags that train ``settings``: a residual setting's changes on top of the pinned
+    ``TD3_BC_SPARSE`` (draccus takes the last of a repeated flag)."""
+    flags = SETTINGS[settings]
+    return (flags[0], *TD3_BC_SPARSE, *flags[1:]) if is_residual(settings) else flags
 
 
 FINAL_EVAL_SEED = 100_000  # first episode seed of the final held-out evaluation of residual rows
@@ -257,7 +273,7 @@ def finetune(args: argparse.Namespace, model: Path, seed: int, out: Path, settin
         budget = [f"--ppo.total_env_steps={args.env_steps}", f"--eval_seed={seed + 1000}"]
     cmd = [console_script("fm-il"), "finetune", f"--policy.path={model}", f"--env.task={args.task}",
            f"--output_dir={out}", f"--seed={seed}", *budget, f"--eval_freq={args.eval_freq}", "--policy.device=cpu",
-           f"--resume={str(resume).lower()}", *SETTINGS[settings], *extra]  # fmt: skip
+           f"--resume={str(resume).lower()}", *command_flags(settings), *extra]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     if not run_until(cmd, out.parent / f"{out.name}.log", ENV, args.deadline):
         return None
@@ -472,7 +488,7 @@ def residual_run(args: argparse.Namespace, seed: int, settings: str = RESIDUAL) 
             # rows without it ran while the target critics stayed frozen during the critic-only warm-up
             "warmup_targets_follow": True, **({"shared_cpu": args.shared_cpu} if args.shared_cpu else {}),
             "trained_on": trained_split(out / BEST), "run_dir": str(out),
-            **loop_speeds(args.task, model, num_envs, SETTINGS[settings]), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
+            **loop_speeds(args.task, model, num_envs, command_flags(settings)), "cpu": cpu_model(), "cpu_features": cpu_features()}  # fmt: skip
 
 
 def speeds_main(tasks: list[str], settings: str, num_envs: int = 2) -> None:
@@ -481,7 +497,7 @@ def speeds_main(tasks: list[str], settings: str, num_envs: int = 2) -> None:
     rows = []
     for task in tasks:
         row = {"task": task, "num_envs": num_envs, "settings": settings,
-               **loop_speeds(task, shipped_bc_policy(task), num_envs, SETTINGS[settings])}  # fmt: skip
+               **loop_speeds(task, shipped_bc_policy(task), num_envs, command_flags(settings))}  # fmt: skip
         row["in_loop_over_env"] = row["policy_in_loop_steps_per_s"] / row["env_only_steps_per_s"]
         rows.append(row)
         print(json.dumps(row))

@@ -21,6 +21,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # The task the BC recipe was chosen on (the paper's recipe study, bench_bc, and the recipe's lever rows,
 # bench_recipe, are its); every other benchmark takes the task from the command line.
 RECIPE_TASK = "PickObject-v0"
+# bench_finetune's residual setting that fm-il finetune's defaults train (since session 46; the test of
+# bench_finetune.command_flags checks that they are the same)
+FINETUNE_DEFAULT_SETTINGS = "residual_td3_crr_online_warmup20k_bounds_dense_state"
 # Issue 44's goals for RL fine-tuning (held-out success, %, mean over >= 2 seeds, <= 500k env steps per run)
 FINETUNE_GOALS = {"PickObject-v0": 95, "OpenCabinetDrawer-v0": 97, "OpenCabinetDoor-v0": 75, "PushChair-v0": 85,
                   "MoveBucket-v0": 92}  # fmt: skip

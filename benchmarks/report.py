@@ -14,6 +14,7 @@ from collections import Counter
 from pathlib import Path
 
 from benchmarks.common import (
+    FINETUNE_DEFAULT_SETTINGS,
     FINETUNE_GOALS,
     FINETUNE_MAX_ENV_STEPS,
     RESULTS,
@@ -558,7 +559,9 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
             f"policy ({policy}): success on {n} held-out episodes that chose nothing (seeds from "
             f"{runs[0]['final']['eval_seed']}), of the BC policy and of the checkpoint with the highest success on "
             f"the training objects; fine-tuning on the training objects. The periodic evaluations (other held-out "
-            f"episodes: the learning curve) show whether a run ever lost the policy. The paper's PPO from scratch, FM-MA, 4-20 M "
+            f"episodes: the learning curve) show whether a run ever lost the policy. A setting's flags are its changes "
+            f"to the residual defaults until session 46 (TD3+BC's actor loss on the sparse reward); fm-il finetune's "
+            f"defaults since are `{FINETUNE_DEFAULT_SETTINGS}`'s. The paper's PPO from scratch, FM-MA, 4-20 M "
             f"env steps: {PAPER_RL_FM_MA[task]} %" + (f" (CPU: {cpus[0]})." if len(cpus) == 1 else "."))  # fmt: skip
     if any(not r.get("warmup_targets_follow") for r in runs):
         lead += (" † ran while the target critics stayed frozen during the critic-only warm-up (fixed since: "
@@ -594,7 +597,7 @@ def _paired(start: dict, point: dict) -> str:
 
 def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     """One settings' runs, then their mean where there are several."""
-    label = f"{runs[0]['settings']} ({' '.join(runs[0]['settings_flags'][1:]) or 'defaults'})"
+    label = f"{runs[0]['settings']} ({' '.join(runs[0]['settings_flags'][1:]) or 'the defaults until session 46'})"
     rows = []
     for r in runs:
         speed = r.get("env_steps_per_s_median")

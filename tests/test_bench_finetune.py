@@ -119,7 +119,7 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
     curve = [{"env_steps": 0, "wall_s": 0.0, "update": None},
              {"env_steps": 20000, "wall_s": 600.0, "update": {"env_steps_per_s": 40.0}},
              {"env_steps": 40000, "wall_s": 1300.0, "update": {"env_steps_per_s": 44.0}}]  # fmt: skip
-    run_dir = out / "residual_td3_seed7"
+    run_dir = out / f"{bench_finetune.RESIDUAL}_seed7"  # the default setting (fm-il finetune's defaults)
     run_dir.mkdir(parents=True)
     (run_dir / RUN).write_text(
         json.dumps({"best": {"env_steps": 20000}, "td3": {"num_envs": 2}, "demos": None})
@@ -158,7 +158,7 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
         and row["env_steps"] == 40000
         and row["env_steps_per_s_median"] == 42.0
     )
-    assert (row["variant"], row["seed"], row["settings"]) == (prov["variant"], 7, "residual_td3")
+    assert (row["variant"], row["seed"], row["settings"]) == (prov["variant"], 7, bench_finetune.RESIDUAL)
 
 
 def test_a_finished_run_is_saved_beside_the_rows_written_while_it_ran(tmp_path, monkeypatch):
@@ -174,3 +174,18 @@ def test_a_finished_run_is_saved_beside_the_rows_written_while_it_ran(tmp_path, 
     runs = bench_finetune.save_run("PickObject-v0", (1, "a", "rl", 100_000), row(1, "a", 0.9))
     saved = json.loads(path.read_text())["runs"]
     assert saved == runs == [row(1, "a", 0.9), row(2, "b", 0.7)]
+
+
+def test_the_default_setting_is_fm_il_finetunes_defaults_and_old_rows_keep_their_settings():
+    """Every residual setting is a change on top of the defaults until session 46 (pinned in its command):
+    the default setting trains what ``fm-il finetune`` does with no ``--td3.*`` flag, and ``residual_td3``
+    (a row's "defaults" then) still trains TD3+BC on the sparse reward."""
+    from fm_il_apps.rl.residual_td3 import ResidualTD3Config
+
+    flags = bench_finetune.command_flags
+    assert bench_finetune.td3_config(flags(bench_finetune.RESIDUAL)) == ResidualTD3Config()
+    old = bench_finetune.td3_config(flags("residual_td3"))
+    assert (old.actor_loss, old.reward, old.critic_state, old.actor_lr) == ("td3_bc", "sparse", False, 1e-5)
+    assert (old.critic_warmup_updates, old.crr_filter, old.crr_demos) == (5000, "min", True)
+    assert bench_finetune.td3_config(flags("residual_td3_dense")).reward == "dense"  # the change wins
+    assert flags("gentle") == bench_finetune.SETTINGS["gentle"]  # PPO settings pin nothing

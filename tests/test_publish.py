@@ -214,7 +214,9 @@ def test_a_residual_fine_tuned_policy_publishes_with_its_base_method_and_numbers
     for expected in ("then residual RL fine-tuning (TD3)", "residual TD3 (`fm-il finetune --algo residual_td3`)",
                      f"{result['env_steps']} env steps on the training objects of PickObject-v0",
                      f"BC {result['start']['pc_success']:.0f} % -> {result['eval']['pc_success']:.0f} %",
-                     "**BC before it:**"):  # fmt: skip
+                     "**BC before it:**",
+                     # the command names the settings the defaults do not give, and only those
+                     "--td3.total_env_steps=12 --td3.num_envs=1 --td3.batch_size=4 --td3.learning_starts=2 --output_dir"):  # fmt: skip
         assert expected in card, expected
 
 

@@ -81,11 +81,11 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     )
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
     assert (
-        "| residual_td3 (defaults), 1000 | 80 % | 90 % | 5 / 15 -> 2 / 8 | 40,000 | 70 / 65 % | 100,000 | 40 min | 45 "
+        "| residual_td3 (the defaults until session 46), 1000 | 80 % | 90 % | 5 / 15 -> 2 / 8 | 40,000 | 70 / 65 % | 100,000 | 40 min | 45 "
         "| 150 | 301 | 8,513 |" in lines
     )
     assert "| failed episodes by first missed stage (reach / grasp): BC -> after |" in lines
-    assert "| residual_td3 (defaults), mean | 80 % | 93 % |  |  |  | 100,000 |" in lines
+    assert "| residual_td3 (the defaults until session 46), mean | 80 % | 93 % |  |  |  | 100,000 |" in lines
     assert "FM-MA, 4-20 M env steps: 94 ± 2 %" in lines and "seeds from 100000" in lines
     assert (
         "| paper (--algo=ppo), 1000 | scripted expert's | 84 % | 82 % | 0 % | 100,000 | 31 min | 83 |"
@@ -97,13 +97,19 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     del runs[1]["warmup_targets_follow"]
     (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
-    assert "| residual_td3 (defaults), 1001 † |" in lines and "| residual_td3 (defaults), 1000 |" in lines
+    assert (
+        "| residual_td3 (the defaults until session 46), 1001 † |" in lines
+        and "| residual_td3 (the defaults until session 46), 1000 |" in lines
+    )
     assert "† ran while the target critics stayed frozen" in lines and "‡" not in lines
     # a row that shared the CPU is marked too, and the lead names what ran beside it
     runs[0]["shared_cpu"] = "beside another fine-tuning row"
     (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
-    assert "| residual_td3 (defaults), 1000 ‡ |" in lines and "| residual_td3 (defaults), 1001 † |" in lines
+    assert (
+        "| residual_td3 (the defaults until session 46), 1000 ‡ |" in lines
+        and "| residual_td3 (the defaults until session 46), 1001 † |" in lines
+    )
     assert (
         "‡ shared the CPU (beside another fine-tuning row): its time and speeds are not comparable" in lines
     )
@@ -111,7 +117,10 @@ def test_residual_rows_render_beside_the_ppo_rows_with_both_speeds_and_the_paper
     runs[0]["trained_on"] = "test"
     (tmp_path / "finetune_PickObject-v0.json").write_text(json.dumps({"task": "PickObject-v0", "runs": runs}))
     lines = "\n".join(report._finetune_table("finetune_PickObject-v0"))
-    assert "| residual_td3 (defaults), 1000 ‡ § |" in lines and "§ trained on the held-out objects" in lines
+    assert (
+        "| residual_td3 (the defaults until session 46), 1000 ‡ § |" in lines
+        and "§ trained on the held-out objects" in lines
+    )
     # a curve that records each episode: the lowest point's episodes counted against the start's
     runs[0]["curve"][0]["eval"]["successes"] = [True, True, False, False]
     runs[0]["curve"][1]["eval"]["successes"] = [True, False, True, False]

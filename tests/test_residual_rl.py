@@ -227,8 +227,9 @@ def test_updates_in_the_learner_thread_give_the_numbers_of_running_them_in_turn(
     import fm_il_apps.rl.residual_td3 as residual_td3
 
     bc, policy, pre = bc_and_residual(tmp_path, chunk_size=4, temporal_ensemble_coeff=0.01)
+    # TD3+BC's actor, which moves from the first update (CRR's filter passes nothing on untrained critics)
     td3 = ResidualTD3Config(learning_starts=4, num_envs=2, n_step=2, batch_size=8, critic_warmup_updates=2,
-                            policy_delay=1, updates_per_env_step=1.0, actor_lr=1e-2)  # fmt: skip
+                            policy_delay=1, updates_per_env_step=1.0, actor_lr=1e-2, actor_loss="td3_bc")  # fmt: skip
     runs = []
     for learner in (InlineLearner, residual_td3.ThreadPoolExecutor):
         monkeypatch.setattr(residual_td3, "ThreadPoolExecutor", learner)
@@ -299,7 +300,8 @@ def test_demos_are_relabelled_as_residuals_of_the_base(tmp_path):
     unnormalise = make_pre_post_processors(policy.config, pretrained_path=str(tmp_path / "bc"))[1]
     episode["action"] = unnormalise(normalised)
     episode["next.success"] = torch.tensor([[False], [False], [True]])
-    transitions = relabel_demos(policy, pre, [episode], ResidualTD3Config(scale=0.1, n_step=2, gamma=0.9))
+    sparse = ResidualTD3Config(scale=0.1, n_step=2, gamma=0.9, reward="sparse")
+    transitions = relabel_demos(policy, pre, [episode], sparse)
     assert len(transitions) == 3
     labels = torch.stack([t.action for t in transitions])
     assert torch.allclose(labels[:, 0], torch.full((3,), 0.5), atol=1e-4) and torch.all(labels[:, 1] == 1.0)
@@ -428,7 +430,7 @@ def test_crr_anchor_holds_the_actor_at_its_target_where_the_critics_prefer_nothi
             assert algo.actor(obs)[:, 0].mean() > 0.5  # a preferred residual still moves it
     assert losses[False] == 0.0 and losses[True] == pytest.approx(2 * math.tanh(0.3) ** 2, rel=1e-4)
     with pytest.raises(ConfigError, match="td3.crr_anchor=true .* needs td3.actor_loss=crr"):
-        ResidualTD3Config(crr_anchor=True).validate()
+        ResidualTD3Config(crr_anchor=True, actor_loss="td3_bc").validate()
 
 
 def test_crr_filters_by_agreeing_critics_and_can_leave_the_demos_out():
@@ -553,7 +555,8 @@ def test_a_drop_on_the_training_objects_rolls_the_actor_back_to_the_kept_checkpo
         "--td3.rollback_drop=5",
         "--td3.critic_warmup_updates=0",
         "--td3.policy_delay=1",
-    )  # the actor learns from the first update
+        "--td3.actor_loss=td3_bc",
+    )  # the actor learns from the first update (CRR's filter passes nothing on untrained critics)
     curve = json.loads((out / CURVE).read_text())
     assert [p.get("rolled_back_to") for p in curve] == [None, None, 8]
     assert curve[2]["eval_train_rolled_back"]["pc_success"] == 0.0 and "eval_rolled_back" in curve[2]

@@ -279,6 +279,19 @@ fm-il finetune --policy.path={repo_id} --env.task={task} --output_dir=outputs/fi
     return ModelCard(text)
 
 
+def _changed_td3_flags(td3: dict[str, Any]) -> str:
+    """`` --td3.x=v`` for each of a run's residual TD3 settings that today's defaults do not give, so that the
+    card's command trains what the run trained even after a default changes (the demos' path is the user's)."""
+    import dataclasses
+
+    from fm_il_apps.rl.residual_td3 import ResidualTD3Config
+
+    defaults = {f.name: getattr(ResidualTD3Config(), f.name) for f in dataclasses.fields(ResidualTD3Config)}
+    text = lambda v: json.dumps(v, separators=(",", ":")) if not isinstance(v, str) else v  # noqa: E731
+    return "".join(f" --td3.{name}={text(value)}" for name, value in td3.items()
+                   if name in defaults and name not in ("total_env_steps", "demos") and value != defaults[name])  # fmt: skip
+
+
 def _finetune_kind(finetune_config: dict[str, Any]) -> str:
     if finetune_config.get("algo", "ppo") == "ppo":
         return "behaviour cloning, then PPO fine-tuning"
@@ -313,7 +326,7 @@ def _training_lines(
                  f"action dimension; {steps} env steps on the training objects of {task}, seed "
                  f"{training.get('seed', '?')}; every setting: `finetune_config.json`.",
                  f"- **Fine-tuning command:** `fm-il finetune --policy.path=<the BC policy> --env.task={task} "
-                 f"--td3.total_env_steps={td3.get('total_env_steps', '?')} --output_dir=<dir>`"]  # fmt: skip
+                 f"--td3.total_env_steps={td3.get('total_env_steps', '?')}{_changed_td3_flags(td3)} --output_dir=<dir>`"]  # fmt: skip
         if fresh:
             lines.append(fresh)
         elif result:

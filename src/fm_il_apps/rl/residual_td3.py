@@ -48,8 +48,12 @@ CRR_FILTERS = ("min", "agree", "bounds")
 @dataclass
 class ResidualTD3Config:
     """ResFiT's settings (``residual_td3.py`` in amazon-science/residual-offpolicy-rl) sized for a 2-core
-    CPU (two critics instead of ten, half an update per env step instead of four), with TD3+BC's actor loss
-    and a larger actor learning rate to make up for the fewer updates (see ``actor_lr`` and ``bc_alpha``)."""
+    CPU (two critics instead of ten, half an update per env step instead of four). The defaults are the
+    setting that raised held-out success where others lost it (since session 46; benchmarks/NOTEBOOK.md):
+    CRR's actor loss with the "bounds" filter on the dense reward, state-reading critics, a 20 000-update
+    critic-only warm-up. On the drawer its three runs went 86 -> 94, 94 and 98 % on 50 fresh held-out
+    episodes; on the other tasks it kept BC's success (PickObject 78 -> 80 %, door 52 -> 52 %, MoveBucket
+    82 -> 82 %), where the earlier defaults (TD3+BC on the sparse reward) took PickObject 80 -> 74 %."""
 
     total_env_steps: int = 200_000  # summed over the envs
     num_envs: int = 2  # env processes
@@ -88,15 +92,18 @@ class ResidualTD3Config:
     tau: float = 0.005  # Polyak averaging of the target networks
     batch_size: int = 256
     updates_per_env_step: float = 0.5  # gradient steps per env step (UTD)
-    # The actor learns slowly on purpose: at 1e-4 a PickObject run's critic-driven corrections took the
-    # policy from 70 % to 25 % held-out success within 20 000 env steps (benchmarks/NOTEBOOK.md, session 31).
-    # ResFiT uses 1e-6 with 4 actor updates per env step; 1e-5 at a quarter of an actor update per env
-    # step moves the residual about as far per env step.
-    actor_lr: float = 1e-5
+    # CRR's actor regresses onto the few residuals its filter passes: a BC-sized step, 1e-4. TD3+BC's actor,
+    # which follows the critics' gradient, wants 1e-5: at 1e-4 a PickObject run's corrections took the policy
+    # from 70 % to 25 % held-out success within 20 000 env steps (benchmarks/NOTEBOOK.md, session 31); ResFiT
+    # uses 1e-6 with 4 actor updates per env step, and 1e-5 at a quarter of one moves it about as far.
+    actor_lr: float = 1e-4
     critic_lr: float = 3e-4
     policy_delay: int = 2  # critic updates per actor update
     learning_starts: int = 2_000  # online transitions before the first update
-    critic_warmup_updates: int = 5_000  # updates of the critics alone before the actor learns
+    # Updates of the critics alone before the actor learns: 20 000 (40k env steps at UTD 0.5), until the
+    # drawer's critics fit the return (TD loss 50 at 20k updates, 4 at 40k; session 39): CRR's filter on
+    # critics that have not fit passes residuals that are their error.
+    critic_warmup_updates: int = 20_000
     # TD3+BC's actor loss (Fujimoto & Gu 2021): -alpha * Q / mean|Q| + mean(r^2), r the residual in [-1, 1]:
     # the residual stays small (the BC action) unless the critic consistently prefers another. Without it
     # (None: plain TD3, -Q) the actor follows the critic's action-gradient noise to saturated, bang-bang
@@ -107,7 +114,7 @@ class ResidualTD3Config:
     # batch (explored or the demos') that the critics value above its own, min over critics
     # ``Q(s, a) > Q(s, actor(s))``; it never follows the critic's gradient out of the data, where a
     # PickObject run's plain TD3 fell from 70 % to 5 % in 20 000 env steps (benchmarks/NOTEBOOK.md, session 33).
-    actor_loss: str = "td3_bc"
+    actor_loss: str = "crr"
     # CRR's filter. "min": the batch residual ``a`` is preferred where min over critics Q(s, a) > min over
     # critics Q(s, actor(s)). "agree": only where every critic prefers it, Q_i(s, a) > Q_i(s, actor(s)) for
     # each i: where the critics disagree, the difference is their error, and regressing onto it moves the
@@ -115,12 +122,12 @@ class ResidualTD3Config:
     # "bounds": only where the critics' lowest value of ``a`` beats their highest of the actor's own,
     # min_i Q_i(s, a) > max_i Q_i(s, actor(s)): a residual preferred by more than the critics' spread (with
     # critics that fit, "min" still passed 31-39 % of residuals explored at noise 0.05 on the drawer; session 39).
-    crr_filter: str = "min"
+    crr_filter: str = "bounds"
     # Whether CRR's targets include the demos' residuals. They are the BC policy's errors on the training
     # objects' demos, so regressing onto them is more BC on those demos (session 33: training-object success
     # 84 -> 90 %, held-out 78 -> 74 %); false: the actor regresses only onto its own explored residuals (the
     # critics still learn from the demos).
-    crr_demos: bool = True
+    crr_demos: bool = False
     # Whether the rows CRR's filter passes over still carry a loss: regress the actor there onto the target
     # actor's residual (where the critics prefer nothing, the correction stays where it was). CRR's binary
     # filter passes ~1 % of explored residuals, so without it 99 % of a batch carries no gradient and the
@@ -133,7 +140,7 @@ class ResidualTD3Config:
     # "sparse": 1 at the step that succeeds (the episode ends there), else 0. "dense": the task's staged
     # reward in [0, 1] at every step, and at the success the value of staying there (reward 1 for ever,
     # gamma / (1 - gamma)), so that ending an episode by succeeding never forfeits reward still to come.
-    reward: str = "sparse"
+    reward: str = "dense"
     # BC demos (a LeRobotDataset root) replayed as residuals; None: the dataset named in the BC checkpoint's
     # train_config.json if it is on disk, else online data only.
     demos: str | None = None
@@ -142,7 +149,7 @@ class ResidualTD3Config:
     # the goal in the robot-base frame (``fm_il.frames.base_frame_state``, from the observation's own keys,
     # standardised with the demos' statistics), numbers the frozen PointNet features hold only implicitly.
     # Only training reads them: the actor, and so the saved policy, reads what the BC policy reads.
-    critic_state: bool = False
+    critic_state: bool = True
     # A guard on the running policy: when a periodic evaluation on the training objects falls more than this
     # many points of success below the kept checkpoint's (``best/``, chosen on those objects), the actor (and
     # its target and optimiser) go back to that checkpoint's before training goes on; the critics keep what
