@@ -286,10 +286,12 @@ def _changed_td3_flags(td3: dict[str, Any]) -> str:
 
     from fm_il_apps.rl.residual_td3 import ResidualTD3Config
 
-    defaults = {f.name: getattr(ResidualTD3Config(), f.name) for f in dataclasses.fields(ResidualTD3Config)}
-    text = lambda v: json.dumps(v, separators=(",", ":")) if not isinstance(v, str) else v  # noqa: E731
-    return "".join(f" --td3.{name}={text(value)}" for name, value in td3.items()
-                   if name in defaults and name not in ("total_env_steps", "demos") and value != defaults[name])  # fmt: skip
+    defaults = dataclasses.asdict(ResidualTD3Config())
+    changed = {name: value for name, value in td3.items()
+               if name in defaults and name not in ("total_env_steps", "demos") and value != defaults[name]}  # fmt: skip
+    # draccus reads JSON-like values: true / false / null, [256,256]; strings as they are
+    return "".join(f" --td3.{name}={v if isinstance(v, str) else json.dumps(v, separators=(',', ':'))}"
+                   for name, v in changed.items())  # fmt: skip
 
 
 def _finetune_kind(finetune_config: dict[str, Any]) -> str:
