@@ -148,6 +148,11 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # the long warm-up row, CRR's targets only residuals whose lowest critic value beats the highest of
             # the actor's own (a third of the explored residuals passed the "min" filter in that row)
             "residual_td3_crr_online_warmup20k_bounds_dense_state": (*WARMUP20K, "--td3.crr_filter=bounds"),
+            # the same, the actor rolled back to the kept checkpoint when the training objects' success falls more
+            # than 5 points below it: the door's row fell to 20 % on them (30 % held-out) at 60k, the first actor
+            # updates, where the drawer's small held-out dips showed on the training objects as 85 -> 80 %
+            "residual_td3_crr_online_warmup20k_bounds_rollback_dense_state": (
+                *WARMUP20K, "--td3.crr_filter=bounds", "--td3.rollback_drop=5"),
             # the same, the rows the filter passes over regressed onto the target actor's residual (a trust
             # region: MoveBucket's row above fell from 80 to 20 % on the training objects after the warm-up)
             "residual_td3_crr_online_warmup20k_bounds_anchor_dense_state": (
