@@ -51,9 +51,9 @@ class ResidualTD3Config:
     CPU (two critics instead of ten, half an update per env step instead of four). The defaults are the
     setting that raised held-out success where others lost it (since session 46; benchmarks/NOTEBOOK.md):
     CRR's actor loss with the "bounds" filter on the dense reward, state-reading critics, a 20 000-update
-    critic-only warm-up. On the drawer its three runs went 86 -> 94, 94 and 98 % on 50 fresh held-out
-    episodes; on the other tasks it kept BC's success (PickObject 78 -> 80 %, door 52 -> 52 %, MoveBucket
-    82 -> 82 %), where the earlier defaults (TD3+BC on the sparse reward) took PickObject 80 -> 74 %."""
+    critic-only warm-up. Every drawer run of it beat BC on fresh held-out episodes; on the other tasks it
+    kept about BC's success, where the earlier defaults (TD3+BC on the sparse reward) lost some on PickObject
+    (the README's residual tables)."""
 
     total_env_steps: int = 200_000  # summed over the envs
     num_envs: int = 2  # env processes
