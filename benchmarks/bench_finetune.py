@@ -161,6 +161,12 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # that RMS lost 8 of 18 held-out successes to a drift step-wise noise never shows the critics)
             "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_dense_state": (
                 *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true", "--td3.exploration_episode_std=0.005"),
+            # the same, the actor rolled back to the kept checkpoint when the training objects' success falls more
+            # than 5 points below it: a MoveBucket run of the setting above fell from 85 to 55 % on them (90 -> 40 %
+            # held-out) between 50k and 100k env steps at a mean squared residual of 0.003 (session 47)
+            "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_rollback_dense_state": (
+                *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true", "--td3.exploration_episode_std=0.005",
+                "--td3.rollback_drop=5"),
             # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
             # new; the held-out ones unchanged), against a correction that fits the 40
             "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),
@@ -310,7 +316,7 @@ def budget_suffix(env_steps: int) -> str:
     return "" if env_steps == DEFAULT_ENV_STEPS else f"_{env_steps // 1000}k"
 
 
-def plot(task: str, runs: list[dict], path: Path) -> None:
+def plot(task: str, runs: list[dict], path: Path) -> matplotlib.figure.Figure:
     """Per run: periodic held-out success (residual rows also the training objects, dotted), the training
     episodes' success and their return (the learning signal: PPO's dense reward, residual TD3's own reward),
     against env steps."""
@@ -325,6 +331,9 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
         line = ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)[0]
         if "eval_train" in curve[0]:  # residual rows: the training objects, which choose the result
             ax_s.plot(steps, [p["eval_train"]["pc_success"] for p in curve], ls=":", color=line.get_color())
+        if let_go := [p for p in curve if "rolled_back_to" in p]:  # the actors a rollback replaced, held-out
+            ax_s.scatter([p["env_steps"] for p in let_go], [p["eval_rolled_back"]["pc_success"] for p in let_go],
+                         marker="x", color=line.get_color())  # fmt: skip
         trained = [p for p in curve if p["train_return_mean"] is not None]
         ax_t.plot([p["env_steps"] for p in trained], [100 * p["train_success"] for p in trained], marker=".")
         ax_r.plot([p["env_steps"] for p in trained], [p["train_return_mean"] for p in trained], marker=".")
@@ -334,10 +343,12 @@ def plot(task: str, runs: list[dict], path: Path) -> None:
     ax_s.legend(fontsize=7)
     for ax in (ax_s, ax_t, ax_r):
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
-    fig.text(0.01, 0.01, "dotted: the same policy on training objects (residual rows; they choose the result)",
+    fig.text(0.01, 0.01, "dotted: the same policy on training objects (residual rows; they choose the result); "
+             "x: an actor a rollback replaced (held-out); the line there is the policy after the rollback",
              fontsize=7)  # fmt: skip
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=120)
+    return fig
 
 
 def td3_config(flags: tuple[str, ...], **overrides) -> ResidualTD3Config:

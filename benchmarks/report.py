@@ -568,6 +568,10 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
                  "they follow the critics from the first update).")  # fmt: skip
     if any(_on_held_out(r) for r in runs):
         lead += " " + HELD_OUT_NOTE
+    if any("rolled_back_to" in p for r in runs for p in r["curve"]):
+        lead += (" Where a run rolled back (`--td3.rollback_drop`: the actor put back to the kept checkpoint when "
+                 "the training objects' success fell below it), its periodic point is the policy after the "
+                 "rollback, and the held-out success of the actors let go is counted beside it.")  # fmt: skip
     if shared := sorted({r["shared_cpu"] for r in runs if r.get("shared_cpu")}):
         lead += (f" ‡ shared the CPU ({'; '.join(shared)}): its time and speeds are not comparable with the other "
                  "rows' (its success rates are: a run's episodes do not depend on its speed).")  # fmt: skip
@@ -595,6 +599,16 @@ def _paired(start: dict, point: dict) -> str:
     return f" ({won} won, {lost} lost)"
 
 
+def _rollbacks(curve: list[dict]) -> str:
+    """``; 2 rollbacks (the actors let go: 40 % at lowest)``: where ``--td3.rollback_drop`` put the actor back
+    (decided on the training objects), a periodic point is the policy after it; the actors it let go were
+    evaluated on the same held-out episodes first, and their lowest stays on record."""
+    let_go = [p["eval_rolled_back"]["pc_success"] for p in curve if "rolled_back_to" in p]
+    if not let_go:
+        return ""
+    return f"; {len(let_go)} rollback{'s' * (len(let_go) > 1)} (the actors let go: {min(let_go):.0f} % at lowest)"
+
+
 def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
     """One settings' runs, then their mean where there are several."""
     label = f"{runs[0]['settings']} ({' '.join(runs[0]['settings_flags'][1:]) or 'the defaults until session 46'})"
@@ -608,7 +622,8 @@ def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
         rows.append([f"{label}, {r['seed']}{marks}", f"{100 * r['start']['success_rate']:.0f} %",
                      f"{100 * r['final']['success_rate']:.0f} %",
                      f"{_failures(r['start'])} -> {_failures(r['final'])}", f"{r['chosen_env_steps']:,}",
-                     f"{periodic[0]:.0f} / {min(periodic):.0f} %{_paired(r['curve'][0]['eval'], lowest)}", f"{r['env_steps']:,}",
+                     f"{periodic[0]:.0f} / {min(periodic):.0f} %{_paired(r['curve'][0]['eval'], lowest)}"
+                     f"{_rollbacks(r['curve'])}", f"{r['env_steps']:,}",
                      f"{r['finetune_wall_s'] / 60:.0f} min", f"{speed:.0f}" if speed else "-",
                      f"{r['policy_in_loop_steps_per_s']:.0f}", f"{r['env_only_steps_per_s']:.0f}",
                      f"{r['demos']['transitions']:,}" if r.get("demos") else "none"]

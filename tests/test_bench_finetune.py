@@ -189,3 +189,17 @@ def test_the_default_setting_is_fm_il_finetunes_defaults_and_old_rows_keep_their
     assert (old.critic_warmup_updates, old.crr_filter, old.crr_demos) == (5000, "min", True)
     assert bench_finetune.td3_config(flags("residual_td3_dense")).reward == "dense"  # the change wins
     assert flags("gentle") == bench_finetune.SETTINGS["gentle"]  # PPO settings pin nothing
+
+
+def test_the_curve_plot_marks_each_actor_a_rollback_let_go(tmp_path):
+    """The periodic line is the policy after a rollback; the actor it replaced is an x at its own held-out
+    success, so the plot shows the dip the guard caught."""
+    evals = {"eval": {"pc_success": 90.0}, "eval_train": {"pc_success": 80.0}}
+    curve = [{"env_steps": 0, "train_return_mean": None, **evals},
+             {"env_steps": 20000, "train_return_mean": 5.0, "train_success": 0.6, **evals,
+              "rolled_back_to": 0, "eval_rolled_back": {"pc_success": 40.0}}]  # fmt: skip
+    run = {"settings": "residual_td3_x", "seed": 1000, "curve": curve}
+    fig = bench_finetune.plot("MoveBucket-v0", [run], tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").exists()
+    marks = [c.get_offsets().tolist() for c in fig.axes[0].collections]
+    assert marks == [[[20000.0, 40.0]]]

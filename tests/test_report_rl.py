@@ -192,3 +192,33 @@ def test_the_finetune_summary_takes_each_tasks_largest_gain_and_reaches_a_goal_o
     for path in tmp_path.glob("finetune_*.json"):
         path.unlink()
     assert report._finetune_summary() == []
+
+
+def test_a_rolled_back_point_is_the_policy_after_the_rollback_and_the_actor_let_go_stays_on_record(
+    tmp_path, monkeypatch
+):
+    """Item 3's column reads the policy a run holds after its guard; the actors the guard replaced are
+    counted beside it, with their lowest held-out success, so a dip the guard caught is not hidden."""
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    stages = {"stage_breakdown": {"first_missed_stage": {"grasp": 2, "succeeded": 8}}}
+    split = {"n_episodes": 10, "eval_seed": 100000, "success_rate": 0.8, **stages}
+    curve = [{"eval": {"pc_success": 90.0}}, {"eval": {"pc_success": 85.0}},
+             {"eval": {"pc_success": 85.0}, "rolled_back_to": 20000, "eval_rolled_back": {"pc_success": 40.0}},
+             {"eval": {"pc_success": 90.0}, "rolled_back_to": 20000, "eval_rolled_back": {"pc_success": 55.0}}]  # fmt: skip
+    run = {"seed": 1000, "settings": "residual_td3_x", "settings_flags": ["--algo=residual_td3", "--td3.rollback_drop=5"],
+           "policy": "frameminer_ma", "frames": ["base", "ee"], "start": split, "final": split, "chosen_env_steps": 20000,
+           "env_steps": 60000, "finetune_wall_s": 600.0, "env_steps_per_s_median": 40.0, "policy_in_loop_steps_per_s": 50.0,
+           "env_only_steps_per_s": 80.0, "cpu": "EPYC", "warmup_targets_follow": True, "trained_on": "train", "curve": curve}  # fmt: skip
+    (tmp_path / "finetune_MoveBucket-v0.json").write_text(
+        json.dumps({"task": "MoveBucket-v0", "runs": [run]})
+    )
+    lines = "\n".join(report._finetune_table("finetune_MoveBucket-v0"))
+    assert "| 90 / 85 %; 2 rollbacks (the actors let go: 40 % at lowest) |" in lines
+    assert "the held-out success of the actors let go is counted beside it" in lines
+    for point in curve:  # a run that never rolled back says nothing of rollbacks
+        point.pop("rolled_back_to", None)
+    (tmp_path / "finetune_MoveBucket-v0.json").write_text(
+        json.dumps({"task": "MoveBucket-v0", "runs": [run]})
+    )
+    lines = "\n".join(report._finetune_table("finetune_MoveBucket-v0"))
+    assert "| 90 / 85 % |" in lines and "rollbacks (" not in lines and "Where a run rolled back" not in lines
