@@ -538,6 +538,8 @@ def main() -> None:
     p.add_argument("--eval-batch-size", type=int, default=5)
     p.add_argument("--output-dir", type=Path, default=None, help="default outputs/bench_finetune/<task>")
     p.add_argument("--force", action="store_true")
+    p.add_argument("--replot", action="store_true",
+                   help="only redraw finetune_<task>.png from the rows in its JSON (after the plot changes)")  # fmt: skip
     p.add_argument("--shared-cpu", default=None, metavar="WHAT",
                    help="what else ran on the CPU meanwhile (stored in the row; its times are then not comparable)")  # fmt: skip
     p.add_argument(
@@ -552,6 +554,9 @@ def main() -> None:
         return speeds_main([args.task] if args.task else sorted(TASKS), args.settings[0])
     if args.task is None:
         p.error("--task is required (except with --speeds)")
+    if args.replot:
+        plot(args.task, saved_runs(args.task), RESULTS / f"finetune_{args.task}.png")
+        return
     args.deadline = None if args.deadline is None else parse_deadline(args.deadline, dt.datetime.now(dt.UTC))
     args.output_dir = args.output_dir or Path(f"outputs/bench_finetune/{args.task}")
     args.expert = args.expert or study_expert(args.task)

@@ -203,3 +203,17 @@ def test_the_curve_plot_marks_each_actor_a_rollback_let_go(tmp_path):
     assert (tmp_path / "curve.png").exists()
     marks = [c.get_offsets().tolist() for c in fig.axes[0].collections]
     assert marks == [[[20000.0, 40.0]]]
+
+
+def test_replot_redraws_the_png_from_the_json_alone(tmp_path, monkeypatch):
+    evals = {"eval": {"pc_success": 90.0}, "eval_train": {"pc_success": 80.0}}
+    run = {
+        "settings": "residual_td3_x",
+        "seed": 1000,
+        "curve": [{"env_steps": 0, "train_return_mean": None, **evals}],
+    }
+    (tmp_path / "finetune_MoveBucket-v0.json").write_text(json.dumps({"runs": [run]}))
+    monkeypatch.setattr(bench_finetune, "RESULTS", tmp_path)
+    monkeypatch.setattr("sys.argv", ["bench_finetune", "--task", "MoveBucket-v0", "--replot"])
+    bench_finetune.main()
+    assert (tmp_path / "finetune_MoveBucket-v0.png").stat().st_size > 0
