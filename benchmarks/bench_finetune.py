@@ -57,6 +57,7 @@ from benchmarks.common import (  # noqa: E402
     cpu_features,
     cpu_model,
     expert_suffix,
+    let_go,
     parse_deadline,
     run_expert,
     run_model,
@@ -86,6 +87,9 @@ TD3_BC_SPARSE = ("--td3.actor_loss=td3_bc", "--td3.reward=sparse", "--td3.critic
 # (~42k env steps): the base of the drawer's session 39-40 rows
 WARMUP20K = ("--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense", "--td3.critic_state=true",
              "--td3.actor_lr=1e-4", "--td3.crr_demos=false", "--td3.critic_warmup_updates=20000")  # fmt: skip
+# WARMUP20K with the bounds filter, CRR's anchor and an exploration offset held for each episode (MoveBucket's rows)
+ANCHOR_EPISODENOISE = (*WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true",
+                       "--td3.exploration_episode_std=0.005")  # fmt: skip
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
 # settings, made for training from scratch. "gentle": a smaller learning rate and exploration noise, for a
 # BC policy that already succeeds: with the paper's log-std of -1 (a standard deviation of 0.37 in the
@@ -159,14 +163,12 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
                 *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true"),
             # the same, exploring also with an offset held for each episode (0.005 normalised: a residual of
             # that RMS lost 8 of 18 held-out successes to a drift step-wise noise never shows the critics)
-            "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_dense_state": (
-                *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true", "--td3.exploration_episode_std=0.005"),
+            "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_dense_state": ANCHOR_EPISODENOISE,
             # the same, the actor rolled back to the kept checkpoint when the training objects' success falls more
             # than 5 points below it: a MoveBucket run of the setting above fell from 85 to 55 % on them (90 -> 40 %
             # held-out) between 50k and 100k env steps at a mean squared residual of 0.003 (session 47)
             "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_rollback_dense_state": (
-                *WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true", "--td3.exploration_episode_std=0.005",
-                "--td3.rollback_drop=5"),
+                *ANCHOR_EPISODENOISE, "--td3.rollback_drop=5"),
             # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
             # new; the held-out ones unchanged), against a correction that fits the 40
             "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),
@@ -331,8 +333,8 @@ def plot(task: str, runs: list[dict], path: Path) -> matplotlib.figure.Figure:
         line = ax_s.plot(steps, [p["eval"]["pc_success"] for p in curve], marker="o", label=label)[0]
         if "eval_train" in curve[0]:  # residual rows: the training objects, which choose the result
             ax_s.plot(steps, [p["eval_train"]["pc_success"] for p in curve], ls=":", color=line.get_color())
-        if let_go := [p for p in curve if "rolled_back_to" in p]:  # the actors a rollback replaced, held-out
-            ax_s.scatter([p["env_steps"] for p in let_go], [p["eval_rolled_back"]["pc_success"] for p in let_go],
+        if replaced := let_go(curve):  # the actors a rollback replaced, held-out
+            ax_s.scatter([p["env_steps"] for p in replaced], [p["eval_rolled_back"]["pc_success"] for p in replaced],
                          marker="x", color=line.get_color())  # fmt: skip
         trained = [p for p in curve if p["train_return_mean"] is not None]
         ax_t.plot([p["env_steps"] for p in trained], [100 * p["train_success"] for p in trained], marker=".")

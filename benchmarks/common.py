@@ -212,6 +212,12 @@ def write_result(name: str, payload: dict) -> Path:
     return path
 
 
+def let_go(curve: list[dict]) -> list[dict]:
+    """A residual run's periodic points where ``--td3.rollback_drop`` put the actor back (``fm-il finetune``
+    records the replaced actor's evaluations under ``eval_rolled_back`` / ``eval_train_rolled_back``)."""
+    return [p for p in curve if "rolled_back_to" in p]
+
+
 def won_lost(base: list[bool], other: list[bool]) -> tuple[int, int]:
     """Episodes ``other`` won / lost against ``base``: both the outcomes of the same episodes, in one order."""
     pairs = list(zip(base, other, strict=True))

@@ -19,6 +19,7 @@ from benchmarks.common import (
     FINETUNE_MAX_ENV_STEPS,
     RESULTS,
     bc_datasets,
+    let_go,
     run_expert,
     won_lost,
     won_lost_episodes,
@@ -568,7 +569,7 @@ def _residual_table(task: str, name: str, runs: list[dict]) -> list[str]:
                  "they follow the critics from the first update).")  # fmt: skip
     if any(_on_held_out(r) for r in runs):
         lead += " " + HELD_OUT_NOTE
-    if any("rolled_back_to" in p for r in runs for p in r["curve"]):
+    if any(let_go(r["curve"]) for r in runs):
         lead += (" Where a run rolled back (`--td3.rollback_drop`: the actor put back to the kept checkpoint when "
                  "the training objects' success fell below it), its periodic point is the policy after the "
                  "rollback, and the held-out success of the actors let go is counted beside it.")  # fmt: skip
@@ -603,10 +604,10 @@ def _rollbacks(curve: list[dict]) -> str:
     """``; 2 rollbacks (the actors let go: 40 % at lowest)``: where ``--td3.rollback_drop`` put the actor back
     (decided on the training objects), a periodic point is the policy after it; the actors it let go were
     evaluated on the same held-out episodes first, and their lowest stays on record."""
-    let_go = [p["eval_rolled_back"]["pc_success"] for p in curve if "rolled_back_to" in p]
-    if not let_go:
+    held_out = [p["eval_rolled_back"]["pc_success"] for p in let_go(curve)]
+    if not held_out:
         return ""
-    return f"; {len(let_go)} rollback{'s' * (len(let_go) > 1)} (the actors let go: {min(let_go):.0f} % at lowest)"
+    return f"; {len(held_out)} rollback{'s' * (len(held_out) > 1)} (the actors let go: {min(held_out):.0f} % at lowest)"
 
 
 def _residual_rows(runs: list[dict], cpus: list[str]) -> list[list[str]]:
