@@ -174,7 +174,11 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),
             # the same with the bounds filter
             "residual_td3_crr_online_warmup20k_bounds_objects1000_dense_state": (
-                *WARMUP20K, "--td3.crr_filter=bounds", "--env.train_objects=1000")}  # fmt: skip
+                *WARMUP20K, "--td3.crr_filter=bounds", "--env.train_objects=1000"),
+            # the guarded setting on 1 000 training objects: the door's guarded run held 65-70 % on its 40 training
+            # cabinets while its held-out success fell from 55 to 45 % (session 48), a correction that fits them
+            "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_rollback_objects1000_dense_state": (
+                *ANCHOR_EPISODENOISE, "--td3.rollback_drop=5", "--env.train_objects=1000")}  # fmt: skip
 RESIDUAL = FINETUNE_DEFAULT_SETTINGS  # fm-il finetune's defaults since session 46
 
 
