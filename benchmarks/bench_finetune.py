@@ -346,13 +346,19 @@ def plot(task: str, runs: list[dict], path: Path) -> matplotlib.figure.Figure:
     ax_s.set(xlabel="env steps", ylabel="success (%)", title=f"{task}: periodic evaluation")
     ax_t.set(xlabel="env steps", ylabel="success (%)", title="training episodes (last 20): success")
     ax_r.set(xlabel="env steps", ylabel="return", title="training episodes (last 20): return")
-    ax_s.legend(fontsize=7)
     for ax in (ax_s, ax_t, ax_r):
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+    # the legend below the panels, two runs per line (inside the first panel it hid the curves it names)
+    handles, labels = ax_s.get_legend_handles_labels()
+    below = 0.35 + 0.17 * -(-len(labels) // 2)  # inches: the caption, then the legend's lines
+    height = 3.8 + below
+    fig.set_size_inches(15, height)
+    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, 0.3 / height), ncol=2, fontsize=7,
+               frameon=False)  # fmt: skip
     fig.text(0.01, 0.01, "dotted: the same policy on training objects (residual rows; they choose the result); "
              "x: an actor a rollback replaced (held-out); the line there is the policy after the rollback",
              fontsize=7)  # fmt: skip
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.tight_layout(rect=(0, below / height, 1, 1))
     fig.savefig(path, dpi=120)
     return fig
 

@@ -203,6 +203,9 @@ def test_the_curve_plot_marks_each_actor_a_rollback_let_go(tmp_path):
     assert (tmp_path / "curve.png").exists()
     marks = [c.get_offsets().tolist() for c in fig.axes[0].collections]
     assert marks == [[[20000.0, 40.0]]]
+    # the legend sits below the panels, not over the curves
+    assert fig.axes[0].get_legend() is None
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["residual_td3_x, seed 1000"]
 
 
 def test_replot_redraws_the_png_from_the_json_alone(tmp_path, monkeypatch):
