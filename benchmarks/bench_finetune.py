@@ -90,6 +90,8 @@ WARMUP20K = ("--algo=residual_td3", "--td3.actor_loss=crr", "--td3.reward=dense"
 # WARMUP20K with the bounds filter, CRR's anchor and an exploration offset held for each episode (MoveBucket's rows)
 ANCHOR_EPISODENOISE = (*WARMUP20K, "--td3.crr_filter=bounds", "--td3.crr_anchor=true",
                        "--td3.exploration_episode_std=0.005")  # fmt: skip
+# ANCHOR_EPISODENOISE guarded: the actor rolled back when the training objects' success falls > 5 points
+ANCHOR_EPISODENOISE_ROLLBACK = (*ANCHOR_EPISODENOISE, "--td3.rollback_drop=5")
 # PPO settings compared (extra fm-il finetune flags). "paper": fm-il finetune's defaults, the paper's PPO
 # settings, made for training from scratch. "gentle": a smaller learning rate and exploration noise, for a
 # BC policy that already succeeds: with the paper's log-std of -1 (a standard deviation of 0.37 in the
@@ -168,7 +170,7 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # than 5 points below it: a MoveBucket run of the setting above fell from 85 to 55 % on them (90 -> 40 %
             # held-out) between 50k and 100k env steps at a mean squared residual of 0.003 (session 47)
             "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_rollback_dense_state": (
-                *ANCHOR_EPISODENOISE, "--td3.rollback_drop=5"),
+                ANCHOR_EPISODENOISE_ROLLBACK),
             # the long warm-up row, fine-tuned on 1 000 training cabinets (the first 40 the demos' own, the rest
             # new; the held-out ones unchanged), against a correction that fits the 40
             "residual_td3_crr_online_warmup20k_objects1000_dense_state": (*WARMUP20K, "--env.train_objects=1000"),
@@ -178,7 +180,7 @@ SETTINGS = {"paper": ("--algo=ppo",), "gentle": ("--algo=ppo", "--ppo.lr=3e-5", 
             # the guarded setting on 1 000 training objects: the door's guarded run held 65-70 % on its 40 training
             # cabinets while its held-out success fell from 55 to 45 % (session 48), a correction that fits them
             "residual_td3_crr_online_warmup20k_bounds_anchor_episodenoise_rollback_objects1000_dense_state": (
-                *ANCHOR_EPISODENOISE, "--td3.rollback_drop=5", "--env.train_objects=1000")}  # fmt: skip
+                *ANCHOR_EPISODENOISE_ROLLBACK, "--env.train_objects=1000")}  # fmt: skip
 RESIDUAL = FINETUNE_DEFAULT_SETTINGS  # fm-il finetune's defaults since session 46
 
 
