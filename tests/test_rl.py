@@ -183,6 +183,8 @@ def run_finetune(out: Path, ckpt: Path, *extra: str) -> None:
 
 @pytest.mark.parametrize("policy_type", sorted(POLICIES))
 def test_finetune_runs_end_to_end_and_resumes(tmp_path, policy_type):
+    """Every policy type through PPO fine-tuning; the resume, which is the loop's and not the policy's, on
+    FM-MA only (the slow half of the test)."""
     ckpt = write_checkpoint(tmp_path / "bc", policy_type)
     out = tmp_path / "ft"
     run_finetune(out, ckpt, "--ppo.total_env_steps=24")
@@ -198,6 +200,8 @@ def test_finetune_runs_end_to_end_and_resumes(tmp_path, policy_type):
     bc_weights = get_policy_class(policy_type).from_pretrained(ckpt).state_dict()
     tuned = get_policy_class(policy_type).from_pretrained(last / PRETRAINED).state_dict()
     assert any(not torch.equal(bc_weights[k], tuned[k]) for k in tuned)  # the actor was updated
+    if policy_type != "frameminer_ma":
+        return
     with pytest.raises(FileExistsError, match="--resume"):
         run_finetune(out, ckpt, "--ppo.total_env_steps=36")
     run_finetune(out, ckpt, "--ppo.total_env_steps=36", "--resume=true")
