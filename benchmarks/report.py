@@ -77,7 +77,7 @@ def render() -> str:
     for name in sorted(p.stem for p in RESULTS.glob("fm_ma_weights*.json")):
         lines += _weights_block(name)
     lines += _experts_table()
-    lines += _finetune_summary()
+    lines += _finetune_summary() + _finetune_limits()
     for name in sorted(p.stem for p in RESULTS.glob("finetune_*-v0.json")):
         lines += _finetune_table(name)
     lines += _loop_speed_table()
@@ -422,11 +422,8 @@ def _finetune_summary() -> list[str]:
     mean = lambda rs, key: statistics.mean(100 * r[key]["success_rate"] for r in rs)  # noqa: E731
     rows, measured = [], False
     for task, goal in FINETUNE_GOALS.items():
-        runs = [r for r in (_load(f"finetune_{task}") or {}).get("runs", [])
-                if r["settings"].startswith("residual_td3") and "episodes" in r["final"] and not _on_held_out(r)]  # fmt: skip
-        groups: dict[tuple[str, int], list[dict]] = {}
-        for r in runs:
-            groups.setdefault((r["settings"], r["env_steps"]), []).append(r)
+        runs = _scored_residual_runs(task)
+        groups = _by_setting(runs)
         paper = f"{PAPER_RL_FM_MA[task]} %"
         if not groups:
             rows.append(
@@ -434,8 +431,7 @@ def _finetune_summary() -> list[str]:
             )
             continue
         measured = True
-        gain = lambda kv: (mean(kv[1], "final") - mean(kv[1], "start"), len(kv[1]))  # noqa: E731
-        (settings, steps), best = max(groups.items(), key=gain)
+        (settings, steps), best = _largest_gain(groups)
         won, lost = (
             sum(x)
             for x in zip(
@@ -444,7 +440,7 @@ def _finetune_summary() -> list[str]:
             )
         )
         after, seeds = mean(best, "final"), len(best)
-        reached = "yes" if seeds >= 2 and after >= goal and steps <= FINETUNE_MAX_ENV_STEPS else "no"
+        reached = "yes" if _goal_reached(best, goal) else "no"
         rows.append([task, f"{mean(best, 'start'):.0f} %", f"{after:.0f} % ({seeds} seed{'s' * (seeds > 1)})",
                      f"{won} / {lost}", f"`{settings}`, {steps:,} env steps", f"{goal} %",
                      reached + (" (one seed)" if seeds == 1 and after >= goal else ""), paper,
@@ -461,6 +457,113 @@ def _finetune_summary() -> list[str]:
         "its gain is the best case; `ship_policies` ships a fine-tuned policy only where its gain holds on other "
         "held-out episodes too (where BC ships, no gain did or none was tried). Rows that trained on the held-out "
         "objects (§ below) are left out.",
+        "",
+        *_table(header, rows),
+        "",
+    ]
+
+
+def _scored_residual_runs(task: str) -> list[dict]:
+    """A task's residual rows that the summaries count: scored episode by episode, trained on the training
+    objects."""
+    return [r for r in (_load(f"finetune_{task}") or {}).get("runs", [])
+            if r["settings"].startswith("residual_td3") and "episodes" in r["final"] and not _on_held_out(r)]  # fmt: skip
+
+
+def _by_setting(runs: list[dict]) -> dict[tuple[str, int], list[dict]]:
+    """Runs grouped by (setting, budget): a setting's seeds at one budget are what a mean is taken over."""
+    groups: dict[tuple[str, int], list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["settings"], r["env_steps"]), []).append(r)
+    return groups
+
+
+def _largest_gain(groups: dict[tuple[str, int], list[dict]]) -> tuple[tuple[str, int], list[dict]]:
+    """The (setting, budget) whose runs' mean gained most over BC on their final held-out episodes (more
+    seeds break a tie)."""
+    mean = lambda rs, key: statistics.mean(100 * r[key]["success_rate"] for r in rs)  # noqa: E731
+    return max(groups.items(), key=lambda kv: (mean(kv[1], "final") - mean(kv[1], "start"), len(kv[1])))
+
+
+def _goal_reached(runs: list[dict], goal: int) -> bool:
+    """Issue 44's goal: the mean over >= 2 seeds of one setting and budget, within the allowed env steps."""
+    after = statistics.mean(100 * r["final"]["success_rate"] for r in runs)
+    return len(runs) >= 2 and after >= goal and runs[0]["env_steps"] <= FINETUNE_MAX_ENV_STEPS
+
+
+def _periodic_train_success(run: dict, env_steps: int) -> float:
+    """The training objects' periodic success (%) of a run's policy at ``env_steps`` (after any rollback)."""
+    return next(p["eval_train"]["pc_success"] for p in run["curve"] if p["env_steps"] == env_steps)
+
+
+def _limit_reading(runs: list[dict], goal: int) -> str:
+    """What the rows say limits a task's fine-tuning, read off the checkpoint rule itself (``best/`` is the
+    start unless a periodic point beat it on the training objects), so no threshold is chosen here."""
+    if _goal_reached(_largest_gain(_by_setting(runs))[1], goal):
+        return "the goal is reached (the table above)"
+    moved = [r for r in runs if r["chosen_env_steps"] > 0]
+    gain = statistics.mean(100 * (r["final"]["success_rate"] - r["start"]["success_rate"]) for r in runs)
+    budget = max(r["env_steps"] for r in runs)
+    short = (
+        f"; the largest budget tried, {budget:,} env steps, is below the {FINETUNE_MAX_ENV_STEPS:,} allowed"
+    )
+    short = short if budget < FINETUNE_MAX_ENV_STEPS else ""
+    if not moved:
+        return "no run found a correction that beat the start on the training objects" + short
+    if gain <= 0:
+        return ("corrections chosen on the training objects did not raise held-out success: they fit the "
+                "training objects" + short)  # fmt: skip
+    return "held-out success rose, short of the goal" + short
+
+
+def _finetune_limits() -> list[str]:
+    """Issue 44 item 2's evidence where a goal is not reached: over every scored residual run of a task, did
+    the training objects rise (the checkpoint rule moved off the start), did held-out success follow, where
+    do the failures stay, and what the goal's budget costs at the measured training speed."""
+    rows = []
+    for task, goal in FINETUNE_GOALS.items():
+        runs = _scored_residual_runs(task)
+        if not runs:
+            continue
+        moved = [r for r in runs if r["chosen_env_steps"] > 0]
+        train_start = statistics.mean(_periodic_train_success(r, 0) for r in runs)
+        train_chosen = statistics.mean(_periodic_train_success(r, r["chosen_env_steps"]) for r in runs)
+        won, lost = (sum(x) for x in zip(*(won_lost_episodes(r["start"]["episodes"], r["final"]["episodes"])
+                                          for r in runs), strict=True))  # fmt: skip
+        stages = _failure_stages(runs[0]["start"])
+        failed = {k: Counter() for k in ("start", "final")}
+        for r in runs:
+            for k in failed:
+                failed[k].update(r[k]["stage_breakdown"]["first_missed_stage"])
+        speeds = [r["env_steps_per_s_median"] for r in runs if not r.get("shared_cpu")]
+        speed = statistics.median(speeds) if speeds else None
+        bc, after = (
+            statistics.mean(100 * r[key]["success_rate"] for r in runs) for key in ("start", "final")
+        )
+        rows.append([task, f"{goal} %", f"{len(runs)} ({max(r['env_steps'] for r in runs):,})",
+                     f"{len(moved)} of {len(runs)}", f"{train_start:.0f} % -> {train_chosen:.0f} %",
+                     f"{bc:.0f} % -> {after:.0f} % ({won} / {lost})",
+                     f"{' / '.join(stages)}: {' / '.join(str(failed['start'][st]) for st in stages)} -> "
+                     f"{' / '.join(str(failed['final'][st]) for st in stages)}",
+                     "-" if speed is None else f"{speed:.0f} ({min(speeds):.0f}-{max(speeds):.0f})",
+                     "-" if speed is None else f"{FINETUNE_MAX_ENV_STEPS / speed / 3600:.1f} h",
+                     _limit_reading(runs, goal)])  # fmt: skip
+    if not rows:
+        return []
+    header = ["task", "goal (issue 44)", "scored residual runs (largest budget, env steps)",
+              "runs whose kept checkpoint beat the start on the training objects",
+              "training objects, periodic: start -> kept checkpoint (mean over runs)",
+              "held-out, final episodes: BC -> kept checkpoint (mean over runs; won / lost, all runs)",
+              "failed episodes by first missed stage, all runs: BC -> kept checkpoint",
+              "training env steps/s (median over runs, their range; rows that shared the CPU left out)",
+              f"{FINETUNE_MAX_ENV_STEPS:,} env steps at that median", "what the runs say limits it"]  # fmt: skip
+    return [
+        "What limits residual fine-tuning, per task, over every scored run of every setting (the rows of the "
+        "tables below that trained on the training objects): the kept checkpoint (`best/`) moves off the "
+        "start only where a periodic point beat it on the training objects, so the training-object columns say "
+        "whether the runs found a better policy where they trained, the held-out and failure columns whether "
+        "it carried to new objects, and the speed columns what the goal's budget costs on the CPUs the runs "
+        "used.",
         "",
         *_table(header, rows),
         "",

@@ -137,7 +137,10 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
     (run_dir / "curve.json").write_text(json.dumps(curve))  # finished: no demos to make
     (run_dir / BEST).mkdir()  # the chosen checkpoint's config says which split it trained on
     (run_dir / BEST / "finetune_config.json").write_text(json.dumps({"env": {"split": "train"}}))
-    monkeypatch.setattr(bench_finetune, "finetune", lambda *a: curve)
+    completed, fine_tuned_on = [], []
+    # without this stub the test generated the 100 real demos into the working tree's outputs/ (minutes)
+    monkeypatch.setattr(bench_finetune, "complete_demos", lambda *a, **k: completed.append((a, k)))
+    monkeypatch.setattr(bench_finetune, "finetune", lambda *a: fine_tuned_on.append(a[-1]) or curve)
     monkeypatch.setattr(bench_finetune, "evaluate", evaluate)
     monkeypatch.setattr(bench_finetune, "loop_speeds", lambda *a: {"env_only_steps_per_s": 300.0})
     args = argparse.Namespace(
@@ -146,6 +149,11 @@ def test_a_residual_row_evaluates_bc_and_the_chosen_checkpoint_on_the_same_fresh
     row = bench_finetune.residual_run(args, 7)
     assert row["trained_on"] == "train" and "shared_cpu" not in row
     prov = bc_provenance(task)
+    # the demos replayed are the shipped policy's own, made complete before fine-tuning starts
+    n_demos = bench_finetune.ROWS[bench_finetune.RECIPE].demos
+    demos = bench_finetune.bc_dataset(task, run_expert(prov), n_demos)
+    assert completed == [((task, demos, n_demos), {"expert": run_expert(prov)})]
+    assert fine_tuned_on == [(f"--td3.demos={demos}",)]
     assert evaluated == [(shipped_bc_policy(task), bench_finetune.FINAL_EVAL_SEED, "test", 100),
                          (run_dir / BEST, bench_finetune.FINAL_EVAL_SEED, "test", 100)]  # fmt: skip
     chose_shipped = range(prov["eval_seed"], prov["eval_seed"] + prov["n_episodes"])

@@ -222,3 +222,55 @@ def test_a_rolled_back_point_is_the_policy_after_the_rollback_and_the_actor_let_
     )
     lines = "\n".join(report._finetune_table("finetune_MoveBucket-v0"))
     assert "| 90 / 85 % |" in lines and "rollbacks (" not in lines and "Where a run rolled back" not in lines
+
+
+def test_the_limits_table_reads_each_task_off_its_checkpoint_rule_and_its_training_speed(
+    tmp_path, monkeypatch
+):
+    """Item 2's evidence where a goal is not reached: whether the kept checkpoint ever left the start (the
+    training objects rose), whether held-out success followed, and the goal's budget at the measured speed."""
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    stages = {"reach": 0, "grasp": 0, "lift": 0, "at_goal": 0, "hold": 0}
+
+    def evaluation(successes: int, at_goal: int) -> dict:
+        return {"success_rate": successes / 50, "episodes": [{"seed": i, "success": i < successes} for i in range(50)],
+                "stage_breakdown": {"first_missed_stage": {**stages, "at_goal": at_goal, "succeeded": successes}}}  # fmt: skip
+
+    def run(settings, seed, bc, after, chosen, train, speed=50.0, **extra):
+        curve = [
+            {"env_steps": s, "eval_train": {"pc_success": t}}
+            for s, t in zip((0, 20_000, 40_000), train, strict=True)
+        ]
+        return {"settings": settings, "seed": seed, "env_steps": 40_000, "trained_on": "train",
+                "start": evaluation(bc, 50 - bc), "final": evaluation(after, 50 - after), "chosen_env_steps": chosen,
+                "curve": curve, "env_steps_per_s_median": speed, **extra}  # fmt: skip
+
+    tasks = {
+        # the training objects never beat the start: best/ stayed BC
+        "PushChair-v0": [run("residual_td3_a", 1000, 27, 27, 0, (85, 80, 85))],
+        # they rose (best/ moved) but the held-out episodes did not follow; the shared-CPU row's speed is left out
+        "PickObject-v0": [run("residual_td3_a", 1000, 40, 39, 40_000, (70, 75, 90), speed=100.0),
+                          run("residual_td3_a", 1001, 40, 40, 20_000, (70, 80, 75), speed=5.0, shared_cpu="x")],
+        # held-out success rose, one seed: short of the goal
+        "MoveBucket-v0": [run("residual_td3_a", 1000, 40, 45, 20_000, (80, 90, 85))],
+        # two seeds at the goal
+        "OpenCabinetDrawer-v0": [run("residual_td3_a", s, 43, 49, 20_000, (85, 95, 95)) for s in (1000, 1001)],
+    }  # fmt: skip
+    for task, runs in tasks.items():
+        (tmp_path / f"finetune_{task}.json").write_text(json.dumps({"task": task, "runs": runs}))
+    rows = {
+        line.split(" | ")[0].lstrip("| "): line for line in report._finetune_limits() if line.startswith("| ")
+    }
+    assert "OpenCabinetDoor-v0" not in rows  # no scored run: no row
+    chair, pick, bucket, drawer = (rows[t] for t in ("PushChair-v0", "PickObject-v0", "MoveBucket-v0",
+                                                     "OpenCabinetDrawer-v0"))  # fmt: skip
+    assert "| 0 of 1 | 85 % -> 85 % | 54 % -> 54 % (0 / 0) |" in chair
+    assert "no run found a correction that beat the start on the training objects" in chair
+    assert "below the 500,000 allowed" in chair  # 40k tried
+    assert (
+        "| 2 of 2 | 70 % -> 85 % | 80 % -> 79 % (0 / 1) |" in pick and "they fit the training objects" in pick
+    )
+    assert "at_goal / hold: 0 / 0 / 0 / 20 / 0 -> 0 / 0 / 0 / 21 / 0 |" in pick  # failures summed over runs
+    assert "| 100 (100-100) | 1.4 h |" in pick  # 500k / 100 env steps/s; the shared-CPU row's 5 left out
+    assert "held-out success rose, short of the goal" in bucket
+    assert "the goal is reached" in drawer
