@@ -33,6 +33,15 @@ def test_every_shipped_policy_loads_and_says_where_it_came_from():
         if record.get("kind") == "finetuned":  # the BC policy it was fine-tuned from, unchanged inside it
             bc = shipped.shipped_bc_policy(task)
             assert bc == path / shipped.BC_BASE and shipped.holds_base(path, bc)
+            # its fine-tuning records name that copy, not a path on the machine that trained it
+            for name, keys in (
+                ("finetune_config.json", ("policy", "pretrained_path")),
+                ("finetune_result.json", ("bc_policy",)),
+            ):
+                value = json.loads((path / name).read_text())
+                for key in keys:
+                    value = value[key]
+                assert value == shipped.BC_BASE, (name, value)
             assert record["bc_base"]["held_out_success"] == shipped.bc_provenance(task)["held_out_success"]
             assert (
                 record["held_out_success"] > record["bc_held_out_success"]
@@ -107,6 +116,8 @@ def fine_tuned(tmp_path, bc):
     for thing in (policy, pre, post):
         thing.save_pretrained(out)
     (out / "finetune_config.json").write_text(json.dumps({"algo": "residual_td3", "env": {"task": TASK}}))
+    # as `fm-il finetune` writes it: the BC policy by the path it was given on the training machine
+    (out / "finetune_result.json").write_text(json.dumps({"algo": "residual_td3", "bc_policy": str(bc)}))
     return out
 
 
@@ -134,6 +145,7 @@ def test_a_fine_tuned_policy_ships_with_the_bc_policy_it_replaces(tmp_path, monk
     assert (
         json.loads((out / "finetune_config.json").read_text())["policy"]["pretrained_path"] == shipped.BC_BASE
     )
+    assert json.loads((out / "finetune_result.json").read_text())["bc_policy"] == shipped.BC_BASE
     cfg = PreTrainedConfig.from_pretrained(out)
     policy = get_policy_class(cfg.type).from_pretrained(out, config=cfg)
     assert policy.residual is not None and policy.residual.mlp.out.bias[0].item() == 0.5

@@ -146,18 +146,23 @@ def ship_checkpoint(
                 shutil.copy2(f, building / f.name)
         if bc_base is not None:
             shutil.copytree(bc_base, building / BC_BASE, ignore=shutil.ignore_patterns(BC_BASE))
-            _name_the_shipped_base(building / "finetune_config.json")
+            _name_the_shipped_base(building)
         write_provenance(building, record)
     return out
 
 
-def _name_the_shipped_base(finetune_config: Path) -> None:
-    """The fine-tuning's record names the BC policy it started from by its path on the training machine (for a
-    shipped one: the package folder this policy now replaces); shipped, it names the copy beside it."""
-    if finetune_config.exists():
-        config = json.loads(finetune_config.read_text())
-        config.setdefault("policy", {})["pretrained_path"] = BC_BASE  # relative to the policy folder
-        write_json_atomic(finetune_config, config)
+def _name_the_shipped_base(policy_dir: Path) -> None:
+    """The fine-tuning's records name the BC policy it started from by its path on the training machine (for a
+    shipped one: the package folder this policy now replaces); shipped, they name the copy beside it."""
+    config, result = policy_dir / "finetune_config.json", policy_dir / "finetune_result.json"
+    if config.exists():
+        record = json.loads(config.read_text())
+        record.setdefault("policy", {})["pretrained_path"] = BC_BASE  # relative to the policy folder
+        write_json_atomic(config, record)
+    if result.exists():
+        record = json.loads(result.read_text())
+        record["bc_policy"] = BC_BASE
+        write_json_atomic(result, record)
 
 
 def write_provenance(policy_dir: Path, record: dict[str, Any]) -> None:
