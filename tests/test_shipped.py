@@ -117,7 +117,10 @@ def fine_tuned(tmp_path, bc):
         thing.save_pretrained(out)
     (out / "finetune_config.json").write_text(json.dumps({"algo": "residual_td3", "env": {"task": TASK}}))
     # as `fm-il finetune` writes it: the BC policy by the path it was given on the training machine
-    (out / "finetune_result.json").write_text(json.dumps({"algo": "residual_td3", "bc_policy": str(bc)}))
+    point = {"pc_success": 50.0, "avg_sum_reward": 1.0, "successes": [True, False]}
+    (out / "finetune_result.json").write_text(json.dumps({
+        "algo": "residual_td3", "bc_policy": str(bc), "env_steps": 0, "eval_episodes": 2, "eval_seed": 50_000,
+        "start": point, "eval": point, "eval_train": point}))  # fmt: skip
     return out
 
 
