@@ -34,10 +34,7 @@ def test_every_shipped_policy_loads_and_says_where_it_came_from():
             bc = shipped.shipped_bc_policy(task)
             assert bc == path / shipped.BC_BASE and shipped.holds_base(path, bc)
             # its fine-tuning records name that copy, not a path on the machine that trained it
-            for name, keys in (
-                ("finetune_config.json", ("policy", "pretrained_path")),
-                ("finetune_result.json", ("bc_policy",)),
-            ):
+            for name, keys in shipped.BC_BASE_REFERENCES.items():
                 value = json.loads((path / name).read_text())
                 for key in keys:
                     value = value[key]

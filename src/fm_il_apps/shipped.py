@@ -151,18 +151,24 @@ def ship_checkpoint(
     return out
 
 
+# Where a fine-tuning's records name the BC policy it started from: file -> key path (fm-il finetune writes both)
+BC_BASE_REFERENCES = {
+    "finetune_config.json": ("policy", "pretrained_path"),
+    "finetune_result.json": ("bc_policy",),
+}
+
+
 def _name_the_shipped_base(policy_dir: Path) -> None:
     """The fine-tuning's records name the BC policy it started from by its path on the training machine (for a
     shipped one: the package folder this policy now replaces); shipped, they name the copy beside it."""
-    config, result = policy_dir / "finetune_config.json", policy_dir / "finetune_result.json"
-    if config.exists():
-        record = json.loads(config.read_text())
-        record.setdefault("policy", {})["pretrained_path"] = BC_BASE  # relative to the policy folder
-        write_json_atomic(config, record)
-    if result.exists():
-        record = json.loads(result.read_text())
-        record["bc_policy"] = BC_BASE
-        write_json_atomic(result, record)
+    for name, (*parents, key) in BC_BASE_REFERENCES.items():
+        if (path := policy_dir / name).exists():
+            record = json.loads(path.read_text())
+            inner = record
+            for parent in parents:
+                inner = inner.setdefault(parent, {})
+            inner[key] = BC_BASE  # relative to the policy folder
+            write_json_atomic(path, record)
 
 
 def write_provenance(policy_dir: Path, record: dict[str, Any]) -> None:
